@@ -1,0 +1,108 @@
+"""Throughput of the stabilized SPG elastic step (lax.scan), ~8k and ~32k particles.
+
+Prints particle-steps per second, compile time, peak memory, precision and device. Also times a
+bare dense-gather elastic step of the same shape for comparison (the project's reference point:
+about 1.2 M particle-steps/s in f32 and 2.0 M in f64 on the 2-core CPU).
+
+    python benchmarks/step_throughput.py [--steps 200] [--sizes 8192 32768]
+"""
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from spg_jax.integrate import run_chunk, init_state
+from spg_jax.io import device_description
+from spg_jax.simulate import make_context, material_params, setup
+
+
+def lattice_dims(n_target):
+    # 16 x 16 x 32 = 8192 ; 32 x 32 x 32 = 32768
+    return {8192: (32, 16, 16), 32768: (32, 32, 32)}.get(n_target, (round(n_target ** (1 / 3)),) * 3)
+
+
+def problem_for(n_target, precision):
+    nx, ny, nz = lattice_dims(n_target)
+    h = 1.0e-3
+    scene = {
+        "name": f"throughput_{n_target}",
+        "geometry": {"shape": "box", "lo": [0.0, 0.0, 0.0], "hi": [(nx - 1) * h, (ny - 1) * h, (nz - 1) * h], "spacing": h},
+        "material": {"model": "elastic", "density": 7800.0, "E": 2.0e11, "nu": 0.3},
+        "time": {"end_time": 1e-6},
+        "initial": {"velocity": [0.0, 0.0, 0.0]},
+        "output": {"precision": precision, "frames": 1},
+    }
+    return setup(scene)
+
+
+def bare_gather_step(n, k, dtype, steps):
+    """Reference: a dense-gather elastic-like step x[N,3], nbr[N,K] (one gather, one reduce)."""
+    rng = np.random.default_rng(0)
+    nbr = jnp.asarray(rng.integers(0, n, (n, k)), jnp.int32)
+    w = jnp.asarray(rng.standard_normal((n, k, 3)), dtype) * 1e-3
+    def body(c, _):
+        x, v = c
+        g = jnp.einsum("nkc,nka->nac", w, x[nbr])  # gradient from a neighbour gather
+        eps = 0.5 * (g + jnp.swapaxes(g, 1, 2))
+        sig = jnp.trace(eps, axis1=1, axis2=2)[:, None, None] * jnp.eye(3, dtype=dtype) + eps
+        f = -jnp.einsum("nkc,nkac->na", w, sig[nbr])  # force from a stress gather
+        v = v + 1e-3 * f
+        return (x + 1e-3 * v, v), None
+    x = jnp.asarray(rng.standard_normal((n, 3)), dtype)
+    run = jax.jit(lambda x: jax.lax.scan(body, (x, jnp.zeros_like(x)), None, length=steps)[0])
+    run(x)[0].block_until_ready()
+    t = time.perf_counter()
+    run(x)[0].block_until_ready()
+    return n * steps / (time.perf_counter() - t)
+
+
+def measure(n_target, precision, steps):
+    t0 = time.perf_counter()
+    problem = problem_for(n_target, precision)
+    setup_s = time.perf_counter() - t0
+    params = material_params(problem.scene, problem.dtype)
+    ctx = make_context(problem, params)
+    rng = np.random.default_rng(0)
+    v0 = jnp.asarray(rng.standard_normal((problem.n, 3)) * 1e-2, problem.dtype)
+    state = init_state(problem.model, jnp.asarray(problem.particles.X, problem.dtype), v0, params, problem.dtype)
+    t0 = time.perf_counter()
+    compiled = run_chunk.lower(problem.model, ctx, state, n_steps=steps).compile()
+    compile_s = time.perf_counter() - t0
+    s, _ = compiled(ctx, state)
+    jax.block_until_ready(s.x)
+    t0 = time.perf_counter()
+    s, _ = compiled(ctx, s)
+    jax.block_until_ready(s.x)
+    wall = time.perf_counter() - t0
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {
+        "n": problem.n, "K": problem.neighbor_capacity, "precision": precision, "setup_s": setup_s,
+        "compile_s": compile_s, "steps": steps, "wall_s": wall,
+        "particle_steps_per_s": problem.n * steps / wall, "peak_rss_MB": peak_mb,
+        "bare_gather_particle_steps_per_s": bare_gather_step(problem.n, 32, problem.dtype, steps),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[8192, 32768])
+    ap.add_argument("--precisions", nargs="+", default=["f32", "f64"])
+    args = ap.parse_args()
+    print(f"device: {device_description()}, jax {jax.__version__}")
+    print(f"{'N':>7} {'K':>4} {'prec':>4} {'setup s':>8} {'compile s':>9} {'Mpart-steps/s':>13} {'us/part-step':>12} {'bare gather M/s':>15} {'peak RSS MB':>11}")
+    for n in args.sizes:
+        for prec in args.precisions:
+            r = measure(n, prec, args.steps)
+            print(f"{r['n']:7d} {r['K']:4d} {prec:>4} {r['setup_s']:8.2f} {r['compile_s']:9.2f} "
+                  f"{r['particle_steps_per_s'] / 1e6:13.3f} {1e6 / r['particle_steps_per_s']:12.3f} "
+                  f"{r['bare_gather_particle_steps_per_s'] / 1e6:15.3f} {r['peak_rss_MB']:11.0f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+"""The ``spg-jax`` command: parses arguments and calls the package (no physics here)."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _run(args) -> int:
+    from .analysis import ANALYSES
+    from .io import plot_panels, write_summary
+    from .scene import SceneError
+    from .simulate import SimulationError, run, setup
+
+    try:
+        problem = setup(args.scene, overrides=args.set, preset=args.preset, precision=args.precision)
+    except SceneError as e:
+        print(f"spg-jax: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out or Path("runs") / problem.scene["name"])
+    print(
+        f"spg-jax: {problem.scene['name']}: {problem.n} particles, {problem.n_steps} steps of "
+        f"{problem.dt:.4g} s (critical {problem.dt_critical:.4g} s), {problem.scene['output']['precision']} -> {out}",
+        file=sys.stderr,
+    )
+    try:
+        result = run(problem, out, progress=not args.quiet, write_frames=not args.no_frames)
+    except SimulationError as e:
+        print(f"spg-jax: run stopped: {e}", file=sys.stderr)
+        return 3
+    summary = result.summary
+    kind = problem.scene["analysis"]
+    if kind:
+        summary.update(ANALYSES[kind](problem.scene, result.history))
+        write_summary(out / "summary.json", summary)
+    h = result.history
+    energy = {k: h[k] for k in ("kinetic_energy_J", "internal_energy_J", "stabilization_energy_J", "external_work_J")}
+    probes = {name: h[name] for name, _, _ in problem.model.probes}
+    panels = [{"series": energy, "ylabel": "energy [J]"}]
+    panels += [{"series": {k: v}, "ylabel": k} for k, v in probes.items()]
+    plot_panels(out / "history.png", h["time_s"], panels, xlabel="time [s]", title=problem.scene["name"])
+    keys = ("status", "n_particles", "n_steps", "wall_s", "compile_s", "particle_steps_per_s", "energy_error")
+    for k in keys + tuple(k for k in summary if k.endswith("_error") and k != "energy_error"):
+        print(f"  {k:24s} {summary[k]}")
+    print(f"spg-jax: wrote {out}/summary.json, history.csv, history.png, particles.pvd (open in ParaView)")
+    return 0
+
+
+def _scenes(args) -> int:
+    from .scene import builtin_scene_names, describe, load_scene
+
+    if args.fields:
+        print(describe())
+        return 0
+    for name in builtin_scene_names():
+        desc = " ".join(load_scene(name)["description"].split())
+        print(f"{name:16s} {desc}")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="spg-jax", description="Smoothed Particle Galerkin simulations on JAX")
+    sub = parser.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run a scene (built-in name or .toml file)")
+    r.add_argument("scene")
+    r.add_argument("--out", help="output folder (default runs/SCENE)")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scene field, e.g. material.E=2e11")
+    r.add_argument("--preset", help="a preset defined by the scene")
+    r.add_argument("--precision", choices=["f32", "f64"])
+    r.add_argument("--no-frames", action="store_true", help="skip the ParaView frames")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=_run)
+    s = sub.add_parser("scenes", help="list the built-in scenes")
+    s.add_argument("--fields", action="store_true", help="describe every scene field with unit and default")
+    s.set_defaults(func=_scenes)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

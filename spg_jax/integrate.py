@@ -1,0 +1,300 @@
+"""Explicit central-difference time integration of SPG, assembled from the components a scene uses.
+
+One step (LS-DYNA ordering, velocities at half steps):
+
+    f^n      = f_ext - G^T(V^ P^n) - (q^n - A^T q^n)            internal + stabilization force
+    v^{n+½}  = v^{n-½} + dt f^n / m ;  prescribed components overwritten (reaction recorded)
+    x^{n+1}  = x^n + dt v^{n+½}
+    dF       = G (dt v^{n+½}),  F_mid = F^n + dF/2,  dL = dF F_mid^-1
+    sigma^{n+1} = material(hughes_winget(sigma^n, skew dL), sym dL)       (objective update)
+    q^{n+1}  = q^n + kappa (du - A du)                                   (rate form of kappa (d - A d))
+
+P^ = det(F) sigma F^-T is the first Piola–Kirchhoff stress relative to the kernel reference X^,
+so the force equals sum_N V_N sigma_N grad_x Psi_J(x_N) and conserves linear and angular
+momentum exactly (sum_J grad Psi_J = 0; sum_J x_J (x) grad Psi_J = F).
+
+Energies (J), recorded after each step: kinetic 1/2 m |v^{n+½}|^2 (half-step velocity, as
+LS-DYNA's GLSTAT; it changes by exactly the work of all forces with the node-centred velocity);
+internal from the midpoint rule V_mid (sigma^n + sigma^{n+1})/2 : d_eps; stabilization
+(q^n + q^{n+1})/2 . dr (= 1/2 kappa |r|^2 exactly); external work of applied forces and of the
+reactions of prescribed motion, sum_k f^k . (v^{k-½} + v^{k+½})/2 dt. Errors inside the loop become codes in the state (first step, particle, quantity) that
+the host raises after the chunk.
+"""
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from .materials.elastic import elastic_update
+from .materials.johnson_cook import jc_update, JohnsonCookOptions
+from .materials.objective import hughes_winget
+from .smoothing import SPGOperators, smooth, smooth_T, smoothed_gradient, smoothed_gradient_T
+
+# error codes carried in State.error
+OK, NONFINITE_VELOCITY, NONFINITE_STRESS = 0, 1, 2
+ERROR_QUANTITY = {NONFINITE_VELOCITY: "velocity", NONFINITE_STRESS: "stress"}
+
+PROBE_QUANTITIES = ("velocity", "displacement", "position", "stress", "reaction_force")
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """Static description of what the step computes (hashable; changing it recompiles).
+
+    material: "elastic" | "johnson_cook"; jc_options: JohnsonCookOptions for JC;
+    prescribed_motion: whether any particle has prescribed velocity components;
+    external_force: whether a constant external force field is applied;
+    probes: tuple of (name, quantity, component) recorded every step, component an int in 0..2
+    (stress: 0..5 in Voigt order xx, yy, zz, xy, yz, zx).
+    """
+
+    material: str = "elastic"
+    jc_options: JohnsonCookOptions | None = None
+    prescribed_motion: bool = False
+    external_force: bool = False
+    probes: tuple = ()
+
+
+@partial(
+    jax.tree_util.register_dataclass,
+    data_fields=[
+        "ops", "mass", "kappa", "material", "dt", "bc_mask", "bc_velocity", "bc_ramp_s", "bc_stop_s",
+        "f_ext", "probe_sets", "rate_scale",
+    ],
+    meta_fields=[],
+)
+@dataclasses.dataclass(frozen=True)
+class StepContext:
+    """Everything constant during a run (pytree; differentiable leaves).
+
+    ops: SPGOperators; mass: [N] kg; kappa: [N] stabilization stiffness (N/m); material:
+    ElasticParams | JohnsonCookParams; dt: s; bc_mask: [N, 3] bool prescribed components;
+    bc_velocity: [N, 3] m/s; bc_ramp_s: [N, 3] linear ramp time (s, 0 = step); bc_stop_s: [N, 3]
+    time after which the prescribed velocity is zero (s, inf = never); f_ext: [N, 3] N;
+    probe_sets: tuple of [N] float weights (1/count on the set members) per probe;
+    rate_scale: time speed-up factor seen by rate-dependent materials (1 = physical time).
+    """
+
+    ops: SPGOperators
+    mass: jax.Array
+    kappa: jax.Array
+    material: object
+    dt: jax.Array
+    bc_mask: jax.Array
+    bc_velocity: jax.Array
+    bc_ramp_s: jax.Array
+    bc_stop_s: jax.Array
+    f_ext: jax.Array
+    probe_sets: tuple
+    rate_scale: jax.Array
+
+
+@partial(
+    jax.tree_util.register_dataclass,
+    data_fields=[
+        "x", "x_ref", "v", "F", "sigma", "q", "history", "time", "step", "e_int", "e_stab",
+        "w_ext", "error", "error_step", "error_particle",
+    ],
+    meta_fields=[],
+)
+@dataclasses.dataclass(frozen=True)
+class State:
+    """Evolving state.
+
+    x: [N, 3] positions (m); x_ref: [N, 3] kernel reference X^ (m); v: [N, 3] velocity at
+    n - 1/2 (m/s); F: [N, 3, 3] deformation gradient relative to X^ (= G x); sigma: [N, 3, 3]
+    Cauchy stress (Pa); q: [N, 3] stabilization force kappa (d - A d) (N); history: dict of
+    material history ([N] arrays: "eps_p", "T" when carried); time (s); step (int);
+    e_int, e_stab, w_ext: internal, stabilization energy and external work (J);
+    error, error_step, error_particle: first failure code, its step and particle (0 = ok).
+    """
+
+    x: jax.Array
+    x_ref: jax.Array
+    v: jax.Array
+    F: jax.Array
+    sigma: jax.Array
+    q: jax.Array
+    history: dict
+    time: jax.Array
+    step: jax.Array
+    e_int: jax.Array
+    e_stab: jax.Array
+    w_ext: jax.Array
+    error: jax.Array
+    error_step: jax.Array
+    error_particle: jax.Array
+
+
+def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64) -> State:
+    """Initial state at rest stress-free: x0 [N, 3] (m), v0 [N, 3] (m/s, taken as v^{-1/2})."""
+    n = x0.shape[0]
+    x0 = jnp.asarray(x0, dtype)
+    history = {}
+    if model.material == "johnson_cook":
+        history["eps_p"] = jnp.zeros(n, dtype)
+        if model.jc_options.heating:
+            history["T"] = jnp.full(n, material_params.T_room, dtype)
+    e64 = jnp.zeros((), jnp.float64)
+    i0 = jnp.zeros((), jnp.int32)
+    return State(
+        x=x0, x_ref=x0, v=jnp.asarray(v0, dtype), F=jnp.broadcast_to(jnp.eye(3, dtype=dtype), (n, 3, 3)),
+        sigma=jnp.zeros((n, 3, 3), dtype), q=jnp.zeros((n, 3), dtype), history=history,
+        time=jnp.zeros((), dtype), step=i0, e_int=e64, e_stab=e64, w_ext=e64,
+        error=i0, error_step=i0, error_particle=i0,
+    )
+
+
+def internal_force(ops: SPGOperators, F, sigma, q):
+    """Internal + stabilization force on the particles, [N, 3] (N), i.e. -(f_int) - f_stab terms.
+
+    Returns the force *resisting* deformation: G^T(V^ P^) + (q - A^T q).
+    """
+    J = jnp.linalg.det(F)
+    piola = J[:, None, None] * jnp.swapaxes(jnp.linalg.solve(F, sigma), -1, -2)  # J sigma F^-T
+    return smoothed_gradient_T(ops, ops.volume[:, None, None] * piola) + q - smooth_T(ops, q)
+
+
+def prescribed_velocity(ctx: StepContext, t):
+    """Prescribed velocity [N, 3] at time t: v * clip(t / ramp, 0, 1), zero after the stop time."""
+    ramp = jnp.where(ctx.bc_ramp_s > 0, jnp.clip(t / jnp.where(ctx.bc_ramp_s > 0, ctx.bc_ramp_s, 1.0), 0, 1), 1.0)
+    return jnp.where(t < ctx.bc_stop_s, ctx.bc_velocity * ramp, 0.0)
+
+
+def material_update(model: Model, params, sigma, history, d_eps, d_omega, dt, rate_scale):
+    """Objective stress update: rotate by Hughes–Winget, then the constitutive law."""
+    sigma_rot = hughes_winget(sigma, d_omega)
+    if model.material == "elastic":
+        return elastic_update(params, sigma_rot, d_eps), history
+    if model.material == "johnson_cook":
+        T = history.get("T", jnp.full(sigma.shape[:1], params.T_room, sigma.dtype))
+        sigma_new, eps_p, T_new, _ = jc_update(
+            params, model.jc_options, sigma_rot, history["eps_p"], T, d_eps, dt, rate_scale
+        )
+        new = {"eps_p": eps_p}
+        if "T" in history:
+            new["T"] = T_new
+        return sigma_new, new
+    raise ValueError(f"unknown material model {model.material!r}")
+
+
+def _voigt(sigma):
+    return jnp.stack(
+        [sigma[:, 0, 0], sigma[:, 1, 1], sigma[:, 2, 2], sigma[:, 0, 1], sigma[:, 1, 2], sigma[:, 2, 0]], -1
+    )
+
+
+def make_step(model: Model):
+    """Build the pure step function ``step(ctx, state) -> (state, record)`` for this model."""
+
+    def step(ctx: StepContext, s: State):
+        dt = ctx.dt
+        force = -internal_force(ctx.ops, s.F, s.sigma, s.q)
+        if model.external_force:
+            force = force + ctx.f_ext
+        v_free = s.v + dt * force / ctx.mass[:, None]
+        if model.prescribed_motion:
+            v_new = jnp.where(ctx.bc_mask, prescribed_velocity(ctx, s.time + 0.5 * dt), v_free)
+            reaction = ctx.mass[:, None] * (v_new - v_free) / dt
+        else:
+            v_new = v_free
+            reaction = jnp.zeros_like(v_free)
+        applied = reaction + ctx.f_ext if model.external_force else reaction
+        new, _ = advance(model, ctx, s, v_new, applied)
+        record = {
+            "time_s": new.time,
+            "kinetic_energy_J": (0.5 * jnp.sum(ctx.mass * jnp.sum(v_new * v_new, axis=-1))).astype(jnp.float64),
+            "internal_energy_J": new.e_int,
+            "stabilization_energy_J": new.e_stab,
+            "external_work_J": new.w_ext,
+        }
+        for (name, quantity, comp), weights in zip(model.probes, ctx.probe_sets):
+            record[name] = _probe(quantity, comp, weights, new, reaction)
+        return new, record
+
+    return step
+
+
+def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force):
+    """Move with the half-step velocity v_new [N, 3] and update stress, stabilization, energies.
+
+    applied_force: [N, 3] external + reaction forces at step n (N), for the external work.
+    Returns (new State, external work increment of this step in J).
+    """
+    dt = ctx.dt
+    ops = ctx.ops
+    du = dt * v_new
+    # kinematics through the smoothed gradient, one shared P pass
+    p = ops.P.apply(du)
+    dF = ops.D.apply(p)
+    r_inc = du - ops.P.apply(p)
+    F_mid = s.F + 0.5 * dF
+    dL = jnp.swapaxes(jnp.linalg.solve(jnp.swapaxes(F_mid, -1, -2), jnp.swapaxes(dF, -1, -2)), -1, -2)
+    d_eps = 0.5 * (dL + jnp.swapaxes(dL, -1, -2))
+    d_omega = 0.5 * (dL - jnp.swapaxes(dL, -1, -2))
+    sigma_new, history = material_update(model, ctx.material, s.sigma, s.history, d_eps, d_omega, dt, ctx.rate_scale)
+    q_new = s.q + ctx.kappa[:, None] * r_inc
+    # energies (float64 accumulators)
+    v_node = 0.5 * (s.v + v_new)
+    vol_mid = ops.volume * jnp.linalg.det(F_mid)
+    de_int = jnp.sum(vol_mid * jnp.sum(0.5 * (s.sigma + sigma_new) * d_eps, axis=(-1, -2)))
+    de_stab = jnp.sum(0.5 * (s.q + q_new) * r_inc)
+    dw_ext = (jnp.sum(applied_force * v_node) * dt).astype(jnp.float64)
+    # first non-finite value -> error code (kept once set)
+    bad_v = ~jnp.all(jnp.isfinite(v_new), axis=-1)
+    bad_s = ~jnp.all(jnp.isfinite(sigma_new), axis=(-1, -2))
+    code = jnp.where(jnp.any(bad_v), NONFINITE_VELOCITY, jnp.where(jnp.any(bad_s), NONFINITE_STRESS, OK))
+    where_bad = jnp.argmax(jnp.where(jnp.any(bad_v), bad_v, bad_s))
+    first = (s.error == OK) & (code != OK)
+    new = State(
+        x=s.x + du, x_ref=s.x_ref, v=v_new, F=s.F + dF, sigma=sigma_new, q=q_new, history=history,
+        time=s.time + dt, step=s.step + 1,
+        e_int=s.e_int + de_int.astype(jnp.float64), e_stab=s.e_stab + de_stab.astype(jnp.float64),
+        w_ext=s.w_ext + dw_ext,
+        error=jnp.where(first, code, s.error).astype(jnp.int32),
+        error_step=jnp.where(first, s.step, s.error_step).astype(jnp.int32),
+        error_particle=jnp.where(first, where_bad, s.error_particle).astype(jnp.int32),
+    )
+    return new, dw_ext
+
+
+def _probe(quantity, comp, weights, s: State, reaction):
+    """Weighted mean (or sum for reaction force) of one component over a particle set.
+
+    Recorded after the step: positions and stress at t^{n+1}, velocity at t^{n+1/2}, reaction
+    of step n.
+    """
+    if quantity == "velocity":
+        field = s.v[:, comp]
+    elif quantity == "displacement":
+        field = s.x[:, comp] - s.x_ref[:, comp]
+    elif quantity == "position":
+        field = s.x[:, comp]
+    elif quantity == "stress":
+        field = _voigt(s.sigma)[:, comp]
+    elif quantity == "reaction_force":
+        return jnp.sum(jnp.where(weights > 0, reaction[:, comp], 0.0))
+    else:
+        raise ValueError(f"unknown probe quantity {quantity!r}; allowed: {PROBE_QUANTITIES}")
+    return jnp.sum(weights * field)
+
+
+@partial(jax.jit, static_argnames=("model", "n_steps"))
+def run_chunk(model: Model, ctx: StepContext, state: State, n_steps: int):
+    """Advance ``n_steps`` steps with ``lax.scan``; returns (state, records {name: [n_steps]})."""
+    step = make_step(model)
+    return jax.lax.scan(lambda s, _: step(ctx, s), state, None, length=n_steps)
+
+
+def voigt_stress(sigma):
+    """Cauchy stress [N, 3, 3] -> Voigt [N, 6] (xx, yy, zz, xy, yz, zx)."""
+    return _voigt(sigma)
+
+
+__all__ = [
+    "Model", "StepContext", "State", "advance", "init_state", "make_step", "run_chunk", "internal_force",
+    "material_update", "prescribed_velocity", "voigt_stress", "smooth", "smoothed_gradient",
+]

@@ -1,0 +1,117 @@
+"""Named material parameter sets (``spg_jax/data/materials.toml``) and validated params."""
+import functools
+import importlib.resources
+import math
+import tomllib
+
+import jax.numpy as jnp
+
+from spg_jax.materials.elastic import ElasticParams
+from spg_jax.materials.johnson_cook import JC_FIELDS, JohnsonCookParams
+
+ELASTIC_FIELDS = ("density", "E", "nu")
+_MODELS = {"elastic": (ElasticParams, ELASTIC_FIELDS), "johnson_cook": (JohnsonCookParams, JC_FIELDS)}
+_OPTIONAL = {"taylor_quinney"}  # JohnsonCookParams default 0.9
+_TEXT_FIELDS = ("model", "source")
+
+# field -> (test, allowed range in words); T_melt > T_room is checked in make_params.
+_RANGES = {
+    "density": (lambda v: v > 0.0, "> 0 kg/m^3"),
+    "E": (lambda v: v > 0.0, "> 0 Pa"),
+    "nu": (lambda v: -1.0 < v < 0.5, "in (-1, 0.5)"),
+    "A": (lambda v: v > 0.0, "> 0 Pa"),
+    "B": (lambda v: v >= 0.0, ">= 0 Pa"),
+    "n": (lambda v: v > 0.0, "> 0"),
+    "C": (lambda v: v >= 0.0, ">= 0"),
+    "m": (lambda v: v > 0.0, "> 0"),
+    "T_melt": (math.isfinite, "finite (K), > T_room"),
+    "T_room": (math.isfinite, "finite (K)"),
+    "eps_dot0": (lambda v: v > 0.0, "> 0 1/s"),
+    "cp": (lambda v: v > 0.0, "> 0 J/(kg K)"),
+    "taylor_quinney": (lambda v: 0.0 <= v <= 1.0, "in [0, 1]"),
+}
+
+
+@functools.lru_cache(maxsize=1)
+def _table():
+    path = importlib.resources.files("spg_jax") / "data" / "materials.toml"
+    with path.open("rb") as f:
+        return tomllib.load(f)
+
+
+def list_materials():
+    """Names of the parameter sets in ``materials.toml`` -> list[str] (file order)."""
+    return list(_table())
+
+
+def load_material(name, overrides=None):
+    """Named parameter set as a plain dict.
+
+    Args:
+      name: a name from ``list_materials()``.
+      overrides: optional ``{field: value}`` replacing fields of the set one by one (numeric
+        fields are converted to float; ``source`` may be replaced by a string).
+
+    Returns:
+      dict with ``model`` (str), ``source`` (str) and every parameter as a float (SI units).
+
+    Raises:
+      ValueError: unknown name (the message lists the available ones) or an override key that
+        the set does not have (the message names it).
+    """
+    table = _table()
+    if name not in table:
+        raise ValueError(f"unknown material {name!r}; available: {', '.join(table)}")
+    d = {k: (v if k in _TEXT_FIELDS else float(v)) for k, v in table[name].items()}
+    for key, value in (overrides or {}).items():
+        if key not in d or key == "model":
+            fields = [k for k in d if k != "model"]
+            raise ValueError(f"unknown override field {key!r} for material {name!r}; "
+                             f"fields: {', '.join(fields)}")
+        d[key] = str(value) if key == "source" else float(value)
+    return d
+
+
+def _check(field, value):
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{field} = {value!r} is not a number") from None
+    test, allowed = _RANGES[field]
+    if math.isnan(v) or not test(v):
+        raise ValueError(f"{field} = {v!r} out of range; allowed: {allowed}")
+    return v
+
+
+def make_params(d, dtype=jnp.float64):
+    """Validated parameter pytree from a dict such as ``load_material`` returns.
+
+    Args:
+      d: dict with ``model`` in {"elastic", "johnson_cook"} and that model's fields (Python
+        numbers). ``source`` and fields that belong to the other model are ignored, so a
+        Johnson–Cook set may be used with ``model`` "elastic"; any other key is an error.
+      dtype: dtype of the leaves (jnp.float32 or jnp.float64).
+
+    Returns:
+      ElasticParams or JohnsonCookParams with scalar leaves of ``dtype``.
+
+    Raises:
+      ValueError: unknown model, missing or unknown field, or a value out of range (the
+        message names the field, the value and the allowed range).
+    """
+    model = d.get("model")
+    if model not in _MODELS:
+        raise ValueError(f"model = {model!r}; allowed: {', '.join(_MODELS)}")
+    cls, fields = _MODELS[model]
+    known = set(_TEXT_FIELDS) | set(ELASTIC_FIELDS) | set(JC_FIELDS)
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"unknown field(s) {', '.join(unknown)}; allowed: {', '.join(fields)}")
+    missing = [f for f in fields if f not in d and f not in _OPTIONAL]
+    if missing:
+        raise ValueError(f"missing field(s) for model {model!r}: {', '.join(missing)}")
+    values = {f: _check(f, d[f]) for f in fields if f in d}
+    if model == "johnson_cook" and not values["T_melt"] > values["T_room"]:
+        raise ValueError(f"T_melt = {values['T_melt']!r} out of range; allowed: "
+                         f"> T_room = {values['T_room']!r} K")
+    return cls(**{f: jnp.asarray(v, dtype=dtype) for f, v in values.items()})

@@ -1,0 +1,312 @@
+"""Scenes: the TOML schema, its defaults (LS-DYNA names and defaults where they exist), validation
+with clear errors, presets and ``--set`` overrides.
+
+A scene file has the sections below; ``describe()`` prints every field with unit and default.
+Built-in scenes live in ``spg_jax/scenes/*.toml`` and are found by name. Keys never carry units;
+the unit of every field is in the schema (SI throughout).
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable
+
+
+class SceneError(ValueError):
+    """A scene that cannot be run: the message names the field, the value and what is allowed."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Field:
+    default: Any
+    unit: str
+    doc: str
+    kind: type | tuple = float
+    check: Callable[[Any], str | None] | None = None  # returns an error text or None
+
+
+def _range(lo=None, hi=None, lo_open=False, hi_open=False):
+    def check(v):
+        if isinstance(v, bool):
+            return None
+        bad = (lo is not None and (v <= lo if lo_open else v < lo)) or (
+            hi is not None and (v >= hi if hi_open else v > hi)
+        )
+        if bad or (isinstance(v, float) and math.isnan(v)):
+            left = "(" if lo_open else "["
+            right = ")" if hi_open else "]"
+            return f"outside the allowed range {left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{right}"
+        return None
+
+    return check
+
+
+def _choice(*options):
+    def check(v):
+        return None if v in options else f"not one of the allowed values {list(options)}"
+
+    return check
+
+
+def _vec3(v):
+    if not (isinstance(v, list) and len(v) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)):
+        return "not a list of three numbers"
+    return None
+
+
+def _vec3_or_free(v):
+    ok = isinstance(v, list) and len(v) == 3 and all(
+        (isinstance(c, (int, float)) and not isinstance(c, bool)) or c == "free" for c in v
+    )
+    return None if ok else 'not a list of three entries, each a number or "free"'
+
+
+positive = _range(0.0, lo_open=True)
+non_negative = _range(0.0)
+
+GEOMETRY = {
+    "shape": Field("box", "-", "box | cylinder | mesh", str, _choice("box", "cylinder", "mesh")),
+    "lo": Field([0.0, 0.0, 0.0], "m", "box: lower corner", list, _vec3),
+    "hi": Field([0.01, 0.01, 0.01], "m", "box: upper corner", list, _vec3),
+    "spacing": Field(1.0e-3, "m", "box/cylinder: nodal spacing of the hexahedral lattice", float, positive),
+    "radius": Field(1.0e-3, "m", "cylinder: radius", float, positive),
+    "length": Field(1.0e-2, "m", "cylinder: length along its axis", float, positive),
+    "axis": Field("z", "-", "cylinder: axis direction", str, _choice("x", "y", "z")),
+    "base": Field([0.0, 0.0, 0.0], "m", "cylinder: centre of its first end face", list, _vec3),
+    "path": Field("", "-", "mesh: a solid mesh meshio reads (hexahedra/tetrahedra); relative to the scene file", str),
+    "scale": Field(1.0, "-", "mesh: factor applied to the mesh coordinates (e.g. 1e-3 for a mesh in mm)", float, positive),
+    "jitter": Field(0.0, "-", "random perturbation of interior particles, fraction of the spacing", float, _range(0.0, 0.45)),
+}
+
+MATERIAL = {
+    "model": Field("elastic", "-", "elastic | johnson_cook", str, _choice("elastic", "johnson_cook")),
+    "library": Field("", "-", "named parameter set of the material library (fields below override it)", str),
+    "density": Field(7850.0, "kg/m^3", "mass density", float, positive),
+    "E": Field(2.0e11, "Pa", "Young's modulus", float, positive),
+    "nu": Field(0.3, "-", "Poisson's ratio", float, _range(-1.0, 0.5, True, True)),
+    "A": Field(3.0e8, "Pa", "JC: initial yield stress", float, positive),
+    "B": Field(0.0, "Pa", "JC: hardening modulus", float, non_negative),
+    "n": Field(1.0, "-", "JC: hardening exponent", float, positive),
+    "C": Field(0.0, "-", "JC: strain-rate coefficient", float, non_negative),
+    "m": Field(1.0, "-", "JC: thermal-softening exponent", float, positive),
+    "T_melt": Field(1800.0, "K", "JC: melting temperature", float, positive),
+    "T_room": Field(293.15, "K", "JC: room (reference) temperature", float, positive),
+    "eps_dot0": Field(1.0, "1/s", "JC: reference strain rate EPSO", float, positive),
+    "cp": Field(500.0, "J/(kg K)", "JC: specific heat", float, positive),
+    "taylor_quinney": Field(0.9, "-", "fraction of plastic work turned into heat", float, _range(0.0, 1.0)),
+    "heating": Field(False, "-", "adiabatic heating on/off (off: no temperature is carried)", bool),
+    "return_mapping": Field("newton", "-", "newton (LS-DYNA IT=1) | linearized (IT=0)", str, _choice("newton", "linearized")),
+}
+
+SPG = {
+    "DX": Field(1.6, "-", "normalized support size along x (support / nodal spacing); LS-DYNA forbids < 1.0", float, _range(1.0)),
+    "DY": Field(1.6, "-", "normalized support size along y", float, _range(1.0)),
+    "DZ": Field(1.6, "-", "normalized support size along z", float, _range(1.0)),
+    "ISPLINE": Field(0, "-", "0 cubic spline cubical support, 1 quadratic spline cubical, 2 cubic spline spherical", int, _choice(0, 1, 2)),
+    "KERNEL": Field(0, "-", "0 updated Lagrangian (kernel fixed in this release: total Lagrangian)", int, _choice(0)),
+}
+
+TIME = {
+    "end_time": Field(1.0e-5, "s", "simulated duration", float, positive),
+    "dt": Field(0.0, "s", "time step; 0 = safety x critical step; larger than the critical step is refused", float, non_negative),
+    "safety": Field(0.9, "-", "time-step safety factor (LS-DYNA TSSFAC)", float, _range(0.0, 1.0, True)),
+    "dt_method": Field("power", "-", "critical-step estimate: power (iteration) | gerschgorin (rigorous bound)", str, _choice("power", "gerschgorin")),
+    "mass_scaling_dt": Field(0.0, "s", "target step for mass scaling; 0 = off", float, non_negative),
+}
+
+INITIAL = {
+    "velocity": Field([0.0, 0.0, 0.0], "m/s", "initial velocity of every particle", list, _vec3),
+}
+
+BC = {
+    "name": Field("bc", "-", "label used in messages and probes", str),
+    "set": Field({}, "-", "particle set: {all=true} | {box=[[x0,y0,z0],[x1,y1,z1]]} | {plane={axis, value}} | {cylinder={axis, center, r_min, r_max}} | {indices=[...]}", dict),
+    "velocity": Field(["free", "free", "free"], "m/s", 'prescribed velocity per component, "free" = unconstrained', list, _vec3_or_free),
+    "fixed": Field([], "-", 'components held at zero velocity, e.g. ["x", "z"]', list),
+    "ramp": Field(0.0, "s", "linear ramp time of the prescribed velocity (0 = step)", float, non_negative),
+    "stop": Field(math.inf, "s", "time after which the prescribed velocity is zero (prescribed displacement = velocity x stop)", float, positive),
+}
+
+PROBE = {
+    "name": Field("probe", "-", "history column name (choose one that carries its unit, e.g. v_mid_m_s)", str),
+    "set": Field({}, "-", "particle set (as for bc)", dict),
+    "quantity": Field("velocity", "-", "velocity (m/s) | displacement (m) | position (m) | stress (Pa) | reaction_force (N, sum)", str, _choice("velocity", "displacement", "position", "stress", "reaction_force")),
+    "component": Field("x", "-", "x|y|z, or for stress xx|yy|zz|xy|yz|zx", str, _choice("x", "y", "z", "xx", "yy", "zz", "xy", "yz", "zx")),
+}
+
+OUTPUT = {
+    "frames": Field(10, "-", "number of ParaView frames after the initial one (0 = initial and final only)", int, _range(0)),
+    "chunk_steps": Field(0, "-", "steps per jitted chunk between host checks (0 = automatic)", int, _range(0)),
+    "energy_tolerance": Field(0.05, "-", "stop when |energy balance error| exceeds this fraction of the energy scale", float, positive),
+    "precision": Field("f64", "-", "f32 | f64", str, _choice("f32", "f64")),
+}
+
+SECTIONS = {
+    "geometry": GEOMETRY, "material": MATERIAL, "spg": SPG, "time": TIME, "initial": INITIAL, "output": OUTPUT,
+}
+LISTS = {"bc": BC, "probe": PROBE}
+TOP = {
+    "name": Field("scene", "-", "scene name", str),
+    "description": Field("", "-", "what the scene shows", str),
+    "analysis": Field("", "-", "built-in post-processing of the results: '' | bar_wave", str, _choice("", "bar_wave")),
+}
+
+
+def _check_value(where: str, f: Field, v):
+    if f.kind is float and isinstance(v, int) and not isinstance(v, bool):
+        v = float(v)
+    if f.kind is float and isinstance(v, str) and v.lower() in ("inf", "+inf"):
+        v = math.inf
+    kinds = f.kind if isinstance(f.kind, tuple) else (f.kind,)
+    if not isinstance(v, kinds) or (isinstance(v, bool) and bool not in kinds):
+        raise SceneError(f"{where} = {v!r} has the wrong type: expected {'/'.join(k.__name__ for k in kinds)} ({f.doc}; unit {f.unit})")
+    if f.check is not None:
+        msg = f.check(v)
+        if msg:
+            raise SceneError(f"{where} = {v!r} is {msg} ({f.doc}; unit {f.unit})")
+    return v
+
+
+def _fill(where: str, schema: dict, given: dict) -> dict:
+    if not isinstance(given, dict):
+        raise SceneError(f"{where} must be a table, got {given!r}")
+    unknown = sorted(set(given) - set(schema))
+    if unknown:
+        raise SceneError(f"unknown key {where}.{unknown[0]}; allowed keys: {sorted(schema)}")
+    out = {}
+    for key, f in schema.items():
+        v = given.get(key, copy.deepcopy(f.default))
+        out[key] = _check_value(f"{where}.{key}", f, v)
+    return out
+
+
+def validate(raw: dict) -> dict:
+    """Fill defaults and check every field; returns a new plain dict. Raises SceneError."""
+    allowed = set(SECTIONS) | set(LISTS) | set(TOP) | {"preset"}
+    unknown = sorted(set(raw) - allowed)
+    if unknown:
+        raise SceneError(f"unknown key {unknown[0]!r}; allowed top-level keys: {sorted(allowed)}")
+    out = {k: _check_value(k, f, raw.get(k, f.default)) for k, f in TOP.items()}
+    for sec, schema in SECTIONS.items():
+        out[sec] = _fill(sec, schema, raw.get(sec, {}))
+    for sec, schema in LISTS.items():
+        items = raw.get(sec, [])
+        if not isinstance(items, list):
+            raise SceneError(f"{sec} must be an array of tables ([[{sec}]]), got {items!r}")
+        out[sec] = [_fill(f"{sec}.{i}", schema, item) for i, item in enumerate(items)]
+    for i, bc in enumerate(out["bc"]):
+        bad = [c for c in bc["fixed"] if c not in ("x", "y", "z")]
+        if bad:
+            raise SceneError(f"bc.{i}.fixed = {bc['fixed']!r}: components must be among 'x', 'y', 'z'")
+        if not bc["set"]:
+            raise SceneError(f"bc.{i}.set is empty: give a particle set, e.g. {{plane = {{axis = 'x', value = 0.0}}}}")
+    for i, p in enumerate(out["probe"]):
+        if not p["set"] and p["quantity"] != "reaction_force":
+            raise SceneError(f"probe.{i}.set is empty: give a particle set")
+        if p["quantity"] != "stress" and len(p["component"]) != 1:
+            raise SceneError(f"probe.{i}.component = {p['component']!r}: use x, y or z for {p['quantity']}")
+        if p["quantity"] == "stress" and len(p["component"]) != 2:
+            raise SceneError(f"probe.{i}.component = {p['component']!r}: use xx, yy, zz, xy, yz or zx for stress")
+    g = out["geometry"]
+    if g["shape"] == "box" and any(h <= l for l, h in zip(g["lo"], g["hi"])):
+        raise SceneError(f"geometry.hi = {g['hi']} must exceed geometry.lo = {g['lo']} in every component")
+    if g["shape"] == "mesh" and not g["path"]:
+        raise SceneError("geometry.path is empty: shape = 'mesh' needs a mesh file")
+    out["preset"] = raw.get("preset", {})
+    return out
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """'a.b=value' -> ('a.b', value) with value parsed as a TOML literal (else kept as a string)."""
+    if "=" not in item:
+        raise SceneError(f"--set {item!r}: expected key=value, e.g. material.E=2.0e11")
+    key, text = item.split("=", 1)
+    key = key.strip()
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()
+    return key, value
+
+
+def apply_override(raw: dict, key: str, value) -> None:
+    """Set a dotted key in the raw scene dict (list items by index: bc.0.velocity)."""
+    parts = key.split(".")
+    node = raw
+    for i, part in enumerate(parts[:-1]):
+        if isinstance(node, list):
+            try:
+                node = node[int(part)]
+            except (ValueError, IndexError):
+                raise SceneError(f"--set {key}: {'.'.join(parts[:i + 1])} is not an existing list item") from None
+            continue
+        if part not in node:
+            if part in LISTS:
+                raise SceneError(f"--set {key}: the scene has no {part} list")
+            node[part] = {}
+        node = node[part]
+    last = parts[-1]
+    if isinstance(node, list):
+        raise SceneError(f"--set {key}: cannot replace a whole list item")
+    node[last] = value
+
+
+def builtin_scene_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("spg_jax.scenes").iterdir() if p.name.endswith(".toml"))
+
+
+def load_raw(scene: str | Path) -> tuple[dict, Path | None]:
+    """Raw TOML dict of a built-in scene name or a file path, and the file's folder."""
+    path = Path(scene)
+    if path.suffix == ".toml" and path.exists():
+        return tomllib.loads(path.read_text()), path.parent
+    names = builtin_scene_names()
+    if str(scene) in names:
+        text = resources.files("spg_jax.scenes").joinpath(f"{scene}.toml").read_text()
+        return tomllib.loads(text), None
+    raise SceneError(f"scene {str(scene)!r} is neither a .toml file nor a built-in scene; built-in: {names}")
+
+
+def load_scene(scene: str | Path | dict, overrides: list[str] | dict | None = None, preset: str | None = None) -> dict:
+    """Load, apply a preset and overrides, validate. Returns the validated scene dict."""
+    if isinstance(scene, dict):
+        raw, folder = copy.deepcopy(scene), None
+    else:
+        raw, folder = load_raw(scene)
+    if preset:
+        presets = raw.get("preset", {})
+        if preset not in presets:
+            raise SceneError(f"preset {preset!r} not defined by this scene; available: {sorted(presets)}")
+        for key, value in _flatten(presets[preset]):
+            apply_override(raw, key, value)
+    items = overrides.items() if isinstance(overrides, dict) else (parse_override(o) for o in (overrides or []))
+    for key, value in items:
+        apply_override(raw, key, value)
+    out = validate(raw)
+    if out["geometry"]["shape"] == "mesh" and folder is not None:
+        p = Path(out["geometry"]["path"])
+        out["geometry"]["path"] = str(p if p.is_absolute() else folder / p)
+    return out
+
+
+def _flatten(d: dict, prefix: str = ""):
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and key.split(".")[0] in SECTIONS:
+            yield from _flatten(v, key + ".")
+        else:
+            yield key, v
+
+
+def describe() -> str:
+    """Every scene field with unit, default and meaning (for ``spg-jax scenes --fields``)."""
+    lines = []
+    for sec, schema in {**SECTIONS, **{f"[[{k}]]": v for k, v in LISTS.items()}}.items():
+        lines.append(f"[{sec}]" if not sec.startswith("[[") else sec)
+        for key, f in schema.items():
+            lines.append(f"  {key:16s} default {f.default!r:24s} [{f.unit}]  {f.doc}")
+    return "\n".join(lines)

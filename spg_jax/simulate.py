@@ -1,0 +1,417 @@
+"""From a validated scene to a run: ``setup`` (host side), ``simulate`` (pure, differentiable),
+``run`` (chunked loop with host checks and outputs).
+
+``simulate(problem, material_params, v0, n_steps)`` is the one entry point that gradients,
+studies and calibration call: the time step, the kernel operators and the particle sets are
+fixed by ``setup`` on the host (the step is not differentiated), everything downstream of the
+material parameters and the initial velocity is.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import particles as particles_mod
+from .integrate import Model, State, StepContext, init_state, run_chunk, voigt_stress, ERROR_QUANTITY
+from .kernels import support_shape
+from .materials.johnson_cook import JohnsonCookOptions
+from .materials.library import make_params
+from .neighbors import build_neighbors, build_transpose
+from .scene import SceneError, load_scene
+from .smoothing import SPGOperators, build_operators, interior_second_moment
+from .timestep import critical_dt, mass_scaling
+
+DTYPES = {"f32": jnp.float32, "f64": jnp.float64}
+AXES = {"x": 0, "y": 1, "z": 2}
+VOIGT = {"xx": 0, "yy": 1, "zz": 2, "xy": 3, "yz": 4, "zx": 5}
+MATERIAL_FIELDS = {
+    "elastic": ("density", "E", "nu"),
+    "johnson_cook": ("density", "E", "nu", "A", "B", "n", "C", "m", "T_melt", "T_room", "eps_dot0", "cp", "taylor_quinney"),
+}
+
+
+class SimulationError(RuntimeError):
+    """A run stopped by a host check (non-finite values, energy growth, overflow)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """Everything ``setup`` fixes on the host for one scene.
+
+    scene: validated scene dict; model: static Model; particles: ParticleSet (host arrays);
+    ops: SPGOperators; kappa_geo: [N] (m); base_mass: [N] kg (density x volume, unscaled);
+    added_mass: [N] kg from mass scaling; dt: s; dt_critical: s (estimate without safety);
+    n_steps, chunk_steps; dtype; ctx_arrays: BC and probe arrays; degenerate: count of particles
+    on the Shepard fallback; neighbor_capacity: K.
+    """
+
+    scene: dict
+    model: Model
+    particles: object
+    ops: SPGOperators
+    base_mass: np.ndarray
+    added_mass: np.ndarray
+    dt: float
+    dt_critical: float
+    n_steps: int
+    chunk_steps: int
+    dtype: object
+    ctx_arrays: dict
+    degenerate: int
+    neighbor_capacity: int
+
+    @property
+    def n(self) -> int:
+        return int(self.particles.X.shape[0])
+
+
+def material_params(scene: dict, dtype):
+    """Material parameter pytree (ElasticParams | JohnsonCookParams) of the scene, in dtype."""
+    m = scene["material"]
+    d = {k: m[k] for k in MATERIAL_FIELDS[m["model"]]}
+    d["model"] = m["model"]
+    try:
+        return make_params(d, dtype)
+    except ValueError as e:
+        raise SceneError(f"material: {e}") from None
+
+
+def jc_options(scene: dict):
+    m = scene["material"]
+    if m["model"] != "johnson_cook":
+        return None
+    return JohnsonCookOptions(return_mapping=m["return_mapping"], heating=m["heating"])
+
+
+def build_particles(scene: dict):
+    """ParticleSet of the scene geometry (host arrays)."""
+    g = scene["geometry"]
+    try:
+        if g["shape"] == "box":
+            pts, cells = particles_mod.box_mesh(g["lo"], g["hi"], g["spacing"])
+        elif g["shape"] == "cylinder":
+            pts, cells = particles_mod.cylinder_mesh(g["radius"], g["length"], g["spacing"], g["axis"], g["base"])
+        else:
+            pts, cells = particles_mod.read_mesh(g["path"])
+            pts = pts * g["scale"]
+        ps = particles_mod.particles_from_mesh(pts, cells)
+    except ValueError as e:
+        raise SceneError(f"geometry: {e}") from None
+    if g["jitter"] > 0:
+        X = particles_mod.jitter(ps.X, ps.spacing, g["jitter"], seed=0, fixed="boundary")
+        ps = dataclasses.replace(ps, X=X)
+    return ps
+
+
+_build_operators_jit = jax.jit(build_operators, static_argnames=("ispline",))
+
+
+def kernel_operators(X, spacing, volume, spg: dict, dtype):
+    """Neighbour search and SPG operators at reference positions X [N, 3] (host entry point)."""
+    dil = np.array([spg["DX"], spg["DY"], spg["DZ"]])
+    a = spacing * dil[None, :]
+    shape = support_shape(spg["ISPLINE"])
+    nl = build_neighbors(X, X, a, shape=shape)
+    tr = build_transpose(nl, X.shape[0])
+    m_int = interior_second_moment(tuple(float(d) for d in dil), spg["ISPLINE"])
+    cast = lambda v: jnp.asarray(v, dtype)
+    Xc = cast(X)
+    ops = _build_operators_jit(
+        Xc[:, None, :] - Xc[nl.idx], cast(a), cast(volume), cast(spacing), nl.idx, nl.mask, tr.slot, tr.mask,
+        ispline=spg["ISPLINE"], m_interior=cast(m_int),
+    )
+    return ops, int(nl.idx.shape[1])
+
+
+def _bc_arrays(scene, X, n):
+    mask = np.zeros((n, 3), bool)
+    vel = np.zeros((n, 3))
+    ramp = np.zeros((n, 3))
+    stop = np.full((n, 3), np.inf)
+    members = {}
+    for i, bc in enumerate(scene["bc"]):
+        try:
+            idx = particles_mod.select(X, bc["set"])
+        except ValueError as e:
+            raise SceneError(f"bc.{i} ({bc['name']}).set: {e}") from None
+        members[bc["name"]] = idx
+        comps = [(c, v) for c, v in enumerate(bc["velocity"]) if v != "free"]
+        comps += [(AXES[c], 0.0) for c in bc["fixed"]]
+        for c, v in comps:
+            mask[idx, c] = True
+            vel[idx, c] = v
+            ramp[idx, c] = bc["ramp"]
+            stop[idx, c] = bc["stop"]
+    return dict(bc_mask=mask, bc_velocity=vel, bc_ramp_s=ramp, bc_stop_s=stop), members
+
+
+def _probe_arrays(scene, X, n, bc_members):
+    specs, weights = [], []
+    for i, p in enumerate(scene["probe"]):
+        if p["quantity"] == "reaction_force" and not p["set"]:
+            raise SceneError(f"probe.{i}: reaction_force needs a set (e.g. the bc's set)")
+        try:
+            idx = particles_mod.select(X, p["set"])
+        except ValueError as e:
+            raise SceneError(f"probe.{i} ({p['name']}).set: {e}") from None
+        w = np.zeros(n)
+        w[idx] = 1.0 / idx.size
+        comp = VOIGT[p["component"]] if p["quantity"] == "stress" else AXES[p["component"]]
+        specs.append((p["name"], p["quantity"], comp))
+        weights.append(w)
+    return tuple(specs), weights
+
+
+def setup(scene: dict | str, overrides=None, preset=None, precision: str | None = None,
+          check_dt: bool = True) -> Problem:
+    """Host-side set-up: particles, kernels, masses, time step (validated), BCs, probes.
+
+    ``check_dt=False`` lets verification tests run above the critical step on purpose.
+    """
+    if not isinstance(scene, dict) or "output" not in scene or overrides or preset:
+        scene = load_scene(scene, overrides, preset)
+    if precision is not None:
+        if precision not in DTYPES:
+            raise SceneError(f"precision = {precision!r}; allowed: {sorted(DTYPES)}")
+        scene = {**scene, "output": {**scene["output"], "precision": precision}}
+    dtype = DTYPES[scene["output"]["precision"]]
+    ps = build_particles(scene)
+    n = ps.X.shape[0]
+    ops, K = kernel_operators(ps.X, ps.spacing, ps.volume, scene["spg"], dtype)
+    params = material_params(scene, dtype)
+    base_mass = ps.volume * scene["material"]["density"]
+    bc, members = _bc_arrays(scene, ps.X, n)
+    probes, probe_w = _probe_arrays(scene, ps.X, n, members)
+    lam, mu = float(params.lame_lambda), float(params.shear_modulus)
+    kappa = ops.kappa_geo * mu
+    t = scene["time"]
+    fixed = jnp.asarray(bc["bc_mask"])
+    mass = base_mass
+    if t["mass_scaling_dt"] > 0:
+        mass, dt_crit = mass_scaling(ops, base_mass, lam, mu, kappa, t["mass_scaling_dt"], t["safety"], fixed)
+    else:
+        dt_crit = critical_dt(ops, jnp.asarray(mass, dtype), lam, mu, kappa, fixed, method=t["dt_method"])
+    dt_auto = t["safety"] * dt_crit
+    if t["dt"] > 0:
+        if check_dt and t["dt"] > dt_crit:
+            raise SceneError(
+                f"time.dt = {t['dt']:.4g} s exceeds the critical time step {dt_crit:.4g} s "
+                f"(estimate by {t['dt_method']}); allowed: 0 < dt <= {dt_crit:.4g} s, or 0 for {dt_auto:.4g} s"
+            )
+        dt = t["dt"]
+    else:
+        dt = dt_auto
+    if t["mass_scaling_dt"] > 0 and t["dt"] == 0:
+        dt = min(t["mass_scaling_dt"], dt_auto)
+    n_steps = max(1, math.ceil(t["end_time"] / dt * (1 - 1e-12)))
+    n_chunks = max(1, scene["output"]["frames"])
+    chunk = scene["output"]["chunk_steps"] or math.ceil(n_steps / n_chunks)
+    n_chunks = math.ceil(n_steps / chunk)
+    n_steps = n_chunks * chunk
+    dt = t["end_time"] / n_steps
+    model = Model(
+        material=scene["material"]["model"], jc_options=jc_options(scene),
+        prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, probes=probes,
+    )
+    ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}
+    return Problem(
+        scene=scene, model=model, particles=ps, ops=ops, base_mass=base_mass,
+        added_mass=np.asarray(mass) - base_mass, dt=float(dt), dt_critical=float(dt_crit),
+        n_steps=int(n_steps), chunk_steps=int(chunk), dtype=dtype, ctx_arrays=ctx_arrays,
+        degenerate=int(np.asarray(ops.degenerate).sum()), neighbor_capacity=K,
+    )
+
+
+def make_context(problem: Problem, params, dt=None) -> StepContext:
+    """StepContext for material parameters ``params`` (traced; mass follows their density)."""
+    d = problem.dtype
+    a = problem.ctx_arrays
+    vol = jnp.asarray(problem.particles.volume, d)
+    mass = params.density * vol + jnp.asarray(problem.added_mass, d)
+    return StepContext(
+        ops=problem.ops, mass=mass, kappa=problem.ops.kappa_geo * params.shear_modulus, material=params,
+        dt=jnp.asarray(problem.dt if dt is None else dt, d),
+        bc_mask=jnp.asarray(a["bc_mask"]), bc_velocity=jnp.asarray(a["bc_velocity"], d),
+        bc_ramp_s=jnp.asarray(a["bc_ramp_s"], d), bc_stop_s=jnp.asarray(a["bc_stop_s"], d),
+        f_ext=jnp.zeros((problem.n, 3), d), probe_sets=tuple(jnp.asarray(w, d) for w in a["probe_sets"]),
+        rate_scale=jnp.asarray(1.0, d),
+    )
+
+
+def initial_velocity(problem: Problem):
+    """[N, 3] initial velocity of the scene (m/s), prescribed components at their t=0 value."""
+    v0 = np.broadcast_to(np.asarray(problem.scene["initial"]["velocity"], float), (problem.n, 3)).copy()
+    return jnp.asarray(v0, problem.dtype)
+
+
+def simulate(problem: Problem, params, v0, n_steps: int | None = None, dt=None):
+    """Pure, differentiable run of ``n_steps`` steps (one scan): returns (final State, records).
+
+    params: material parameter pytree; v0: [N, 3] initial velocity (m/s).
+    """
+    ctx = make_context(problem, params, dt)
+    state = init_state(problem.model, jnp.asarray(problem.particles.X, problem.dtype), v0, params, problem.dtype)
+    return run_chunk(problem.model, ctx, state, problem.n_steps if n_steps is None else n_steps)
+
+
+@dataclasses.dataclass
+class RunResult:
+    """Outputs of ``run``: summary dict, history columns, final state, output folder."""
+
+    summary: dict
+    history: dict
+    state: State
+    out_dir: Path | None
+
+
+def frame_fields(problem: Problem, state: State) -> dict:
+    """Per-particle fields for a ParaView frame (SI units)."""
+    s = voigt_stress(state.sigma)
+    sig = np.asarray(state.sigma, float)
+    dev = sig - np.trace(sig, axis1=1, axis2=2)[:, None, None] / 3 * np.eye(3)
+    fields = {
+        "displacement_m": np.asarray(state.x - state.x_ref, float),
+        "velocity_m_s": np.asarray(state.v, float),
+        "stress_Pa": sig,
+        "von_mises_Pa": np.sqrt(1.5 * np.sum(dev * dev, axis=(1, 2))),
+        "pressure_Pa": -np.asarray(s[:, :3], float).mean(axis=1),
+        "effective_plastic_strain": np.asarray(state.history.get("eps_p", jnp.zeros(problem.n)), float),
+        "part": np.asarray(problem.particles.part),
+        "shepard_fallback": np.asarray(problem.ops.degenerate, np.uint8),
+    }
+    if "T" in state.history:
+        fields["temperature_K"] = np.asarray(state.history["T"], float)
+    return fields
+
+
+# The energy balance of central difference has an O(1) error on the step of an impulsive start
+# (a velocity jump does its work before the internal forces respond; the offset is the strain
+# energy of one step and stays constant, so its relative size decays as 1/n). The host check and
+# the reported maximum skip this many initial steps.
+ENERGY_CHECK_START = 20
+
+
+def energy_error(history: dict, initial_energy: float) -> np.ndarray:
+    """Relative energy-balance error per step: (E_kin + E_int + E_stab - E_0 - W_ext) / scale.
+
+    scale: the largest of the total energy and |W_ext| reached so far (J).
+    """
+    e = history["kinetic_energy_J"] + history["internal_energy_J"] + history["stabilization_energy_J"]
+    bal = e - initial_energy - history["external_work_J"]
+    scale = np.maximum.accumulate(np.maximum.reduce([np.abs(e), np.abs(history["external_work_J"]), np.full(e.shape, abs(initial_energy))]))
+    return bal / np.where(scale > 0, scale, 1.0)
+
+
+def _raise_state_error(state: State, problem: Problem):
+    code = int(state.error)
+    if code:
+        raise SimulationError(
+            f"non-finite {ERROR_QUANTITY[code]} at step {int(state.error_step)} "
+            f"(t = {int(state.error_step) * problem.dt:.4g} s), particle {int(state.error_particle)} "
+            f"at X = {np.round(problem.particles.X[int(state.error_particle)], 6).tolist()} m: "
+            f"the run is unstable (time step too large for the stiffness, or a material/contact blow-up)"
+        )
+
+
+def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = True, write_frames: bool = True) -> RunResult:
+    """Chunked run with host checks between chunks; writes outputs when ``out_dir`` is given."""
+    from . import io  # host-side I/O only
+
+    params = material_params(problem.scene, problem.dtype)
+    ctx = make_context(problem, params)
+    state = init_state(problem.model, jnp.asarray(problem.particles.X, problem.dtype), initial_velocity(problem), params, problem.dtype)
+    v_init = np.asarray(state.v, float)
+    e0 = 0.5 * float(np.sum(np.asarray(ctx.mass, float) * np.sum(v_init * v_init, axis=1)))
+    out = Path(out_dir) if out_dir is not None else None
+    frames = io.FrameWriter(out, "particles") if (out is not None and write_frames) else None
+    if frames is not None:
+        frames.write(0.0, np.asarray(state.x, float), frame_fields(problem, state))
+    t0 = time.perf_counter()
+    compiled = run_chunk.lower(problem.model, ctx, state, n_steps=problem.chunk_steps).compile()
+    compile_s = time.perf_counter() - t0
+    records = []
+    bar = io.Progress(problem.n_steps, problem.n_steps * problem.dt, disable=not progress)
+    tol = problem.scene["output"]["energy_tolerance"]
+    status = "completed"
+    error_msg = None
+    t_run = time.perf_counter()
+    try:
+        for _ in range(problem.n_steps // problem.chunk_steps):
+            state, rec = compiled(ctx, state)
+            records.append(jax.tree_util.tree_map(np.asarray, rec))
+            _raise_state_error(state, problem)
+            hist = {k: np.concatenate([r[k] for r in records]) for k in records[0]}
+            err = energy_error(hist, e0)
+            err[:ENERGY_CHECK_START] = 0.0
+            worst = int(np.argmax(np.abs(err)))
+            if abs(err[worst]) > tol:
+                v = np.linalg.norm(np.asarray(state.v, float), axis=1)
+                p = int(np.argmax(v))
+                raise SimulationError(
+                    f"energy balance error {err[worst]:+.1%} at step {worst} (t = {hist['time_s'][worst]:.4g} s) "
+                    f"exceeds output.energy_tolerance = {tol:g}; fastest particle {p} at |v| = {v[p]:.4g} m/s: "
+                    f"the run is unstable (reduce time.dt / time.safety) or energy is lost"
+                )
+            bar.update(int(state.step), float(state.time))
+            if frames is not None:
+                frames.write(float(state.time), np.asarray(state.x, float), frame_fields(problem, state))
+    except SimulationError as e:
+        status, error_msg = "failed", str(e)
+    finally:
+        bar.close()
+        if frames is not None:
+            frames.close()
+    wall = time.perf_counter() - t_run
+    hist = {k: np.concatenate([r[k] for r in records]) for k in records[0]} if records else {}
+    if hist:
+        hist = {"step": np.arange(hist["time_s"].size, dtype=float), **hist}
+        hist["energy_error"] = energy_error(hist, e0)
+    steps_done = int(state.step)
+    summary = summarize(problem, hist, steps_done, wall, compile_s, status, error_msg)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        io.write_summary(out / "summary.json", summary)
+        if hist:
+            io.write_history_csv(out / "history.csv", hist)
+    result = RunResult(summary, hist, state, out)
+    if status == "failed":
+        raise SimulationError(error_msg)
+    return result
+
+
+def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compile_s: float, status: str, error_msg) -> dict:
+    from .io import device_description
+
+    parts = problem.particles.part
+    added = {
+        f"part_{int(p)}": float(problem.added_mass[parts == p].sum() / problem.base_mass[parts == p].sum())
+        for p in np.unique(parts)
+    }
+    e_err = float(np.max(np.abs(hist["energy_error"][ENERGY_CHECK_START:]), initial=0.0)) if hist else float("nan")
+    return {
+        "scene": problem.scene["name"],
+        "status": status,
+        "error": error_msg,
+        "n_particles": problem.n,
+        "n_steps": steps_done,
+        "dt_s": problem.dt,
+        "dt_critical_s": problem.dt_critical,
+        "end_time_s": steps_done * problem.dt,
+        "wall_s": wall,
+        "compile_s": compile_s,
+        "particle_steps_per_s": problem.n * steps_done / wall if wall > 0 else float("nan"),
+        "precision": problem.scene["output"]["precision"],
+        "device": device_description(),
+        "energy_error": e_err,
+        "mass_kg": float(problem.base_mass.sum() + problem.added_mass.sum()),
+        "added_mass_fraction": added,
+        "neighbor_capacity": problem.neighbor_capacity,
+        "shepard_fallback_particles": problem.degenerate,
+        "material": problem.scene["material"]["model"],
+    }

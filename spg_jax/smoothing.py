@@ -1,0 +1,160 @@
+"""The SPG smoothed gradient, its exact transpose (internal force), and the stabilization.
+
+Operators (the paper's Eqs. 9–13, smoothing function = shape function), all evaluated at the
+particles in the kernel reference configuration X^ (the positions at the last kernel build):
+
+    P[I, J] = Phi_J(X^_I)           D[N, I] = grad Phi_I(X^_N)           (ELL rows, gathers)
+    A = P P     (A[N, J] = Psi_J(X^_N), the smoothed shape function at the nodes)
+    G f = D (P f)                   (grad of the smoothed field at the nodes, [N, 3, 3])
+    G^T T = P^T (D^T T)             (exact transpose: <G f, T> = <f, G^T T>)
+
+Two gather passes each; P^T and D^T are stored as their own ELL matrices (built from the
+transposed neighbour list), so the transpose is also a gather.
+
+Stabilization of direct nodal integration (``spg_formulation.md`` §2.3, a reconstruction — the
+exact LS-DYNA operator is unpublished). Smoothing alone leaves the checkerboard (zero-energy)
+modes of nodal integration in place; a separate displacement-smoothing penalty removes them:
+
+    Pi_stab = 1/2 sum_N kappa_N |d_N - (A d)_N|^2,      f_stab = -(q - A^T q),  q = kappa (d - A d)
+    kappa_N = G V_N l_N^2 / (3 m_N^2),   l_N = V_N^(1/3),   m_N = 1/3 sum_J Psi_J(X^_N) |X^_J - X^_N|^2
+
+It vanishes on every linear field (A reproduces linear fields), so rigid motion and the patch test
+are untouched; it is positive for every other mode. kappa follows from matching the second-order
+term of the exactly integrated energy of a nodal cell (no free control parameter); G is the
+elastic shear modulus (matches shear waves, barely lowers the time step). m_N is floored at the
+interior value m_int of a regular lattice with the same spacing, DX and ISPLINE, so kappa cannot
+blow up at corners where Psi becomes interpolatory (there d = A d anyway).
+"""
+from __future__ import annotations
+
+import dataclasses
+from functools import lru_cache, partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .kernels import window
+from .shape import Ell, shape_functions
+
+
+@partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["P", "PT", "D", "DT", "volume", "kappa_geo", "degenerate"],
+    meta_fields=[],
+)
+@dataclasses.dataclass(frozen=True)
+class SPGOperators:
+    """Kernel operators of one kernel build.
+
+    P, PT: Ell [N, K], [N, KT] (dimensionless); D, DT: Ell [N, K, 3], [N, KT, 3] (1/m);
+    volume: [N] reference nodal volume V^ (m^3); kappa_geo: [N] geometric stabilization factor
+    V l^2 / (3 m^2) (m), so kappa = G * kappa_geo (N/m); degenerate: [N] bool, Shepard fallback.
+    """
+
+    P: Ell
+    PT: Ell
+    D: Ell
+    DT: Ell
+    volume: jax.Array
+    kappa_geo: jax.Array
+    degenerate: jax.Array
+
+
+def smooth(ops: SPGOperators, f):
+    """Smoothed nodal values A f = P (P f); f [N, ...]."""
+    return ops.P.apply(ops.P.apply(f))
+
+
+def smooth_T(ops: SPGOperators, f):
+    """Transpose A^T f = P^T (P^T f)."""
+    return ops.PT.apply(ops.PT.apply(f))
+
+
+def smoothed_gradient(ops: SPGOperators, f):
+    """Gradient of the smoothed field at the nodes: G f [N, 3, 3], [n, a, c] = d f_a / d X^_c."""
+    return ops.D.apply(ops.P.apply(f))
+
+
+def smoothed_gradient_T(ops: SPGOperators, T):
+    """Transpose of ``smoothed_gradient``: (G^T T)_J,a = sum_N sum_c T_N,ac dPsi_J/dX_c (X^_N)."""
+    return ops.PT.apply(ops.DT.contract(T))
+
+
+def transpose_ell(vals, idx, slot, slot_mask):
+    """ELL of the transpose from a gather list and its transposed slot list.
+
+    vals: [M, K] or [M, K, C]; idx: [M, K] columns; slot: [N, KT] flat indices m*K + k of the
+    entries with idx[m, k] == row; slot_mask: [N, KT]. Returns Ell [N, KT(, C)].
+    """
+    K = idx.shape[1]
+    flat = vals.reshape((-1,) + vals.shape[2:])[slot]
+    m = slot_mask.reshape(slot_mask.shape + (1,) * (flat.ndim - 2))
+    rows = jnp.where(slot_mask, slot // K, 0).astype(jnp.int32)
+    return Ell(rows, jnp.where(m, flat, 0.0))
+
+
+def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: int, m_interior):
+    """All kernel operators at the reference positions X^ of the particles.
+
+    d: [N, K, 3] offsets X^_N - X^_J of the gathered neighbours (m; the caller applies any
+    periodic image); a: [N, 3] support half-widths (m); volume: [N] (m^3); spacing: [N, 3]
+    nodal spacing (m); idx, mask: [N, K] gather lists; slot, slot_mask: [N, KT] their transpose;
+    m_interior: [3] dimensionless interior per-axis second moment of Psi for unit spacing.
+    """
+    phi, dphi, degenerate, _ = shape_functions(d, a[idx], mask, ispline)
+    phi = jnp.where(mask, phi, 0.0)
+    dphi = jnp.where(mask[..., None], dphi, 0.0)
+    P = Ell(idx, phi)
+    D = Ell(idx, dphi)
+    PT = transpose_ell(phi, idx, slot, slot_mask)
+    DT = transpose_ell(dphi, idx, slot, slot_mask)
+    # m_N = 1/3 sum_I P_NI (s_I + |X_I - X_N|^2), s_I = sum_J P_IJ |X_J - X_I|^2 (uses reproduction)
+    dist2 = jnp.sum(d * d, axis=-1)
+    s = jnp.sum(phi * dist2, axis=1)
+    m = jnp.sum(phi * (s[idx] + dist2), axis=1) / 3.0
+    m_floor = jnp.sum(jnp.asarray(m_interior, d.dtype) * spacing**2, axis=1) / 3.0
+    m_eff = jnp.maximum(m, m_floor)
+    ell2 = volume ** (2.0 / 3.0)
+    kappa_geo = volume * ell2 / (3.0 * m_eff**2)
+    return SPGOperators(P, PT, D, DT, volume, kappa_geo, degenerate)
+
+
+@lru_cache(maxsize=32)
+def interior_second_moment(dilation: tuple, ispline: int) -> tuple:
+    """Per-axis second moment of Psi at an interior node of a unit lattice, [3] (dimensionless).
+
+    dilation: (DX, DY, DZ). Computed once on a small dense lattice in float64 (host side).
+    """
+    dil = np.asarray(dilation, float)
+    r = int(np.ceil(2.0 * dil.max())) + 1  # two-level stencil radius in lattice units
+    g = np.arange(-r, r + 1, dtype=float)
+    X = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    centre = X.shape[0] // 2
+    # evaluation points: the centre's gather list (Phi is needed there and at the centre)
+    rows = np.flatnonzero(np.all(np.abs(X - X[centre]) < dil, axis=1))
+    d = X[rows][:, None, :] - X[None, :, :]
+    mask = np.all(np.abs(d) < dil, axis=-1)  # box gather list (contains the spherical one)
+    # NumPy RK evaluation (no XLA compile for this one-off host computation)
+    with jax.default_device(jax.devices("cpu")[0]):
+        w = np.asarray(jax.jit(window, static_argnums=2)(d, dil, ispline)) * mask
+    H = np.concatenate([np.ones(d.shape[:2] + (1,)), d / dil], axis=-1)
+    M = np.einsum("rj,rja,rjb->rab", w, H, H)
+    b = np.linalg.solve(M, np.broadcast_to(np.eye(4)[0], (rows.size, 4))[..., None])[..., 0]
+    Pd = np.einsum("ra,rja->rj", b, H) * w
+    c = int(np.flatnonzero(rows == centre)[0])
+    psi = Pd[c, rows] @ Pd  # Psi_J(X_centre) = sum_I Phi_I(X_c) Phi_J(X_I)
+    return tuple(float(v) for v in (psi[:, None] * (X - X[centre]) ** 2).sum(0))
+
+
+__all__ = [
+    "SPGOperators",
+    "build_operators",
+    "interior_second_moment",
+    "smooth",
+    "smooth_T",
+    "smoothed_gradient",
+    "smoothed_gradient_T",
+    "transpose_ell",
+    "window",
+]

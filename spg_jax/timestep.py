@@ -1,0 +1,122 @@
+"""Critical time step of the explicit SPG system, and mass scaling to a target step.
+
+Central difference is stable for dt < 2 / omega_max, omega_max^2 the largest eigenvalue of
+M^-1 K (lumped M, K the stiffness of the stabilized SPG system at the reference state:
+K = G^T (V C) G + (I - A)^T kappa (I - A)). Two estimates:
+
+* ``power``: power iteration on M^-1/2 K M^-1/2 using the matrix-free stiffness product
+  (no assembly). The Rayleigh quotient approaches omega_max^2 from below, so 2/omega is an
+  upper estimate of the limit: the safety factor (default 0.9, LS-DYNA's TSSFAC) is what keeps
+  the step below it; after 60 iterations the quotient is within a few per cent of the top
+  eigenvalue (components below 0.9 omega_max^2 are damped by 0.9^120).
+* ``gerschgorin``: a rigorous upper bound of every row's absolute sum, evaluated with the
+  absolute values of the sparse operators (|G| <= |D||P|, |A| <= |P||P|). Conservative
+  (typically 30 % below the exact limit); also the per-particle estimate used by mass scaling.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .shape import Ell
+from .smoothing import SPGOperators, smooth, smooth_T, smoothed_gradient, smoothed_gradient_T
+
+POWER_ITERATIONS = 60
+
+
+def stiffness_product(ops: SPGOperators, lam, mu, kappa, u):
+    """K u for the linear-elastic stabilized SPG system at the reference state, [N, 3] (N)."""
+    H = smoothed_gradient(ops, u)
+    eps = 0.5 * (H + jnp.swapaxes(H, -1, -2))
+    tr = jnp.trace(eps, axis1=-2, axis2=-1)
+    sig = lam * tr[:, None, None] * jnp.eye(3, dtype=u.dtype) + 2.0 * mu * eps
+    r = kappa[:, None] * (u - smooth(ops, u))
+    return smoothed_gradient_T(ops, ops.volume[:, None, None] * sig) + r - smooth_T(ops, r)
+
+
+@jax.jit
+def omega_max_power(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, seed_vector):
+    """Largest omega^2 of M^-1 K by power iteration (1/s^2). fixed_mask [N, 3]: constrained dofs."""
+    inv_sqrt_m = 1.0 / jnp.sqrt(mass)[:, None]
+    free = ~fixed_mask
+
+    def apply(y):
+        return jnp.where(free, inv_sqrt_m * stiffness_product(ops, lam, mu, kappa, jnp.where(free, y, 0.0) * inv_sqrt_m), 0.0)
+
+    def body(_, y):
+        z = apply(y)
+        return z / jnp.linalg.norm(z)
+
+    y0 = jnp.where(free, seed_vector, 0.0)
+    y = jax.lax.fori_loop(0, POWER_ITERATIONS, body, y0 / jnp.linalg.norm(y0))
+    return jnp.sum(y * apply(y))
+
+
+def _abs(e: Ell) -> Ell:
+    return Ell(e.cols, jnp.abs(e.vals))
+
+
+@jax.jit
+def gerschgorin_rows(ops: SPGOperators, lam, mu, kappa):
+    """Upper bound of sum_J |K_NJ| for each particle and component, [N, 3] (N/m)."""
+    P, PT, D, DT = _abs(ops.P), _abs(ops.PT), _abs(ops.D), _abs(ops.DT)
+    n = ops.volume.shape[0]
+    dtype = ops.volume.dtype
+    ones = jnp.ones(n, dtype)
+    p = P.apply(ones)  # sum_J |P_IJ|
+    y = D.apply(p)  # [N, 3(e)]: sum_J |g_PJe| bound
+    eye = jnp.eye(3, dtype=dtype)
+    # S[a, c, e] = sum_b |C_acbe| for isotropic C
+    S = jnp.where(
+        eye[:, :, None] > 0,
+        lam + 2.0 * mu * eye[:, None, :],  # a == c: lam + 2 mu delta_ae
+        mu * (eye[None, :, :] + eye[:, None, :]),  # a != c: mu (delta_ce + delta_ae)
+    )
+    z = jnp.einsum("ace,pe->pac", S, y) * ops.volume[:, None, None]
+    rows_dni = PT.apply(DT.contract(z))  # [N, 3(a)]
+    u = kappa * (1.0 + P.apply(P.apply(ones)))
+    rows_stab = u + PT.apply(PT.apply(u))
+    return rows_dni + rows_stab[:, None]
+
+
+def critical_dt(ops, mass, lam, mu, kappa, fixed_mask=None, method="power", seed=0):
+    """Critical time step estimate 2/omega_max (s), without safety factor; host-side float."""
+    mass = jnp.asarray(mass)
+    if fixed_mask is None:
+        fixed_mask = jnp.zeros(mass.shape + (3,), bool)
+    if method == "power":
+        y0 = jnp.asarray(np.random.default_rng(seed).standard_normal((mass.shape[0], 3)), mass.dtype)
+        w2 = float(omega_max_power(ops, mass, lam, mu, kappa, fixed_mask, y0))
+    elif method == "gerschgorin":
+        rows = gerschgorin_rows(ops, lam, mu, kappa)
+        w2 = float(jnp.max(jnp.where(fixed_mask, 0.0, rows / mass[:, None])))
+    else:
+        raise ValueError(f"dt method {method!r}; allowed: 'power', 'gerschgorin'")
+    return 2.0 / np.sqrt(w2)
+
+
+def mass_scaling(ops, mass, lam, mu, kappa, dt_target, safety, fixed_mask=None, max_rounds=8):
+    """Add mass where needed so that safety * critical_dt >= dt_target.
+
+    Per-particle need from the Gerschgorin rows, calibrated by the power-iteration estimate and
+    refined until the global estimate meets the target. Returns (new mass [N] kg, dt_crit s).
+    """
+    mass = np.asarray(mass, float)
+    rows = np.asarray(gerschgorin_rows(ops, lam, mu, kappa)).max(axis=1)
+    dt_g = 2.0 / np.sqrt(np.max(rows / mass))
+    dt_p = critical_dt(ops, jnp.asarray(mass, ops.volume.dtype), lam, mu, kappa, fixed_mask)
+    calib = (dt_g / dt_p) ** 2  # Gerschgorin rows overestimate omega^2 by this factor
+    new = mass
+    factor = 1.0
+    for _ in range(max_rounds):
+        need = rows * calib * factor * (dt_target / (2.0 * safety)) ** 2
+        new = np.maximum(mass, need)
+        dt_c = critical_dt(ops, jnp.asarray(new, ops.volume.dtype), lam, mu, kappa, fixed_mask)
+        if safety * dt_c >= dt_target * (1.0 - 1e-9):
+            return new, dt_c
+        factor *= (dt_target / (safety * dt_c)) ** 2 * 1.02
+    raise RuntimeError(
+        f"mass scaling did not reach dt_target = {dt_target:.3e} s in {max_rounds} rounds "
+        f"(critical step {dt_c:.3e} s)"
+    )

@@ -1,0 +1,146 @@
+"""SPG core: RK exactness, zero-energy modes, patch test, transposes, conservation (float64)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from spg_jax.integrate import internal_force
+from spg_jax.smoothing import (
+    interior_second_moment, smooth, smooth_T, smoothed_gradient, smoothed_gradient_T,
+)
+from spg_fixtures import assembled_stiffness, block, dense, lam_mu, periodic_lattice, zero_modes
+
+# Round-off bound for the reproducing identities: a 4x4 solve of an O(1) moment matrix per
+# particle, sums of ~30-60 terms of O(1): errors are ~1e-14; 1e-10 is the issue's acceptance.
+RK_TOL = 1e-10
+
+
+@pytest.mark.parametrize("ispline", [0, 1, 2])
+def test_rk_exactness_on_jittered_particles(ispline):
+    X, ps, ops = block(n=6, jitter_fraction=0.2, ispline=ispline)
+    N = X.shape[0]
+    P = dense(ops.P, N)
+    D = dense(ops.D, N)
+    assert not np.asarray(ops.degenerate).any()
+    # interior and boundary rows alike (the block's faces, edges and corners are included)
+    np.testing.assert_allclose(P.sum(1), 1.0, atol=RK_TOL)
+    np.testing.assert_allclose(P @ X, X, atol=RK_TOL)
+    np.testing.assert_allclose(D.sum(1), 0.0, atol=RK_TOL)
+    np.testing.assert_allclose(np.einsum("nic,ia->nac", D, X), np.broadcast_to(np.eye(3), (N, 3, 3)), atol=RK_TOL)
+    # the smoothed function Psi keeps the same identities
+    A = P @ P
+    np.testing.assert_allclose(A @ X, X, atol=RK_TOL)
+    G = np.einsum("nic,ij->njc", D, P)
+    np.testing.assert_allclose(np.einsum("njc,ja->nac", G, X), np.broadcast_to(np.eye(3), (N, 3, 3)), atol=RK_TOL)
+
+
+def test_rk_gradient_matches_finite_differences():
+    """dPhi from autodiff equals central differences of Phi in the evaluation point."""
+    from spg_jax.shape import shape_functions
+
+    X, ps, ops = block(n=6, jitter_fraction=0.2)
+    idx = np.asarray(ops.P.cols)
+    mask = np.asarray(ops.P.vals) != 0
+    a = 1.6 * ps.spacing
+    d = X[:, None, :] - X[idx]
+    _, dphi, _, _ = shape_functions(jnp.asarray(d), jnp.asarray(a[idx]), jnp.asarray(mask), 0)
+    h = 1e-6
+    for c in range(3):
+        e = np.zeros(3)
+        e[c] = h
+        fp = shape_functions(jnp.asarray(d + e), jnp.asarray(a[idx]), jnp.asarray(mask), 0)[0]
+        fm = shape_functions(jnp.asarray(d - e), jnp.asarray(a[idx]), jnp.asarray(mask), 0)[0]
+        # central-difference truncation O(h^2 |Phi'''|) ~ 1e-12, round-off ~1e-16/h = 1e-10
+        np.testing.assert_allclose(np.asarray(dphi)[..., c], (fp - fm) / (2 * h), atol=1e-8)
+
+
+def test_interior_second_moment_matches_reference_check():
+    """m/h^2 of Psi on a regular lattice, DX = 1.6, cubic spline: 0.348 (reference/checks/t3d.py)."""
+    m = interior_second_moment((1.6, 1.6, 1.6), 0)
+    np.testing.assert_allclose(m, 0.3483870967741935, rtol=1e-12)
+
+
+def test_zero_energy_modes_periodic_lattice():
+    """Core claim of SPG: smoothing alone leaves the checkerboard modes; the stabilization removes them.
+
+    8^3 periodic lattice, DX = 1.6: plain nodal integration (Phi) and smoothing alone (Psi)
+    have 24 zero eigenvalues (3 translations + 21 spurious), stabilized SPG exactly 3.
+    """
+    X, ops = periodic_lattice(8, 1.6)
+    lam, mu = lam_mu(1.0, 0.3)
+    V = np.ones(X.shape[0])
+    n_phi, _ = zero_modes(assembled_stiffness(ops, lam, mu, V, stabilized=False, smoothed=False))
+    n_psi, _ = zero_modes(assembled_stiffness(ops, lam, mu, V, stabilized=False))
+    n_spg, w = zero_modes(assembled_stiffness(ops, lam, mu, V, stabilized=True))
+    assert (n_phi, n_psi, n_spg) == (24, 24, 3)
+    # G-based stabilization barely changes the top eigenvalue (1.20 -> 1.27, reference t3d_dt.py)
+    np.testing.assert_allclose(w.max(), 1.273, rtol=2e-3)
+
+
+def test_zero_energy_modes_free_block():
+    """A free 6^3 block: exactly the 6 rigid-body modes, and stabilization stiffens the softest mode."""
+    X, ps, ops = block(n=6)
+    lam, mu = lam_mu(1.0, 0.3)
+    V = ps.volume
+    n0, w0 = zero_modes(assembled_stiffness(ops, lam, mu, V, stabilized=False))
+    n1, w1 = zero_modes(assembled_stiffness(ops, lam, mu, V, stabilized=True))
+    assert n0 == 6 and n1 == 6
+    # lowest non-rigid eigenvalue: 0.0104 lambda_max without, ~0.03 with (reference t3d_free.py)
+    assert w0[6] / w0.max() < 0.011
+    assert w1[6] / w1.max() > 2.5 * w0[6] / w0.max()
+
+
+def test_matrix_free_stiffness_equals_assembled():
+    """The solver's stiffness product (timestep.stiffness_product) is the assembled K."""
+    from spg_jax.timestep import stiffness_product
+
+    X, ps, ops = block(n=6, jitter_fraction=0.2)
+    lam, mu = lam_mu(2.0, 0.25)
+    K = assembled_stiffness(ops, lam, mu, ps.volume)
+    u = np.random.default_rng(1).standard_normal(X.shape)
+    Ku = stiffness_product(ops, lam, mu, ops.kappa_geo * mu, jnp.asarray(u))
+    np.testing.assert_allclose(np.asarray(Ku).reshape(-1), K @ u.reshape(-1), rtol=1e-10, atol=1e-12 * np.abs(K).max())
+
+
+def test_transposes_are_exact():
+    X, ps, ops = block(n=6, jitter_fraction=0.2)
+    rng = np.random.default_rng(2)
+    f = jnp.asarray(rng.standard_normal(X.shape))
+    g = jnp.asarray(rng.standard_normal(X.shape))
+    T = jnp.asarray(rng.standard_normal(X.shape + (3,)))
+    lhs = jnp.sum(smoothed_gradient(ops, f) * T)
+    rhs = jnp.sum(f * smoothed_gradient_T(ops, T))
+    np.testing.assert_allclose(lhs, rhs, rtol=1e-12)
+    np.testing.assert_allclose(jnp.sum(smooth(ops, f) * g), jnp.sum(f * smooth_T(ops, g)), rtol=1e-12)
+
+
+def test_patch_test_linear_field():
+    """A linear displacement field: uniform gradient (hence uniform stress) and zero stabilization force."""
+    X, ps, ops = block(n=6, jitter_fraction=0.2)
+    H = np.array([[1e-3, 2e-4, -3e-4], [5e-4, -2e-3, 1e-4], [0.0, 3e-4, 1.5e-3]])
+    u = X @ H.T + np.array([1.0, -2.0, 0.5])
+    grad = np.asarray(smoothed_gradient(ops, jnp.asarray(u)))
+    np.testing.assert_allclose(grad, np.broadcast_to(H, grad.shape), atol=1e-13)
+    r = u - np.asarray(smooth(ops, jnp.asarray(u)))
+    q = np.asarray(ops.kappa_geo)[:, None] * r
+    f_stab = q - np.asarray(smooth_T(ops, jnp.asarray(q)))
+    assert np.abs(r).max() < 1e-13
+    assert np.abs(f_stab).max() < 1e-13 * np.abs(np.asarray(ops.kappa_geo)).max()
+
+
+def test_internal_forces_conserve_momentum():
+    """sum f = 0 and sum x x f = 0 for random displacements and any symmetric stress."""
+    X, ps, ops = block(n=6, jitter_fraction=0.2)
+    rng = np.random.default_rng(3)
+    x = X + 0.05 * rng.standard_normal(X.shape)
+    F = smoothed_gradient(ops, jnp.asarray(x))
+    S = rng.standard_normal((X.shape[0], 3, 3))
+    sigma = jnp.asarray(S + np.swapaxes(S, 1, 2))
+    q = jnp.asarray(rng.standard_normal(X.shape))
+    f = np.asarray(internal_force(ops, F, sigma, q))
+    scale = np.abs(f).sum()
+    assert np.abs(f.sum(0)).max() < 1e-12 * scale
+    # the stabilization moment vanishes for q = kappa (x - A x) (the solver's q), not for any q
+    q_solver = ops.kappa_geo[:, None] * (jnp.asarray(x) - smooth(ops, jnp.asarray(x)))
+    f = np.asarray(internal_force(ops, F, sigma, q_solver))
+    assert np.abs(np.cross(x, f).sum(0)).max() < 1e-12 * np.abs(np.cross(x, f)).sum()
