@@ -1,0 +1,230 @@
+"""Explicit time loop: waves, vibration, objectivity, BCs, time step, conservation, gradients."""
+from functools import lru_cache
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from spg_jax.analysis import bar_wave
+from spg_jax.integrate import Model, advance, init_state, make_step
+from spg_jax.scene import SceneError, load_scene
+from spg_jax.simulate import SimulationError, make_context, material_params, run, setup, simulate
+from spg_fixtures import assembled_stiffness, lam_mu
+
+BLOCK = {
+    "name": "block",
+    "geometry": {"shape": "box", "lo": [0.0, 0.0, 0.0], "hi": [0.005, 0.005, 0.005], "spacing": 0.001},
+    "material": {"model": "elastic", "density": 7800.0, "E": 2.0e11, "nu": 0.3},
+    "time": {"end_time": 2.0e-6},
+    "output": {"frames": 2},
+}
+
+
+def block_scene(**over):
+    return load_scene(BLOCK, overrides=over)
+
+
+@lru_cache(maxsize=None)
+def bar_result(precision="f64"):
+    problem = setup("bar_wave", precision=precision)
+    return problem, run(problem, progress=False)
+
+
+def test_bar_wave_speed_and_stress_jump():
+    problem, res = bar_result()
+    assert problem.particles.X[:, 0].max() / problem.scene["geometry"]["spacing"] + 1 <= 40  # <= 40 along
+    m = bar_wave(problem.scene, res.history)
+    # acceptance of the issue: speed within 2 %, stress jump within 3 % of rho c v
+    assert abs(m["wave_speed_error"]) < 0.02, m
+    assert abs(m["stress_jump_error"]) < 0.03, m
+    assert res.summary["energy_error"] < 0.02
+
+
+def test_bar_wave_runs_in_float32():
+    problem, res = bar_result("f32")
+    assert res.state.x.dtype == jnp.float32
+    m = bar_wave(problem.scene, res.history)
+    # float32 round-off (1e-7 relative) is far below the discretization error of the f64 run
+    _, ref = bar_result()
+    m64 = bar_wave(problem.scene, ref.history)
+    assert abs(m["wave_speed_m_s"] / m64["wave_speed_m_s"] - 1) < 1e-3
+    assert abs(m["stress_jump_Pa"] / m64["stress_jump_Pa"] - 1) < 1e-3
+
+
+@lru_cache(maxsize=None)
+def cantilever_bar():
+    """Fixed-free confined bar, 20 particles along x, first-mode initial velocity."""
+    L = 0.038
+    scene = load_scene("bar_wave", overrides={
+        "geometry.hi": [L, 0.004, 0.004], "bc.0.velocity": ["free", "free", "free"], "bc.0.fixed": ["x"],
+        "probe": [{"name": "tip_u_m", "set": {"plane": {"axis": "x", "value": L}}, "quantity": "displacement", "component": "x"}],
+        "time.end_time": 1.0e-4, "output.frames": 1,
+    })
+    problem = setup(scene)
+    X = problem.particles.X
+    v0 = np.zeros_like(X)
+    v0[:, 0] = 0.1 * np.sin(np.pi * X[:, 0] / (2 * L))
+    return problem, L, v0
+
+
+def test_free_vibration_frequency_and_energy_drift():
+    problem, L, v0 = cantilever_bar()
+    m = problem.scene["material"]
+    lam, mu = lam_mu(m["E"], m["nu"])
+    c = np.sqrt((lam + 2 * mu) / m["density"])
+    f_exact = c / (4 * L)  # fixed-free rod in uniaxial strain
+    n_steps = int(10.5 / f_exact / problem.dt)
+    state, rec = simulate(problem, material_params(problem.scene, jnp.float64), jnp.asarray(v0), n_steps)
+    t = np.asarray(rec["time_s"])
+    u = np.asarray(rec["tip_u_m"])
+    s = np.sign(u[1:])
+    ups = np.flatnonzero((np.sign(u[:-1]) < 0) & (s > 0))  # upward zero crossings
+    tz = t[ups] - u[ups] * (t[ups + 1] - t[ups]) / (u[ups + 1] - u[ups])
+    f_num = (len(tz) - 1) / (tz[-1] - tz[0])
+    assert len(tz) >= 9
+    assert abs(f_num / f_exact - 1) < 0.03, (f_num, f_exact)
+    # recorded kinetic energy is at half steps (t^{n+1/2}), the others at t^{n+1}: centre the
+    # kinetic energy on t^{n+1} by averaging neighbours (O(dt^2)), else the O(omega dt) phase
+    # lag shows as a spurious 5 % oscillation
+    ke = np.asarray(rec["kinetic_energy_J"])
+    e = 0.5 * (ke[:-1] + ke[1:]) + np.asarray(rec["internal_energy_J"])[:-1] + np.asarray(rec["stabilization_energy_J"])[:-1]
+    # no damping: the total drifts less than 1 % over 10 periods (central difference is symplectic)
+    assert np.abs(e - e[0]).max() < 0.01 * e[0]
+
+
+def test_clamped_boundary_holds():
+    """Clamped coefficients stay exactly put; the RK field there stays within 1 % of the peak."""
+    problem, L, v0 = cantilever_bar()
+    state, rec = simulate(problem, material_params(problem.scene, jnp.float64), jnp.asarray(v0), 300)
+    clamp = problem.ctx_arrays["members"]["piston"]
+    u = np.asarray(state.x - state.x_ref)
+    assert np.abs(u[clamp, 0]).max() == 0.0
+    from spg_jax.smoothing import smooth
+
+    u_bar = np.asarray(smooth(problem.ops, jnp.asarray(u)))
+    # the smoothed field is not interpolating: its value at the clamp is O(a^2 u'') (RK
+    # reproduces the linear part exactly); 1 % of the peak displacement bounds it here
+    assert np.abs(u_bar[clamp, 0]).max() < 0.01 * np.abs(u[:, 0]).max()
+
+
+def test_free_flight_conserves_momentum():
+    problem = setup(block_scene())
+    rng = np.random.default_rng(0)
+    v0 = jnp.asarray(rng.standard_normal((problem.n, 3)))
+    params = material_params(problem.scene, jnp.float64)
+    ctx = make_context(problem, params)
+    step = jax.jit(make_step(problem.model))
+    s = init_state(problem.model, jnp.asarray(problem.particles.X), v0, params)
+    m = np.asarray(ctx.mass)[:, None]
+    p0 = (m * np.asarray(s.v)).sum(0)
+    L0 = np.cross(np.asarray(s.x), m * np.asarray(s.v)).sum(0)  # mixed x^n x v^{n+1/2}: exact for leapfrog
+    for _ in range(50):
+        x_before = np.asarray(s.x)
+        s, _ = step(ctx, s)
+    p = (m * np.asarray(s.v)).sum(0)
+    L = np.cross(x_before, m * np.asarray(s.v)).sum(0)
+    scale = (m * np.abs(np.asarray(s.v))).sum()
+    assert np.abs(p - p0).max() < 1e-12 * scale
+    assert np.abs(L - L0).max() < 1e-12 * scale * 0.005
+    assert float(jnp.abs(s.sigma).max()) > 0  # the run did deform the block
+
+
+def test_rigid_rotation_is_objective():
+    """Prescribed rigid rotation by 120 degrees: zero stress stays zero, a pre-stress co-rotates."""
+    problem = setup(block_scene())
+    params = material_params(problem.scene, jnp.float64)
+    ctx = make_context(problem, params)
+    model = problem.model
+    X = jnp.asarray(problem.particles.X)
+    c = X.mean(0)
+    n_steps = 240
+    theta = 2 * np.pi / 3 / n_steps
+
+    def rot(a):
+        return jnp.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+
+    pre = jnp.diag(jnp.array([1e8, -5e7, 2e7]))
+    s0 = init_state(model, X, jnp.zeros_like(X), params)
+    s_pre = s0.__class__(**{**s0.__dict__, "sigma": jnp.broadcast_to(pre, s0.sigma.shape)})
+    adv = jax.jit(lambda s, v: advance(model, ctx, s, v, jnp.zeros_like(v))[0])
+    for k in range(n_steps):
+        target = (X - c) @ rot((k + 1) * theta).T + c
+        s0 = adv(s0, (target - s0.x) / ctx.dt)
+        s_pre = adv(s_pre, (target - s_pre.x) / ctx.dt)
+    assert float(jnp.abs(s0.sigma).max()) < 1e-6 * 1e8  # Pa: round-off of a 2e11 Pa modulus
+    R = rot(2 * np.pi / 3)
+    np.testing.assert_allclose(np.asarray(s_pre.sigma), np.broadcast_to(R @ pre @ R.T, s_pre.sigma.shape), atol=1e-4 * 1e8)
+
+
+def test_time_step_estimate_below_exact_and_overstep_detected():
+    scene = block_scene(**{"bc": [{"name": "push", "set": {"plane": {"axis": "x", "value": 0.0}}, "velocity": [1.0, "free", "free"]}]})
+    problem = setup(scene)
+    m = scene["material"]
+    lam, mu = lam_mu(m["E"], m["nu"])
+    K = assembled_stiffness(problem.ops, lam, mu, problem.particles.volume)
+    free = ~problem.ctx_arrays["bc_mask"].reshape(-1)
+    minv = 1 / np.sqrt(np.repeat(problem.base_mass, 3))[free]
+    w2 = np.linalg.eigvalsh(minv[:, None] * K[np.ix_(free, free)] * minv[None, :]).max()
+    dt_exact = 2 / np.sqrt(w2)
+    assert problem.dt <= dt_exact
+    assert problem.dt_critical == pytest.approx(dt_exact, rel=0.05)  # power iteration is close
+    over = setup({**scene, "time": {**scene["time"], "dt": 1.05 * dt_exact, "end_time": 400 * dt_exact}}, check_dt=False)
+    with pytest.raises(SimulationError, match="unstable"):
+        run(over, progress=False)
+    with pytest.raises(SceneError, match="exceeds the critical time step"):
+        setup({**scene, "time": {**scene["time"], "dt": 1.05 * problem.dt_critical}})
+
+
+def test_mass_scaling_reaches_target_and_reports_added_mass():
+    problem = setup(block_scene())
+    target = 2.0 * problem.dt
+    scaled = setup(block_scene(**{"time.mass_scaling_dt": target}))
+    assert scaled.dt == pytest.approx(target, rel=1e-6) or scaled.dt <= target
+    assert 0.9 * scaled.dt_critical >= target * (1 - 1e-9)
+    frac = scaled.added_mass.sum() / scaled.base_mass.sum()
+    assert frac > 0.5  # doubling dt needs roughly 4x the stiffest particles' mass
+    res = run(scaled, progress=False)
+    assert res.summary["added_mass_fraction"]["part_0"] == pytest.approx(frac)
+    assert res.summary["status"] == "completed"
+
+
+def test_gradients_match_finite_differences():
+    """d(output)/dE and d(output)/d(v0) of a short elastic run against central differences."""
+    scene = block_scene(**{"bc": [{"name": "push", "set": {"plane": {"axis": "x", "value": 0.0}}, "velocity": [1.0, "free", "free"]}]})
+    problem = setup(scene)
+    base = material_params(problem.scene, jnp.float64)
+    far = problem.particles.X[:, 0] > 0.004
+
+    def output(E, v_scale):
+        p = base.__class__(density=base.density, E=E, nu=base.nu)
+        v0 = jnp.zeros((problem.n, 3)).at[:, 1].set(v_scale)
+        state, rec = simulate(problem, p, v0, 60)
+        return jnp.sum(jnp.where(far[:, None], state.x - state.x_ref, 0.0)[:, 0]) + jnp.sum(rec["kinetic_energy_J"])
+
+    E0, s0 = 2.0e11, 0.3
+    gE, gs = jax.grad(output, argnums=(0, 1))(E0, s0)
+    hE, hs = 1e-4 * E0, 1e-4
+    fdE = (output(E0 + hE, s0) - output(E0 - hE, s0)) / (2 * hE)
+    fds = (output(E0, s0 + hs) - output(E0, s0 - hs)) / (2 * hs)
+    # central differences: truncation O(h^2) ~ 1e-8 relative, round-off ~1e-16/1e-4
+    assert float(gE) == pytest.approx(float(fdE), rel=1e-5)
+    assert float(gs) == pytest.approx(float(fds), rel=1e-5)
+
+
+def test_step_compiles_only_declared_components():
+    """A scene without prescribed motion does not trace the BC code; elastic traces no JC."""
+    problem = setup(block_scene())
+    params = material_params(problem.scene, jnp.float64)
+    ctx = make_context(problem, params)
+    s = init_state(problem.model, jnp.asarray(problem.particles.X), jnp.zeros((problem.n, 3)), params)
+
+    def eqns(model):
+        jaxpr = jax.make_jaxpr(lambda c, st: make_step(model)(c, st))(ctx, s).jaxpr
+        return len(jaxpr.eqns), {e.primitive.name for e in jaxpr.eqns}
+
+    n_free, prims_free = eqns(Model())
+    n_bc, _ = eqns(Model(prescribed_motion=True))
+    assert n_bc > n_free
+    # Johnson-Cook's rate term (log) and Newton loop (while) are not in the elastic step
+    assert "log" not in prims_free and "while" not in prims_free
