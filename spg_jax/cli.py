@@ -42,7 +42,8 @@ def _run(args) -> int:
     keys = ("status", "n_particles", "n_steps", "wall_s", "compile_s", "particle_steps_per_s", "energy_error")
     for k in keys + tuple(k for k in summary if k.endswith("_error") and k != "energy_error"):
         print(f"  {k:24s} {summary[k]}")
-    print(f"spg-jax: wrote {out}/summary.json, history.csv, history.png, particles.pvd (open in ParaView)")
+    frames = "" if args.no_frames else ", particles.pvd (open in ParaView)"
+    print(f"spg-jax: wrote {out}/summary.json, history.csv, history.png{frames}")
     return 0
 
 

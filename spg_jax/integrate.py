@@ -28,10 +28,11 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from .linalg3 import adjugate3, det3, inv3
 from .materials.elastic import elastic_update
 from .materials.johnson_cook import jc_update, JohnsonCookOptions
 from .materials.objective import hughes_winget
-from .smoothing import SPGOperators, smooth, smooth_T, smoothed_gradient, smoothed_gradient_T
+from .smoothing import SPGOperators, apply_DT, apply_PT, smooth, smoothed_gradient
 
 # error codes carried in State.error
 OK, NONFINITE_VELOCITY, NONFINITE_STRESS = 0, 1, 2
@@ -153,9 +154,9 @@ def internal_force(ops: SPGOperators, F, sigma, q):
 
     Returns the force *resisting* deformation: G^T(V^ P^) + (q - A^T q).
     """
-    J = jnp.linalg.det(F)
-    piola = J[:, None, None] * jnp.swapaxes(jnp.linalg.solve(F, sigma), -1, -2)  # J sigma F^-T
-    return smoothed_gradient_T(ops, ops.volume[:, None, None] * piola) + q - smooth_T(ops, q)
+    piola = jnp.einsum("nab,ncb->nac", sigma, adjugate3(F))  # J sigma F^-T = sigma adj(F)^T
+    # G^T(V P) + q - A^T q = P^T (D^T (V P) - P^T q) + q: the outer P^T pass is shared
+    return apply_PT(ops, apply_DT(ops, ops.volume[:, None, None] * piola) - apply_PT(ops, q)) + q
 
 
 def prescribed_velocity(ctx: StepContext, t):
@@ -232,14 +233,14 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force):
     dF = ops.D.apply(p)
     r_inc = du - ops.P.apply(p)
     F_mid = s.F + 0.5 * dF
-    dL = jnp.swapaxes(jnp.linalg.solve(jnp.swapaxes(F_mid, -1, -2), jnp.swapaxes(dF, -1, -2)), -1, -2)
+    dL = jnp.einsum("nab,nbc->nac", dF, inv3(F_mid))
     d_eps = 0.5 * (dL + jnp.swapaxes(dL, -1, -2))
     d_omega = 0.5 * (dL - jnp.swapaxes(dL, -1, -2))
     sigma_new, history = material_update(model, ctx.material, s.sigma, s.history, d_eps, d_omega, dt, ctx.rate_scale)
     q_new = s.q + ctx.kappa[:, None] * r_inc
     # energies (float64 accumulators)
     v_node = 0.5 * (s.v + v_new)
-    vol_mid = ops.volume * jnp.linalg.det(F_mid)
+    vol_mid = ops.volume * det3(F_mid)
     de_int = jnp.sum(vol_mid * jnp.sum(0.5 * (s.sigma + sigma_new) * d_eps, axis=(-1, -2)))
     de_stab = jnp.sum(0.5 * (s.q + q_new) * r_inc)
     dw_ext = (jnp.sum(applied_force * v_node) * dt).astype(jnp.float64)

@@ -261,7 +261,10 @@ def read_mesh(path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         points [P, 3] float64 (units of the file, expected m) and
         cells {type: int array [E, nodes_per_cell]}.
     """
-    mesh = meshio.read(path)
+    try:
+        mesh = meshio.read(path)
+    except (Exception, SystemExit) as e:  # meshio exits on some malformed XML files
+        raise ValueError(f"read_mesh: {path} could not be read by meshio: {type(e).__name__}: {e}") from None
     blocks: dict[str, list[np.ndarray]] = {}
     for block in mesh.cells:
         if block.dim != 3:

@@ -29,16 +29,20 @@ class Field:
     check: Callable[[Any], str | None] | None = None  # returns an error text or None
 
 
-def _range(lo=None, hi=None, lo_open=False, hi_open=False):
+def _range(lo=None, hi=None, lo_open=False, hi_open=False, finite=True):
+    """Interval check; ``finite=False`` admits +inf when there is no upper bound (e.g. bc.stop)."""
+
     def check(v):
         if isinstance(v, bool):
             return None
         bad = (lo is not None and (v <= lo if lo_open else v < lo)) or (
             hi is not None and (v >= hi if hi_open else v > hi)
         )
-        if bad or (isinstance(v, float) and math.isnan(v)):
-            left = "(" if lo_open else "["
-            right = ")" if hi_open else "]"
+        if isinstance(v, float) and (math.isnan(v) or (finite and math.isinf(v))):
+            bad = True
+        if bad:
+            left = "(" if lo_open or lo is None else "["
+            right = ")" if hi_open or (hi is None and finite) else "]"
             return f"outside the allowed range {left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{right}"
         return None
 
@@ -52,17 +56,19 @@ def _choice(*options):
     return check
 
 
+def _finite_number(c) -> bool:
+    return isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c)
+
+
 def _vec3(v):
-    if not (isinstance(v, list) and len(v) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)):
-        return "not a list of three numbers"
+    if not (isinstance(v, list) and len(v) == 3 and all(_finite_number(c) for c in v)):
+        return "not a list of three finite numbers"
     return None
 
 
 def _vec3_or_free(v):
-    ok = isinstance(v, list) and len(v) == 3 and all(
-        (isinstance(c, (int, float)) and not isinstance(c, bool)) or c == "free" for c in v
-    )
-    return None if ok else 'not a list of three entries, each a number or "free"'
+    ok = isinstance(v, list) and len(v) == 3 and all(_finite_number(c) or c == "free" for c in v)
+    return None if ok else 'not a list of three entries, each a finite number or "free"'
 
 
 positive = _range(0.0, lo_open=True)
@@ -128,7 +134,7 @@ BC = {
     "velocity": Field(["free", "free", "free"], "m/s", 'prescribed velocity per component, "free" = unconstrained', list, _vec3_or_free),
     "fixed": Field([], "-", 'components held at zero velocity, e.g. ["x", "z"]', list),
     "ramp": Field(0.0, "s", "linear ramp time of the prescribed velocity (0 = step)", float, non_negative),
-    "stop": Field(math.inf, "s", "time after which the prescribed velocity is zero (prescribed displacement = velocity x stop)", float, positive),
+    "stop": Field(math.inf, "s", "time after which the prescribed velocity is zero (prescribed displacement = velocity x stop)", float, _range(0.0, lo_open=True, finite=False)),
 }
 
 PROBE = {
@@ -184,6 +190,20 @@ def _fill(where: str, schema: dict, given: dict) -> dict:
     return out
 
 
+def _with_library(given):
+    """material table with the fields of its named library set (material.library) filled in
+    underneath the fields the scene gives."""
+    if not isinstance(given, dict) or not given.get("library"):
+        return given
+    from .materials.library import list_materials, load_material
+
+    name = given["library"]
+    if not isinstance(name, str) or name not in list_materials():
+        raise SceneError(f"material.library = {name!r} is not a named material set; available: {list_materials()}")
+    base = {k: v for k, v in load_material(name).items() if k in MATERIAL}
+    return {**base, **given}
+
+
 def validate(raw: dict) -> dict:
     """Fill defaults and check every field; returns a new plain dict. Raises SceneError."""
     allowed = set(SECTIONS) | set(LISTS) | set(TOP) | {"preset"}
@@ -192,7 +212,10 @@ def validate(raw: dict) -> dict:
         raise SceneError(f"unknown key {unknown[0]!r}; allowed top-level keys: {sorted(allowed)}")
     out = {k: _check_value(k, f, raw.get(k, f.default)) for k, f in TOP.items()}
     for sec, schema in SECTIONS.items():
-        out[sec] = _fill(sec, schema, raw.get(sec, {}))
+        given = raw.get(sec, {})
+        if sec == "material":
+            given = _with_library(given)
+        out[sec] = _fill(sec, schema, given)
     for sec, schema in LISTS.items():
         items = raw.get(sec, [])
         if not isinstance(items, list):
@@ -216,7 +239,10 @@ def validate(raw: dict) -> dict:
         raise SceneError(f"geometry.hi = {g['hi']} must exceed geometry.lo = {g['lo']} in every component")
     if g["shape"] == "mesh" and not g["path"]:
         raise SceneError("geometry.path is empty: shape = 'mesh' needs a mesh file")
-    out["preset"] = raw.get("preset", {})
+    presets = raw.get("preset", {})
+    if not isinstance(presets, dict) or not all(isinstance(v, dict) for v in presets.values()):
+        raise SceneError(f"preset = {presets!r}: presets must be named tables, e.g. [preset.quick] with time.end_time = 1e-6")
+    out["preset"] = presets
     return out
 
 
@@ -226,10 +252,16 @@ def parse_override(item: str) -> tuple[str, Any]:
         raise SceneError(f"--set {item!r}: expected key=value, e.g. material.E=2.0e11")
     key, text = item.split("=", 1)
     key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise SceneError(f"--set {item!r}: the key {key!r} is not a dotted field name, e.g. material.E=2.0e11")
     try:
         value = tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         value = text.strip()
+        try:  # numbers TOML spells differently: .5, 5., 1.e-3
+            value = float(value) if value[:1] in "0123456789.+-" and value else value
+        except ValueError:
+            pass
     return key, value
 
 
@@ -237,37 +269,64 @@ def apply_override(raw: dict, key: str, value) -> None:
     """Set a dotted key in the raw scene dict (list items by index: bc.0.velocity)."""
     parts = key.split(".")
     node = raw
+
+    def index(i: int) -> int:
+        try:
+            k = int(parts[i])
+            if not 0 <= k < len(node):
+                raise IndexError
+            return k
+        except (ValueError, IndexError):
+            raise SceneError(
+                f"--set {key}: {'.'.join(parts[:i + 1])} is not an existing list item "
+                f"({'.'.join(parts[:i]) or 'the scene'} has {len(node)} items, indices 0..{len(node) - 1})"
+            ) from None
+
     for i, part in enumerate(parts[:-1]):
         if isinstance(node, list):
-            try:
-                node = node[int(part)]
-            except (ValueError, IndexError):
-                raise SceneError(f"--set {key}: {'.'.join(parts[:i + 1])} is not an existing list item") from None
+            node = node[index(i)]
             continue
+        if not isinstance(node, dict):
+            raise SceneError(f"--set {key}: {'.'.join(parts[:i])} = {node!r} is a value, not a table")
         if part not in node:
-            if part in LISTS:
-                raise SceneError(f"--set {key}: the scene has no {part} list")
+            if i == 0 and part in LISTS:
+                raise SceneError(f"--set {key}: the scene has no {part} list (add a [[{part}]] table to the scene file)")
             node[part] = {}
         node = node[part]
-    last = parts[-1]
     if isinstance(node, list):
-        raise SceneError(f"--set {key}: cannot replace a whole list item")
-    node[last] = value
+        node[index(len(parts) - 1)] = value
+    elif isinstance(node, dict):
+        node[parts[-1]] = value
+    else:
+        raise SceneError(f"--set {key}: {'.'.join(parts[:-1])} = {node!r} is a value, not a table")
 
 
 def builtin_scene_names() -> list[str]:
     return sorted(p.name[:-5] for p in resources.files("spg_jax.scenes").iterdir() if p.name.endswith(".toml"))
 
 
+def _parse_toml(text: str, where: str) -> dict:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{where} is not valid TOML: {e}") from None
+
+
 def load_raw(scene: str | Path) -> tuple[dict, Path | None]:
-    """Raw TOML dict of a built-in scene name or a file path, and the file's folder."""
+    """Raw TOML dict of a built-in scene name or a file path, and the folder that relative paths
+    in it (geometry.path) are taken from (None: the current directory)."""
     path = Path(scene)
-    if path.suffix == ".toml" and path.exists():
-        return tomllib.loads(path.read_text()), path.parent
+    if path.suffix == ".toml" and path.is_file():
+        raw = _parse_toml(path.read_text(), f"scene file {str(path)!r}")
+        raw.setdefault("name", path.stem)
+        return raw, path.parent
     names = builtin_scene_names()
     if str(scene) in names:
-        text = resources.files("spg_jax.scenes").joinpath(f"{scene}.toml").read_text()
-        return tomllib.loads(text), None
+        pkg = resources.files("spg_jax.scenes")
+        raw = _parse_toml(pkg.joinpath(f"{scene}.toml").read_text(), f"built-in scene {str(scene)!r}")
+        return raw, pkg if isinstance(pkg, Path) else None
+    if path.suffix == ".toml":
+        raise SceneError(f"scene file {str(scene)!r} not found; built-in scenes: {names}")
     raise SceneError(f"scene {str(scene)!r} is neither a .toml file nor a built-in scene; built-in: {names}")
 
 
@@ -279,17 +338,27 @@ def load_scene(scene: str | Path | dict, overrides: list[str] | dict | None = No
         raw, folder = load_raw(scene)
     if preset:
         presets = raw.get("preset", {})
-        if preset not in presets:
-            raise SceneError(f"preset {preset!r} not defined by this scene; available: {sorted(presets)}")
+        if not isinstance(presets, dict) or preset not in presets:
+            available = sorted(presets) if isinstance(presets, dict) else []
+            raise SceneError(f"preset {preset!r} not defined by this scene; available: {available}")
         for key, value in _flatten(presets[preset]):
             apply_override(raw, key, value)
     items = overrides.items() if isinstance(overrides, dict) else (parse_override(o) for o in (overrides or []))
     for key, value in items:
         apply_override(raw, key, value)
     out = validate(raw)
-    if out["geometry"]["shape"] == "mesh" and folder is not None:
-        p = Path(out["geometry"]["path"])
-        out["geometry"]["path"] = str(p if p.is_absolute() else folder / p)
+    g = out["geometry"]
+    if g["shape"] == "mesh":
+        p = Path(g["path"]).expanduser()
+        if folder is not None and not p.is_absolute():
+            p = folder / p
+        given = raw.get("geometry", {}).get("path", g["path"])
+        if not p.is_file():
+            rel = f" (relative to {str(folder)!r})" if folder is not None and not Path(given).is_absolute() else ""
+            raise SceneError(f"geometry.path = {given!r}: no such mesh file{rel}")
+        if p.stat().st_size == 0:
+            raise SceneError(f"geometry.path = {given!r}: the mesh file {str(p)!r} is empty (0 bytes)")
+        g["path"] = str(p)
     return out
 
 
@@ -304,9 +373,12 @@ def _flatten(d: dict, prefix: str = ""):
 
 def describe() -> str:
     """Every scene field with unit, default and meaning (for ``spg-jax scenes --fields``)."""
-    lines = []
-    for sec, schema in {**SECTIONS, **{f"[[{k}]]": v for k, v in LISTS.items()}}.items():
-        lines.append(f"[{sec}]" if not sec.startswith("[[") else sec)
+    lines = ["Units are SI (m, kg, s, Pa, K); [-] = dimensionless or text.", "(top level)"]
+    for sec, schema in {"": TOP, **SECTIONS, **{f"[[{k}]]": v for k, v in LISTS.items()}}.items():
+        if sec:
+            lines.append(f"[{sec}]" if not sec.startswith("[[") else sec)
         for key, f in schema.items():
-            lines.append(f"  {key:16s} default {f.default!r:24s} [{f.unit}]  {f.doc}")
+            default = f"{f.default:g}" if isinstance(f.default, float) else repr(f.default)
+            lines.append(f"  {key:16s} default {default:24s} [{f.unit}]  {f.doc}")
+    lines.append("[preset.NAME]     overrides applied by --preset NAME, with the dotted keys of --set (e.g. time.end_time = 1e-6)")
     return "\n".join(lines)

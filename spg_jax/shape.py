@@ -51,9 +51,24 @@ class Ell:
             return jnp.sum(v * g, axis=1)
         return jnp.einsum("rkc,rk...->r...c", self.vals, g)
 
-    def contract(self, f):
-        """Vector entries [R, K, C] contracted with the last axis of f [Ncol, ..., C] -> [R, ...]."""
-        return jnp.einsum("rkc,rk...c->r...", self.vals, f[self.cols])
+
+
+@partial(jax.tree_util.register_dataclass, data_fields=["slot", "mask"], meta_fields=[])
+@dataclasses.dataclass(frozen=True)
+class SlotTranspose:
+    """Transpose of a gather list as a gather: for per-slot values w [M, K, ...] of an ELL
+    matrix with columns ``cols``, ``sum(w)[j] = sum over (m, k) with cols[m, k] == j of w[m, k]``.
+
+    slot: [N, KT] int32 flat indices m*K + k (padding: any valid index); mask: [N, KT] bool.
+    """
+
+    slot: jax.Array
+    mask: jax.Array
+
+    def sum(self, w):
+        flat = w.reshape((-1,) + w.shape[2:])[self.slot]  # [N, KT, ...]
+        m = self.mask.reshape(self.mask.shape + (1,) * (flat.ndim - 2))
+        return jnp.sum(jnp.where(m, flat, 0.0), axis=1)
 
 
 def rk_shape_at(d, a, valid, ispline: int, degenerate):
@@ -68,7 +83,8 @@ def rk_shape_at(d, a, valid, ispline: int, degenerate):
     H = _basis(d, a, valid)
     M = jnp.einsum("k,ki,kj->ij", w, H, H) / wsum
     M_safe = jnp.where(degenerate, jnp.eye(4, dtype=dtype), M)
-    b = jnp.linalg.solve(M_safe, jnp.eye(4, dtype=dtype)[0])
+    L, D = ldl4(M_safe)
+    b = ldl4_solve(L, D, jnp.eye(4, dtype=dtype)[0])
     phi_rk = (H @ b) * w / wsum
     phi_shepard = w / wsum
     return jnp.where(degenerate, phi_shepard, phi_rk)
@@ -81,13 +97,48 @@ def _basis(d, a, valid):
     return jnp.concatenate([jnp.ones((d.shape[0], 1), d.dtype), d / scale], axis=1)
 
 
+def ldl4(M):
+    """LDL^T factorization of a symmetric 4x4 matrix, unrolled (no LAPACK call).
+
+    Returns (L [4, 4] unit lower triangular, D [4] pivots). Written out because XLA:CPU's
+    batched LAPACK kernels are slow for tiny matrices and can deadlock its thread pool on large
+    vmapped graphs (PyAutoFit issue 1528 describes the same hang).
+    """
+    L = [[None] * 4 for _ in range(4)]
+    D = [None] * 4
+    for j in range(4):
+        D[j] = M[j, j] - sum(L[j][k] * L[j][k] * D[k] for k in range(j))
+        for i in range(j + 1, 4):
+            L[i][j] = (M[i, j] - sum(L[i][k] * L[j][k] * D[k] for k in range(j))) / D[j]
+    one, zero = jnp.ones_like(M[0, 0]), jnp.zeros_like(M[0, 0])
+    Lm = jnp.stack([jnp.stack([L[i][j] if j < i else (one if i == j else zero) for j in range(4)]) for i in range(4)])
+    return Lm, jnp.stack(D)
+
+
+def ldl4_solve(L, D, rhs):
+    """Solve L diag(D) L^T x = rhs for the factors of ``ldl4``."""
+    y = []
+    for i in range(4):
+        y.append(rhs[i] - sum(L[i, k] * y[k] for k in range(i)))
+    z = [y[i] / D[i] for i in range(4)]
+    x = [None] * 4
+    for i in range(3, -1, -1):
+        x[i] = z[i] - sum(L[k, i] * x[k] for k in range(i + 1, 4))
+    return jnp.stack(x)
+
+
 def moment_rcond(d, a, valid, ispline: int):
-    """Reciprocal condition number (lambda_min / lambda_max) of the normalized moment matrix."""
+    """Conditioning of the normalized moment matrix: min/max ratio of its LDL^T pivots.
+
+    For a symmetric positive matrix lambda_min <= min pivot and max pivot <= lambda_max, so the
+    ratio bounds lambda_min/lambda_max from above; it is exactly 0 when the neighbours are
+    coplanar or fewer than four, and O(0.01-0.1) for interior and boundary particles.
+    """
     w = jnp.where(valid, window(d, a, ispline), 0.0)
     H = _basis(d, a, valid)
     M = jnp.einsum("k,ki,kj->ij", w, H, H) / jnp.sum(w)
-    ev = jnp.linalg.eigvalsh(M)
-    return ev[0] / ev[-1]
+    _, D = ldl4(M)
+    return jnp.min(D) / jnp.max(D)
 
 
 @partial(jax.jit, static_argnames=("ispline",))

@@ -118,7 +118,11 @@ def kernel_operators(X, spacing, volume, spg: dict, dtype):
     a = spacing * dil[None, :]
     shape = support_shape(spg["ISPLINE"])
     nl = build_neighbors(X, X, a, shape=shape)
+    k = int(np.asarray(nl.count).max())  # rows are packed valid-first: trim to the exact width
+    nl = dataclasses.replace(nl, idx=nl.idx[:, :k], mask=nl.mask[:, :k])
     tr = build_transpose(nl, X.shape[0])
+    kt = int(np.asarray(tr.mask).sum(axis=1).max())
+    tr = dataclasses.replace(tr, slot=tr.slot[:, :kt], mask=tr.mask[:, :kt])
     m_int = interior_second_moment(tuple(float(d) for d in dil), spg["ISPLINE"])
     cast = lambda v: jnp.asarray(v, dtype)
     Xc = cast(X)
@@ -174,8 +178,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
 
     ``check_dt=False`` lets verification tests run above the critical step on purpose.
     """
-    if not isinstance(scene, dict) or "output" not in scene or overrides or preset:
-        scene = load_scene(scene, overrides, preset)
+    scene = load_scene(scene, overrides, preset)  # validation is idempotent
     if precision is not None:
         if precision not in DTYPES:
             raise SceneError(f"precision = {precision!r}; allowed: {sorted(DTYPES)}")

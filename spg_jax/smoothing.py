@@ -8,8 +8,9 @@ particles in the kernel reference configuration X^ (the positions at the last ke
     G f = D (P f)                   (grad of the smoothed field at the nodes, [N, 3, 3])
     G^T T = P^T (D^T T)             (exact transpose: <G f, T> = <f, G^T T>)
 
-Two gather passes each; P^T and D^T are stored as their own ELL matrices (built from the
-transposed neighbour list), so the transpose is also a gather.
+Two gather passes each. A transposed pass forms the per-slot products (no gather) and sums
+them per column through the transposed neighbour list (``SlotTranspose``), so it is a gather
+of 3 values per slot too, never a scatter-add.
 
 Stabilization of direct nodal integration (``spg_formulation.md`` §2.3, a reconstruction — the
 exact LS-DYNA operator is unpublished). Smoothing alone leaves the checkerboard (zero-energy)
@@ -35,27 +36,26 @@ import jax.numpy as jnp
 import numpy as np
 
 from .kernels import window
-from .shape import Ell, shape_functions
+from .shape import Ell, SlotTranspose, shape_functions
 
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["P", "PT", "D", "DT", "volume", "kappa_geo", "degenerate"],
+    data_fields=["P", "D", "T", "volume", "kappa_geo", "degenerate"],
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
 class SPGOperators:
     """Kernel operators of one kernel build.
 
-    P, PT: Ell [N, K], [N, KT] (dimensionless); D, DT: Ell [N, K, 3], [N, KT, 3] (1/m);
-    volume: [N] reference nodal volume V^ (m^3); kappa_geo: [N] geometric stabilization factor
+    P: Ell [N, K] (dimensionless); D: Ell [N, K, 3] (1/m); T: SlotTranspose [N, KT] of their
+    common neighbour list; volume: [N] reference nodal volume V^ (m^3); kappa_geo: [N] geometric stabilization factor
     V l^2 / (3 m^2) (m), so kappa = G * kappa_geo (N/m); degenerate: [N] bool, Shepard fallback.
     """
 
     P: Ell
-    PT: Ell
     D: Ell
-    DT: Ell
+    T: SlotTranspose
     volume: jax.Array
     kappa_geo: jax.Array
     degenerate: jax.Array
@@ -66,9 +66,15 @@ def smooth(ops: SPGOperators, f):
     return ops.P.apply(ops.P.apply(f))
 
 
+def apply_PT(ops: SPGOperators, f):
+    """P^T f for f [N, ...]."""
+    v = ops.P.vals.reshape(ops.P.vals.shape + (1,) * (f.ndim - 1))
+    return ops.T.sum(v * f[:, None])
+
+
 def smooth_T(ops: SPGOperators, f):
     """Transpose A^T f = P^T (P^T f)."""
-    return ops.PT.apply(ops.PT.apply(f))
+    return apply_PT(ops, apply_PT(ops, f))
 
 
 def smoothed_gradient(ops: SPGOperators, f):
@@ -78,20 +84,12 @@ def smoothed_gradient(ops: SPGOperators, f):
 
 def smoothed_gradient_T(ops: SPGOperators, T):
     """Transpose of ``smoothed_gradient``: (G^T T)_J,a = sum_N sum_c T_N,ac dPsi_J/dX_c (X^_N)."""
-    return ops.PT.apply(ops.DT.contract(T))
+    return apply_PT(ops, apply_DT(ops, T))
 
 
-def transpose_ell(vals, idx, slot, slot_mask):
-    """ELL of the transpose from a gather list and its transposed slot list.
-
-    vals: [M, K] or [M, K, C]; idx: [M, K] columns; slot: [N, KT] flat indices m*K + k of the
-    entries with idx[m, k] == row; slot_mask: [N, KT]. Returns Ell [N, KT(, C)].
-    """
-    K = idx.shape[1]
-    flat = vals.reshape((-1,) + vals.shape[2:])[slot]
-    m = slot_mask.reshape(slot_mask.shape + (1,) * (flat.ndim - 2))
-    rows = jnp.where(slot_mask, slot // K, 0).astype(jnp.int32)
-    return Ell(rows, jnp.where(m, flat, 0.0))
+def apply_DT(ops: SPGOperators, T):
+    """D^T T for T [N, 3, 3]: (D^T T)_I,a = sum over slots (N, k) of I of sum_c D[N,k,c] T_N,ac."""
+    return ops.T.sum(jnp.einsum("nkc,nac->nka", ops.D.vals, T))
 
 
 def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: int, m_interior):
@@ -107,8 +105,6 @@ def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: 
     dphi = jnp.where(mask[..., None], dphi, 0.0)
     P = Ell(idx, phi)
     D = Ell(idx, dphi)
-    PT = transpose_ell(phi, idx, slot, slot_mask)
-    DT = transpose_ell(dphi, idx, slot, slot_mask)
     # m_N = 1/3 sum_I P_NI (s_I + |X_I - X_N|^2), s_I = sum_J P_IJ |X_J - X_I|^2 (uses reproduction)
     dist2 = jnp.sum(d * d, axis=-1)
     s = jnp.sum(phi * dist2, axis=1)
@@ -117,7 +113,7 @@ def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: 
     m_eff = jnp.maximum(m, m_floor)
     ell2 = volume ** (2.0 / 3.0)
     kappa_geo = volume * ell2 / (3.0 * m_eff**2)
-    return SPGOperators(P, PT, D, DT, volume, kappa_geo, degenerate)
+    return SPGOperators(P, D, SlotTranspose(slot, slot_mask), volume, kappa_geo, degenerate)
 
 
 @lru_cache(maxsize=32)
@@ -155,6 +151,7 @@ __all__ = [
     "smooth_T",
     "smoothed_gradient",
     "smoothed_gradient_T",
-    "transpose_ell",
+    "apply_DT",
+    "apply_PT",
     "window",
 ]

@@ -20,7 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .shape import Ell
-from .smoothing import SPGOperators, smooth, smooth_T, smoothed_gradient, smoothed_gradient_T
+from .smoothing import (
+    SPGOperators, apply_DT, apply_PT, smooth, smooth_T, smoothed_gradient, smoothed_gradient_T,
+)
 
 POWER_ITERATIONS = 60
 
@@ -60,7 +62,8 @@ def _abs(e: Ell) -> Ell:
 @jax.jit
 def gerschgorin_rows(ops: SPGOperators, lam, mu, kappa):
     """Upper bound of sum_J |K_NJ| for each particle and component, [N, 3] (N/m)."""
-    P, PT, D, DT = _abs(ops.P), _abs(ops.PT), _abs(ops.D), _abs(ops.DT)
+    a = SPGOperators(_abs(ops.P), _abs(ops.D), ops.T, ops.volume, ops.kappa_geo, ops.degenerate)
+    P, D = a.P, a.D
     n = ops.volume.shape[0]
     dtype = ops.volume.dtype
     ones = jnp.ones(n, dtype)
@@ -74,9 +77,9 @@ def gerschgorin_rows(ops: SPGOperators, lam, mu, kappa):
         mu * (eye[None, :, :] + eye[:, None, :]),  # a != c: mu (delta_ce + delta_ae)
     )
     z = jnp.einsum("ace,pe->pac", S, y) * ops.volume[:, None, None]
-    rows_dni = PT.apply(DT.contract(z))  # [N, 3(a)]
+    rows_dni = apply_PT(a, apply_DT(a, z))  # [N, 3(a)]
     u = kappa * (1.0 + P.apply(P.apply(ones)))
-    rows_stab = u + PT.apply(PT.apply(u))
+    rows_stab = u + apply_PT(a, apply_PT(a, u))
     return rows_dni + rows_stab[:, None]
 
 
