@@ -70,4 +70,53 @@ def bar_wave(scene: dict, history: dict) -> dict:
     return out
 
 
-ANALYSES = {"bar_wave": bar_wave}
+# validation.md section 2: composite-tet FE history (h = 0.19 mm) and the acceptance band
+TAYLOR_REFERENCE = {
+    "time_us": [0, 10, 20, 30, 40, 50, 60, 70, 80],
+    "radius_mm": [3.200, 5.233, 6.205, 6.820, 7.147, 7.237, 7.234, 7.234, 7.233],
+    "length_mm": [32.400, 30.139, 28.065, 26.189, 24.562, 23.221, 22.213, 21.593, 21.430],
+}
+TAYLOR_BAND = {"final_radius_mm": (7.0, 7.35), "final_length_mm": (21.2, 21.7)}
+
+
+def taylor_bar(scene: dict, history: dict) -> dict:
+    """Final length and impact-face radius of the Taylor bar, against validation.md section 2.
+
+    Length = highest minus lowest particle (z); radius = largest distance from the axis among the
+    particles of the initial impact face.
+    """
+    length = (history["top_z_m"] - history["bottom_z_m"]) * 1e3
+    radius = history["face_radius_m"] * 1e3
+    out = {
+        "final_length_mm": float(length[-1]),
+        "final_radius_mm": float(radius[-1]),
+        "max_eps_p": float(history["max_eps_p"][-1]) if "max_eps_p" in history else 0.0,
+        "reference_final_length_mm": TAYLOR_REFERENCE["length_mm"][-1],
+        "reference_final_radius_mm": TAYLOR_REFERENCE["radius_mm"][-1],
+        "in_band": bool(
+            TAYLOR_BAND["final_radius_mm"][0] <= radius[-1] <= TAYLOR_BAND["final_radius_mm"][1]
+            and TAYLOR_BAND["final_length_mm"][0] <= length[-1] <= TAYLOR_BAND["final_length_mm"][1]
+        ),
+    }
+    if "max_temperature_K" in history:
+        out["max_temperature_K"] = float(history["max_temperature_K"][-1])
+    return out
+
+
+def taylor_bar_plot(path, scene: dict, history: dict):
+    """Length and impact-face radius against time with the reference points (PNG)."""
+    from .io import plot_panels
+
+    t_us = history["time_s"] * 1e6
+    ref_t = TAYLOR_REFERENCE["time_us"]
+    panels = [
+        {"series": {"spg-jax": (history["top_z_m"] - history["bottom_z_m"]) * 1e3}, "ylabel": "length [mm]",
+         "reference": {"FE reference (h = 0.19 mm)": (ref_t, TAYLOR_REFERENCE["length_mm"])}},
+        {"series": {"spg-jax": history["face_radius_m"] * 1e3}, "ylabel": "impact-face radius [mm]",
+         "reference": {"FE reference (h = 0.19 mm)": (ref_t, TAYLOR_REFERENCE["radius_mm"])}},
+    ]
+    return plot_panels(path, t_us, panels, xlabel="time [us]", title=f"Taylor bar, spacing {scene['geometry']['spacing'] * 1e3:.3g} mm")
+
+
+ANALYSES = {"bar_wave": bar_wave, "taylor_bar": taylor_bar}
+PLOTS = {"taylor_bar": taylor_bar_plot}

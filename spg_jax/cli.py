@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def _run(args) -> int:
-    from .analysis import ANALYSES
+    from .analysis import ANALYSES, PLOTS
     from .io import plot_panels, write_summary
     from .scene import SceneError
     from .simulate import SimulationError, run, setup
@@ -33,9 +33,11 @@ def _run(args) -> int:
     if kind:
         summary.update(ANALYSES[kind](problem.scene, result.history))
         write_summary(out / "summary.json", summary)
+        if kind in PLOTS:
+            PLOTS[kind](out / f"{kind}.png", problem.scene, result.history)
     h = result.history
     energy = {k: h[k] for k in ("kinetic_energy_J", "internal_energy_J", "stabilization_energy_J", "external_work_J")}
-    probes = {name: h[name] for name, _, _ in problem.model.probes}
+    probes = {p[0]: h[p[0]] for p in problem.model.probes}
     panels = [{"series": energy, "ylabel": "energy [J]"}]
     panels += [{"series": {k: v}, "ylabel": k} for k, v in probes.items()]
     plot_panels(out / "history.png", h["time_s"], panels, xlabel="time [s]", title=problem.scene["name"])

@@ -28,6 +28,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from .contact.wall import wall_force
 from .linalg3 import adjugate3, det3, inv3
 from .materials.elastic import elastic_update
 from .materials.johnson_cook import jc_update, JohnsonCookOptions
@@ -38,7 +39,7 @@ from .smoothing import SPGOperators, apply_DT, apply_PT, smooth, smoothed_gradie
 OK, NONFINITE_VELOCITY, NONFINITE_STRESS = 0, 1, 2
 ERROR_QUANTITY = {NONFINITE_VELOCITY: "velocity", NONFINITE_STRESS: "stress"}
 
-PROBE_QUANTITIES = ("velocity", "displacement", "position", "stress", "reaction_force")
+PROBE_QUANTITIES = ("velocity", "displacement", "position", "radial", "stress", "reaction_force")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,14 +49,17 @@ class Model:
     material: "elastic" | "johnson_cook"; jc_options: JohnsonCookOptions for JC;
     prescribed_motion: whether any particle has prescribed velocity components;
     external_force: whether a constant external force field is applied;
-    probes: tuple of (name, quantity, component) recorded every step, component an int in 0..2
-    (stress: 0..5 in Voigt order xx, yy, zz, xy, yz, zx).
+    wall: whether a rigid planar wall (frictionless penalty, ``contact.wall``) is present;
+    probes: tuple of (name, quantity, component, reduce) recorded every step; component an int
+    in 0..2 (stress: 0..5 in Voigt order xx, yy, zz, xy, yz, zx; radial: the axis); reduce
+    "mean" | "max" | "min" | "sum" over the probe's set.
     """
 
     material: str = "elastic"
     jc_options: JohnsonCookOptions | None = None
     prescribed_motion: bool = False
     external_force: bool = False
+    wall: bool = False
     probes: tuple = ()
 
 
@@ -63,7 +67,8 @@ class Model:
     jax.tree_util.register_dataclass,
     data_fields=[
         "ops", "mass", "kappa", "material", "dt", "bc_mask", "bc_velocity", "bc_ramp_s", "bc_stop_s",
-        "f_ext", "probe_sets", "rate_scale",
+        "f_ext", "probe_sets", "rate_scale", "wall_point", "wall_normal", "wall_alpha",
+        "wall_damping",
     ],
     meta_fields=[],
 )
@@ -75,8 +80,10 @@ class StepContext:
     ElasticParams | JohnsonCookParams; dt: s; bc_mask: [N, 3] bool prescribed components;
     bc_velocity: [N, 3] m/s; bc_ramp_s: [N, 3] linear ramp time (s, 0 = step); bc_stop_s: [N, 3]
     time after which the prescribed velocity is zero (s, inf = never); f_ext: [N, 3] N;
-    probe_sets: tuple of [N] float weights (1/count on the set members) per probe;
-    rate_scale: time speed-up factor seen by rate-dependent materials (1 = physical time).
+    probe_sets: tuple of [N] bool set membership per probe;
+    rate_scale: time speed-up factor seen by rate-dependent materials (1 = physical time);
+    wall_point: [3] m, wall_normal: [3] unit, wall_alpha: penalty factor, wall_damping: fraction
+    of critical damping (``contact.wall``).
     """
 
     ops: SPGOperators
@@ -91,6 +98,10 @@ class StepContext:
     f_ext: jax.Array
     probe_sets: tuple
     rate_scale: jax.Array
+    wall_point: jax.Array
+    wall_normal: jax.Array
+    wall_alpha: jax.Array
+    wall_damping: jax.Array
 
 
 @partial(
@@ -196,6 +207,9 @@ def make_step(model: Model):
         force = -internal_force(ctx.ops, s.F, s.sigma, s.q)
         if model.external_force:
             force = force + ctx.f_ext
+        if model.wall:
+            f_wall = wall_force(s.x, s.v, ctx.mass, dt, ctx.wall_point, ctx.wall_normal, ctx.wall_alpha, ctx.wall_damping)
+            force = force + f_wall
         v_free = s.v + dt * force / ctx.mass[:, None]
         if model.prescribed_motion:
             v_new = jnp.where(ctx.bc_mask, prescribed_velocity(ctx, s.time + 0.5 * dt), v_free)
@@ -204,6 +218,8 @@ def make_step(model: Model):
             v_new = v_free
             reaction = jnp.zeros_like(v_free)
         applied = reaction + ctx.f_ext if model.external_force else reaction
+        if model.wall:
+            applied = applied + f_wall
         new, _ = advance(model, ctx, s, v_new, applied)
         record = {
             "time_s": new.time,
@@ -212,8 +228,14 @@ def make_step(model: Model):
             "stabilization_energy_J": new.e_stab,
             "external_work_J": new.w_ext,
         }
-        for (name, quantity, comp), weights in zip(model.probes, ctx.probe_sets):
-            record[name] = _probe(quantity, comp, weights, new, reaction)
+        if model.wall:
+            record["wall_force_N"] = jnp.sum(f_wall @ ctx.wall_normal).astype(jnp.float64)
+        if "eps_p" in new.history:
+            record["max_eps_p"] = jnp.max(new.history["eps_p"]).astype(jnp.float64)
+        if "T" in new.history:
+            record["max_temperature_K"] = jnp.max(new.history["T"]).astype(jnp.float64)
+        for (name, quantity, comp, reduce), members in zip(model.probes, ctx.probe_sets):
+            record[name] = _probe(quantity, comp, reduce, members, new, reaction)
         return new, record
 
     return step
@@ -262,8 +284,8 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force):
     return new, dw_ext
 
 
-def _probe(quantity, comp, weights, s: State, reaction):
-    """Weighted mean (or sum for reaction force) of one component over a particle set.
+def _probe(quantity, comp, reduce, members, s: State, reaction):
+    """One component of a quantity reduced over a particle set (bool [N] members).
 
     Recorded after the step: positions and stress at t^{n+1}, velocity at t^{n+1/2}, reaction
     of step n.
@@ -274,13 +296,22 @@ def _probe(quantity, comp, weights, s: State, reaction):
         field = s.x[:, comp] - s.x_ref[:, comp]
     elif quantity == "position":
         field = s.x[:, comp]
+    elif quantity == "radial":
+        other = [c for c in range(3) if c != comp]
+        field = jnp.sqrt(s.x[:, other[0]] ** 2 + s.x[:, other[1]] ** 2)
     elif quantity == "stress":
         field = _voigt(s.sigma)[:, comp]
     elif quantity == "reaction_force":
-        return jnp.sum(jnp.where(weights > 0, reaction[:, comp], 0.0))
+        field = reaction[:, comp]
     else:
         raise ValueError(f"unknown probe quantity {quantity!r}; allowed: {PROBE_QUANTITIES}")
-    return jnp.sum(weights * field)
+    if reduce == "sum":
+        return jnp.sum(jnp.where(members, field, 0.0))
+    if reduce == "max":
+        return jnp.max(jnp.where(members, field, -jnp.inf))
+    if reduce == "min":
+        return jnp.min(jnp.where(members, field, jnp.inf))
+    return jnp.sum(jnp.where(members, field, 0.0)) / jnp.sum(members)
 
 
 @partial(jax.jit, static_argnames=("model", "n_steps"))

@@ -140,8 +140,17 @@ BC = {
 PROBE = {
     "name": Field("probe", "-", "history column name (choose one that carries its unit, e.g. v_mid_m_s)", str),
     "set": Field({}, "-", "particle set (as for bc)", dict),
-    "quantity": Field("velocity", "-", "velocity (m/s) | displacement (m) | position (m) | stress (Pa) | reaction_force (N, sum)", str, _choice("velocity", "displacement", "position", "stress", "reaction_force")),
+    "quantity": Field("velocity", "-", "velocity (m/s) | displacement (m) | position (m) | radial (m, distance from the coordinate axis given as component) | stress (Pa) | reaction_force (N)", str, _choice("velocity", "displacement", "position", "radial", "stress", "reaction_force")),
     "component": Field("x", "-", "x|y|z, or for stress xx|yy|zz|xy|yz|zx", str, _choice("x", "y", "z", "xx", "yy", "zz", "xy", "yz", "zx")),
+    "reduce": Field("", "-", "mean | max | min | sum over the set ('' = sum for reaction_force, else mean)", str, _choice("", "mean", "max", "min", "sum")),
+}
+
+WALL = {
+    "enabled": Field(False, "-", "rigid planar wall (frictionless penalty contact)", bool),
+    "point": Field([0.0, 0.0, 0.0], "m", "a point on the wall", list, _vec3),
+    "normal": Field([0.0, 0.0, 1.0], "-", "wall normal, pointing into the half-space of the body (normalized on use)", list, _vec3),
+    "alpha": Field(0.1, "-", "penalty stiffness k = alpha m / dt^2; stable while (2 safety)^2 + alpha < 4", float, _range(0.0, 1.0, True)),
+    "damping": Field(1.0, "-", "contact damping, fraction of critical (like LS-DYNA VDC/100); stops particles bouncing off the penalty spring", float, _range(0.0, 1.0)),
 }
 
 OUTPUT = {
@@ -152,13 +161,14 @@ OUTPUT = {
 }
 
 SECTIONS = {
-    "geometry": GEOMETRY, "material": MATERIAL, "spg": SPG, "time": TIME, "initial": INITIAL, "output": OUTPUT,
+    "geometry": GEOMETRY, "material": MATERIAL, "spg": SPG, "time": TIME, "initial": INITIAL, "wall": WALL,
+    "output": OUTPUT,
 }
 LISTS = {"bc": BC, "probe": PROBE}
 TOP = {
     "name": Field("scene", "-", "scene name", str),
     "description": Field("", "-", "what the scene shows", str),
-    "analysis": Field("", "-", "built-in post-processing of the results: '' | bar_wave", str, _choice("", "bar_wave")),
+    "analysis": Field("", "-", "built-in post-processing of the results: '' | bar_wave | taylor_bar", str, _choice("", "bar_wave", "taylor_bar")),
 }
 
 
@@ -234,6 +244,15 @@ def validate(raw: dict) -> dict:
             raise SceneError(f"probe.{i}.component = {p['component']!r}: use x, y or z for {p['quantity']}")
         if p["quantity"] == "stress" and len(p["component"]) != 2:
             raise SceneError(f"probe.{i}.component = {p['component']!r}: use xx, yy, zz, xy, yz or zx for stress")
+    w = out["wall"]
+    if w["enabled"]:
+        if sum(c * c for c in w["normal"]) == 0.0:
+            raise SceneError(f"wall.normal = {w['normal']} is the zero vector")
+        if (2 * out["time"]["safety"]) ** 2 + w["alpha"] >= 4.0:
+            raise SceneError(
+                f"wall.alpha = {w['alpha']} with time.safety = {out['time']['safety']} is unstable: "
+                f"need (2 safety)^2 + alpha < 4"
+            )
     g = out["geometry"]
     if g["shape"] == "box" and any(h <= l for l, h in zip(g["lo"], g["hi"])):
         raise SceneError(f"geometry.hi = {g['hi']} must exceed geometry.lo = {g['lo']} in every component")

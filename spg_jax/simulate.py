@@ -164,10 +164,11 @@ def _probe_arrays(scene, X, n, bc_members):
             idx = particles_mod.select(X, p["set"])
         except ValueError as e:
             raise SceneError(f"probe.{i} ({p['name']}).set: {e}") from None
-        w = np.zeros(n)
-        w[idx] = 1.0 / idx.size
+        w = np.zeros(n, bool)
+        w[idx] = True
         comp = VOIGT[p["component"]] if p["quantity"] == "stress" else AXES[p["component"]]
-        specs.append((p["name"], p["quantity"], comp))
+        reduce = p["reduce"] or ("sum" if p["quantity"] == "reaction_force" else "mean")
+        specs.append((p["name"], p["quantity"], comp, reduce))
         weights.append(w)
     return tuple(specs), weights
 
@@ -220,7 +221,8 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     dt = t["end_time"] / n_steps
     model = Model(
         material=scene["material"]["model"], jc_options=jc_options(scene),
-        prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, probes=probes,
+        prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["enabled"],
+        probes=probes,
     )
     ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}
     return Problem(
@@ -235,6 +237,8 @@ def make_context(problem: Problem, params, dt=None) -> StepContext:
     """StepContext for material parameters ``params`` (traced; mass follows their density)."""
     d = problem.dtype
     a = problem.ctx_arrays
+    wall = problem.scene["wall"]
+    normal = np.asarray(wall["normal"], float) / np.linalg.norm(wall["normal"])
     vol = jnp.asarray(problem.particles.volume, d)
     mass = params.density * vol + jnp.asarray(problem.added_mass, d)
     return StepContext(
@@ -242,8 +246,10 @@ def make_context(problem: Problem, params, dt=None) -> StepContext:
         dt=jnp.asarray(problem.dt if dt is None else dt, d),
         bc_mask=jnp.asarray(a["bc_mask"]), bc_velocity=jnp.asarray(a["bc_velocity"], d),
         bc_ramp_s=jnp.asarray(a["bc_ramp_s"], d), bc_stop_s=jnp.asarray(a["bc_stop_s"], d),
-        f_ext=jnp.zeros((problem.n, 3), d), probe_sets=tuple(jnp.asarray(w, d) for w in a["probe_sets"]),
-        rate_scale=jnp.asarray(1.0, d),
+        f_ext=jnp.zeros((problem.n, 3), d), probe_sets=tuple(jnp.asarray(w) for w in a["probe_sets"]),
+        rate_scale=jnp.asarray(1.0, d), wall_point=jnp.asarray(wall["point"], d),
+        wall_normal=jnp.asarray(normal, d), wall_alpha=jnp.asarray(wall["alpha"], d),
+        wall_damping=jnp.asarray(wall["damping"], d),
     )
 
 

@@ -228,3 +228,28 @@ def test_step_compiles_only_declared_components():
     assert n_bc > n_free
     # Johnson-Cook's rate term (log) and Newton loop (while) are not in the elastic step
     assert "log" not in prims_free and "while" not in prims_free
+
+
+def test_taylor_bar_coarse_trend_and_mass():
+    """Coarse Taylor bar (quick preset): the bar shortens, the face mushrooms, mass is exact.
+
+    The coarse run is far from converged (3 particles per radius); the acceptance band of
+    validation.md is checked by the benchmark at finer spacing. Here: the trend, plastic flow,
+    the energy balance (kinetic + internal + stabilization - contact work, 2 % of the impact
+    energy) and mass.
+    """
+    from spg_jax.analysis import taylor_bar
+
+    problem = setup("taylor_bar", preset="quick", overrides={"output.frames": 1})
+    res = run(problem, progress=False)
+    m = taylor_bar(problem.scene, res.history)
+    assert 19.0 < m["final_length_mm"] < 26.0  # from 32.4 mm
+    assert m["final_radius_mm"] > 4.5  # from 3.2 mm
+    assert m["max_eps_p"] > 0.5
+    assert res.summary["energy_error"] < 0.02
+    assert res.summary["mass_kg"] == pytest.approx(8930.0 * problem.particles.volume.sum(), rel=1e-12)
+    length = res.history["top_z_m"] - res.history["bottom_z_m"]
+    t = res.history["time_s"]
+    at = lambda t_us: length[np.searchsorted(t, t_us * 1e-6)]
+    # shortening slows down but continues (elastic waves add ~0.1 mm wiggles on top)
+    assert 32.4e-3 > at(10) > at(20) > at(40) > length[-1] - 1e-4
