@@ -26,7 +26,7 @@ def lattice_dims(n_target):
     return {8192: (32, 16, 16), 32768: (32, 32, 32)}.get(n_target, (round(n_target ** (1 / 3)),) * 3)
 
 
-def problem_for(n_target, precision):
+def problem_for(n_target, precision, variant="elastic"):
     nx, ny, nz = lattice_dims(n_target)
     h = 1.0e-3
     scene = {
@@ -37,6 +37,12 @@ def problem_for(n_target, precision):
         "initial": {"velocity": [0.0, 0.0, 0.0]},
         "output": {"precision": precision, "frames": 1},
     }
+    if variant == "johnson_cook":
+        scene["material"] = {"model": "johnson_cook", "library": "aisi304_m2"}
+    if variant == "wall":
+        scene["wall"] = {"enabled": True, "point": [0.0, 0.0, -1e-4], "normal": [0.0, 0.0, 1.0]}
+    if variant == "prescribed":
+        scene["bc"] = [{"name": "clamp", "set": {"plane": {"axis": "x", "value": 0.0}}, "fixed": ["x", "y", "z"]}]
     return setup(scene)
 
 
@@ -61,9 +67,9 @@ def bare_gather_step(n, k, dtype, steps):
     return n * steps / (time.perf_counter() - t)
 
 
-def measure(n_target, precision, steps):
+def measure(n_target, precision, steps, variant="elastic"):
     t0 = time.perf_counter()
-    problem = problem_for(n_target, precision)
+    problem = problem_for(n_target, precision, variant)
     setup_s = time.perf_counter() - t0
     params = material_params(problem.scene, problem.dtype)
     ctx = make_context(problem, params)
@@ -93,15 +99,17 @@ def main():
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--sizes", type=int, nargs="+", default=[8192, 32768])
     ap.add_argument("--precisions", nargs="+", default=["f32", "f64"])
+    ap.add_argument("--variants", nargs="+", default=["elastic"],
+                    help="elastic | prescribed | wall | johnson_cook: the step compiles only these components")
     args = ap.parse_args()
     print(f"device: {device_description()}, jax {jax.__version__}")
-    print(f"{'N':>7} {'K':>4} {'prec':>4} {'setup s':>8} {'compile s':>9} {'Mpart-steps/s':>13} {'us/part-step':>12} {'bare gather M/s':>15} {'peak RSS MB':>11}")
-    for n in args.sizes:
-        for prec in args.precisions:
-            r = measure(n, prec, args.steps)
-            print(f"{r['n']:7d} {r['K']:4d} {prec:>4} {r['setup_s']:8.2f} {r['compile_s']:9.2f} "
-                  f"{r['particle_steps_per_s'] / 1e6:13.3f} {1e6 / r['particle_steps_per_s']:12.3f} "
-                  f"{r['bare_gather_particle_steps_per_s'] / 1e6:15.3f} {r['peak_rss_MB']:11.0f}", flush=True)
+    print(f"{'variant':>12} {'N':>7} {'K':>4} {'prec':>4} {'setup s':>8} {'compile s':>9} {'Mpart-steps/s':>13} {'us/part-step':>12} {'bare gather M/s':>15} {'peak RSS MB':>11}")
+    runs = [(v, n, p) for v in args.variants for n in args.sizes for p in args.precisions]
+    for variant, n, prec in runs:
+        r = measure(n, prec, args.steps, variant)
+        print(f"{variant:>12} {r['n']:7d} {r['K']:4d} {prec:>4} {r['setup_s']:8.2f} {r['compile_s']:9.2f} "
+              f"{r['particle_steps_per_s'] / 1e6:13.3f} {1e6 / r['particle_steps_per_s']:12.3f} "
+              f"{r['bare_gather_particle_steps_per_s'] / 1e6:15.3f} {r['peak_rss_MB']:11.0f}", flush=True)
 
 
 if __name__ == "__main__":

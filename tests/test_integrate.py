@@ -219,15 +219,38 @@ def test_step_compiles_only_declared_components():
     ctx = make_context(problem, params)
     s = init_state(problem.model, jnp.asarray(problem.particles.X), jnp.zeros((problem.n, 3)), params)
 
-    def eqns(model):
-        jaxpr = jax.make_jaxpr(lambda c, st: make_step(model)(c, st))(ctx, s).jaxpr
-        return len(jaxpr.eqns), {e.primitive.name for e in jaxpr.eqns}
+    def primitives(jaxpr, found):
+        for e in jaxpr.eqns:
+            found.add(e.primitive.name)
+            for v in e.params.values():  # nested jit / scan / cond bodies
+                for sub in v if isinstance(v, (list, tuple)) else [v]:
+                    if hasattr(sub, "eqns"):
+                        primitives(sub, found)
+                    elif hasattr(sub, "jaxpr") and hasattr(sub.jaxpr, "eqns"):
+                        primitives(sub.jaxpr, found)
+        return found
+
+    def eqns(model, c=ctx, st=s):
+        jaxpr = jax.make_jaxpr(lambda c, st: make_step(model)(c, st))(c, st).jaxpr
+        return len(jaxpr.eqns), primitives(jaxpr, set())
 
     n_free, prims_free = eqns(Model())
     n_bc, _ = eqns(Model(prescribed_motion=True))
-    assert n_bc > n_free
-    # Johnson-Cook's rate term (log) and Newton loop (while) are not in the elastic step
-    assert "log" not in prims_free and "while" not in prims_free
+    n_wall, _ = eqns(Model(wall=True))
+    assert n_bc > n_free and n_wall > n_free
+    # Johnson-Cook's rate term (log) and Newton loop (a fixed-count scan) are not in the
+    # elastic step ...
+    assert "log" not in prims_free and "scan" not in prims_free
+    # ... but are in the Johnson-Cook one
+    from spg_jax.materials import JohnsonCookOptions
+    from spg_jax.materials.library import load_material, make_params
+
+    jc = make_params(load_material("copper_taylor_bilinear"), jnp.float64)
+    jc_model = Model(material="johnson_cook", jc_options=JohnsonCookOptions())
+    jc_ctx = ctx.__class__(**{**ctx.__dict__, "material": jc})
+    jc_state = init_state(jc_model, s.x, s.v, jc)
+    _, prims_jc = eqns(jc_model, jc_ctx, jc_state)
+    assert {"log", "scan"} <= prims_jc
 
 
 def test_taylor_bar_coarse_trend_and_mass():

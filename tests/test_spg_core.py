@@ -144,3 +144,24 @@ def test_internal_forces_conserve_momentum():
     q_solver = ops.kappa_geo[:, None] * (jnp.asarray(x) - smooth(ops, jnp.asarray(x)))
     f = np.asarray(internal_force(ops, F, sigma, q_solver))
     assert np.abs(np.cross(x, f).sum(0)).max() < 1e-12 * np.abs(np.cross(x, f)).sum()
+
+
+def test_coplanar_neighbours_fall_back_to_shepard_and_stay_finite():
+    """A one-layer sheet: every moment matrix is singular (no out-of-plane neighbour).
+
+    The guarded inverse flags every particle, uses Shepard functions (partition of unity kept),
+    and values and gradients stay finite.
+    """
+    import jax.numpy as jnp
+
+    from spg_jax.simulate import kernel_operators
+
+    g = np.arange(5, dtype=float)
+    X = np.stack(np.meshgrid(g, g, [0.0], indexing="ij"), -1).reshape(-1, 3)
+    spacing = np.ones_like(X)
+    ops, _ = kernel_operators(X, spacing, np.ones(len(X)), dict(DX=1.6, DY=1.6, DZ=1.6, ISPLINE=0), jnp.float64)
+    assert np.asarray(ops.degenerate).all()
+    P = dense(ops.P, len(X))
+    assert np.isfinite(P).all() and np.isfinite(np.asarray(ops.D.vals)).all()
+    np.testing.assert_allclose(P.sum(1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(dense(ops.D, len(X)).sum(1), 0.0, atol=1e-12)
