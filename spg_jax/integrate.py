@@ -33,7 +33,7 @@ from .linalg3 import adjugate3, det3, inv3
 from .materials.elastic import elastic_update
 from .materials.johnson_cook import jc_update, JohnsonCookOptions
 from .materials.objective import hughes_winget
-from .smoothing import SPGOperators, apply_DT, apply_PT, smooth, smoothed_gradient
+from .smoothing import SPGOperators, apply_DT, apply_PT
 
 # error codes carried in State.error
 OK, NONFINITE_VELOCITY, NONFINITE_STRESS = 0, 1, 2
@@ -193,7 +193,8 @@ def material_update(model: Model, params, sigma, history, d_eps, d_omega, dt, ra
     raise ValueError(f"unknown material model {model.material!r}")
 
 
-def _voigt(sigma):
+def voigt_stress(sigma):
+    """Cauchy stress [N, 3, 3] -> Voigt [N, 6] (xx, yy, zz, xy, yz, zx)."""
     return jnp.stack(
         [sigma[:, 0, 0], sigma[:, 1, 1], sigma[:, 2, 2], sigma[:, 0, 1], sigma[:, 1, 2], sigma[:, 2, 0]], -1
     )
@@ -300,7 +301,7 @@ def _probe(quantity, comp, reduce, members, s: State, reaction):
         other = [c for c in range(3) if c != comp]
         field = jnp.sqrt(s.x[:, other[0]] ** 2 + s.x[:, other[1]] ** 2)
     elif quantity == "stress":
-        field = _voigt(s.sigma)[:, comp]
+        field = voigt_stress(s.sigma)[:, comp]
     elif quantity == "reaction_force":
         field = reaction[:, comp]
     else:
@@ -321,12 +322,8 @@ def run_chunk(model: Model, ctx: StepContext, state: State, n_steps: int):
     return jax.lax.scan(lambda s, _: step(ctx, s), state, None, length=n_steps)
 
 
-def voigt_stress(sigma):
-    """Cauchy stress [N, 3, 3] -> Voigt [N, 6] (xx, yy, zz, xy, yz, zx)."""
-    return _voigt(sigma)
-
 
 __all__ = [
     "Model", "StepContext", "State", "advance", "init_state", "make_step", "run_chunk", "internal_force",
-    "material_update", "prescribed_velocity", "voigt_stress", "smooth", "smoothed_gradient",
+    "material_update", "prescribed_velocity", "voigt_stress",
 ]

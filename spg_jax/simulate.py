@@ -45,7 +45,7 @@ class Problem:
     """Everything ``setup`` fixes on the host for one scene.
 
     scene: validated scene dict; model: static Model; particles: ParticleSet (host arrays);
-    ops: SPGOperators; kappa_geo: [N] (m); base_mass: [N] kg (density x volume, unscaled);
+    ops: SPGOperators; base_mass: [N] kg (density x volume, unscaled);
     added_mass: [N] kg from mass scaling; dt: s; dt_critical: s (estimate without safety);
     n_steps, chunk_steps; dtype; ctx_arrays: BC and probe arrays; degenerate: count of particles
     on the Shepard fallback; neighbor_capacity: K.
@@ -155,7 +155,7 @@ def _bc_arrays(scene, X, n):
     return dict(bc_mask=mask, bc_velocity=vel, bc_ramp_s=ramp, bc_stop_s=stop), members
 
 
-def _probe_arrays(scene, X, n, bc_members):
+def _probe_arrays(scene, X, n):
     specs, weights = [], []
     for i, p in enumerate(scene["probe"]):
         if p["quantity"] == "reaction_force" and not p["set"]:
@@ -191,7 +191,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     params = material_params(scene, dtype)
     base_mass = ps.volume * scene["material"]["density"]
     bc, members = _bc_arrays(scene, ps.X, n)
-    probes, probe_w = _probe_arrays(scene, ps.X, n, members)
+    probes, probe_w = _probe_arrays(scene, ps.X, n)
     lam, mu = float(params.lame_lambda), float(params.shear_modulus)
     kappa = ops.kappa_geo * mu
     t = scene["time"]

@@ -1,5 +1,4 @@
 """SPG core: RK exactness, zero-energy modes, patch test, transposes, conservation (float64)."""
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
