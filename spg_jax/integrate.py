@@ -50,6 +50,8 @@ class Model:
     prescribed_motion: whether any particle has prescribed velocity components;
     external_force: whether a constant external force field is applied;
     wall: whether a rigid planar wall (frictionless penalty, ``contact.wall``) is present;
+    adaptive_dt: shrink the step with the compression of the current configuration
+    (``adaptive_step``) and stop exactly at ``StepContext.end_time``;
     probes: tuple of (name, quantity, component, reduce) recorded every step; component an int
     in 0..2 (stress: 0..5 in Voigt order xx, yy, zz, xy, yz, zx; radial: the axis); reduce
     "mean" | "max" | "min" | "sum" over the probe's set.
@@ -60,6 +62,7 @@ class Model:
     prescribed_motion: bool = False
     external_force: bool = False
     wall: bool = False
+    adaptive_dt: bool = False
     probes: tuple = ()
 
 
@@ -68,7 +71,7 @@ class Model:
     data_fields=[
         "ops", "mass", "kappa", "material", "dt", "bc_mask", "bc_velocity", "bc_ramp_s", "bc_stop_s",
         "f_ext", "probe_sets", "rate_scale", "wall_point", "wall_normal", "wall_alpha",
-        "wall_damping",
+        "wall_damping", "end_time",
     ],
     meta_fields=[],
 )
@@ -83,7 +86,7 @@ class StepContext:
     probe_sets: tuple of [N] bool set membership per probe;
     rate_scale: time speed-up factor seen by rate-dependent materials (1 = physical time);
     wall_point: [3] m, wall_normal: [3] unit, wall_alpha: penalty factor, wall_damping: fraction
-    of critical damping (``contact.wall``).
+    of critical damping (``contact.wall``); end_time: s, where adaptive runs stop.
     """
 
     ops: SPGOperators
@@ -102,13 +105,14 @@ class StepContext:
     wall_normal: jax.Array
     wall_alpha: jax.Array
     wall_damping: jax.Array
+    end_time: jax.Array
 
 
 @partial(
     jax.tree_util.register_dataclass,
     data_fields=[
-        "x", "x_ref", "v", "F", "sigma", "q", "history", "time", "step", "e_int", "e_stab",
-        "w_ext", "error", "error_step", "error_particle",
+        "x", "x_ref", "v", "F", "sigma", "q", "history", "time", "dt_prev", "step", "e_int",
+        "e_stab", "w_ext", "error", "error_step", "error_particle",
     ],
     meta_fields=[],
 )
@@ -119,7 +123,8 @@ class State:
     x: [N, 3] positions (m); x_ref: [N, 3] kernel reference X^ (m); v: [N, 3] velocity at
     n - 1/2 (m/s); F: [N, 3, 3] deformation gradient relative to X^ (= G x); sigma: [N, 3, 3]
     Cauchy stress (Pa); q: [N, 3] stabilization force kappa (d - A d) (N); history: dict of
-    material history ([N] arrays: "eps_p", "T" when carried); time (s); step (int);
+    material history ([N] arrays: "eps_p", "T" when carried); time (s); dt_prev: the last step
+    dt^{n-1/2} (s, negative before the first step); step (int);
     e_int, e_stab, w_ext: internal, stabilization energy and external work (J);
     error, error_step, error_particle: first failure code, its step and particle (0 = ok).
     """
@@ -132,6 +137,7 @@ class State:
     q: jax.Array
     history: dict
     time: jax.Array
+    dt_prev: jax.Array
     step: jax.Array
     e_int: jax.Array
     e_stab: jax.Array
@@ -155,9 +161,36 @@ def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64) ->
     return State(
         x=x0, x_ref=x0, v=jnp.asarray(v0, dtype), F=jnp.broadcast_to(jnp.eye(3, dtype=dtype), (n, 3, 3)),
         sigma=jnp.zeros((n, 3, 3), dtype), q=jnp.zeros((n, 3), dtype), history=history,
-        time=jnp.zeros((), dtype), step=i0, e_int=e64, e_stab=e64, w_ext=e64,
+        time=jnp.zeros((), dtype), dt_prev=-jnp.ones((), dtype), step=i0, e_int=e64, e_stab=e64, w_ext=e64,
         error=i0, error_step=i0, error_particle=i0,
     )
+
+
+def min_singular_value(F):
+    """Smallest singular value over all particles of F [N, 3, 3] (closed-form 3x3 eigenvalues of F^T F)."""
+    C = jnp.einsum("nba,nbc->nac", F, F)
+    q = jnp.trace(C, axis1=1, axis2=2) / 3.0
+    off = C[:, 0, 1] ** 2 + C[:, 0, 2] ** 2 + C[:, 1, 2] ** 2
+    p2 = (C[:, 0, 0] - q) ** 2 + (C[:, 1, 1] - q) ** 2 + (C[:, 2, 2] - q) ** 2 + 2.0 * off
+    p = jnp.sqrt(p2 / 6.0)
+    isotropic = p <= 1e-12 * q
+    p_safe = jnp.where(isotropic, 1.0, p)
+    B = (C - q[:, None, None] * jnp.eye(3, dtype=F.dtype)) / p_safe[:, None, None]
+    r = jnp.clip(det3(B) / 2.0, -1.0, 1.0)
+    lam_min = q + 2.0 * p_safe * jnp.cos(jnp.arccos(r) / 3.0 + 2.0 * jnp.pi / 3.0)
+    lam_min = jnp.where(isotropic, q, lam_min)
+    return jnp.sqrt(jnp.maximum(jnp.min(lam_min), 0.0))
+
+
+def adaptive_step(ctx: StepContext, s: State):
+    """dt^{n+1/2} = ctx.dt * min(1, min_N sigma_min(F_N)), capped at the time left to end_time.
+
+    In the total-Lagrangian kernel the current gradient is grad_X Psi F^-1, so the internal
+    stiffness grows at most as ||F^-1||^2 = 1 / sigma_min^2 and the critical step shrinks at most
+    by sigma_min. The step is not differentiated (stop_gradient): gradients flow at fixed steps.
+    """
+    dt = ctx.dt * jnp.minimum(1.0, min_singular_value(s.F))
+    return jax.lax.stop_gradient(jnp.clip(jnp.minimum(dt, ctx.end_time - s.time), 0.0, None))
 
 
 def internal_force(ops: SPGOperators, F, sigma, q):
@@ -204,24 +237,33 @@ def make_step(model: Model):
     """Build the pure step function ``step(ctx, state) -> (state, record)`` for this model."""
 
     def step(ctx: StepContext, s: State):
-        dt = ctx.dt
+        if model.adaptive_dt:
+            dt = adaptive_step(ctx, s)
+        else:
+            dt = ctx.dt
+        # velocity interval (dt^{n-1/2} + dt^{n+1/2}) / 2; the first step uses dt (v0 = v^{-1/2})
+        dt_v = jnp.where(s.dt_prev >= 0, 0.5 * (s.dt_prev + dt), dt) if model.adaptive_dt else dt
         force = -internal_force(ctx.ops, s.F, s.sigma, s.q)
         if model.external_force:
             force = force + ctx.f_ext
         if model.wall:
-            f_wall = wall_force(s.x, s.v, ctx.mass, dt, ctx.wall_point, ctx.wall_normal, ctx.wall_alpha, ctx.wall_damping)
+            f_wall = wall_force(s.x, s.v, ctx.mass, ctx.dt, ctx.wall_point, ctx.wall_normal, ctx.wall_alpha, ctx.wall_damping)
             force = force + f_wall
-        v_free = s.v + dt * force / ctx.mass[:, None]
+        v_free = s.v + dt_v * force / ctx.mass[:, None]
         if model.prescribed_motion:
             v_new = jnp.where(ctx.bc_mask, prescribed_velocity(ctx, s.time + 0.5 * dt), v_free)
-            reaction = ctx.mass[:, None] * (v_new - v_free) / dt
+            reaction = ctx.mass[:, None] * (v_new - v_free) / dt_v
         else:
             v_new = v_free
             reaction = jnp.zeros_like(v_free)
         applied = reaction + ctx.f_ext if model.external_force else reaction
         if model.wall:
             applied = applied + f_wall
-        new, _ = advance(model, ctx, s, v_new, applied)
+        new, _ = advance(model, ctx, s, v_new, applied, dt, dt_v)
+        if model.adaptive_dt:  # past the end time: the step does nothing
+            active = dt > 0
+            new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, s)
+            v_new = new.v
         record = {
             "time_s": new.time,
             "kinetic_energy_J": (0.5 * jnp.sum(ctx.mass * jnp.sum(v_new * v_new, axis=-1))).astype(jnp.float64),
@@ -242,13 +284,15 @@ def make_step(model: Model):
     return step
 
 
-def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force):
+def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=None, dt_v=None):
     """Move with the half-step velocity v_new [N, 3] and update stress, stabilization, energies.
 
-    applied_force: [N, 3] external + reaction forces at step n (N), for the external work.
-    Returns (new State, external work increment of this step in J).
+    applied_force: [N, 3] external + reaction forces at step n (N), for the external work;
+    dt: this step dt^{n+1/2} (s, default ctx.dt); dt_v: the velocity interval of step n
+    (s, default dt). Returns (new State, external work increment of this step in J).
     """
-    dt = ctx.dt
+    dt = ctx.dt if dt is None else dt
+    dt_v = dt if dt_v is None else dt_v
     ops = ctx.ops
     du = dt * v_new
     # kinematics through the smoothed gradient, one shared P pass
@@ -266,7 +310,7 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force):
     vol_mid = ops.volume * det3(F_mid)
     de_int = jnp.sum(vol_mid * jnp.sum(0.5 * (s.sigma + sigma_new) * d_eps, axis=(-1, -2)))
     de_stab = jnp.sum(0.5 * (s.q + q_new) * r_inc)
-    dw_ext = (jnp.sum(applied_force * v_node) * dt).astype(jnp.float64)
+    dw_ext = (jnp.sum(applied_force * v_node) * dt_v).astype(jnp.float64)
     # first non-finite value -> error code (kept once set)
     bad_v = ~jnp.all(jnp.isfinite(v_new), axis=-1)
     bad_s = ~jnp.all(jnp.isfinite(sigma_new), axis=(-1, -2))
@@ -275,7 +319,7 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force):
     first = (s.error == OK) & (code != OK)
     new = State(
         x=s.x + du, x_ref=s.x_ref, v=v_new, F=s.F + dF, sigma=sigma_new, q=q_new, history=history,
-        time=s.time + dt, step=s.step + 1,
+        time=s.time + dt, dt_prev=jnp.asarray(dt, s.time.dtype), step=s.step + 1,
         e_int=s.e_int + de_int.astype(jnp.float64), e_stab=s.e_stab + de_stab.astype(jnp.float64),
         w_ext=s.w_ext + dw_ext,
         error=jnp.where(first, code, s.error).astype(jnp.int32),

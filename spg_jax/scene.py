@@ -121,6 +121,7 @@ TIME = {
     "dt": Field(0.0, "s", "time step; 0 = safety x critical step; larger than the critical step is refused", float, non_negative),
     "safety": Field(0.9, "-", "time-step safety factor (LS-DYNA TSSFAC)", float, _range(0.0, 1.0, True)),
     "dt_method": Field("power", "-", "critical-step estimate: power (iteration) | gerschgorin (rigorous bound)", str, _choice("power", "gerschgorin")),
+    "adaptive": Field(False, "-", "shrink the step as the current configuration compresses (step x smallest stretch of F; the kernel is total Lagrangian) and stop exactly at end_time", bool),
     "mass_scaling_dt": Field(0.0, "s", "target step for mass scaling; 0 = off", float, non_negative),
 }
 

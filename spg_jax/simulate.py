@@ -222,6 +222,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     model = Model(
         material=scene["material"]["model"], jc_options=jc_options(scene),
         prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["enabled"],
+        adaptive_dt=t["adaptive"],
         probes=probes,
     )
     ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}
@@ -250,6 +251,7 @@ def make_context(problem: Problem, params, dt=None) -> StepContext:
         rate_scale=jnp.asarray(1.0, d), wall_point=jnp.asarray(wall["point"], d),
         wall_normal=jnp.asarray(normal, d), wall_alpha=jnp.asarray(wall["alpha"], d),
         wall_damping=jnp.asarray(wall["damping"], d),
+        end_time=jnp.asarray(problem.n_steps * problem.dt, d),
     )
 
 
@@ -350,10 +352,18 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     status = "completed"
     error_msg = None
     t_run = time.perf_counter()
+    end_time = problem.n_steps * problem.dt
+    # adaptive runs: chunks until the end time; a step that collapses below 1/50 of the
+    # initial one (extreme compression, inverted particles) stops the run
+    max_chunks = problem.n_steps // problem.chunk_steps * (50 if problem.model.adaptive_dt else 1)
     try:
-        for _ in range(problem.n_steps // problem.chunk_steps):
+        for _ in range(max_chunks):
             state, rec = compiled(ctx, state)
-            records.append(jax.tree_util.tree_map(np.asarray, rec))
+            rec = jax.tree_util.tree_map(np.asarray, rec)
+            if problem.model.adaptive_dt:  # drop the frozen steps past the end time
+                moved = np.concatenate([[True], np.diff(rec["time_s"]) > 0])
+                rec = {k: v[moved] for k, v in rec.items()}
+            records.append(rec)
             _raise_state_error(state, problem)
             hist = {k: np.concatenate([r[k] for r in records]) for k in records[0]}
             err = energy_error(hist, e0)
@@ -367,9 +377,17 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
                     f"exceeds output.energy_tolerance = {tol:g}; fastest particle {p} at |v| = {v[p]:.4g} m/s: "
                     f"the run is unstable (reduce time.dt / time.safety) or energy is lost"
                 )
-            bar.update(int(state.step), float(state.time))
-            if frames is not None:
+            bar.update(min(int(state.step), problem.n_steps), float(state.time))
+            if frames is not None and float(state.time) > frames.frames[-1][0]:
                 frames.write(float(state.time), np.asarray(state.x, float), frame_fields(problem, state))
+            if float(state.time) >= end_time * (1 - 1e-9):
+                break
+        else:
+            if problem.model.adaptive_dt:
+                raise SimulationError(
+                    f"time step collapsed: t = {float(state.time):.4g} s of {end_time:.4g} s after "
+                    f"{int(state.step)} steps (the current configuration is compressed or inverted)"
+                )
     except SimulationError as e:
         status, error_msg = "failed", str(e)
     finally:
@@ -394,6 +412,13 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     return result
 
 
+def _smallest_step(hist: dict, dt: float) -> float:
+    """Smallest step of a run (s), not counting the final one cut to land on the end time."""
+    if not hist or hist["time_s"].size < 2:
+        return dt
+    return float(np.diff(np.concatenate([[0.0], hist["time_s"]]))[:-1].min())
+
+
 def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compile_s: float, status: str, error_msg) -> dict:
     from .io import device_description
 
@@ -409,9 +434,10 @@ def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compil
         "error": error_msg,
         "n_particles": problem.n,
         "n_steps": steps_done,
-        "dt_s": problem.dt,
+        "dt_s": problem.dt,  # the initial (maximal) step of an adaptive run
+        "dt_min_s": _smallest_step(hist, problem.dt),
         "dt_critical_s": problem.dt_critical,
-        "end_time_s": steps_done * problem.dt,
+        "end_time_s": float(hist["time_s"][-1]) if hist else 0.0,
         "wall_s": wall,
         "compile_s": compile_s,
         "particle_steps_per_s": problem.n * steps_done / wall if wall > 0 else float("nan"),

@@ -271,8 +271,24 @@ def test_taylor_bar_coarse_trend_and_mass():
     assert m["max_eps_p"] > 0.5
     assert res.summary["energy_error"] < 0.02
     assert res.summary["mass_kg"] == pytest.approx(8930.0 * problem.particles.volume.sum(), rel=1e-12)
+    # adaptive step: it shrank with the compression and the run ends exactly at 80 us
+    assert res.summary["end_time_s"] == pytest.approx(80e-6, rel=1e-9)
+    assert res.summary["dt_min_s"] < 0.8 * res.summary["dt_s"]
     length = res.history["top_z_m"] - res.history["bottom_z_m"]
     t = res.history["time_s"]
     at = lambda t_us: length[np.searchsorted(t, t_us * 1e-6)]
     # shortening slows down but continues (elastic waves add ~0.1 mm wiggles on top)
     assert 32.4e-3 > at(10) > at(20) > at(40) > length[-1] - 1e-4
+
+
+def test_min_singular_value_closed_form():
+    from spg_jax.integrate import min_singular_value
+
+    rng = np.random.default_rng(4)
+    F = np.eye(3) + 0.4 * rng.standard_normal((50, 3, 3))
+    F[0] = np.eye(3)  # isotropic branch
+    F[1] = np.diag([0.5, 1.2, 1.2])  # repeated singular values
+    expected = np.linalg.svd(F, compute_uv=False).min()
+    # closed-form eigenvalues of F^T F: relative accuracy ~1e-8 near repeated roots (arccos)
+    assert float(min_singular_value(jnp.asarray(F))) == pytest.approx(expected, rel=1e-7)
+    assert float(min_singular_value(jnp.asarray(F[:2]))) == pytest.approx(0.5, rel=1e-7)
