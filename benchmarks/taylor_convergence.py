@@ -1,0 +1,37 @@
+"""Taylor-bar convergence table: final length and impact-face radius against validation.md §2.
+
+    python benchmarks/taylor_convergence.py [--spacings 1.067e-3 0.8e-3 0.6e-3] [--precision f64]
+
+Each row is one `taylor_bar` run (the scene as shipped, with geometry.spacing overridden).
+Prints a markdown table with wall and compile times, machine and precision.
+"""
+from __future__ import annotations
+
+import argparse
+
+from spg_jax.analysis import TAYLOR_BAND, taylor_bar
+from spg_jax.io import device_description
+from spg_jax.simulate import run, setup
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--spacings", type=float, nargs="+", default=[1.067e-3, 0.8e-3, 0.6e-3])
+    ap.add_argument("--precision", default="f64")
+    args = ap.parse_args()
+    print(f"device: {device_description()}, precision {args.precision}")
+    print(f"acceptance: radius {TAYLOR_BAND['final_radius_mm']} mm, length {TAYLOR_BAND['final_length_mm']} mm\n")
+    print("| spacing mm | particles | steps | final length mm | final radius mm | max eps_p | energy error | wall s | compile s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for h in args.spacings:
+        problem = setup("taylor_bar", overrides={"geometry.spacing": h, "output.frames": 8}, precision=args.precision)
+        res = run(problem, progress=False, write_frames=False)
+        m = taylor_bar(problem.scene, res.history)
+        s = res.summary
+        print(f"| {h * 1e3:.3g} | {s['n_particles']} | {s['n_steps']} | {m['final_length_mm']:.2f} | "
+              f"{m['final_radius_mm']:.2f} | {m['max_eps_p']:.2f} | {s['energy_error']:.2%} | {s['wall_s']:.1f} | "
+              f"{s['compile_s']:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
