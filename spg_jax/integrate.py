@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from .contact.wall import wall_force
 from .linalg3 import adjugate3, det3, inv3
 from .materials.elastic import elastic_update
-from .materials.johnson_cook import jc_update, JohnsonCookOptions
+from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update
 from .materials.objective import hughes_winget
 from .smoothing import SPGOperators, apply_DT, apply_PT
 
@@ -210,19 +210,33 @@ def prescribed_velocity(ctx: StepContext, t):
 
 
 def material_update(model: Model, params, sigma, history, d_eps, d_omega, dt, rate_scale):
-    """Objective stress update: rotate by Hughes–Winget, then the constitutive law."""
+    """Objective stress update: rotate by Hughes–Winget, then the constitutive law.
+
+    Returns (sigma_new [N, 3, 3], history, stabilization scale [N] or None). The scale is the
+    ratio of the particle's incremental shear stiffness to the elastic G: 1 while elastic,
+    H / (3 G + H) in plastic flow (the J2 tangent along the flow direction, H = d sigma_y /
+    d eps_p). The stabilization matches the second-order term of the cell energy of the
+    *incremental* response, so it must soften with the material: with the elastic G it would
+    stiffen plastic flow (the Taylor bar's face then spreads to 6.0 mm instead of ~7.2 mm).
+    """
     sigma_rot = hughes_winget(sigma, d_omega)
     if model.material == "elastic":
-        return elastic_update(params, sigma_rot, d_eps), history
+        return elastic_update(params, sigma_rot, d_eps), history, None
     if model.material == "johnson_cook":
         T = history.get("T", jnp.full(sigma.shape[:1], params.T_room, sigma.dtype))
-        sigma_new, eps_p, T_new, _ = jc_update(
+        sigma_new, eps_p, T_new, d_eps_p = jc_update(
             params, model.jc_options, sigma_rot, history["eps_p"], T, d_eps, dt, rate_scale
         )
+        rate = equivalent_strain_rate(d_eps, dt, rate_scale)
+        _, H = jax.jvp(
+            lambda e: flow_stress(params, e, rate, T, model.jc_options.eps_p_floor), (eps_p,), (jnp.ones_like(eps_p),)
+        )
+        G = params.shear_modulus
+        scale = jnp.where(d_eps_p > 0, H / (3.0 * G + H), 1.0)
         new = {"eps_p": eps_p}
         if "T" in history:
             new["T"] = T_new
-        return sigma_new, new
+        return sigma_new, new, scale
     raise ValueError(f"unknown material model {model.material!r}")
 
 
@@ -303,8 +317,11 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
     dL = jnp.einsum("nab,nbc->nac", dF, inv3(F_mid))
     d_eps = 0.5 * (dL + jnp.swapaxes(dL, -1, -2))
     d_omega = 0.5 * (dL - jnp.swapaxes(dL, -1, -2))
-    sigma_new, history = material_update(model, ctx.material, s.sigma, s.history, d_eps, d_omega, dt, ctx.rate_scale)
-    q_new = s.q + ctx.kappa[:, None] * r_inc
+    sigma_new, history, stab_scale = material_update(
+        model, ctx.material, s.sigma, s.history, d_eps, d_omega, dt, ctx.rate_scale
+    )
+    kappa = ctx.kappa if stab_scale is None else ctx.kappa * stab_scale
+    q_new = s.q + kappa[:, None] * r_inc
     # energies (float64 accumulators)
     v_node = 0.5 * (s.v + v_new)
     vol_mid = ops.volume * det3(F_mid)
