@@ -22,7 +22,9 @@ modes of nodal integration in place; a separate displacement-smoothing penalty r
 It vanishes on every linear field (A reproduces linear fields), so rigid motion and the patch test
 are untouched; it is positive for every other mode. kappa follows from matching the second-order
 term of the exactly integrated energy of a nodal cell (no free control parameter); G is the
-elastic shear modulus (matches shear waves, barely lowers the time step). m_N is floored at the
+shear modulus (matches shear waves, barely lowers the time step). In plastic flow the step
+scales kappa by the material's incremental shear stiffness H / (3G + H) (see
+``integrate.material_update``): the matched energy is that of the incremental response. m_N is floored at the
 interior value m_int of a regular lattice with the same spacing, DX and ISPLINE, so kappa cannot
 blow up at corners where Psi becomes interpolatory (there d = A d anyway).
 """

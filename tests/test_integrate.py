@@ -266,9 +266,11 @@ def test_taylor_bar_coarse_trend_and_mass():
     problem = setup("taylor_bar", preset="quick", overrides={"output.frames": 1})
     res = run(problem, progress=False)
     m = taylor_bar(problem.scene, res.history)
-    assert 19.0 < m["final_length_mm"] < 26.0  # from 32.4 mm
-    assert m["final_radius_mm"] > 4.5  # from 3.2 mm
-    assert m["max_eps_p"] > 0.5
+    # 3 particles per radius is far from converged: accept 5 % around the reference
+    # (7.23 mm, 21.43 mm); the acceptance band itself is checked by the slow test and benchmark
+    assert 0.95 * 21.43 < m["final_length_mm"] < 1.05 * 21.43
+    assert 0.95 * 7.23 < m["final_radius_mm"] < 1.05 * 7.23
+    assert m["max_eps_p"] > 1.0
     assert res.summary["energy_error"] < 0.02
     assert res.summary["mass_kg"] == pytest.approx(8930.0 * problem.particles.volume.sum(), rel=1e-12)
     # adaptive step: it shrank with the compression and the run ends exactly at 80 us
@@ -292,3 +294,38 @@ def test_min_singular_value_closed_form():
     # closed-form eigenvalues of F^T F: relative accuracy ~1e-8 near repeated roots (arccos)
     assert float(min_singular_value(jnp.asarray(F))) == pytest.approx(expected, rel=1e-7)
     assert float(min_singular_value(jnp.asarray(F[:2]))) == pytest.approx(0.5, rel=1e-7)
+
+
+def test_stabilization_scale_follows_the_material_tangent():
+    """Elastic step: no scaling; plastic step: H / (3G + H) with H the hardening slope."""
+    from spg_jax.integrate import material_update
+    from spg_jax.materials import JohnsonCookOptions
+    from spg_jax.materials.library import load_material, make_params
+
+    p = make_params(load_material("copper_taylor_bilinear"), jnp.float64)  # H = B = 100 MPa
+    model = Model(material="johnson_cook", jc_options=JohnsonCookOptions())
+    hist = {"eps_p": jnp.zeros(2)}
+    shear = jnp.zeros((2, 3, 3)).at[:, 0, 1].set(1.0).at[:, 1, 0].set(1.0)
+    d_eps = jnp.stack([1e-5 * shear[0], 1e-2 * shear[1]])  # elastic, plastic
+    _, new, scale = material_update(model, p, jnp.zeros((2, 3, 3)), hist, d_eps, 0 * d_eps, 1e-8, 1.0)
+    G = float(p.shear_modulus)
+    assert float(new["eps_p"][0]) == 0.0 and float(new["eps_p"][1]) > 0.0
+    np.testing.assert_allclose(np.asarray(scale), [1.0, 100e6 / (3 * G + 100e6)], rtol=1e-10)
+    _, _, none = material_update(Model(), p, jnp.zeros((2, 3, 3)), {}, d_eps, 0 * d_eps, 1e-8, 1.0)
+    assert none is None
+
+
+@pytest.mark.slow
+def test_taylor_bar_in_acceptance_band():
+    """validation.md section 2 band at 0.8 mm spacing (about a minute on 2 cores)."""
+    from spg_jax.analysis import TAYLOR_BAND, taylor_bar
+
+    problem = setup("taylor_bar", overrides={"geometry.spacing": 0.8e-3, "output.frames": 4})
+    res = run(problem, progress=False, write_frames=False)
+    m = taylor_bar(problem.scene, res.history)
+    lo, hi = TAYLOR_BAND["final_radius_mm"]
+    assert lo <= m["final_radius_mm"] <= hi
+    lo, hi = TAYLOR_BAND["final_length_mm"]
+    assert lo <= m["final_length_mm"] <= hi
+    # energy balance: kinetic + internal + stabilization - contact work within 2 % of the impact energy
+    assert res.summary["energy_error"] < 0.02
