@@ -329,3 +329,17 @@ def test_taylor_bar_in_acceptance_band():
     assert lo <= m["final_length_mm"] <= hi
     # energy balance: kinetic + internal + stabilization - contact work within 2 % of the impact energy
     assert res.summary["energy_error"] < 0.02
+
+
+def test_heating_is_a_scene_switch():
+    """With heating off no temperature is carried; on, plastic work heats the material."""
+    piston = [{"name": "push", "set": {"plane": {"axis": "x", "value": 0.0}}, "velocity": [50.0, "free", "free"]}]
+    base = {"material.model": "johnson_cook", "material.library": "copper_taylor_bilinear", "bc": piston}
+    cold = run(setup(block_scene(**base)), progress=False)
+    hot = run(setup(block_scene(**base, **{"material.heating": True})), progress=False)
+    assert "T" not in cold.state.history and "max_temperature_K" not in cold.history
+    T = np.asarray(hot.state.history["T"])
+    assert T.max() > 293.15 and T.min() >= 293.15 - 1e-9
+    # heated particles are the plastic ones: dT = beta q d(eps_p) / (rho cp) > 0 only there
+    eps = np.asarray(hot.state.history["eps_p"])
+    assert np.all((T > 293.15 + 1e-9) == (eps > 0))
