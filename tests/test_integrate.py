@@ -343,3 +343,33 @@ def test_heating_is_a_scene_switch():
     # heated particles are the plastic ones: dT = beta q d(eps_p) / (rho cp) > 0 only there
     eps = np.asarray(hot.state.history["eps_p"])
     assert np.all((T > 293.15 + 1e-9) == (eps > 0))
+
+
+def test_gradients_through_plasticity_and_wall_contact():
+    """d(output)/dA and d(output)/d(impact speed) of a short Johnson–Cook impact on the wall.
+
+    Covers the radial return, the tangent-scaled stabilization and the penalty wall inside the
+    scan. The output is piecewise smooth (elastic/plastic switches); a relative FD step of 1e-6
+    stays inside one smooth piece, and 1e-4 relative bounds its truncation and round-off.
+    """
+    scene = block_scene(**{
+        "material.model": "johnson_cook", "material.library": "copper_taylor_bilinear",
+        "wall.enabled": True, "wall.point": [0.0, 0.0, 0.0], "wall.normal": [0.0, 0.0, 1.0],
+    })
+    problem = setup(scene)
+    base = material_params(problem.scene, jnp.float64)
+
+    def output(A, speed):
+        p = base.__class__(**{**base.__dict__, "A": A})
+        v0 = jnp.zeros((problem.n, 3)).at[:, 2].set(-speed)
+        state, rec = simulate(problem, p, v0, 40)
+        return jnp.sum(state.x[:, 2] - state.x_ref[:, 2]) + 1e-3 * jnp.sum(rec["wall_force_N"])
+
+    A0, s0 = 4.0e8, 60.0
+    gA, gs = jax.grad(output, argnums=(0, 1))(A0, s0)
+    hA, hs = 1e-6 * A0, 1e-6 * s0
+    fdA = (output(A0 + hA, s0) - output(A0 - hA, s0)) / (2 * hA)
+    fds = (output(A0, s0 + hs) - output(A0, s0 - hs)) / (2 * hs)
+    assert float(jnp.max(simulate(problem, base, jnp.zeros((problem.n, 3)).at[:, 2].set(-s0), 40)[0].history["eps_p"])) > 0
+    assert float(gA) == pytest.approx(float(fdA), rel=1e-4)
+    assert float(gs) == pytest.approx(float(fds), rel=1e-4)
