@@ -308,15 +308,19 @@ def frame_fields(problem: Problem, state: State) -> dict:
 ENERGY_CHECK_START = 20
 
 
-def energy_error(history: dict, initial_energy: float) -> np.ndarray:
+def energy_error(history: dict, initial_energy: float, scale_before: float = 0.0):
     """Relative energy-balance error per step: (E_kin + E_int + E_stab - E_0 - W_ext) / scale.
 
-    scale: the largest of the total energy and |W_ext| reached so far (J).
+    scale: the largest of |E_0|, the total energy and |W_ext| reached so far (J), including
+    ``scale_before`` from earlier steps (so a run can be checked chunk by chunk).
+    Returns (errors [T], scale reached at the last step).
     """
     e = history["kinetic_energy_J"] + history["internal_energy_J"] + history["stabilization_energy_J"]
     bal = e - initial_energy - history["external_work_J"]
-    scale = np.maximum.accumulate(np.maximum.reduce([np.abs(e), np.abs(history["external_work_J"]), np.full(e.shape, abs(initial_energy))]))
-    return bal / np.where(scale > 0, scale, 1.0)
+    scale = np.maximum.accumulate(np.maximum.reduce([
+        np.abs(e), np.abs(history["external_work_J"]), np.full(e.shape, max(abs(initial_energy), scale_before)),
+    ]))
+    return bal / np.where(scale > 0, scale, 1.0), float(scale[-1]) if scale.size else scale_before
 
 
 def _raise_state_error(state: State, problem: Problem):
@@ -356,6 +360,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     # adaptive runs: chunks until the end time; a step that collapses below 1/50 of the
     # initial one (extreme compression, inverted particles) stops the run
     max_chunks = problem.n_steps // problem.chunk_steps * (50 if problem.model.adaptive_dt else 1)
+    checked, scale = 0, 0.0
     try:
         for _ in range(max_chunks):
             state, rec = compiled(ctx, state)
@@ -365,18 +370,19 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
                 rec = {k: v[moved] for k, v in rec.items()}
             records.append(rec)
             _raise_state_error(state, problem)
-            hist = {k: np.concatenate([r[k] for r in records]) for k in records[0]}
-            err = energy_error(hist, e0)
-            err[:ENERGY_CHECK_START] = 0.0
-            worst = int(np.argmax(np.abs(err)))
-            if abs(err[worst]) > tol:
+            # check only this chunk's rows, carrying the energy scale (no quadratic re-check)
+            err, scale = energy_error(rec, e0, scale)
+            err[: max(ENERGY_CHECK_START - checked, 0)] = 0.0
+            worst = int(np.argmax(np.abs(err))) if err.size else 0
+            if err.size and abs(err[worst]) > tol:
                 v = np.linalg.norm(np.asarray(state.v, float), axis=1)
                 p = int(np.argmax(v))
                 raise SimulationError(
-                    f"energy balance error {err[worst]:+.1%} at step {worst} (t = {hist['time_s'][worst]:.4g} s) "
+                    f"energy balance error {err[worst]:+.1%} at step {checked + worst} (t = {rec['time_s'][worst]:.4g} s) "
                     f"exceeds output.energy_tolerance = {tol:g}; fastest particle {p} at |v| = {v[p]:.4g} m/s: "
                     f"the run is unstable (reduce time.dt / time.safety) or energy is lost"
                 )
+            checked += err.size
             bar.update(min(int(state.step), problem.n_steps), float(state.time))
             if frames is not None and float(state.time) > frames.frames[-1][0]:
                 frames.write(float(state.time), np.asarray(state.x, float), frame_fields(problem, state))
@@ -398,7 +404,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     hist = {k: np.concatenate([r[k] for r in records]) for k in records[0]} if records else {}
     if hist:
         hist = {"step": np.arange(hist["time_s"].size, dtype=float), **hist}
-        hist["energy_error"] = energy_error(hist, e0)
+        hist["energy_error"] = energy_error(hist, e0)[0]
     steps_done = int(state.step)
     summary = summarize(problem, hist, steps_done, wall, compile_s, status, error_msg)
     if out is not None:
