@@ -29,7 +29,8 @@ import jax
 import jax.numpy as jnp
 
 from .contact.wall import wall_force
-from .linalg3 import adjugate3, det3, inv3
+from .kernel import KernelConfig, KernelParams, KernelState, update as kernel_update
+from .linalg3 import adjugate3, det3, inv3, sym3_eigvals
 from .materials.elastic import elastic_update
 from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update
 from .materials.objective import hughes_winget
@@ -54,7 +55,9 @@ class Model:
     (``adaptive_step``) and stop exactly at ``StepContext.end_time``;
     probes: tuple of (name, quantity, component, reduce) recorded every step; component an int
     in 0..2 (stress: 0..5 in Voigt order xx, yy, zz, xy, yz, zx; radial: the axis); reduce
-    "mean" | "max" | "min" | "sum" over the probe's set.
+    "mean" | "max" | "min" | "sum" over the probe's set;
+    kernel: ``kernel.KernelConfig`` when the kernel is updated or bonds can fail (None: the
+    initial kernel for the whole run, ``StepContext.ops``).
     """
 
     material: str = "elastic"
@@ -64,6 +67,7 @@ class Model:
     wall: bool = False
     adaptive_dt: bool = False
     probes: tuple = ()
+    kernel: KernelConfig | None = None
 
 
 @partial(
@@ -71,7 +75,7 @@ class Model:
     data_fields=[
         "ops", "mass", "kappa", "material", "dt", "bc_mask", "bc_velocity", "bc_ramp_s", "bc_stop_s",
         "f_ext", "probe_sets", "rate_scale", "wall_point", "wall_normal", "wall_alpha",
-        "wall_damping", "end_time",
+        "wall_damping", "end_time", "x_initial", "kernel_params",
     ],
     meta_fields=[],
 )
@@ -86,7 +90,9 @@ class StepContext:
     probe_sets: tuple of [N] bool set membership per probe;
     rate_scale: time speed-up factor seen by rate-dependent materials (1 = physical time);
     wall_point: [3] m, wall_normal: [3] unit, wall_alpha: penalty factor, wall_damping: fraction
-    of critical damping (``contact.wall``); end_time: s, where adaptive runs stop.
+    of critical damping (``contact.wall``); end_time: s, where adaptive runs stop;
+    x_initial: [N, 3] initial positions (m, for displacements); kernel_params:
+    ``kernel.KernelParams`` (None without kernel updates and failure).
     """
 
     ops: SPGOperators
@@ -106,13 +112,15 @@ class StepContext:
     wall_alpha: jax.Array
     wall_damping: jax.Array
     end_time: jax.Array
+    x_initial: jax.Array
+    kernel_params: KernelParams | None = None
 
 
 @partial(
     jax.tree_util.register_dataclass,
     data_fields=[
         "x", "x_ref", "v", "F", "sigma", "q", "history", "time", "dt_prev", "step", "e_int",
-        "e_stab", "w_ext", "error", "error_step", "error_particle",
+        "e_stab", "w_ext", "error", "error_step", "error_particle", "kernel",
     ],
     meta_fields=[],
 )
@@ -126,7 +134,8 @@ class State:
     material history ([N] arrays: "eps_p", "T" when carried); time (s); dt_prev: the last step
     dt^{n-1/2} (s, negative before the first step); step (int);
     e_int, e_stab, w_ext: internal, stabilization energy and external work (J);
-    error, error_step, error_particle: first failure code, its step and particle (0 = ok).
+    error, error_step, error_particle: first failure code, its step and particle (0 = ok);
+    kernel: ``kernel.KernelState`` (current operators, bonds) or None (the kernel of the context).
     """
 
     x: jax.Array
@@ -145,10 +154,12 @@ class State:
     error: jax.Array
     error_step: jax.Array
     error_particle: jax.Array
+    kernel: KernelState | None = None
 
 
-def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64) -> State:
-    """Initial state at rest stress-free: x0 [N, 3] (m), v0 [N, 3] (m/s, taken as v^{-1/2})."""
+def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64, kernel=None) -> State:
+    """Initial state at rest stress-free: x0 [N, 3] (m), v0 [N, 3] (m/s, taken as v^{-1/2});
+    kernel: the initial ``KernelState`` when ``model.kernel`` is set."""
     n = x0.shape[0]
     x0 = jnp.asarray(x0, dtype)
     history = {}
@@ -156,30 +167,22 @@ def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64) ->
         history["eps_p"] = jnp.zeros(n, dtype)
         if model.jc_options.heating:
             history["T"] = jnp.full(n, material_params.T_room, dtype)
+    if model.kernel is not None and model.kernel.idam == 3:
+        history["strain"] = jnp.zeros((n, 3, 3), dtype)
     e64 = jnp.zeros((), jnp.float64)
     i0 = jnp.zeros((), jnp.int32)
     return State(
         x=x0, x_ref=x0, v=jnp.asarray(v0, dtype), F=jnp.broadcast_to(jnp.eye(3, dtype=dtype), (n, 3, 3)),
         sigma=jnp.zeros((n, 3, 3), dtype), q=jnp.zeros((n, 3), dtype), history=history,
         time=jnp.zeros((), dtype), dt_prev=-jnp.ones((), dtype), step=i0, e_int=e64, e_stab=e64, w_ext=e64,
-        error=i0, error_step=i0, error_particle=i0,
+        error=i0, error_step=i0, error_particle=i0, kernel=kernel,
     )
 
 
 def min_singular_value(F):
-    """Smallest singular value over all particles of F [N, 3, 3] (closed-form 3x3 eigenvalues of F^T F)."""
-    C = jnp.einsum("nba,nbc->nac", F, F)
-    q = jnp.trace(C, axis1=1, axis2=2) / 3.0
-    off = C[:, 0, 1] ** 2 + C[:, 0, 2] ** 2 + C[:, 1, 2] ** 2
-    p2 = (C[:, 0, 0] - q) ** 2 + (C[:, 1, 1] - q) ** 2 + (C[:, 2, 2] - q) ** 2 + 2.0 * off
-    p = jnp.sqrt(p2 / 6.0)
-    isotropic = p <= 1e-12 * q
-    p_safe = jnp.where(isotropic, 1.0, p)
-    B = (C - q[:, None, None] * jnp.eye(3, dtype=F.dtype)) / p_safe[:, None, None]
-    r = jnp.clip(det3(B) / 2.0, -1.0, 1.0)
-    lam_min = q + 2.0 * p_safe * jnp.cos(jnp.arccos(r) / 3.0 + 2.0 * jnp.pi / 3.0)
-    lam_min = jnp.where(isotropic, q, lam_min)
-    return jnp.sqrt(jnp.maximum(jnp.min(lam_min), 0.0))
+    """Smallest singular value over all particles of F [N, 3, 3] (closed-form eigenvalues of F^T F)."""
+    lo, _, _ = sym3_eigvals(jnp.einsum("nba,nbc->nac", F, F))
+    return jnp.sqrt(jnp.maximum(jnp.min(lo), 0.0))
 
 
 def adaptive_step(ctx: StepContext, s: State):
@@ -257,7 +260,7 @@ def make_step(model: Model):
             dt = ctx.dt
         # velocity interval (dt^{n-1/2} + dt^{n+1/2}) / 2; the first step uses dt (v0 = v^{-1/2})
         dt_v = jnp.where(s.dt_prev >= 0, 0.5 * (s.dt_prev + dt), dt) if model.adaptive_dt else dt
-        force = -internal_force(ctx.ops, s.F, s.sigma, s.q)
+        force = -internal_force(operators(ctx, s), s.F, s.sigma, s.q)
         if model.external_force:
             force = force + ctx.f_ext
         if model.wall:
@@ -291,8 +294,12 @@ def make_step(model: Model):
             record["max_eps_p"] = jnp.max(new.history["eps_p"]).astype(jnp.float64)
         if "T" in new.history:
             record["max_temperature_K"] = jnp.max(new.history["T"]).astype(jnp.float64)
+        if model.kernel is not None and model.kernel.idam:
+            n_broken = jnp.sum(new.kernel.n_broken)
+            record["broken_bonds"] = n_broken.astype(jnp.float64)
+            record["broken_fraction"] = (n_broken / jnp.maximum(jnp.sum(ctx.kernel_params.bonds0), 1)).astype(jnp.float64)
         for (name, quantity, comp, reduce), members in zip(model.probes, ctx.probe_sets):
-            record[name] = _probe(quantity, comp, reduce, members, new, reaction)
+            record[name] = _probe(quantity, comp, reduce, members, new, reaction, ctx.x_initial)
         return new, record
 
     return step
@@ -307,7 +314,7 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
     """
     dt = ctx.dt if dt is None else dt
     dt_v = dt if dt_v is None else dt_v
-    ops = ctx.ops
+    ops = operators(ctx, s)
     du = dt * v_new
     # kinematics through the smoothed gradient, one shared P pass
     p = ops.P.apply(du)
@@ -320,7 +327,10 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
     sigma_new, history, stab_scale = material_update(
         model, ctx.material, s.sigma, s.history, d_eps, d_omega, dt, ctx.rate_scale
     )
-    kappa = ctx.kappa if stab_scale is None else ctx.kappa * stab_scale
+    if "strain" in s.history:  # objectively integrated total strain (bond failure IDAM 3)
+        history = {**history, "strain": hughes_winget(s.history["strain"], d_omega) + d_eps}
+    kappa = ctx.kappa if s.kernel is None else ops.kappa_geo * ctx.material.shear_modulus
+    kappa = kappa if stab_scale is None else kappa * stab_scale
     q_new = s.q + kappa[:, None] * r_inc
     # energies (float64 accumulators)
     v_node = 0.5 * (s.v + v_new)
@@ -342,11 +352,23 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
         error=jnp.where(first, code, s.error).astype(jnp.int32),
         error_step=jnp.where(first, s.step, s.error_step).astype(jnp.int32),
         error_particle=jnp.where(first, where_bad, s.error_particle).astype(jnp.int32),
+        kernel=s.kernel,
     )
     return new, dw_ext
 
 
-def _probe(quantity, comp, reduce, members, s: State, reaction):
+def operators(ctx: StepContext, s: State):
+    """The SPG operators in use: the state's current kernel, else the context's fixed one."""
+    return ctx.ops if s.kernel is None else s.kernel.ops
+
+
+def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
+    """Kernel update / bond check at the end of an interval (``kernel.update``)."""
+    ks, x_ref, F = kernel_update(model.kernel, ctx.kernel_params, s.kernel, s.x, s.x_ref, s.F, s.history)
+    return dataclasses.replace(s, kernel=ks, x_ref=x_ref, F=F)
+
+
+def _probe(quantity, comp, reduce, members, s: State, reaction, x_initial):
     """One component of a quantity reduced over a particle set (bool [N] members).
 
     Recorded after the step: positions and stress at t^{n+1}, velocity at t^{n+1/2}, reaction
@@ -355,7 +377,7 @@ def _probe(quantity, comp, reduce, members, s: State, reaction):
     if quantity == "velocity":
         field = s.v[:, comp]
     elif quantity == "displacement":
-        field = s.x[:, comp] - s.x_ref[:, comp]
+        field = s.x[:, comp] - x_initial[:, comp]
     elif quantity == "position":
         field = s.x[:, comp]
     elif quantity == "radial":
@@ -378,9 +400,24 @@ def _probe(quantity, comp, reduce, members, s: State, reaction):
 
 @partial(jax.jit, static_argnames=("model", "n_steps"))
 def run_chunk(model: Model, ctx: StepContext, state: State, n_steps: int):
-    """Advance ``n_steps`` steps with ``lax.scan``; returns (state, records {name: [n_steps]})."""
+    """Advance ``n_steps`` steps with ``lax.scan``; returns (state, records {name: [n_steps]}).
+
+    With kernel updates (``model.kernel.active``) the scan runs intervals of SMSTEP steps, each
+    followed by ``update_kernel``; n_steps must then be a multiple of SMSTEP.
+    """
     step = make_step(model)
-    return jax.lax.scan(lambda s, _: step(ctx, s), state, None, length=n_steps)
+    if model.kernel is None or not model.kernel.active:
+        return jax.lax.scan(lambda s, _: step(ctx, s), state, None, length=n_steps)
+    m = model.kernel.smstep
+    if n_steps % m:
+        raise ValueError(f"n_steps = {n_steps} must be a multiple of SMSTEP = {m}")
+
+    def interval(s, _):
+        s, rec = jax.lax.scan(lambda c, _: step(ctx, c), s, None, length=m)
+        return update_kernel(model, ctx, s), rec
+
+    state, rec = jax.lax.scan(interval, state, None, length=n_steps // m)
+    return state, jax.tree_util.tree_map(lambda r: r.reshape((n_steps,) + r.shape[2:]), rec)
 
 
 

@@ -29,3 +29,24 @@ def adjugate3(a):
 def inv3(a):
     """Inverse of a [..., 3, 3] (no guard: callers pass deformation gradients, det > 0)."""
     return adjugate3(a) / det3(a)[..., None, None]
+
+
+def sym3_eigvals(s):
+    """Eigenvalues (ascending: lo, mid, hi) of symmetric s [..., 3, 3], closed form (trigonometric).
+
+    Guarded for the isotropic case s = c I (all three equal; the deviator is zero), so values
+    and gradients stay finite there.
+    """
+    q = jnp.trace(s, axis1=-2, axis2=-1) / 3.0
+    off = s[..., 0, 1] ** 2 + s[..., 0, 2] ** 2 + s[..., 1, 2] ** 2
+    p2 = (s[..., 0, 0] - q) ** 2 + (s[..., 1, 1] - q) ** 2 + (s[..., 2, 2] - q) ** 2 + 2.0 * off
+    scale = jnp.maximum(jnp.max(jnp.abs(s), axis=(-2, -1)), jnp.finfo(s.dtype).tiny)
+    isotropic = p2 <= (1e-12 * scale) ** 2
+    p = jnp.sqrt(jnp.where(isotropic, 1.0, p2) / 6.0)
+    b = (s - q[..., None, None] * jnp.eye(3, dtype=s.dtype)) / p[..., None, None]
+    r = jnp.clip(det3(b) / 2.0, -1.0 + 1e-15, 1.0 - 1e-15)
+    phi = jnp.arccos(r) / 3.0
+    hi = q + 2.0 * p * jnp.cos(phi)
+    lo = q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0)
+    mid = 3.0 * q - hi - lo
+    return tuple(jnp.where(isotropic, q, e) for e in (lo, mid, hi))

@@ -113,7 +113,13 @@ SPG = {
     "DY": Field(1.6, "-", "normalized support size along y", float, _range(1.0)),
     "DZ": Field(1.6, "-", "normalized support size along z", float, _range(1.0)),
     "ISPLINE": Field(0, "-", "0 cubic spline cubical support, 1 quadratic spline cubical, 2 cubic spline spherical", int, _choice(0, 1, 2)),
-    "KERNEL": Field(0, "-", "0 updated Lagrangian (kernel fixed in this release: total Lagrangian)", int, _choice(0)),
+    "KERNEL": Field(0, "-", "kernel update scheme: 0 updated Lagrangian (new search in the current positions, fixed supports), 1 Eulerian (as 0, supports follow the nodal volume), 2 pseudo-Lagrangian (initial neighbours, functions re-evaluated at the current positions)", int, _choice(0, 1, 2)),
+    "SMSTEP": Field(0, "-", "steps between kernel updates and bond-failure checks; 0 = LS-DYNA default (15 for KERNEL 0, 5 for 1, 30 for 2)", int, _range(0)),
+    "total_lagrangian": Field(False, "-", "keep the initial kernel for the whole run (no kernel updates; bonds are still checked every SMSTEP steps)", bool),
+    "IDAM": Field(1, "-", "bond-failure quantity: 1 effective plastic strain, 3 maximum shear strain (eps1 - eps3)/2", int, _choice(1, 3)),
+    "FS": Field(1.0e11, "-", "critical value of the IDAM quantity for bond failure (pair mean); >= 1e10 = no failure (LS-DYNA default 1e11)", float, non_negative),
+    "STRETCH": Field(1.0, "-", "critical relative stretch |x_K - x_J| / rest length of a bond, >= 1 (bonds fail only in tension)", float, _range(1.0)),
+    "capacity_headroom": Field(1.5, "-", "neighbour-array capacity over the initial widest row when the kernel is rebuilt in the loop (overflow regrows it)", float, _range(1.0)),
 }
 
 TIME = {

@@ -19,10 +19,12 @@ import numpy as np
 
 from . import particles as particles_mod
 from .integrate import Model, State, StepContext, init_state, run_chunk, voigt_stress, ERROR_QUANTITY
+from .kernel import (DEFAULT_SMSTEP, NO_FAILURE_FS, TOTAL_LAGRANGIAN, KernelConfig, KernelParams,
+                     initial_kernel, damage as kernel_damage)
 from .kernels import support_shape
 from .materials.johnson_cook import JohnsonCookOptions
 from .materials.library import make_params
-from .neighbors import build_neighbors, build_transpose
+from .neighbors import GridSpec, build_neighbors, build_transpose
 from .scene import SceneError, load_scene
 from .smoothing import SPGOperators, build_operators, interior_second_moment
 from .timestep import critical_dt, mass_scaling
@@ -48,7 +50,8 @@ class Problem:
     ops: SPGOperators; base_mass: [N] kg (density x volume, unscaled);
     added_mass: [N] kg from mass scaling; dt: s; dt_critical: s (estimate without safety);
     n_steps, chunk_steps; dtype; ctx_arrays: BC and probe arrays; degenerate: count of particles
-    on the Shepard fallback; neighbor_capacity: K.
+    on the Shepard fallback; neighbor_capacity: K; kernel_build: the initial kernel's lists
+    (for kernel updates and bond failure).
     """
 
     scene: dict
@@ -65,6 +68,7 @@ class Problem:
     ctx_arrays: dict
     degenerate: int
     neighbor_capacity: int
+    kernel_build: KernelBuild | None = None
 
     @property
     def n(self) -> int:
@@ -112,16 +116,59 @@ def build_particles(scene: dict):
 _build_operators_jit = jax.jit(build_operators, static_argnames=("ispline",))
 
 
-def kernel_operators(X, spacing, volume, spg: dict, dtype):
-    """Neighbour search and SPG operators at reference positions X [N, 3] (host entry point)."""
+@dataclasses.dataclass(frozen=True)
+class KernelBuild:
+    """The initial kernel of a scene: operators and the lists they were built on.
+
+    ops: SPGOperators; idx, mask: [N, K] neighbour lists (K = capacity, ascending over the valid
+    slots); grid: the search's GridSpec; cell_capacity: its per-cell capacity;
+    transpose_capacity: KT; support: [N, 3] half-widths (m); m_interior: [3] (-).
+    """
+
+    ops: SPGOperators
+    idx: jax.Array
+    mask: jax.Array
+    grid: object
+    cell_capacity: int
+    transpose_capacity: int
+    support: np.ndarray
+    m_interior: tuple
+
+    @property
+    def capacity(self) -> int:
+        return int(self.idx.shape[1])
+
+
+def _round8(v: float) -> int:
+    return max(8, int(math.ceil(v / 8.0)) * 8)
+
+
+def kernel_build(X, spacing, volume, spg: dict, dtype, headroom: float = 1.0, grid=None) -> KernelBuild:
+    """Neighbour search and SPG operators at reference positions X [N, 3] (m), host side.
+
+    headroom: capacity factor over the widest row (K) and in-degree (KT), rounded up to 8, for
+    runs whose kernel is rebuilt in the loop (1 = the exact width). grid: a GridSpec to search
+    on (default: one around X with room for motion when headroom > 1).
+    """
     dil = np.array([spg["DX"], spg["DY"], spg["DZ"]])
     a = spacing * dil[None, :]
     shape = support_shape(spg["ISPLINE"])
-    nl = build_neighbors(X, X, a, shape=shape)
-    k = int(np.asarray(nl.count).max())  # rows are packed valid-first: trim to the exact width
-    nl = dataclasses.replace(nl, idx=nl.idx[:, :k], mask=nl.mask[:, :k])
+    if grid is None and headroom > 1.0:
+        grid = GridSpec.for_points(X, a, margin=0.25, cell_slack=0.1)
+    nl = build_neighbors(X, X, a, shape=shape, grid=grid)
+    if grid is None or not grid.fits(X, a):
+        grid = GridSpec.for_points(X, a)
+    k_need = int(np.asarray(nl.count).max())
+    k = k_need if headroom <= 1.0 else _round8(headroom * k_need)
+    idx, mask = np.asarray(nl.idx)[:, :k_need], np.asarray(nl.mask)[:, :k_need]
+    if k > k_need:  # pad: self index, invalid
+        pad = np.repeat(np.arange(X.shape[0], dtype=idx.dtype)[:, None], k - k_need, axis=1)
+        idx, mask = np.concatenate([idx, pad], 1), np.concatenate([mask, np.zeros_like(pad, bool)], 1)
+    nl = dataclasses.replace(nl, idx=jnp.asarray(idx), mask=jnp.asarray(mask))
     tr = build_transpose(nl, X.shape[0])
-    kt = int(np.asarray(tr.mask).sum(axis=1).max())
+    kt_need = int(np.asarray(tr.mask).sum(axis=1).max())
+    kt = kt_need if headroom <= 1.0 else _round8(headroom * kt_need)
+    tr = build_transpose(nl, X.shape[0], kt) if kt > tr.slot.shape[1] else tr
     tr = dataclasses.replace(tr, slot=tr.slot[:, :kt], mask=tr.mask[:, :kt])
     m_int = interior_second_moment(tuple(float(d) for d in dil), spg["ISPLINE"])
     cast = lambda v: jnp.asarray(v, dtype)
@@ -130,7 +177,19 @@ def kernel_operators(X, spacing, volume, spg: dict, dtype):
         Xc[:, None, :] - Xc[nl.idx], cast(a), cast(volume), cast(spacing), nl.idx, nl.mask, tr.slot, tr.mask,
         ispline=spg["ISPLINE"], m_interior=cast(m_int),
     )
-    return ops, int(nl.idx.shape[1])
+    from .neighbors import row_cell_capacity
+    cells = row_cell_capacity(grid, np.asarray(X, float))
+    cells = cells if headroom <= 1.0 else int(math.ceil(headroom * cells)) + 1
+    return KernelBuild(ops, nl.idx, nl.mask, grid, cells, int(kt), a, m_int)
+
+
+def kernel_operators(X, spacing, volume, spg: dict, dtype):
+    """Neighbour search and SPG operators at reference positions X [N, 3] (host entry point).
+
+    Returns (SPGOperators, K) with lists trimmed to their exact width.
+    """
+    kb = kernel_build(X, spacing, volume, spg, dtype)
+    return kb.ops, kb.capacity
 
 
 def _bc_arrays(scene, X, n):
@@ -173,6 +232,24 @@ def _probe_arrays(scene, X, n):
     return tuple(specs), weights
 
 
+def kernel_config(scene: dict):
+    """KernelConfig of the scene (capacities filled in by ``setup``), or None when the initial
+    kernel is kept and no bond can fail."""
+    spg = scene["spg"]
+    idam = spg["IDAM"] if spg["FS"] < NO_FAILURE_FS else 0
+    if idam == 1 and scene["material"]["model"] != "johnson_cook":
+        raise SceneError(
+            f"spg.FS = {spg['FS']:g} with IDAM = 1 (effective plastic strain) needs a plastic material: "
+            f"material.model = {scene['material']['model']!r} has none (use IDAM = 3, max shear strain)"
+        )
+    scheme = TOTAL_LAGRANGIAN if spg["total_lagrangian"] else spg["KERNEL"]
+    if scheme == TOTAL_LAGRANGIAN and not idam:
+        return None
+    smstep = spg["SMSTEP"] or DEFAULT_SMSTEP[spg["KERNEL"]]
+    return KernelConfig(scheme=scheme, smstep=smstep, ispline=spg["ISPLINE"], shape=support_shape(spg["ISPLINE"]),
+                        idam=idam, capacity=0, transpose_capacity=0, broken_capacity=0, cell_capacity=0, grid_dims=())
+
+
 def setup(scene: dict | str, overrides=None, preset=None, precision: str | None = None,
           check_dt: bool = True) -> Problem:
     """Host-side set-up: particles, kernels, masses, time step (validated), BCs, probes.
@@ -187,7 +264,16 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     dtype = DTYPES[scene["output"]["precision"]]
     ps = build_particles(scene)
     n = ps.X.shape[0]
-    ops, K = kernel_operators(ps.X, ps.spacing, ps.volume, scene["spg"], dtype)
+    spg = scene["spg"]
+    kernel_cfg = kernel_config(scene)
+    kb = kernel_build(ps.X, ps.spacing, ps.volume, spg, dtype,
+                      headroom=spg["capacity_headroom"] if kernel_cfg is not None else 1.0)
+    ops, K = kb.ops, kb.capacity
+    if kernel_cfg is not None:
+        kernel_cfg = dataclasses.replace(
+            kernel_cfg, capacity=K, transpose_capacity=kb.transpose_capacity,
+            broken_capacity=K if kernel_cfg.idam else 1, cell_capacity=kb.cell_capacity, grid_dims=kb.grid.dims,
+        )
     params = material_params(scene, dtype)
     base_mass = ps.volume * scene["material"]["density"]
     bc, members = _bc_arrays(scene, ps.X, n)
@@ -216,6 +302,8 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     n_steps = max(1, math.ceil(t["end_time"] / dt * (1 - 1e-12)))
     n_chunks = max(1, scene["output"]["frames"])
     chunk = scene["output"]["chunk_steps"] or math.ceil(n_steps / n_chunks)
+    if kernel_cfg is not None and kernel_cfg.active:  # whole kernel intervals per chunk
+        chunk = kernel_cfg.smstep * math.ceil(chunk / kernel_cfg.smstep)
     n_chunks = math.ceil(n_steps / chunk)
     n_steps = n_chunks * chunk
     dt = t["end_time"] / n_steps
@@ -223,14 +311,14 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         material=scene["material"]["model"], jc_options=jc_options(scene),
         prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["enabled"],
         adaptive_dt=t["adaptive"],
-        probes=probes,
+        probes=probes, kernel=kernel_cfg,
     )
     ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}
     return Problem(
         scene=scene, model=model, particles=ps, ops=ops, base_mass=base_mass,
         added_mass=np.asarray(mass) - base_mass, dt=float(dt), dt_critical=float(dt_crit),
         n_steps=int(n_steps), chunk_steps=int(chunk), dtype=dtype, ctx_arrays=ctx_arrays,
-        degenerate=int(np.asarray(ops.degenerate).sum()), neighbor_capacity=K,
+        degenerate=int(np.asarray(ops.degenerate).sum()), neighbor_capacity=K, kernel_build=kb,
     )
 
 
@@ -252,7 +340,32 @@ def make_context(problem: Problem, params, dt=None) -> StepContext:
         wall_normal=jnp.asarray(normal, d), wall_alpha=jnp.asarray(wall["alpha"], d),
         wall_damping=jnp.asarray(wall["damping"], d),
         end_time=jnp.asarray(problem.n_steps * problem.dt, d),
+        x_initial=jnp.asarray(problem.particles.X, d), kernel_params=kernel_params(problem),
     )
+
+
+def kernel_params(problem: Problem):
+    """KernelParams of the problem (None without kernel updates and failure)."""
+    if problem.model.kernel is None:
+        return None
+    d, kb, spg, ps = problem.dtype, problem.kernel_build, problem.scene["spg"], problem.particles
+    return KernelParams(
+        fs=jnp.asarray(spg["FS"], d), stretch=jnp.asarray(spg["STRETCH"], d),
+        grid_origin=jnp.asarray(kb.grid.origin, d), cell_size=jnp.asarray(kb.grid.cell_size, d),
+        support0=jnp.asarray(kb.support, d), spacing0=jnp.asarray(ps.spacing, d),
+        volume0=jnp.asarray(ps.volume, d), m_interior=jnp.asarray(kb.m_interior, d),
+        bonds0=jnp.sum(kb.mask, axis=1, dtype=jnp.int32) - 1,
+    )
+
+
+def initial_state(problem: Problem, params, v0) -> State:
+    """State at t = 0 with velocity v0 [N, 3] (m/s): stress-free, the initial kernel."""
+    X = jnp.asarray(problem.particles.X, problem.dtype)
+    kernel = None
+    if problem.model.kernel is not None:
+        kb = problem.kernel_build
+        kernel = initial_kernel(problem.model.kernel, problem.ops, X, kb.idx, kb.mask)
+    return init_state(problem.model, X, v0, params, problem.dtype, kernel=kernel)
 
 
 def initial_velocity(problem: Problem):
@@ -267,7 +380,7 @@ def simulate(problem: Problem, params, v0, n_steps: int | None = None, dt=None):
     params: material parameter pytree; v0: [N, 3] initial velocity (m/s).
     """
     ctx = make_context(problem, params, dt)
-    state = init_state(problem.model, jnp.asarray(problem.particles.X, problem.dtype), v0, params, problem.dtype)
+    state = initial_state(problem, params, v0)
     return run_chunk(problem.model, ctx, state, problem.n_steps if n_steps is None else n_steps)
 
 
@@ -287,15 +400,18 @@ def frame_fields(problem: Problem, state: State) -> dict:
     sig = np.asarray(state.sigma, float)
     dev = sig - np.trace(sig, axis1=1, axis2=2)[:, None, None] / 3 * np.eye(3)
     fields = {
-        "displacement_m": np.asarray(state.x - state.x_ref, float),
+        "displacement_m": np.asarray(state.x, float) - problem.particles.X,
         "velocity_m_s": np.asarray(state.v, float),
         "stress_Pa": sig,
         "von_mises_Pa": np.sqrt(1.5 * np.sum(dev * dev, axis=(1, 2))),
         "pressure_Pa": -np.asarray(s[:, :3], float).mean(axis=1),
         "effective_plastic_strain": np.asarray(state.history.get("eps_p", jnp.zeros(problem.n)), float),
         "part": np.asarray(problem.particles.part),
-        "shepard_fallback": np.asarray(problem.ops.degenerate, np.uint8),
+        "shepard_fallback": np.asarray((problem.ops if state.kernel is None else state.kernel.ops).degenerate, np.uint8),
     }
+    if problem.model.kernel is not None and problem.model.kernel.idam:
+        kp = kernel_params(problem)
+        fields["damage"] = np.asarray(kernel_damage(kp, state.kernel), float)
     if "T" in state.history:
         fields["temperature_K"] = np.asarray(state.history["T"], float)
     return fields
@@ -340,7 +456,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
 
     params = material_params(problem.scene, problem.dtype)
     ctx = make_context(problem, params)
-    state = init_state(problem.model, jnp.asarray(problem.particles.X, problem.dtype), initial_velocity(problem), params, problem.dtype)
+    state = initial_state(problem, params, initial_velocity(problem))
     v_init = np.asarray(state.v, float)
     e0 = 0.5 * float(np.sum(np.asarray(ctx.mass, float) * np.sum(v_init * v_init, axis=1)))
     out = Path(out_dir) if out_dir is not None else None
@@ -362,16 +478,18 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     max_chunks = problem.n_steps // problem.chunk_steps * (50 if problem.model.adaptive_dt else 1)
     checked, scale = 0, 0.0
     try:
-        for _ in range(max_chunks):
-            state, rec = compiled(ctx, state)
+        def checked_records(rec, state, keep):
+            """Host checks of one chunk (its records kept in the history when ``keep``): raises
+            on non-finite values or energy growth."""
             rec = jax.tree_util.tree_map(np.asarray, rec)
             if problem.model.adaptive_dt:  # drop the frozen steps past the end time
                 moved = np.concatenate([[True], np.diff(rec["time_s"]) > 0])
                 rec = {k: v[moved] for k, v in rec.items()}
-            records.append(rec)
+            if keep:
+                records.append(rec)
             _raise_state_error(state, problem)
             # check only this chunk's rows, carrying the energy scale (no quadratic re-check)
-            err, scale = energy_error(rec, e0, scale)
+            err, new_scale = energy_error(rec, e0, scale)
             err[: max(ENERGY_CHECK_START - checked, 0)] = 0.0
             worst = int(np.argmax(np.abs(err))) if err.size else 0
             if err.size and abs(err[worst]) > tol:
@@ -382,6 +500,25 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
                     f"exceeds output.energy_tolerance = {tol:g}; fastest particle {p} at |v| = {v[p]:.4g} m/s: "
                     f"the run is unstable (reduce time.dt / time.safety) or energy is lost"
                 )
+            return rec, err, new_scale
+
+        for _ in range(max_chunks):
+            before = state
+            state, rec = compiled(ctx, state)
+            regrown = 0
+            while state.kernel is not None and int(state.kernel.overflow):
+                # an unstable run overflows the neighbour grid too: report the instability first
+                checked_records(rec, state, keep=False)
+                if regrown == MAX_REGROW:
+                    raise SimulationError(
+                        f"kernel capacity still overflows after {MAX_REGROW} reallocations "
+                        f"(flags {int(state.kernel.overflow)}, {_describe_kernel(problem)})")
+                problem, before = _grow_kernel(problem, int(state.kernel.overflow), before, state)
+                ctx = make_context(problem, params)
+                compiled = run_chunk.lower(problem.model, ctx, before, n_steps=problem.chunk_steps).compile()
+                state, rec = compiled(ctx, before)
+                regrown += 1
+            rec, err, scale = checked_records(rec, state, keep=True)
             checked += err.size
             bar.update(min(int(state.step), problem.n_steps), float(state.time))
             if frames is not None and float(state.time) > frames.frames[-1][0]:
@@ -416,6 +553,40 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     if status == "failed":
         raise SimulationError(error_msg)
     return result
+
+
+MAX_REGROW = 4
+
+
+def _describe_kernel(problem: Problem) -> str:
+    c = problem.model.kernel
+    return (f"K = {c.capacity}, KT = {c.transpose_capacity}, broken capacity = {c.broken_capacity}, "
+            f"cell capacity = {c.cell_capacity}, grid {c.grid_dims}")
+
+
+def _grow_kernel(problem: Problem, flags: int, before: State, after: State):
+    """Larger capacities after an overflow in a chunk (host side): returns the problem with the
+    new KernelConfig / search grid and the pre-chunk state re-padded to them."""
+    from .kernel import BROKEN_OVERFLOW, NEIGHBOR_OVERFLOW, TRANSPOSE_OVERFLOW, pad_kernel
+
+    cfg, kb = problem.model.kernel, problem.kernel_build
+    new, grid = cfg, kb.grid
+    if flags & NEIGHBOR_OVERFLOW:  # row too long, cell too full or a centre outside the grid
+        x = np.concatenate([np.asarray(before.x, float), np.asarray(after.x, float)])
+        a = kb.support * (1.25 if cfg.scheme == 1 else 1.0)
+        x = x[np.all(np.isfinite(x), axis=1)]
+        grid = GridSpec.for_points(x, a, margin=0.5, cell_slack=0.25)
+        new = dataclasses.replace(new, capacity=_round8(1.5 * cfg.capacity), grid_dims=grid.dims,
+                                  cell_capacity=int(math.ceil(1.5 * cfg.cell_capacity)) + 1)
+    if flags & TRANSPOSE_OVERFLOW:
+        new = dataclasses.replace(new, transpose_capacity=_round8(1.5 * cfg.transpose_capacity))
+    if flags & BROKEN_OVERFLOW:
+        new = dataclasses.replace(new, broken_capacity=_round8(2 * cfg.broken_capacity))
+    problem = dataclasses.replace(
+        problem, model=dataclasses.replace(problem.model, kernel=new),
+        kernel_build=dataclasses.replace(kb, grid=grid, cell_capacity=new.cell_capacity),
+    )
+    return problem, dataclasses.replace(before, kernel=pad_kernel(before.kernel, cfg, new))
 
 
 def _smallest_step(hist: dict, dt: float) -> float:
@@ -455,4 +626,21 @@ def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compil
         "neighbor_capacity": problem.neighbor_capacity,
         "shepard_fallback_particles": problem.degenerate,
         "material": problem.scene["material"]["model"],
+        **_kernel_summary(problem, hist),
     }
+
+
+KERNEL_NAMES = {-1: "total Lagrangian", 0: "updated Lagrangian", 1: "Eulerian", 2: "pseudo-Lagrangian"}
+
+
+def _kernel_summary(problem: Problem, hist: dict) -> dict:
+    cfg = problem.model.kernel
+    if cfg is None:
+        return {"kernel": KERNEL_NAMES[-1], "kernel_updates": False, "bond_failure": False}
+    out = {"kernel": KERNEL_NAMES[cfg.scheme], "kernel_updates": cfg.rebases, "smstep": cfg.smstep,
+           "neighbor_capacity": cfg.capacity, "transpose_capacity": cfg.transpose_capacity,
+           "bond_failure": bool(cfg.idam)}
+    if cfg.idam and hist:
+        out.update(idam=cfg.idam, broken_bonds=int(hist["broken_bonds"][-1]),
+                   broken_fraction=float(hist["broken_fraction"][-1]))
+    return out

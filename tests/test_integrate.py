@@ -16,6 +16,7 @@ BLOCK = {
     "name": "block",
     "geometry": {"shape": "box", "lo": [0.0, 0.0, 0.0], "hi": [0.005, 0.005, 0.005], "spacing": 0.001},
     "material": {"model": "elastic", "density": 7800.0, "E": 2.0e11, "nu": 0.3},
+    "spg": {"total_lagrangian": True},  # kernel updates are tested in test_kernel.py
     "time": {"end_time": 2.0e-6},
     "output": {"frames": 2},
 }

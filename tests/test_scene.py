@@ -21,6 +21,7 @@ H = 1.0e-3  # m, lattice spacing of the tiny box
 TINY = {
     "name": "tiny",
     "geometry": {"shape": "box", "lo": [0.0, 0.0, 0.0], "hi": [3 * H, 3 * H, 3 * H], "spacing": H},
+    "spg": {"total_lagrangian": True},  # steps exactly as asked (kernel updates round to SMSTEP)
     "time": {"end_time": 4.0e-7},
     "output": {"frames": 1},
     "bc": [{"name": "clamp", "set": {"plane": {"axis": "x", "value": 0.0}}, "fixed": ["x", "y", "z"]}],

@@ -1,0 +1,274 @@
+"""Kernel updates (KERNEL, SMSTEP) and bond failure (IDAM, FS, STRETCH) as a masked adjacency.
+
+Everything here runs inside the jitted time loop with capacities fixed on the host; overflow of
+any capacity sets a bit of ``KernelState.overflow`` that the host checks after a chunk, and then
+reallocates (``grow``) and repeats the chunk. Nothing is ever dropped silently.
+
+**Kernel schemes** (the operators are rebuilt every SMSTEP steps, at the end of each interval):
+
+* ``TOTAL_LAGRANGIAN`` (-1, spg-jax's ``spg.total_lagrangian``): the initial kernel is kept; with
+  bond failure the shape functions are re-evaluated at the initial positions with the new mask.
+* ``UPDATED_LAGRANGIAN`` (KERNEL 0): reference X^ <- x, V^ <- V^ det F, F <- I; new neighbour
+  search in X^ with the initial supports; operators rebuilt in X^.
+* ``EULERIAN`` (KERNEL 1): as KERNEL 0, and the supports follow the nodal volume,
+  a = a0 (V^/V0)^(1/3), so the neighbour count stays about constant under volume change.
+* ``PSEUDO_LAGRANGIAN`` (KERNEL 2): X^ <- x, but the neighbour set stays the initial one
+  (minus broken bonds); the functions are re-evaluated at the current positions. Neighbours that
+  drifted out of the support get zero weight.
+
+Between updates the kinematics is Lagrangian from X^ (``integrate``). Stress, history, the
+stabilization force q and the mass stay with the particles: an update only changes operators.
+
+**Bond failure** (the paper's Eq. 14): a bond K-J (slot k of row K) breaks when the pair mean of
+the failure quantity reaches FS and the relative stretch |x_K - x_J| / r_KJ exceeds STRETCH
+(>= 1: tension only; strictly exceeds, so with STRETCH = 1 a bond of unchanged length stays). r_KJ is the pair's rest length: |X_K - X_J| for the initial pairs, the
+distance at the update that created the pair for pairs found later (Eulerian flow brings
+particles together that were never neighbours). Quantities (IDAM): 1 effective plastic strain,
+3 maximum shear strain (eps_1 - eps_3) / 2 of the objectively integrated strain tensor.
+The rule is checked at every kernel update (every SMSTEP steps), right before the rebuild, so a
+bond dies at most SMSTEP steps after it qualifies. Broken partners are kept per particle in a
+sorted list ``broken [N, B]`` (sentinel N) that every later search is filtered through, so no
+search, update or contact can reconnect a broken pair. Masked slots are removed from the kernel
+weights *before* the RK correction (in P and D, hence in A and G): the functions keep partition
+of unity and linear reproduction with the remaining neighbours. A particle left with fewer than
+four non-coplanar neighbours falls back to Shepard functions (``shape``): it keeps its mass and
+momentum and can still touch a tool; one left alone has zero gradient (no stiffness).
+"""
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from .linalg3 import det3, sym3_eigvals
+from .neighbors import _search, transpose, NeighborList
+from .smoothing import SPGOperators, build_operators
+
+TOTAL_LAGRANGIAN, UPDATED_LAGRANGIAN, EULERIAN, PSEUDO_LAGRANGIAN = -1, 0, 1, 2
+DEFAULT_SMSTEP = {UPDATED_LAGRANGIAN: 15, EULERIAN: 5, PSEUDO_LAGRANGIAN: 30, TOTAL_LAGRANGIAN: 15}
+FAILURE_QUANTITIES = {1: "effective plastic strain", 3: "maximum shear strain"}
+NO_FAILURE_FS = 1e10  # FS at or above this means no failure (LS-DYNA's default FS is 1e11)
+
+# overflow bits of KernelState.overflow
+NEIGHBOR_OVERFLOW, TRANSPOSE_OVERFLOW, BROKEN_OVERFLOW = 1, 2, 4
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelConfig:
+    """Static kernel-update settings (hashable: part of ``integrate.Model``).
+
+    scheme: TOTAL_LAGRANGIAN | UPDATED_LAGRANGIAN | EULERIAN | PSEUDO_LAGRANGIAN;
+    smstep: steps between updates (and bond checks); ispline: kernel function; shape: search
+    support shape; idam: 0 = no bond failure, 1 or 3 (``FAILURE_QUANTITIES``);
+    capacity K, transpose_capacity KT, broken_capacity B: array widths; cell_capacity and
+    grid_dims: the search grid (origin and cell size are runtime values in ``KernelParams``).
+    """
+
+    scheme: int
+    smstep: int
+    ispline: int
+    shape: str
+    idam: int
+    capacity: int
+    transpose_capacity: int
+    broken_capacity: int
+    cell_capacity: int
+    grid_dims: tuple
+
+    @property
+    def researches(self) -> bool:
+        return self.scheme in (UPDATED_LAGRANGIAN, EULERIAN)
+
+    @property
+    def rebases(self) -> bool:
+        return self.scheme != TOTAL_LAGRANGIAN
+
+    @property
+    def active(self) -> bool:
+        """Whether anything happens at an update (a total-Lagrangian run without failure: no)."""
+        return self.rebases or self.idam != 0
+
+
+@partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["fs", "stretch", "grid_origin", "cell_size", "support0", "spacing0", "volume0", "m_interior", "bonds0"],
+    meta_fields=[],
+)
+@dataclasses.dataclass(frozen=True)
+class KernelParams:
+    """Runtime constants of the updates. fs: failure value (unit of the quantity, - for strains);
+    stretch: critical relative stretch (-, >= 1); grid_origin [3] (m), cell_size (m);
+    support0 [N, 3] initial half-widths (m); spacing0 [N, 3] (m); volume0 [N] (m^3);
+    m_interior [3] (-, see ``smoothing.interior_second_moment``); bonds0 [N] initial number of
+    bonds per particle (the self slot excluded), for the damage fraction."""
+
+    fs: jax.Array
+    stretch: jax.Array
+    grid_origin: jax.Array
+    cell_size: jax.Array
+    support0: jax.Array
+    spacing0: jax.Array
+    volume0: jax.Array
+    m_interior: jax.Array
+    bonds0: jax.Array
+
+
+@partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["ops", "idx", "valid", "alive", "rest", "broken", "n_broken", "overflow"],
+    meta_fields=[],
+)
+@dataclasses.dataclass(frozen=True)
+class KernelState:
+    """Evolving kernel. ops: SPGOperators of the current kernel (in X^); idx [N, K] int32
+    neighbour indices, ascending over the ``valid`` (search) slots; alive [N, K] valid and not
+    broken; rest [N, K] rest lengths (m); broken [N, B] int32 sorted broken partners (sentinel N);
+    n_broken [N] int32; overflow: int32 bit set (NEIGHBOR_, TRANSPOSE_, BROKEN_OVERFLOW)."""
+
+    ops: SPGOperators
+    idx: jax.Array
+    valid: jax.Array
+    alive: jax.Array
+    rest: jax.Array
+    broken: jax.Array
+    n_broken: jax.Array
+    overflow: jax.Array
+
+
+def supports(cfg: KernelConfig, kp: KernelParams, volume):
+    """Support half-widths [N, 3] (m) and spacings [N, 3] (m) for nodal volumes [N] (m^3)."""
+    if cfg.scheme == EULERIAN:
+        s = (volume / kp.volume0) ** (1.0 / 3.0)
+        return kp.support0 * s[:, None], kp.spacing0 * s[:, None]
+    return kp.support0, kp.spacing0
+
+
+def _operators(cfg, kp, X, volume, idx, alive, slot, slot_mask):
+    a, spacing = supports(cfg, kp, volume)
+    return build_operators(X[:, None, :] - X[idx], a, volume, spacing, idx, alive, slot, slot_mask,
+                           ispline=cfg.ispline, m_interior=kp.m_interior)
+
+
+def _is_broken(broken, idx):
+    """[N, K] bool: idx[n, k] is in the sorted row broken[n] (entries < N)."""
+    pos = jax.vmap(jnp.searchsorted)(broken, idx)
+    hit = jnp.take_along_axis(broken, jnp.minimum(pos, broken.shape[1] - 1), axis=1)
+    return hit == idx
+
+
+def initial_kernel(cfg: KernelConfig, ops: SPGOperators, X, idx, valid) -> KernelState:
+    """Kernel state of the initial build at positions X [N, 3] (m): ops and the [N, K] lists
+    of ``simulate.kernel_operators`` (already at the capacities of ``cfg``)."""
+    n = idx.shape[0]
+    return KernelState(
+        ops=ops, idx=idx, valid=valid, alive=valid, rest=_safe_norm(X[:, None, :] - X[idx]),
+        broken=jnp.full((n, cfg.broken_capacity), n, jnp.int32), n_broken=jnp.zeros(n, jnp.int32),
+        overflow=jnp.zeros((), jnp.int32),
+    )
+
+
+def failure_quantity(idam: int, history: dict):
+    """Per-particle failure quantity [N] (IDAM 1: eps_p; 3: max shear strain (e1 - e3)/2)."""
+    if idam == 1:
+        return history["eps_p"]
+    if idam == 3:
+        lo, _, hi = sym3_eigvals(history["strain"])
+        return 0.5 * (hi - lo)
+    raise ValueError(f"IDAM = {idam} is not supported; allowed: {sorted(FAILURE_QUANTITIES)}")
+
+
+def break_bonds(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, quantity) -> KernelState:
+    """Apply the failure rule to every alive bond at positions x [N, 3] (m); latch the result."""
+    n, k = ks.idx.shape
+    self_slot = ks.idx == jnp.arange(n, dtype=ks.idx.dtype)[:, None]
+    pair_q = 0.5 * (quantity[:, None] + quantity[ks.idx])
+    dx = x[:, None, :] - x[ks.idx]
+    dist2 = jnp.sum(dx * dx, axis=-1)
+    rest2 = ks.rest * ks.rest
+    # stretch^2 > STRETCH^2 rest^2 (no division; strict, so STRETCH = 1 needs real lengthening)
+    stretched = dist2 > (kp.stretch * kp.stretch) * rest2
+    newly = ks.alive & ~self_slot & (pair_q >= kp.fs) & stretched
+    new_ids = jnp.where(newly, ks.idx, n).astype(jnp.int32)
+    merged = jnp.sort(jnp.concatenate([ks.broken, new_ids], axis=1), axis=1)
+    n_broken = jnp.sum(merged < n, axis=1, dtype=jnp.int32)
+    overflow = jnp.where(jnp.any(n_broken > cfg.broken_capacity), BROKEN_OVERFLOW, 0)
+    return dataclasses.replace(
+        ks, alive=ks.alive & ~newly, broken=merged[:, : cfg.broken_capacity],
+        n_broken=jnp.minimum(n_broken, cfg.broken_capacity), overflow=ks.overflow | overflow,
+    )
+
+
+def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, history):
+    """One kernel update at the end of an interval: bond check, then rebase and rebuild.
+
+    x: [N, 3] current positions (m); x_ref: [N, 3] kernel reference X^ (m); F: [N, 3, 3]
+    deformation gradient relative to X^; history: material history (failure quantity).
+    Returns (KernelState, new X^ [N, 3], new F [N, 3, 3]).
+    """
+    if cfg.idam:
+        ks = break_bonds(cfg, kp, ks, x, jax.lax.stop_gradient(failure_quantity(cfg.idam, history)))
+    ops = ks.ops
+    if not cfg.rebases:  # total Lagrangian with failure: same X^ and lists, new mask
+        new_ops = _operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask)
+        return dataclasses.replace(ks, ops=new_ops), x_ref, F
+    volume = ops.volume * det3(F)
+    X = x
+    if cfg.researches:
+        a, _ = supports(cfg, kp, volume)
+        nl = _search(jax.lax.stop_gradient(X), jax.lax.stop_gradient(X), jax.lax.stop_gradient(a),
+                     kp.grid_origin, kp.cell_size, dims=cfg.grid_dims, capacity=cfg.capacity,
+                     cell_capacity=cfg.cell_capacity, shape=cfg.shape)
+        n = nl.idx.shape[0]
+        alive = nl.mask & ~_is_broken(ks.broken, nl.idx)
+        # rest lengths: inherited from the old list (ascending over its valid slots), else now
+        old_key = jnp.where(ks.valid, ks.idx, n)
+        pos = jnp.minimum(jax.vmap(jnp.searchsorted)(old_key, nl.idx), old_key.shape[1] - 1)
+        inherited = (jnp.take_along_axis(old_key, pos, axis=1) == nl.idx) & nl.mask
+        rest = jnp.where(inherited, jnp.take_along_axis(ks.rest, pos, axis=1),
+                         _safe_norm(X[:, None, :] - X[nl.idx]))
+        tr = transpose(NeighborList(nl.idx, alive, nl.count, nl.overflow), n, cfg.transpose_capacity)
+        flags = jnp.where(nl.overflow, NEIGHBOR_OVERFLOW, 0) | jnp.where(tr.overflow, TRANSPOSE_OVERFLOW, 0)
+        new_ops = _operators(cfg, kp, X, volume, nl.idx, alive, tr.slot, tr.mask)
+        ks = dataclasses.replace(ks, ops=new_ops, idx=nl.idx, valid=nl.mask, alive=alive, rest=rest,
+                                 overflow=ks.overflow | flags)
+    else:  # pseudo-Lagrangian: the initial neighbour set, functions at the current positions
+        new_ops = _operators(cfg, kp, X, volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask)
+        ks = dataclasses.replace(ks, ops=new_ops)
+    return ks, X, jnp.broadcast_to(jnp.eye(3, dtype=F.dtype), F.shape)
+
+
+def _safe_norm(d):
+    """|d| over the last axis with a finite gradient at d = 0 (double where)."""
+    s = jnp.sum(d * d, axis=-1)
+    pos = s > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
+
+
+def damage(kp: KernelParams, ks: KernelState):
+    """Per-particle damage [N]: fraction of the initial bonds that are broken (0..1)."""
+    return ks.n_broken / jnp.maximum(kp.bonds0, 1)
+
+
+def pad_kernel(ks: KernelState, old: KernelConfig, new: KernelConfig) -> KernelState:
+    """Re-pad a kernel state built with the capacities of ``old`` to the larger ones of ``new``
+    (host side, after an overflow). Padded slots are invalid; transposed slots are re-indexed."""
+    n, k0 = ks.idx.shape
+    dk, dkt, db = new.capacity - k0, new.transpose_capacity - old.transpose_capacity, new.broken_capacity - old.broken_capacity
+    if min(dk, dkt, db) < 0:
+        raise ValueError("pad_kernel only grows capacities")
+    rows = jnp.arange(n, dtype=ks.idx.dtype)[:, None]
+    pad2 = lambda a, v, w: jnp.concatenate([a, jnp.full((n, w) + a.shape[2:], v, a.dtype)], axis=1)
+    idx = jnp.concatenate([ks.idx, jnp.broadcast_to(rows, (n, dk))], axis=1)
+    slot = ks.ops.T.slot // k0 * new.capacity + ks.ops.T.slot % k0
+    ops = ks.ops
+    ops = dataclasses.replace(
+        ops, P=dataclasses.replace(ops.P, cols=idx, vals=pad2(ops.P.vals, 0, dk)),
+        D=dataclasses.replace(ops.D, cols=idx, vals=pad2(ops.D.vals, 0, dk)),
+        T=dataclasses.replace(ops.T, slot=pad2(slot, 0, dkt), mask=pad2(ops.T.mask, False, dkt)),
+    )
+    return dataclasses.replace(
+        ks, ops=ops, idx=idx, valid=pad2(ks.valid, False, dk), alive=pad2(ks.alive, False, dk),
+        rest=pad2(ks.rest, 0, dk), broken=pad2(ks.broken, n, db), overflow=jnp.zeros((), jnp.int32),
+    )
