@@ -13,11 +13,12 @@ P^ = det(F) sigma F^-T is the first Piola–Kirchhoff stress relative to the ker
 so the force equals sum_N V_N sigma_N grad_x Psi_J(x_N) and conserves linear and angular
 momentum exactly (sum_J grad Psi_J = 0; sum_J x_J (x) grad Psi_J = F).
 
-Energies (J), recorded after each step: kinetic 1/2 m |v^{n+½}|^2 (half-step velocity, as
-LS-DYNA's GLSTAT; it changes by exactly the work of all forces with the node-centred velocity);
-internal from the midpoint rule V_mid (sigma^n + sigma^{n+1})/2 : d_eps; stabilization
-(q^n + q^{n+1})/2 . dr (= 1/2 kappa |r|^2 exactly); external work of applied forces and of the
-reactions of prescribed motion, sum_k f^k . (v^{k-½} + v^{k+½})/2 dt. Errors inside the loop become codes in the state (first step, particle, quantity) that
+Energies (J), recorded after each step at t^{n+½}: kinetic 1/2 m |v^{n+½}|^2 (half-step
+velocity, as LS-DYNA's GLSTAT; it changes by exactly the work of all forces with the
+node-centred velocity); internal from the midpoint rule V_mid (sigma^n + sigma^{n+1})/2 : d_eps,
+stabilization (q^n + q^{n+1})/2 . dr (= 1/2 kappa |r|^2 exactly), both averaged between t^n and
+t^{n+1}; external work of applied forces and of the reactions of prescribed motion up to step n,
+sum_k f^k . (v^{k-½} + v^{k+½})/2 dt. Errors inside the loop become codes in the state (first step, particle, quantity) that
 the host raises after the chunk.
 """
 from __future__ import annotations
@@ -30,6 +31,7 @@ import jax.numpy as jnp
 
 from .contact.wall import wall_force
 from .kernel import KernelConfig, KernelParams, KernelState, update as kernel_update
+from .timestep import gerschgorin_rows, power_iteration
 from .linalg3 import adjugate3, det3, inv3, sym3_eigvals
 from .materials.elastic import elastic_update
 from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update
@@ -190,9 +192,13 @@ def adaptive_step(ctx: StepContext, s: State):
 
     In the total-Lagrangian kernel the current gradient is grad_X Psi F^-1, so the internal
     stiffness grows at most as ||F^-1||^2 = 1 / sigma_min^2 and the critical step shrinks at most
-    by sigma_min. The step is not differentiated (stop_gradient): gradients flow at fixed steps.
+    by sigma_min. With a rebuilt kernel the step is also scaled by the kernel's
+    ``step_factor`` (local stiffening after bond loss, ``kernel.stiffening_step_factor``).
+    The step is not differentiated (stop_gradient): gradients flow at fixed steps.
     """
     dt = ctx.dt * jnp.minimum(1.0, min_singular_value(s.F))
+    if s.kernel is not None:
+        dt = dt * s.kernel.step_factor
     return jax.lax.stop_gradient(jnp.clip(jnp.minimum(dt, ctx.end_time - s.time), 0.0, None))
 
 
@@ -203,7 +209,7 @@ def internal_force(ops: SPGOperators, F, sigma, q):
     """
     piola = jnp.einsum("nab,ncb->nac", sigma, adjugate3(F))  # J sigma F^-T = sigma adj(F)^T
     # G^T(V P) + q - A^T q = P^T (D^T (V P) - P^T q) + q: the outer P^T pass is shared
-    return apply_PT(ops, apply_DT(ops, ops.volume[:, None, None] * piola) - apply_PT(ops, q)) + q
+    return apply_PT(ops, apply_DT(ops, ops.quadrature_volume[:, None, None] * piola) - apply_PT(ops, q)) + q
 
 
 def prescribed_velocity(ctx: StepContext, t):
@@ -284,8 +290,10 @@ def make_step(model: Model):
         record = {
             "time_s": new.time,
             "kinetic_energy_J": (0.5 * jnp.sum(ctx.mass * jnp.sum(v_new * v_new, axis=-1))).astype(jnp.float64),
-            "internal_energy_J": new.e_int,
-            "stabilization_energy_J": new.e_stab,
+            # at t^{n+1/2}, like the kinetic energy and the work up to step n (a record at t^{n+1}
+            # would be half a step's work ahead: an O(dt) error of the balance under steady loading)
+            "internal_energy_J": 0.5 * (s.e_int + new.e_int),
+            "stabilization_energy_J": 0.5 * (s.e_stab + new.e_stab),
             "external_work_J": new.w_ext,
         }
         if model.wall:
@@ -329,12 +337,20 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
     )
     if "strain" in s.history:  # objectively integrated total strain (bond failure IDAM 3)
         history = {**history, "strain": hughes_winget(s.history["strain"], d_omega) + d_eps}
-    kappa = ctx.kappa if s.kernel is None else ops.kappa_geo * ctx.material.shear_modulus
-    kappa = kappa if stab_scale is None else kappa * stab_scale
+    kernel = s.kernel
+    if kernel is None:
+        kappa = ctx.kappa if stab_scale is None else ctx.kappa * stab_scale
+    elif model.kernel.rebases:  # frozen over the interval (kernel.py): q = kappa (d - A d)
+        kappa = kernel.kappa
+        if stab_scale is not None:
+            kernel = dataclasses.replace(kernel, scale=stab_scale)
+    else:
+        kappa = ops.kappa_geo * ctx.material.shear_modulus
+        kappa = kappa if stab_scale is None else kappa * stab_scale
     q_new = s.q + kappa[:, None] * r_inc
     # energies (float64 accumulators)
     v_node = 0.5 * (s.v + v_new)
-    vol_mid = ops.volume * det3(F_mid)
+    vol_mid = ops.quadrature_volume * det3(F_mid)
     de_int = jnp.sum(vol_mid * jnp.sum(0.5 * (s.sigma + sigma_new) * d_eps, axis=(-1, -2)))
     de_stab = jnp.sum(0.5 * (s.q + q_new) * r_inc)
     dw_ext = (jnp.sum(applied_force * v_node) * dt_v).astype(jnp.float64)
@@ -352,7 +368,7 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
         error=jnp.where(first, code, s.error).astype(jnp.int32),
         error_step=jnp.where(first, s.step, s.error_step).astype(jnp.int32),
         error_particle=jnp.where(first, where_bad, s.error_particle).astype(jnp.int32),
-        kernel=s.kernel,
+        kernel=kernel,
     )
     return new, dw_ext
 
@@ -362,10 +378,53 @@ def operators(ctx: StepContext, s: State):
     return ctx.ops if s.kernel is None else s.kernel.ops
 
 
+# power iterations (warm-started) on the rebuilt kernel after new bond failures, and the margin
+# on their omega^2 estimate (a Rayleigh quotient approaches omega_max^2 from below)
+KERNEL_POWER_ITERATIONS, KERNEL_OMEGA_MARGIN = 10, 1.1
+
+
 def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
-    """Kernel update / bond check at the end of an interval (``kernel.update``)."""
+    """Kernel update / bond check at the end of an interval (``kernel.update``).
+
+    After new bond failures the critical step is re-estimated by power iteration on the new
+    kernel: particles that lost neighbours get lopsided shape functions whose stiffness can
+    halve the critical step (measured on a small block: 0.5 of the initial step after 9 % of
+    the bonds broke). The next steps use min(1, safety 2 / omega / dt) of the base step.
+    """
     ks, x_ref, F = kernel_update(model.kernel, ctx.kernel_params, s.kernel, s.x, s.x_ref, s.F, s.history)
-    return dataclasses.replace(s, kernel=ks, x_ref=x_ref, F=F)
+    mu, lam = ctx.material.shear_modulus, ctx.material.lame_lambda
+    if model.kernel.rebases:
+        q = jnp.zeros_like(s.q)
+        ks = dataclasses.replace(ks, kappa=ks.ops.kappa_geo * mu * ks.scale)
+    else:
+        q = jnp.where(ks.ops.weight[:, None] > 0, s.q, 0.0)  # no stabilization at inactive particles
+    if model.kernel.idam:
+        def estimate(ks):
+            # start: the previous mode plus a random vector weighted by the Gerschgorin row
+            # bounds, which points at the particles that just stiffened
+            kappa = ks.ops.kappa_geo * mu
+            rows = jnp.where(ctx.bc_mask, 0.0, gerschgorin_rows(ks.ops, lam, mu, kappa) / ctx.mass[:, None])
+            stiff = jnp.max(rows) > 0  # else nothing is bonded any more: any step is stable
+            local = ks.mode * jnp.sqrt(rows / jnp.where(stiff, jnp.max(rows), 1.0))
+            y0 = ks.mode / _norm(ks.mode) + local / _norm(local)
+            w2, mode = power_iteration(ks.ops, ctx.mass, lam, mu, kappa, ctx.bc_mask, jnp.where(stiff, y0, ks.mode),
+                                       KERNEL_POWER_ITERATIONS)
+            good = stiff & (w2 > 0) & jnp.isfinite(w2)
+            dt_max = ctx.kernel_params.safety * 2.0 * jax.lax.rsqrt(KERNEL_OMEGA_MARGIN * jnp.where(good, w2, 1.0))
+            factor = jnp.where(good, jnp.minimum(1.0, dt_max / ctx.dt), 1.0)
+            return dataclasses.replace(ks, mode=jnp.where(good, mode, ks.mode), step_factor=factor)
+
+        changed = jnp.any(ks.n_broken != s.kernel.n_broken)
+        ks = jax.lax.cond(changed, estimate, lambda k: k, ks)
+        ks = dataclasses.replace(ks, step_factor=jax.lax.stop_gradient(ks.step_factor),
+                                 mode=jax.lax.stop_gradient(ks.mode))
+    return dataclasses.replace(s, kernel=ks, x_ref=x_ref, F=F, q=q)
+
+
+def _norm(y):
+    """Euclidean norm of an array, 1 where it is zero (safe divisor)."""
+    n = jnp.sqrt(jnp.sum(y * y))
+    return jnp.where(n > 0, n, 1.0)
 
 
 def _probe(quantity, comp, reduce, members, s: State, reaction, x_initial):

@@ -16,8 +16,14 @@ reallocates (``grow``) and repeats the chunk. Nothing is ever dropped silently.
   (minus broken bonds); the functions are re-evaluated at the current positions. Neighbours that
   drifted out of the support get zero weight.
 
-Between updates the kinematics is Lagrangian from X^ (``integrate``). Stress, history, the
-stabilization force q and the mass stay with the particles: an update only changes operators.
+Between updates the kinematics is Lagrangian from X^ (``integrate``). Stress, history and the
+mass stay with the particles: an update only changes operators. The stabilization acts on the
+displacement since the last update ("displacement smoothing every SMSTEP steps"): with a
+rebased kernel, q = kappa (d - A d) with kappa frozen over the interval (the material's current
+incremental shear stiffness at the update) and q = 0 after an update. q stays parallel to
+d - A d, so the stabilization torque sum (d - A d) x q vanishes and angular momentum is
+conserved exactly; the stored energy 1/2 kappa |d - A d|^2 of an interval is dissipated at the
+update (it stays in the stabilization work of the energy balance).
 
 **Bond failure** (the paper's Eq. 14): a bond K-J (slot k of row K) breaks when the pair mean of
 the failure quantity reaches FS and the relative stretch |x_K - x_J| / r_KJ exceeds STRETCH
@@ -44,7 +50,7 @@ import jax.numpy as jnp
 
 from .linalg3 import det3, sym3_eigvals
 from .neighbors import _search, transpose, NeighborList
-from .smoothing import SPGOperators, build_operators
+from .smoothing import SPGOperators, build_operators, smoothed_gradient
 
 TOTAL_LAGRANGIAN, UPDATED_LAGRANGIAN, EULERIAN, PSEUDO_LAGRANGIAN = -1, 0, 1, 2
 DEFAULT_SMSTEP = {UPDATED_LAGRANGIAN: 15, EULERIAN: 5, PSEUDO_LAGRANGIAN: 30, TOTAL_LAGRANGIAN: 15}
@@ -93,7 +99,8 @@ class KernelConfig:
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["fs", "stretch", "grid_origin", "cell_size", "support0", "spacing0", "volume0", "m_interior", "bonds0"],
+    data_fields=["fs", "stretch", "grid_origin", "cell_size", "support0", "spacing0", "volume0", "m_interior", "bonds0",
+                 "safety"],
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
@@ -102,7 +109,8 @@ class KernelParams:
     stretch: critical relative stretch (-, >= 1); grid_origin [3] (m), cell_size (m);
     support0 [N, 3] initial half-widths (m); spacing0 [N, 3] (m); volume0 [N] (m^3);
     m_interior [3] (-, see ``smoothing.interior_second_moment``); bonds0 [N] initial number of
-    bonds per particle (the self slot excluded), for the damage fraction."""
+    bonds per particle (the self slot excluded), for the damage fraction; safety: the time-step
+    safety factor (-)."""
 
     fs: jax.Array
     stretch: jax.Array
@@ -113,11 +121,13 @@ class KernelParams:
     volume0: jax.Array
     m_interior: jax.Array
     bonds0: jax.Array
+    safety: jax.Array
 
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["ops", "idx", "valid", "alive", "rest", "broken", "n_broken", "overflow"],
+    data_fields=["ops", "idx", "valid", "alive", "rest", "broken", "n_broken", "kappa", "scale", "step_factor",
+                 "mode", "overflow"],
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
@@ -125,7 +135,11 @@ class KernelState:
     """Evolving kernel. ops: SPGOperators of the current kernel (in X^); idx [N, K] int32
     neighbour indices, ascending over the ``valid`` (search) slots; alive [N, K] valid and not
     broken; rest [N, K] rest lengths (m); broken [N, B] int32 sorted broken partners (sentinel N);
-    n_broken [N] int32; overflow: int32 bit set (NEIGHBOR_, TRANSPOSE_, BROKEN_OVERFLOW)."""
+    n_broken [N] int32; kappa [N]: stabilization stiffness of the interval (N/m, frozen at the
+    update); scale [N]: the material's latest stabilization scale (``integrate.material_update``);
+    step_factor: time-step factor of the current kernel (<= 1, ``integrate.update_kernel``);
+    mode [N, 3]: the latest estimate of the stiffest mode (power-iteration warm start);
+    overflow: int32 bit set (NEIGHBOR_, TRANSPOSE_, BROKEN_OVERFLOW)."""
 
     ops: SPGOperators
     idx: jax.Array
@@ -134,6 +148,10 @@ class KernelState:
     rest: jax.Array
     broken: jax.Array
     n_broken: jax.Array
+    kappa: jax.Array
+    scale: jax.Array
+    step_factor: jax.Array
+    mode: jax.Array
     overflow: jax.Array
 
 
@@ -145,10 +163,10 @@ def supports(cfg: KernelConfig, kp: KernelParams, volume):
     return kp.support0, kp.spacing0
 
 
-def _operators(cfg, kp, X, volume, idx, alive, slot, slot_mask):
+def _operators(cfg, kp, X, volume, idx, alive, slot, slot_mask, lost):
     a, spacing = supports(cfg, kp, volume)
     return build_operators(X[:, None, :] - X[idx], a, volume, spacing, idx, alive, slot, slot_mask,
-                           ispline=cfg.ispline, m_interior=kp.m_interior)
+                           ispline=cfg.ispline, m_interior=kp.m_interior, guard=lost if cfg.idam else None)
 
 
 def _is_broken(broken, idx):
@@ -158,15 +176,21 @@ def _is_broken(broken, idx):
     return hit == idx
 
 
-def initial_kernel(cfg: KernelConfig, ops: SPGOperators, X, idx, valid) -> KernelState:
+def initial_kernel(cfg: KernelConfig, ops: SPGOperators, X, idx, valid, shear_modulus) -> KernelState:
     """Kernel state of the initial build at positions X [N, 3] (m): ops and the [N, K] lists
-    of ``simulate.kernel_operators`` (already at the capacities of ``cfg``)."""
+    of ``simulate.kernel_build`` (already at the capacities of ``cfg``); shear_modulus (Pa)."""
     n = idx.shape[0]
     return KernelState(
         ops=ops, idx=idx, valid=valid, alive=valid, rest=_safe_norm(X[:, None, :] - X[idx]),
         broken=jnp.full((n, cfg.broken_capacity), n, jnp.int32), n_broken=jnp.zeros(n, jnp.int32),
-        overflow=jnp.zeros((), jnp.int32),
+        kappa=ops.kappa_geo * shear_modulus, scale=jnp.ones(n, ops.volume.dtype),
+        step_factor=jnp.ones((), ops.volume.dtype), mode=_seed(n, ops.volume.dtype), overflow=jnp.zeros((), jnp.int32),
     )
+
+
+def _seed(n, dtype):
+    """A fixed pseudo-random start vector [N, 3] for the power iteration."""
+    return jax.random.normal(jax.random.PRNGKey(0), (n, 3), dtype)
 
 
 def failure_quantity(idam: int, history: dict):
@@ -187,8 +211,10 @@ def break_bonds(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, quantit
     dx = x[:, None, :] - x[ks.idx]
     dist2 = jnp.sum(dx * dx, axis=-1)
     rest2 = ks.rest * ks.rest
-    # stretch^2 > STRETCH^2 rest^2 (no division; strict, so STRETCH = 1 needs real lengthening)
-    stretched = dist2 > (kp.stretch * kp.stretch) * rest2
+    # stretch^2 > STRETCH^2 rest^2 beyond round-off (no division; strict, so with STRETCH = 1 a
+    # pair that only moved rigidly, whose length changes by round-off alone, stays bonded)
+    tol = 1.0 + 16.0 * jnp.finfo(dist2.dtype).eps
+    stretched = dist2 > (kp.stretch * kp.stretch * tol) * rest2
     newly = ks.alive & ~self_slot & (pair_q >= kp.fs) & stretched
     new_ids = jnp.where(newly, ks.idx, n).astype(jnp.int32)
     merged = jnp.sort(jnp.concatenate([ks.broken, new_ids], axis=1), axis=1)
@@ -210,9 +236,9 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
     if cfg.idam:
         ks = break_bonds(cfg, kp, ks, x, jax.lax.stop_gradient(failure_quantity(cfg.idam, history)))
     ops = ks.ops
-    if not cfg.rebases:  # total Lagrangian with failure: same X^ and lists, new mask
-        new_ops = _operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask)
-        return dataclasses.replace(ks, ops=new_ops), x_ref, F
+    if not cfg.rebases:  # total Lagrangian with failure: same X^ and lists, new mask, F = G x
+        new_ops = _operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask, ks.n_broken > 0)
+        return dataclasses.replace(ks, ops=new_ops), x_ref, smoothed_gradient(new_ops, x)
     volume = ops.volume * det3(F)
     X = x
     if cfg.researches:
@@ -230,11 +256,11 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
                          _safe_norm(X[:, None, :] - X[nl.idx]))
         tr = transpose(NeighborList(nl.idx, alive, nl.count, nl.overflow), n, cfg.transpose_capacity)
         flags = jnp.where(nl.overflow, NEIGHBOR_OVERFLOW, 0) | jnp.where(tr.overflow, TRANSPOSE_OVERFLOW, 0)
-        new_ops = _operators(cfg, kp, X, volume, nl.idx, alive, tr.slot, tr.mask)
+        new_ops = _operators(cfg, kp, X, volume, nl.idx, alive, tr.slot, tr.mask, ks.n_broken > 0)
         ks = dataclasses.replace(ks, ops=new_ops, idx=nl.idx, valid=nl.mask, alive=alive, rest=rest,
                                  overflow=ks.overflow | flags)
     else:  # pseudo-Lagrangian: the initial neighbour set, functions at the current positions
-        new_ops = _operators(cfg, kp, X, volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask)
+        new_ops = _operators(cfg, kp, X, volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask, ks.n_broken > 0)
         ks = dataclasses.replace(ks, ops=new_ops)
     return ks, X, jnp.broadcast_to(jnp.eye(3, dtype=F.dtype), F.shape)
 

@@ -127,7 +127,7 @@ TIME = {
     "dt": Field(0.0, "s", "time step; 0 = safety x critical step; larger than the critical step is refused", float, non_negative),
     "safety": Field(0.9, "-", "time-step safety factor (LS-DYNA TSSFAC)", float, _range(0.0, 1.0, True)),
     "dt_method": Field("power", "-", "critical-step estimate: power (iteration) | gerschgorin (rigorous bound)", str, _choice("power", "gerschgorin")),
-    "adaptive": Field(False, "-", "shrink the step as the current configuration compresses (step x smallest stretch of F; the kernel is total Lagrangian) and stop exactly at end_time", bool),
+    "adaptive": Field(False, "-", "shrink the step as the current configuration compresses (step x smallest stretch of F relative to the kernel reference) and stop exactly at end_time; always on when the kernel is rebuilt in the loop (kernel updates or bond failure), where the step also follows the stiffening of the rebuilt kernel", bool),
     "mass_scaling_dt": Field(0.0, "s", "target step for mass scaling; 0 = off", float, non_negative),
 }
 

@@ -28,7 +28,11 @@ import jax.numpy as jnp
 
 from .kernels import window
 
-RCOND_MIN = 1e-6
+# Shepard fallback below this reciprocal condition of the normalized moment matrix. Intact
+# lattices sit far above it (regular 0.034, DX = 1.2: 6e-3, 30 % jitter: 5e-3); after bond
+# loss the RK gradients grow as the conditioning drops (|grad Phi| h reached 4 at 3.5e-4 with
+# four neighbours left, against 0.9 intact), which would outrun the time step.
+RCOND_MIN = 1e-3
 
 
 @partial(jax.tree_util.register_dataclass, data_fields=["cols", "vals"], meta_fields=[])
@@ -141,16 +145,40 @@ def moment_rcond(d, a, valid, ispline: int):
     return jnp.min(D) / jnp.max(D)
 
 
+# Shepard fallback of a guarded point (one that lost bonds) whose RK gradients exceed this many
+# 1/a (a: the mean neighbour half-width). Intact lattices stay below it (regular DX 1.6: 1.4,
+# 30 % jitter: 3.4); lopsided neighbour sets after failure reach 6-9, and their stiffness grows
+# with the square: the explicit step would collapse.
+GRADIENT_MAX = 2.5
+
+
 @partial(jax.jit, static_argnames=("ispline",))
-def shape_functions(d, a, mask, ispline: int, rcond_min: float = RCOND_MIN):
+def shape_functions(d, a, mask, ispline: int, rcond_min: float = RCOND_MIN, guard=None):
     """Shape functions and gradients at M evaluation points for their K gathered neighbours.
 
     d: [M, K, 3] offsets y_m - x_J (m); a: [M, K, 3] half-widths of the neighbours (m);
-    mask: [M, K] valid slots. Returns (phi [M, K], dphi [M, K, 3] = dPhi_J/dy (1/m),
-    degenerate [M] bool, rcond [M]).
+    mask: [M, K] valid slots; guard: [M] bool or None, points that also fall back to Shepard
+    when max_J |dPhi_J| exceeds GRADIENT_MAX / a (bond failure). Returns (phi [M, K],
+    dphi [M, K, 3] = dPhi_J/dy (1/m), degenerate [M] bool, rcond [M]).
     """
     rcond = jax.lax.stop_gradient(jax.vmap(partial(moment_rcond, ispline=ispline))(d, a, mask))
     degenerate = ~(rcond >= rcond_min)  # NaN rcond counts as degenerate
+    phi, dphi = _evaluate(d, a, mask, ispline, degenerate)
+    if guard is None:
+        return phi, dphi, degenerate, rcond
+    n_valid = jnp.maximum(jnp.sum(mask, axis=1), 1)
+    a_mean = jnp.sum(jnp.where(mask[..., None], a, 0.0), axis=(1, 2)) / (3.0 * n_valid)
+    steep = jax.lax.stop_gradient(jnp.max(jnp.abs(jnp.where(mask[..., None], dphi, 0.0)), axis=(1, 2)) * a_mean)
+    steep = guard & ~degenerate & (steep > GRADIENT_MAX)
+    phi_s, dphi_s = _evaluate(d, a, mask, ispline, jnp.ones_like(degenerate))
+    phi = jnp.where(steep[:, None], phi_s, phi)
+    dphi = jnp.where(steep[:, None, None], dphi_s, dphi)
+    return phi, dphi, degenerate | steep, rcond
+
+
+def _evaluate(d, a, mask, ispline, degenerate):
+
+    """(phi, dphi) at every point: RK, or Shepard where ``degenerate``."""
 
     def point(dp, ap, vp, dg):
         f = lambda z: rk_shape_at(z, ap, vp, ispline, dg)
@@ -158,5 +186,4 @@ def shape_functions(d, a, mask, ispline: int, rcond_min: float = RCOND_MIN):
         dphi = jax.jacfwd(lambda y: f(dp + y[None, :]))(jnp.zeros(3, dp.dtype))
         return phi, dphi
 
-    phi, dphi = jax.vmap(point)(d, a, mask, degenerate)
-    return phi, dphi, degenerate, rcond
+    return jax.vmap(point)(d, a, mask, degenerate)

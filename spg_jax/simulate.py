@@ -310,7 +310,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     model = Model(
         material=scene["material"]["model"], jc_options=jc_options(scene),
         prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["enabled"],
-        adaptive_dt=t["adaptive"],
+        adaptive_dt=t["adaptive"] or (kernel_cfg is not None and kernel_cfg.active),
         probes=probes, kernel=kernel_cfg,
     )
     ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}
@@ -340,21 +340,24 @@ def make_context(problem: Problem, params, dt=None) -> StepContext:
         wall_normal=jnp.asarray(normal, d), wall_alpha=jnp.asarray(wall["alpha"], d),
         wall_damping=jnp.asarray(wall["damping"], d),
         end_time=jnp.asarray(problem.n_steps * problem.dt, d),
-        x_initial=jnp.asarray(problem.particles.X, d), kernel_params=kernel_params(problem),
+        x_initial=jnp.asarray(problem.particles.X, d), kernel_params=kernel_params(problem, params),
     )
 
 
-def kernel_params(problem: Problem):
-    """KernelParams of the problem (None without kernel updates and failure)."""
+def kernel_params(problem: Problem, params):
+    """KernelParams of the problem for material parameters ``params`` (None without kernel
+    updates and failure)."""
     if problem.model.kernel is None:
         return None
     d, kb, spg, ps = problem.dtype, problem.kernel_build, problem.scene["spg"], problem.particles
+
     return KernelParams(
         fs=jnp.asarray(spg["FS"], d), stretch=jnp.asarray(spg["STRETCH"], d),
         grid_origin=jnp.asarray(kb.grid.origin, d), cell_size=jnp.asarray(kb.grid.cell_size, d),
         support0=jnp.asarray(kb.support, d), spacing0=jnp.asarray(ps.spacing, d),
         volume0=jnp.asarray(ps.volume, d), m_interior=jnp.asarray(kb.m_interior, d),
         bonds0=jnp.sum(kb.mask, axis=1, dtype=jnp.int32) - 1,
+        safety=jnp.asarray(problem.scene["time"]["safety"], d),
     )
 
 
@@ -364,7 +367,7 @@ def initial_state(problem: Problem, params, v0) -> State:
     kernel = None
     if problem.model.kernel is not None:
         kb = problem.kernel_build
-        kernel = initial_kernel(problem.model.kernel, problem.ops, X, kb.idx, kb.mask)
+        kernel = initial_kernel(problem.model.kernel, problem.ops, X, kb.idx, kb.mask, params.shear_modulus)
     return init_state(problem.model, X, v0, params, problem.dtype, kernel=kernel)
 
 
@@ -410,7 +413,7 @@ def frame_fields(problem: Problem, state: State) -> dict:
         "shepard_fallback": np.asarray((problem.ops if state.kernel is None else state.kernel.ops).degenerate, np.uint8),
     }
     if problem.model.kernel is not None and problem.model.kernel.idam:
-        kp = kernel_params(problem)
+        kp = kernel_params(problem, material_params(problem.scene, problem.dtype))
         fields["damage"] = np.asarray(kernel_damage(kp, state.kernel), float)
     if "T" in state.history:
         fields["temperature_K"] = np.asarray(state.history["T"], float)

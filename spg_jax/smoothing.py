@@ -43,7 +43,7 @@ from .shape import Ell, SlotTranspose, shape_functions
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["P", "D", "T", "volume", "kappa_geo", "degenerate"],
+    data_fields=["P", "D", "T", "volume", "kappa_geo", "degenerate", "weight"],
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +52,11 @@ class SPGOperators:
 
     P: Ell [N, K] (dimensionless); D: Ell [N, K, 3] (1/m); T: SlotTranspose [N, KT] of their
     common neighbour list; volume: [N] reference nodal volume V^ (m^3); kappa_geo: [N] geometric stabilization factor
-    V l^2 / (3 m^2) (m), so kappa = G * kappa_geo (N/m); degenerate: [N] bool, Shepard fallback.
+    V l^2 / (3 m^2) (m), so kappa = G * kappa_geo (N/m); degenerate: [N] bool, Shepard fallback;
+    weight: [N] quadrature weight factor, 1, or 0 for an inactive particle: one that lost bonds
+    and has no linear basis left (``shape`` fallback). It stays a node of its neighbours'
+    functions and interpolates its own value (unit P row, zero D row), but is no longer an
+    integration point: its stress and stabilization exert no force.
     """
 
     P: Ell
@@ -61,6 +65,12 @@ class SPGOperators:
     volume: jax.Array
     kappa_geo: jax.Array
     degenerate: jax.Array
+    weight: jax.Array
+
+    @property
+    def quadrature_volume(self):
+        """[N] volumes of the integration points (m^3): volume x weight."""
+        return self.volume * self.weight
 
 
 def smooth(ops: SPGOperators, f):
@@ -94,17 +104,27 @@ def apply_DT(ops: SPGOperators, T):
     return ops.T.sum(jnp.einsum("nkc,nac->nka", ops.D.vals, T))
 
 
-def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: int, m_interior):
+def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: int, m_interior, guard=None):
     """All kernel operators at the reference positions X^ of the particles.
 
     d: [N, K, 3] offsets X^_N - X^_J of the gathered neighbours (m; the caller applies any
     periodic image); a: [N, 3] support half-widths (m); volume: [N] (m^3); spacing: [N, 3]
     nodal spacing (m); idx, mask: [N, K] gather lists; slot, slot_mask: [N, KT] their transpose;
-    m_interior: [3] dimensionless interior per-axis second moment of Psi for unit spacing.
+    m_interior: [3] dimensionless interior per-axis second moment of Psi for unit spacing;
+    guard: [N] bool or None, particles that lost bonds (``shape.GRADIENT_MAX`` fallback).
     """
-    phi, dphi, degenerate, _ = shape_functions(d, a[idx], mask, ispline)
+    phi, dphi, degenerate, _ = shape_functions(d, a[idx], mask, ispline, guard=guard)
     phi = jnp.where(mask, phi, 0.0)
     dphi = jnp.where(mask[..., None], dphi, 0.0)
+    if guard is not None:
+        # an inactive particle (lost bonds, no linear basis) interpolates its own value: its P
+        # row is the unit row, so P still reproduces linear fields and G = D P stays consistent
+        # in its neighbours' rows (a Shepard row there would break G X = I next to a crack)
+        inactive = guard & degenerate
+        own = mask & (idx == jnp.arange(idx.shape[0], dtype=idx.dtype)[:, None])
+        own = own & (jnp.cumsum(own, axis=1) == 1)
+        phi = jnp.where(inactive[:, None], own.astype(phi.dtype), phi)
+        dphi = jnp.where(inactive[:, None, None], 0.0, dphi)
     P = Ell(idx, phi)
     D = Ell(idx, dphi)
     # m_N = 1/3 sum_I P_NI (s_I + |X_I - X_N|^2), s_I = sum_J P_IJ |X_J - X_I|^2 (uses reproduction)
@@ -114,8 +134,9 @@ def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: 
     m_floor = jnp.sum(jnp.asarray(m_interior, d.dtype) * spacing**2, axis=1) / 3.0
     m_eff = jnp.maximum(m, m_floor)
     ell2 = volume ** (2.0 / 3.0)
-    kappa_geo = volume * ell2 / (3.0 * m_eff**2)
-    return SPGOperators(P, D, SlotTranspose(slot, slot_mask), volume, kappa_geo, degenerate)
+    weight = jnp.ones_like(volume) if guard is None else jnp.where(guard & degenerate, 0.0, 1.0).astype(volume.dtype)
+    kappa_geo = weight * volume * ell2 / (3.0 * m_eff**2)
+    return SPGOperators(P, D, SlotTranspose(slot, slot_mask), volume, kappa_geo, degenerate, weight)
 
 
 @lru_cache(maxsize=32)

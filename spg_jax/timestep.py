@@ -15,6 +15,8 @@ K = G^T (V C) G + (I - A)^T kappa (I - A)). Two estimates:
 """
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,12 +36,13 @@ def stiffness_product(ops: SPGOperators, lam, mu, kappa, u):
     tr = jnp.trace(eps, axis1=-2, axis2=-1)
     sig = lam * tr[:, None, None] * jnp.eye(3, dtype=u.dtype) + 2.0 * mu * eps
     r = kappa[:, None] * (u - smooth(ops, u))
-    return smoothed_gradient_T(ops, ops.volume[:, None, None] * sig) + r - smooth_T(ops, r)
+    return smoothed_gradient_T(ops, ops.quadrature_volume[:, None, None] * sig) + r - smooth_T(ops, r)
 
 
-@jax.jit
-def omega_max_power(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, seed_vector):
-    """Largest omega^2 of M^-1 K by power iteration (1/s^2). fixed_mask [N, 3]: constrained dofs."""
+def power_iteration(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, y0, n_iter: int):
+    """(omega^2 estimate (1/s^2), unit vector [N, 3]) after n_iter power iterations on M^-1 K
+    (mass-normalized) from y0 [N, 3]; fixed_mask [N, 3]: constrained dofs. The estimate is a
+    Rayleigh quotient, so it approaches omega_max^2 from below."""
     inv_sqrt_m = 1.0 / jnp.sqrt(mass)[:, None]
     free = ~fixed_mask
 
@@ -50,9 +53,15 @@ def omega_max_power(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, seed_ve
         z = apply(y)
         return z / jnp.linalg.norm(z)
 
-    y0 = jnp.where(free, seed_vector, 0.0)
-    y = jax.lax.fori_loop(0, POWER_ITERATIONS, body, y0 / jnp.linalg.norm(y0))
-    return jnp.sum(y * apply(y))
+    y = jnp.where(free, y0, 0.0)
+    y = jax.lax.fori_loop(0, n_iter, body, y / jnp.linalg.norm(y))
+    return jnp.sum(y * apply(y)), y
+
+
+@jax.jit
+def omega_max_power(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, seed_vector):
+    """Largest omega^2 of M^-1 K by power iteration (1/s^2). fixed_mask [N, 3]: constrained dofs."""
+    return power_iteration(ops, mass, lam, mu, kappa, fixed_mask, seed_vector, POWER_ITERATIONS)[0]
 
 
 def _abs(e: Ell) -> Ell:
@@ -62,7 +71,7 @@ def _abs(e: Ell) -> Ell:
 @jax.jit
 def gerschgorin_rows(ops: SPGOperators, lam, mu, kappa):
     """Upper bound of sum_J |K_NJ| for each particle and component, [N, 3] (N/m)."""
-    a = SPGOperators(_abs(ops.P), _abs(ops.D), ops.T, ops.volume, ops.kappa_geo, ops.degenerate)
+    a = dataclasses.replace(ops, P=_abs(ops.P), D=_abs(ops.D))
     P, D = a.P, a.D
     n = ops.volume.shape[0]
     dtype = ops.volume.dtype
@@ -76,7 +85,7 @@ def gerschgorin_rows(ops: SPGOperators, lam, mu, kappa):
         lam + 2.0 * mu * eye[:, None, :],  # a == c: lam + 2 mu delta_ae
         mu * (eye[None, :, :] + eye[:, None, :]),  # a != c: mu (delta_ce + delta_ae)
     )
-    z = jnp.einsum("ace,pe->pac", S, y) * ops.volume[:, None, None]
+    z = jnp.einsum("ace,pe->pac", S, y) * ops.quadrature_volume[:, None, None]
     rows_dni = apply_PT(a, apply_DT(a, z))  # [N, 3(a)]
     u = kappa * (1.0 + P.apply(P.apply(ones)))
     rows_stab = u + apply_PT(a, apply_PT(a, u))

@@ -85,11 +85,9 @@ def test_free_vibration_frequency_and_energy_drift():
     f_num = (len(tz) - 1) / (tz[-1] - tz[0])
     assert len(tz) >= 9
     assert abs(f_num / f_exact - 1) < 0.03, (f_num, f_exact)
-    # recorded kinetic energy is at half steps (t^{n+1/2}), the others at t^{n+1}: centre the
-    # kinetic energy on t^{n+1} by averaging neighbours (O(dt^2)), else the O(omega dt) phase
-    # lag shows as a spurious 5 % oscillation
-    ke = np.asarray(rec["kinetic_energy_J"])
-    e = 0.5 * (ke[:-1] + ke[1:]) + np.asarray(rec["internal_energy_J"])[:-1] + np.asarray(rec["stabilization_energy_J"])[:-1]
+    # every recorded energy is at t^{n+1/2} (the kinetic one from the half-step velocity, the
+    # stored ones averaged between t^n and t^{n+1}), so their sum is consistent as recorded
+    e = np.asarray(rec["kinetic_energy_J"]) + np.asarray(rec["internal_energy_J"]) + np.asarray(rec["stabilization_energy_J"])
     # no damping: the total drifts less than 1 % over 10 periods (central difference is symplectic)
     assert np.abs(e - e[0]).max() < 0.01 * e[0]
 

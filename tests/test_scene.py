@@ -452,7 +452,7 @@ def test_tetrahedral_mesh_file_scene_runs(tmp_path):
     result = run(problem, tmp_path / "out", progress=False, write_frames=False)
     s = result.summary
     assert s["status"] == "completed" and s["scene"] == "tet_cube"
-    assert s["n_particles"] == 64 and s["n_steps"] == problem.n_steps >= 3
+    assert s["n_particles"] == 64 and s["n_steps"] >= problem.n_steps >= 3  # adaptive with kernel updates
     assert s["mass_kg"] == pytest.approx(7850.0 * (3 * H) ** 3, rel=1e-12)
     assert (tmp_path / "out" / "summary.json").is_file()
     h = result.history
