@@ -1,4 +1,13 @@
 """Contact of SPG particles with rigid bodies."""
+from .drill import FrictionDrill
+from .tool import (ContactParams, ContactResult, ToolMotion, ToolPose, frame_from_axis,
+                   friction_coefficient, tool_contact)
+from .trimesh import TriangleSurface, brute_force_signed_distance
 from .wall import WALL_ALPHA_DEFAULT, wall_force
 
-__all__ = ["WALL_ALPHA_DEFAULT", "wall_force"]
+__all__ = [
+    "WALL_ALPHA_DEFAULT", "wall_force",
+    "FrictionDrill", "TriangleSurface", "brute_force_signed_distance",
+    "ToolMotion", "ToolPose", "ContactParams", "ContactResult", "frame_from_axis",
+    "friction_coefficient", "tool_contact",
+]

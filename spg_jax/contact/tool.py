@@ -1,0 +1,258 @@
+"""Rigid rotating tool: prescribed motion and penalty contact with Coulomb friction.
+
+Frames. A tool geometry (``FrictionDrill``, ``TriangleSurface``) lives in the tool frame: spindle
+axis = local +z through the local origin (the drill's tip), body at z > 0. At time t the tool
+frame sits at ``origin`` with orientation ``rotation`` (tool-to-world, [3, 3], column 2 = the
+world axis e); a world point x has local coordinates R^T (x - origin), a local normal n world
+normal R n. Motion (``ToolMotion``): the tool spins about +e by the right-hand rule at rpm(t)
+and feeds along -e (towards its tip, the plunge) at feed(t) m/s; both are piecewise-linear
+tables in time (constant outside them) integrated exactly for the angle and the travel:
+
+    angle(t) = 2 pi / 60 int_0^t rpm,   origin(t) = origin_0 - e int_0^t feed,
+    R(t) = R_0 Rz(angle(t)),   omega = 2 pi rpm(t) / 60 (rad/s about e),   v_trans = -feed(t) e.
+
+Contact (``tool_contact``, after spg_formulation.md §7). For a particle with gap g < 0 (signed
+distance to the tool surface, outward normal n, contact point x_c = x - g n), stiffness
+k = alpha m / dt^2 and approaching relative normal speed w = max(0, -(v_rel . n)):
+
+    f_n = k (-g) + c w,   c = 2 damping sqrt(k m)              (never pulls: no adhesion)
+    v_tool = v_trans + omega e x (x_c - origin),  v_rel = v - v_tool,  v_t = v_rel - (v_rel . n) n
+    s = sqrt(|v_t|^2 + v_eps^2),  mu = FD + (FS - FD) exp(-DC s),  f_t = -mu f_n v_t / s
+
+sqrt(k / m) dt = sqrt(alpha) < 2 keeps the normal penalty explicit-stable (alpha = 0.1 as the
+planar wall). Friction equals mu f_n once |v_t| >> v_eps; below v_eps it acts as a viscous damper
+of coefficient mu f_n / v_eps, whose explicit update on a lone particle is stable only while
+mu f_n dt / (m v_eps) < 2. Beyond that, a particle that the tool drags up to its own speed (and
+nothing else holds) chatters around stick within |v_t| <~ mu f_n dt / m; sliding contact
+(|v_t| >> v_eps, the drilling case) is unaffected, since the friction force is then constant.
+
+Reactions on the tool (particle forces f = f_n n + f_t, summed): tool_force = -sum f;
+thrust = tool_force . e, positive when it pushes the tool back against its feed (the feed is
+along -e); torque = sum ((x_c - origin) x f) . e, the torque the spindle must supply about +e,
+positive when it resists a positive rpm (this is minus the moment on the tool, the opposite sign
+of the formula in spg_formulation.md §7.3). Powers: tool_power = sum f . v_tool (= omega torque +
+feed thrust, delivered by the spindle and the feed drive), friction_dissipation = -sum f_t . v_t
+>= 0, damping_dissipation = sum c w^2 >= 0.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+RPM_TO_RAD_S = 2.0 * math.pi / 60.0
+
+
+def frame_from_axis(axis) -> np.ndarray:
+    """Host rotation [3, 3] (tool-to-world) whose column 2 is the unit vector of axis [3]; the
+    local x axis is the world x (or y when the axis is close to x) made orthogonal to it."""
+    e = np.asarray(axis, np.float64)
+    if e.shape != (3,) or not np.linalg.norm(e) > 0.0:
+        raise ValueError(f"tool axis must be a non-zero 3-vector, got {axis}")
+    e = e / np.linalg.norm(e)
+    helper = np.array([0.0, 1.0, 0.0]) if abs(e[0]) > 0.9 else np.array([1.0, 0.0, 0.0])
+    e1 = helper - (helper @ e) * e
+    e1 /= np.linalg.norm(e1)
+    return np.column_stack([e1, np.cross(e, e1), e])
+
+
+def _table_value_and_integral(times, values, t):
+    """Value at t and exact integral from 0 to t of the piecewise-linear table (times [K] s,
+    strictly increasing; values [K]), constant beyond its ends."""
+    def integral_from_first(s):
+        h = times[1:] - times[:-1]
+        tau = jnp.clip(s - times[:-1], 0.0, h)
+        inner = jnp.sum(values[:-1] * tau + 0.5 * (values[1:] - values[:-1]) / h * tau**2)
+        return (values[0] * jnp.minimum(s - times[0], 0.0) + inner
+                + values[-1] * jnp.maximum(s - times[-1], 0.0))
+
+    t = jnp.asarray(t, values.dtype)
+    return jnp.interp(t, times, values), integral_from_first(t) - integral_from_first(0.0 * t)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ToolPose:
+    """Tool frame at one instant (pytree).
+
+    origin: [3] tool-frame origin (a point on the axis, the drill's tip) (m);
+    rotation: [3, 3] tool-to-world rotation, column 2 = axis; angle: spin angle about the axis
+    since t = 0 (rad); omega: angular velocity about +axis (rad/s); velocity: [3] translation
+    velocity (m/s).
+    """
+
+    origin: jax.Array
+    rotation: jax.Array
+    angle: jax.Array
+    omega: jax.Array
+    velocity: jax.Array
+
+    @property
+    def axis(self):
+        """[3] unit spindle axis in the world (from the tip towards the shank)."""
+        return self.rotation[:, 2]
+
+    def to_local(self, x):
+        """Tool-frame coordinates [N, 3] (m) of world points x [N, 3] (m)."""
+        return (x - self.origin) @ self.rotation
+
+    def to_world(self, p):
+        """World coordinates [N, 3] (m) of tool-frame points p [N, 3] (m)."""
+        return p @ self.rotation.T + self.origin
+
+    def surface_velocity(self, x):
+        """Velocity [N, 3] (m/s) of the tool material at world points x [N, 3] (m)."""
+        return self.velocity + self.omega * jnp.cross(self.axis, x - self.origin)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ToolMotion:
+    """Prescribed tool motion (pytree): spin and plunge from piecewise-linear tables.
+
+    origin: [3] tool-frame origin at t = 0 (m); rotation: [3, 3] tool-to-world rotation at t = 0
+    (column 2 = axis); rpm_time: [K] s, rpm: [K] rev/min (right-handed about the axis);
+    feed_time: [L] s, feed: [L] m/s along -axis (positive = plunge). Tables are constant beyond
+    their ends; a single entry is a constant.
+    """
+
+    origin: jax.Array
+    rotation: jax.Array
+    rpm_time: jax.Array
+    rpm: jax.Array
+    feed_time: jax.Array
+    feed: jax.Array
+
+    @classmethod
+    def create(cls, rpm, feed, origin=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.0), rpm_time=None,
+               feed_time=None) -> ToolMotion:
+        """Host constructor: rpm (rev/min) and feed (m/s) scalars (constant) or tables with
+        rpm_time / feed_time (s, strictly increasing); origin [3] m and axis [3] at t = 0.
+        Example (validation.md §1): ``ToolMotion.create(3000.0, 100e-3 / 60)``."""
+        def table(name, values, times):
+            values = np.atleast_1d(np.asarray(values, np.float64))
+            times = np.zeros(1) if times is None else np.asarray(times, np.float64)
+            if values.ndim != 1 or times.shape != values.shape:
+                raise ValueError(f"{name}: {values.shape[0]} values need as many times, got "
+                                 f"{times.shape}")
+            if not (np.all(np.isfinite(values)) and np.all(np.isfinite(times))
+                    and np.all(np.diff(times) > 0.0)):
+                raise ValueError(f"{name}: values and times must be finite, times strictly "
+                                 f"increasing, got times {times.tolist()}")
+            return jnp.asarray(times), jnp.asarray(values)
+
+        rt, rv = table("rpm", rpm, rpm_time)
+        ft, fv = table("feed", feed, feed_time)
+        return cls(jnp.asarray(origin, jnp.float64), jnp.asarray(frame_from_axis(axis)), rt, rv,
+                   ft, fv)
+
+    def pose(self, t) -> ToolPose:
+        """Tool frame at time t (s)."""
+        rpm, revs_min = _table_value_and_integral(self.rpm_time, self.rpm, t)
+        feed, travel = _table_value_and_integral(self.feed_time, self.feed, t)
+        angle = RPM_TO_RAD_S * revs_min
+        c, s = jnp.cos(angle), jnp.sin(angle)
+        zero, one = jnp.zeros_like(c), jnp.ones_like(c)
+        spin = jnp.array([[c, -s, zero], [s, c, zero], [zero, zero, one]])
+        axis = self.rotation[:, 2]
+        return ToolPose(self.origin - travel * axis, self.rotation @ spin, angle,
+                        RPM_TO_RAD_S * rpm, -feed * axis)
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ContactParams:
+    """Tool contact parameters (pytree; LS-DYNA *CONTACT names in brackets).
+
+    alpha: penalty factor, k = alpha m / dt^2 (default 0.1; < 4 for stability).
+    damping: normal damping on approach, fraction of critical [VDC / 100] (default 0).
+    fs, fd: static and dynamic friction coefficients [FS, FD] (default 0.2, the paper's COF).
+    dc: exponential decay coefficient [DC] (s/m, default 0: constant mu).
+    v_eps: friction regularization speed (m/s, > 0). Default 1e-3 m/s, about 1e-3 of the
+        surface speed of the default drill's cylinder at the paper's 3000 rpm (0.83 m/s): scale
+        it with the tool speed when rpm is scaled (about 1e-3 of the slowest sliding speed of
+        interest).
+    """
+
+    alpha: float = 0.1
+    damping: float = 0.0
+    fs: float = 0.2
+    fd: float = 0.2
+    dc: float = 0.0
+    v_eps: float = 1e-3
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ContactResult:
+    """Tool contact on N particles (pytree); signs and powers as in the module docstring.
+
+    force: [N, 3] total contact force on the particles (N); normal_force: [N] f_n >= 0 (N);
+    friction_force: [N, 3] tangential force f_t (N); gap: [N] signed distance (m); normal:
+    [N, 3] outward tool normal (world); slip_velocity: [N, 3] v_t (m/s); tool_velocity: [N, 3]
+    tool surface velocity at the contact points (m/s, 0 out of contact); in_contact: [N] bool
+    (gap < 0); tool_force: [3] (N); thrust (N); torque (N m); friction_dissipation,
+    damping_dissipation, tool_power (W); overflow: [] bool, some particle could not be evaluated
+    (deeper than the triangle grid's margin inside the tool).
+    """
+
+    force: jax.Array
+    normal_force: jax.Array
+    friction_force: jax.Array
+    gap: jax.Array
+    normal: jax.Array
+    slip_velocity: jax.Array
+    tool_velocity: jax.Array
+    in_contact: jax.Array
+    tool_force: jax.Array
+    thrust: jax.Array
+    torque: jax.Array
+    friction_dissipation: jax.Array
+    damping_dissipation: jax.Array
+    tool_power: jax.Array
+    overflow: jax.Array
+
+
+def friction_coefficient(params: ContactParams, slip):
+    """LS-DYNA friction law mu = FD + (FS - FD) exp(-DC slip) for slip speeds [..] (m/s)."""
+    return params.fd + (params.fs - params.fd) * jnp.exp(-params.dc * slip)
+
+
+def tool_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams) -> ContactResult:
+    """Penalty contact with friction between N particles and a rigid moving tool.
+
+    x: [N, 3] positions (m); v: [N, 3] velocities (m/s); mass: [N] (kg); dt: time step (s);
+    geom: a tool geometry with ``signed_distance(p_local) -> (gap, normal, unresolved)``
+    (``FrictionDrill``, ``TriangleSurface``); pose: the tool frame at this time
+    (``ToolMotion.pose``); params: ``ContactParams``.
+    """
+    gap, n_local, unresolved = geom.signed_distance(pose.to_local(x))
+    normal = n_local @ pose.rotation.T
+    in_contact = gap < 0.0
+    pen = jnp.where(in_contact, -gap, 0.0)
+    x_c = x - gap[:, None] * normal
+    v_tool = jnp.where(in_contact[:, None], pose.surface_velocity(x_c), 0.0)
+    v_rel = v - v_tool
+    vn = jnp.sum(v_rel * normal, axis=1)
+    w = jnp.where(in_contact, jnp.maximum(-vn, 0.0), 0.0)
+    c = 2.0 * params.damping * jnp.sqrt(params.alpha) * mass / dt  # = damping 2 sqrt(k m)
+    f_n = params.alpha * mass / dt**2 * pen + c * w
+    v_t = v_rel - vn[:, None] * normal
+    s = jnp.sqrt(jnp.sum(v_t**2, axis=1) + params.v_eps**2)
+    f_t = -(friction_coefficient(params, s) * f_n / s)[:, None] * v_t
+    force = f_n[:, None] * normal + f_t
+    tool_force = -jnp.sum(force, axis=0)
+    axis = pose.axis
+    return ContactResult(
+        force=force, normal_force=f_n, friction_force=f_t, gap=gap, normal=normal,
+        slip_velocity=v_t, tool_velocity=v_tool, in_contact=in_contact, tool_force=tool_force,
+        thrust=tool_force @ axis,
+        torque=jnp.sum(jnp.cross(x_c - pose.origin, force) @ axis),
+        friction_dissipation=-jnp.sum(f_t * v_t),
+        damping_dissipation=jnp.sum(c * w**2),
+        tool_power=jnp.sum(force * v_tool),
+        overflow=jnp.any(unresolved),
+    )
