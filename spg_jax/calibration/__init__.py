@@ -1,0 +1,25 @@
+"""Calibration of scene parameters against measured force curves, with gradients.
+
+``calibrate(job, forward, out_dir) -> FitResult`` fits the parameters of a job (``load_job``:
+TOML spec, see ``job``) so that the curves of ``forward`` match the targets:
+
+* ``forward(params) -> curves``: a pure, jittable JAX function of the physical parameters
+  {scene field path: SI scalar} returning {curve name: (abscissa [T], values [T])} in SI units
+  (e.g. thrust in N and torque in N m against tool travel in m or time in s). The simulator
+  provides it as ``make_forward(job) -> forward`` (looked up as ``spg_jax.simulate.make_forward``
+  by the command line); for reverse-mode gradients it should scan its steps with
+  ``checkpointed_scan(step, carry, n_steps, job.gradient.segment or None)``.
+* losses (``loss``), gradient modes and the checkpointed scan (``gradients``), the optimizer
+  loop with its resumable log (``optimize``), the identifiability report (``identifiability``),
+  the ``spg-jax calibrate`` subcommand (``cli``).
+"""
+from .cli import ForwardNotAvailable, default_make_forward
+from .gradients import checkpointed_scan, choose_mode, jacobian, value_and_grad
+from .job import Job, JobError, load_job, read_curve_csv
+from .optimize import CalibrationError, FitResult, calibrate, make_objective, read_log
+
+__all__ = [
+    "calibrate", "FitResult", "CalibrationError", "load_job", "Job", "JobError", "read_curve_csv",
+    "checkpointed_scan", "choose_mode", "value_and_grad", "jacobian", "make_objective", "read_log",
+    "ForwardNotAvailable", "default_make_forward",
+]

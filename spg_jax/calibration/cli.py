@@ -1,0 +1,82 @@
+"""``spg-jax calibrate JOB.toml --out DIR``: argument parsing and the hook to the simulator.
+
+Wire into ``spg_jax/cli.py`` with ``calibration.cli.add_parser(sub)``; the subcommand calls
+``main(args)``. The simulator provides the forward model through ``make_forward(job) ->
+forward``; by default ``main`` looks for ``spg_jax.simulate.make_forward`` and stops with a
+clear message while it does not exist. Exit codes: 0 fitted (converged or max_iter), 2 bad
+job or no forward model, 3 the fit failed (non-finite loss, unusable forward output or log).
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+__all__ = ["ForwardNotAvailable", "default_make_forward", "add_parser", "main"]
+
+
+class ForwardNotAvailable(NotImplementedError):
+    """The job's scene has no calibration forward model (yet)."""
+
+
+def default_make_forward(job):
+    """The simulator's ``spg_jax.simulate.make_forward(job)``; ForwardNotAvailable while absent."""
+    from .. import simulate
+
+    factory = getattr(simulate, "make_forward", None)
+    if factory is None:
+        raise ForwardNotAvailable(
+            f"scene {job.scene!r} has no calibration forward model yet: the simulator must provide "
+            f"spg_jax.simulate.make_forward(job) -> forward, with forward({{parameter: value}}) -> "
+            f"{{curve: (abscissa [T], values [T])}} a pure JAX function in SI units. Until then, call "
+            f"spg_jax.calibration.calibrate(job, forward, out_dir) from Python with a forward of your own."
+        )
+    return factory(job)
+
+
+def add_parser(subparsers):
+    """Add the ``calibrate`` subcommand to an argparse ``subparsers``; returns its parser."""
+    p = subparsers.add_parser("calibrate", help="fit scene parameters to measured thrust/torque curves")
+    p.add_argument("job", help="calibration job (.toml)")
+    p.add_argument("--out", help="output folder (default runs/calibrate/JOB_NAME); a log there is resumed")
+    p.add_argument("--restart", action="store_true", help="discard the log in --out and start over")
+    p.add_argument("--max-iter", type=int, help="override optimizer.max_iter")
+    p.add_argument("--gradient", choices=["auto", "forward", "reverse"], help="override gradient.mode")
+    p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args, make_forward=None) -> int:
+    """Run the ``calibrate`` subcommand; ``make_forward(job) -> forward`` (default:
+    ``default_make_forward``). Returns the exit code."""
+    from .job import JobError, load_job
+    from .optimize import CalibrationError, calibrate
+
+    try:
+        job = load_job(args.job)
+        changes = {}
+        if args.max_iter is not None:
+            changes["optimizer"] = {"max_iter": args.max_iter}
+        if args.gradient is not None:
+            changes["gradient"] = {"mode": args.gradient}
+        job = job.replace(**changes)
+        forward = (make_forward or default_make_forward)(job)
+    except (JobError, ForwardNotAvailable) as e:
+        print(f"spg-jax calibrate: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out or Path("runs") / "calibrate" / job.name)
+    try:
+        res = calibrate(job, forward, out, progress=not args.quiet, resume=not args.restart)
+    except CalibrationError as e:
+        print(f"spg-jax calibrate: stopped: {e}", file=sys.stderr)
+        return 3
+    print(f"spg-jax calibrate: {res.status} after {res.iterations} iterations ({res.reason}); "
+          f"loss {res.initial_loss:.4g} -> {res.loss:.4g}")
+    for name, value in res.params.items():
+        se = res.identifiability["standard_error"][name]
+        print(f"  {name:24s} {value:.6g}  (start {res.start[name]:.6g}, standard error {se:.3g})")
+    for flag, items in res.identifiability["flags"].items():
+        if items:
+            print(f"  identifiability: {flag}: {items}")
+    print(f"spg-jax calibrate: wrote {out}/fit.json, fit.png, log.jsonl")
+    return 3 if res.status == "failed" else 0

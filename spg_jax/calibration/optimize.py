@@ -1,0 +1,534 @@
+"""The calibration loop: bounded parameter space, objective, optax optimizers, stopping rule,
+progress lines, a resumable log, and the outputs ``fit.json`` / ``fit.png``.
+
+**Scaled space.** The optimizer works on unbounded u [P], the model sees
+θ = lower + (upper - lower) · sigmoid(u) (start: u0 = logit of the start's bound fraction).
+Bounds can never be violated, every parameter is O(1) whatever its unit (Pa or a friction
+coefficient), and L-BFGS and its line search see a smooth unconstrained problem (a projection
+would break the curvature pairs). Cost: the map flattens near a bound, so a parameter pinned
+there stalls (its gradient in u vanishes) — widen bounds the fit runs into.
+
+**Stopping.** After iteration k (iteration 0 = the start), stop when |∇_u L| <= ``gtol``, when
+|L_k - L_{k-1}| <= ``ftol`` · |L_{k-1}|, at ``max_iter`` updates, or on a non-finite loss. The
+fitted parameters are those of the lowest logged loss (the last iterate for L-BFGS).
+
+**Log and resume.** ``DIR/log.jsonl`` gets one JSON line per iteration (iteration, loss, grad
+norm, physical and scaled parameters, cumulative wall time), flushed and fsynced as it is
+written. ``DIR/state.npz`` holds the full optax state of the last logged iterate (Adam: step
+count and both moments; L-BFGS: the stored update pairs and the line-search state with its value
+and gradient) and the iterate's value and gradient. Calling again with the same ``DIR``
+continues after the last logged iteration with the optimizer exactly as it was, so an
+interrupted and resumed run follows the uninterrupted trajectory. If ``state.npz`` is missing
+or belongs to another iteration (killed between the two writes), the optimizer restarts from the
+last logged parameters with fresh state (Adam moments zero, L-BFGS memory empty). A changed
+``max_iter`` applies on resume (Adam's cosine schedule then decays over the new count);
+a changed parameter set, bounds, targets, loss or method is refused (``DIR/job.json``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ..io import device_description, format_si, write_summary
+from . import identifiability
+from .gradients import choose_mode, value_and_grad, with_mode
+from .job import Job, load_job, parse_unit
+from .loss import build_terms, make_loss, processed, residuals
+
+__all__ = ["ParameterSpace", "Objective", "make_objective", "check_forward", "build_optimizer", "FitResult",
+           "CalibrationError", "calibrate", "read_log", "LOG_NAME", "STATE_NAME"]
+
+LOG_NAME = "log.jsonl"
+STATE_NAME = "state.npz"
+JOB_NAME = "job.json"
+
+
+class CalibrationError(RuntimeError):
+    """A calibration that cannot proceed (bad forward output, unusable log, non-finite start)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterSpace:
+    """Bounded parameters: names, lower, upper (SI, tuples), units; maps u <-> θ <-> z."""
+
+    names: tuple
+    lower: tuple
+    upper: tuple
+    units: tuple
+
+    def physical(self, u):
+        """u [P] (unbounded) -> θ [P] = lower + (upper - lower) sigmoid(u)."""
+        lo, hi = jnp.asarray(self.lower, u.dtype), jnp.asarray(self.upper, u.dtype)
+        return lo + (hi - lo) * jax.nn.sigmoid(u)
+
+    def scaled(self, theta) -> np.ndarray:
+        """θ [P] strictly inside the bounds -> u [P] (host)."""
+        z = self.fraction(np.asarray(theta, float))
+        return np.log(z) - np.log1p(-z)
+
+    def fraction(self, theta):
+        """θ [P] -> z = (θ - lower) / (upper - lower) [P] (host)."""
+        lo, hi = np.asarray(self.lower), np.asarray(self.upper)
+        return (np.asarray(theta, float) - lo) / (hi - lo)
+
+    def from_fraction(self, z):
+        """z [P] -> θ [P]."""
+        lo, hi = jnp.asarray(self.lower, z.dtype), jnp.asarray(self.upper, z.dtype)
+        return lo + (hi - lo) * z
+
+    def as_dict(self, theta) -> dict:
+        return {n: float(v) for n, v in zip(self.names, np.asarray(theta, float))}
+
+    def describe(self, theta) -> str:
+        """'name = value unit' for each parameter, SI prefixes where the unit is known."""
+        parts = []
+        for n, v, u in zip(self.names, np.asarray(theta, float), self.units):
+            parts.append(f"{n} = {format_si(v, u, 6) if u not in ('', '-') else f'{v:.6g}'}")
+        return "  ".join(parts)
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """The job's loss as pure functions of the scaled parameters u [P] and the target data
+    ({term: ``loss.TermData``}, traced). Hashable: the compiled functions of ``calibrate`` are
+    cached on it, so fits that differ only in target values (noise, a resumed run) reuse them.
+
+    forward: {name: θ scalar} -> {curve: (x [T], y [T])} in SI (must be hashable: a function or
+    closure is); terms: static ``loss.CurveTerm``s; metric and shape_gamma as in ``LossSpec``
+    (its normalization only enters the data)."""
+
+    forward: object
+    space: ParameterSpace
+    terms: tuple
+    metric: str
+    shape_gamma: float
+
+    def curves(self, u):
+        theta = self.space.physical(u)
+        return self.forward({n: theta[i] for i, n in enumerate(self.space.names)})
+
+    def loss_terms(self, u, data):
+        """(total loss, {term: loss})."""
+        return make_loss(self.terms, self.metric, self.shape_gamma)(self.curves(u), data)
+
+    def loss(self, u, data):
+        return self.loss_terms(u, data)[0]
+
+    def processed(self, u) -> dict:
+        """{term: simulated curve [G] on the term's grid, filtered}."""
+        return processed(self.terms, self.curves(u))
+
+    def residuals_fraction(self, z, data):
+        """Normalized residuals [M] (``loss.residuals``) at bound fractions z [P]."""
+        theta = self.space.from_fraction(z)
+        return residuals(self.terms, self.forward({n: theta[i] for i, n in enumerate(self.space.names)}), data)
+
+
+def make_objective(job: Job, forward):
+    """(Objective, data) of ``job`` for the simulator's ``forward``; data = {term: TermData}
+    with the targets processed here, once."""
+    try:
+        hash(forward)
+    except TypeError:
+        raise CalibrationError(f"forward must be hashable (a function or closure is; got a {type(forward).__name__}): "
+                               f"compiled gradients are cached on it") from None
+    ps = job.parameters
+    space = ParameterSpace(
+        names=tuple(p.name for p in ps), lower=tuple(p.lower for p in ps),
+        upper=tuple(p.upper for p in ps), units=tuple(p.unit for p in ps),
+    )
+    terms, data = build_terms(job)
+    return Objective(forward, space, terms, job.loss.metric, job.loss.shape_gamma), data
+
+
+@partial(jax.jit, static_argnums=0)
+def _curves(obj: Objective, u):
+    return obj.curves(u)
+
+
+def check_forward(objective: Objective, u, where: str) -> str:
+    """Check the forward model at u (parameters described by ``where``) against the terms: the
+    structure by tracing alone (``jax.eval_shape``: every needed curve present as a pair of equal
+    1-D shapes, T >= 2), then the values (finite, strictly increasing abscissa covering each
+    term's window). Returns the precision ('f32' | 'f64'). Raises CalibrationError."""
+    shapes = jax.eval_shape(objective.curves, u)
+    if not isinstance(shapes, dict):
+        raise CalibrationError(f"forward must return a dict {{curve: (abscissa, values)}}, got {type(shapes).__name__}")
+    need = sorted({t.curve for t in objective.terms})
+    missing = [c for c in need if c not in shapes]
+    if missing:
+        raise CalibrationError(f"forward returned the curves {sorted(shapes)}, the targets need {need} (missing {missing})")
+    for c in need:
+        pair = shapes[c]
+        if not (isinstance(pair, (tuple, list)) and len(pair) == 2 and all(hasattr(a, "shape") for a in pair)):
+            raise CalibrationError(f"forward curve {c!r} must be a pair (abscissa [T], values [T])")
+        (xs, ys) = pair
+        if len(xs.shape) != 1 or ys.shape != xs.shape or xs.shape[0] < 2:
+            raise CalibrationError(f"forward curve {c!r}: abscissa {xs.shape} and values {ys.shape} must be equal 1-D shapes, T >= 2")
+    out = _curves(objective, u)
+    for t in objective.terms:
+        x, y = (np.asarray(a) for a in out[t.curve])
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+            raise CalibrationError(f"forward curve {t.curve!r} holds non-finite values at {where}")
+        d = np.diff(x)
+        if np.any(d <= 0):
+            raise CalibrationError(f"forward curve {t.curve!r}: its abscissa must be strictly increasing "
+                                   f"(first violation at sample {int(np.argmax(d <= 0))})")
+        tol = 1e-9 * (t.hi - t.lo)
+        if x[0] > t.lo + tol or x[-1] < t.hi - tol:
+            raise CalibrationError(
+                f"forward curve {t.curve!r} spans [{x[0]:.6g}, {x[-1]:.6g}], which does not cover the window "
+                f"[{t.lo:.6g}, {t.hi:.6g}] of target term {t.name!r}: run the simulation further or "
+                f"narrow the target's range"
+            )
+    dtypes = {np.asarray(out[t.curve][1]).dtype for t in objective.terms}
+    return "f32" if np.dtype(np.float32) in dtypes else "f64"
+
+
+def _update_key(spec):
+    """The optimizer settings an update depends on (the others zeroed), so that changing the
+    stopping rule or max_iter (without a cosine schedule) reuses the compiled update."""
+    keep_iter = spec.method == "adam" and spec.schedule == "cosine"
+    return dataclasses.replace(spec, gtol=0.0, ftol=0.0, max_iter=spec.max_iter if keep_iter else 0)
+
+
+def build_optimizer(spec) -> optax.GradientTransformation:
+    """optax optimizer of an ``OptimizerSpec``: adam (constant or cosine-decayed learning rate,
+    decaying to 1 % at max_iter; moments beta1, beta2) or lbfgs with a zoom line search."""
+    if spec.method == "adam":
+        lr = spec.learning_rate
+        if spec.schedule == "cosine":
+            lr = optax.cosine_decay_schedule(spec.learning_rate, decay_steps=max(spec.max_iter, 1), alpha=0.01)
+        return optax.adam(lr, b1=spec.beta1, b2=spec.beta2)
+    if spec.method == "lbfgs":
+        return optax.lbfgs(memory_size=spec.memory, linesearch=optax.scale_by_zoom_linesearch(
+            max_linesearch_steps=spec.linesearch_steps, initial_guess_strategy="one"))
+    raise ValueError(f"optimizer.method {spec.method!r} is not one of ['adam', 'lbfgs']")
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """Outcome of ``calibrate``: fitted and start parameters {name: SI value}, best and initial
+    loss, iterations done, the best iteration, status (converged | max_iter | failed) with its
+    reason, wall time (s, over all sessions), the gradient mode used, the identifiability
+    report, the log records and the output folder."""
+
+    params: dict
+    start: dict
+    loss: float
+    initial_loss: float
+    iterations: int
+    best_iteration: int
+    status: str
+    reason: str
+    wall_s: float
+    gradient_mode: str
+    identifiability: dict
+    history: tuple
+    out_dir: Path | None
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+
+# --------------------------------------------------------------------------- log
+
+
+def read_log(path) -> list:
+    """Records of a ``log.jsonl``; a torn last line (killed mid-write) is dropped from the file.
+    Raises CalibrationError when the iterations are not consecutive from 0."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    records = []
+    for i, line in enumerate(lines):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i != len(lines) - 1:
+                raise CalibrationError(f"{path}: line {i + 1} is not valid JSON; the log is damaged") from None
+            path.write_text("".join(lines[:i]), encoding="utf-8")
+    its = [r.get("iteration") for r in records]
+    if its != list(range(len(records))):
+        raise CalibrationError(f"{path}: iterations {its[:5]}... are not consecutive from 0; the log is damaged")
+    return records
+
+
+def _append(path: Path, record: dict) -> None:
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _save_state(path: Path, iteration: int, x, value, grad, state) -> None:
+    leaves = {f"leaf_{i}": np.asarray(v) for i, v in enumerate(jax.tree_util.tree_leaves(state))}
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, iteration=iteration, x=np.asarray(x), value=np.asarray(value), grad=np.asarray(grad), **leaves)
+    os.replace(tmp, path)
+
+
+def _load_state(path: Path, iteration: int, template):
+    """(x, value, grad, state) saved for ``iteration``, or None when absent or not matching."""
+    if not path.is_file():
+        return None
+    with np.load(path) as d:
+        if int(d["iteration"]) != iteration:
+            return None
+        leaves, treedef = jax.tree_util.tree_flatten(template)
+        saved = [d[f"leaf_{i}"] for i in range(len(leaves)) if f"leaf_{i}" in d]
+        if len(saved) != len(leaves) or any(s.shape != jnp.shape(t) for s, t in zip(saved, leaves)):
+            return None
+        state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(s, jnp.asarray(t).dtype) for s, t in zip(saved, leaves)])
+        return jnp.asarray(d["x"]), jnp.asarray(d["value"]), jnp.asarray(d["grad"]), state
+
+
+def _fingerprint(job: Job) -> dict:
+    """What a resumed run must share with the logged one."""
+    fp = {
+        "parameters": [[p.name, p.lower, p.upper] for p in job.parameters],
+        "targets": [[t.name, sorted(t.curves), t.weights, list(t.window), t.points, dataclasses.asdict(t.filter)]
+                    for t in job.targets],
+        "loss": dataclasses.asdict(job.loss),
+        "method": job.optimizer.method,
+    }
+    return json.loads(json.dumps(fp))
+
+
+def _prepare_dir(out: Path, job: Job, resume: bool) -> list:
+    out.mkdir(parents=True, exist_ok=True)
+    files = [out / n for n in (LOG_NAME, STATE_NAME, JOB_NAME)]
+    if not resume:
+        for f in files:
+            f.unlink(missing_ok=True)
+    fp = _fingerprint(job)
+    jf = out / JOB_NAME
+    records = read_log(out / LOG_NAME)
+    if records and jf.is_file():
+        logged = json.loads(jf.read_text(encoding="utf-8"))
+        for key in fp:
+            if logged.get(key) != fp[key]:
+                raise CalibrationError(
+                    f"{out / LOG_NAME} belongs to a different job ({key} differs: logged {logged.get(key)}, now {fp[key]}); "
+                    f"use another output folder or resume=False (--restart) to start over"
+                )
+    elif records:
+        raise CalibrationError(f"{out / LOG_NAME} has no {JOB_NAME} beside it; use resume=False (--restart) to start over")
+    jf.write_text(json.dumps(fp, indent=1) + "\n", encoding="utf-8")
+    return records
+
+
+# --------------------------------------------------------------------------- loop
+
+
+def _stop_reason(spec, k: int, value: float, gnorm: float, losses: list):
+    """(status, reason) after logging iteration k, or None to continue."""
+    if not (math.isfinite(value) and math.isfinite(gnorm)):
+        return "failed", f"non-finite loss or gradient at iteration {k}"
+    if gnorm <= spec.gtol:
+        return "converged", f"gradient norm {gnorm:.3g} <= optimizer.gtol = {spec.gtol:g}"
+    if k >= 1:
+        rel = abs(losses[-1] - losses[-2]) / max(abs(losses[-2]), np.finfo(float).tiny)
+        if rel <= spec.ftol:
+            return "converged", f"relative loss change {rel:.3g} <= optimizer.ftol = {spec.ftol:g}"
+    if k >= spec.max_iter:
+        return "max_iter", f"reached optimizer.max_iter = {spec.max_iter}"
+    return None
+
+
+# Compiled once per (objective, mode, optimizer settings); target data are traced arguments.
+
+@partial(jax.jit, static_argnums=0)
+def _evaluate_all(obj: Objective, data, u):
+    """({term: loss}, {term: processed curve}) at u."""
+    return obj.loss_terms(u, data)[1], obj.processed(u)
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _value_and_grad(obj: Objective, mode: str, data, u):
+    return value_and_grad(lambda v: obj.loss(v, data), mode)(u)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _update(obj: Objective, mode: str, spec, data, grad, state, x, value):
+    """One optimizer update -> (new x, new state)."""
+    opt = build_optimizer(spec)
+    if spec.method == "lbfgs":
+        loss_u = with_mode(lambda v: obj.loss(v, data), mode)
+        updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=loss_u)
+    else:
+        updates, state = opt.update(grad, state, x)
+    return optax.apply_updates(x, updates), state
+
+
+def _init(opt, x):
+    """Optimizer state at x with strong dtypes (optax leaves some weakly typed, which would
+    compile the update a second time once it returns them strongly typed)."""
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=a.dtype), opt.init(x))
+
+
+def _lbfgs_value_and_grad(state):
+    """Value and gradient at the new iterate, computed by L-BFGS's line search."""
+    return optax.tree_utils.tree_get(state, "value"), optax.tree_utils.tree_get(state, "grad")
+
+
+def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = True,
+              report_identifiability: bool = True) -> FitResult:
+    """Fit the job's parameters so that ``forward``'s curves match the targets.
+
+    job: ``Job`` or a job TOML path / dict (``load_job``); forward: pure JAX function
+    {parameter name: SI scalar} -> {curve name: (abscissa [T], values [T])} in SI (jittable and
+    hashable; for reverse mode it should scan its steps with ``gradients.checkpointed_scan``);
+    out_dir: folder for log.jsonl, state.npz, fit.json and fit.png (None: nothing written, no
+    resume); resume: continue a run logged in out_dir (False: start over);
+    report_identifiability: False skips the sensitivity analysis (P extra tangent runs).
+    """
+    if not isinstance(job, Job):
+        job = load_job(job)
+    spec = job.optimizer
+    obj, data = make_objective(job, forward)
+    space = obj.space
+    mode = choose_mode(job.gradient.mode, len(space.names))
+    out = Path(out_dir) if out_dir is not None else None
+    records = _prepare_dir(out, job, resume) if out is not None else []
+    u_start = jnp.asarray(space.scaled([p.start for p in job.parameters]))
+    precision = check_forward(obj, u_start, f"the start ({space.describe(space.physical(u_start))})")
+    opt = build_optimizer(spec)
+    update_key = _update_key(spec)
+
+    def evaluate(x, state):
+        if spec.method == "lbfgs" and math.isfinite(float(optax.tree_utils.tree_get(state, "value"))):
+            return _lbfgs_value_and_grad(state)
+        return _value_and_grad(obj, mode, data, x)
+
+    def say(text):
+        if progress:
+            print(text, file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    wall_before = records[-1]["wall_s"] if records else 0.0
+    history = list(records)
+
+    def log(k, x, value, grad, state):
+        theta = space.physical(x)
+        rec = {
+            "iteration": k, "loss": float(value), "grad_norm": float(jnp.linalg.norm(grad)),
+            "params": space.as_dict(theta), "scaled": [float(v) for v in np.asarray(x)],
+            "wall_s": wall_before + time.perf_counter() - t0,
+        }
+        history.append(rec)
+        if out is not None:
+            _append(out / LOG_NAME, rec)
+            _save_state(out / STATE_NAME, k, x, value, grad, state)
+        say(f"iter {k:4d}  loss {rec['loss']:.6e}  |grad| {rec['grad_norm']:.3e}  {space.describe(theta)}")
+
+    say(f"calibrate {job.name}: {len(space.names)} parameters, {len(obj.terms)} curve terms, "
+        f"{spec.method}, {mode}-mode gradients, {precision}" + (f" -> {out}" if out is not None else ""))
+    resumed_from = None
+    if records:
+        k = resumed_from = len(records) - 1
+        x = jnp.asarray(records[-1]["scaled"])
+        restored = _load_state(out / STATE_NAME, k, _init(opt, x))
+        if restored is not None:
+            x, value, grad, state = restored
+            say(f"resuming after iteration {k} with the saved optimizer state")
+        else:
+            state = _init(opt, x)
+            value, grad = evaluate(x, state)
+            say(f"resuming after iteration {k}: no matching {STATE_NAME}, optimizer state restarted")
+    else:
+        k, x = 0, u_start
+        state = _init(opt, x)
+        value, grad = evaluate(x, state)
+        if not math.isfinite(float(value)):
+            raise CalibrationError(f"the loss is not finite at the start ({space.describe(space.physical(x))})")
+        log(0, x, value, grad, state)
+    while True:
+        stop = _stop_reason(spec, k, float(value), float(jnp.linalg.norm(grad)), [r["loss"] for r in history])
+        if stop is not None:
+            break
+        x, state = _update(obj, mode, update_key, data, grad, state, x, value)
+        k += 1
+        value, grad = evaluate(x, state)
+        log(k, x, value, grad, state)
+    status, reason = stop
+    say(f"stop: {reason}")
+    best = min((r for r in history if math.isfinite(r["loss"])), key=lambda r: r["loss"])
+    theta_best = np.array([best["params"][n] for n in space.names])
+    ident = identifiability.report(obj, data, theta_best, "forward") if report_identifiability else {}
+    result = FitResult(
+        params=dict(best["params"]), start=dict(history[0]["params"]), loss=best["loss"],
+        initial_loss=history[0]["loss"], iterations=k, best_iteration=best["iteration"], status=status,
+        reason=reason, wall_s=wall_before + time.perf_counter() - t0, gradient_mode=mode,
+        identifiability=ident, history=tuple(history), out_dir=out,
+    )
+    if out is not None:
+        start_eval = _evaluate_all(obj, data, jnp.asarray(history[0]["scaled"]))
+        final_eval = _evaluate_all(obj, data, jnp.asarray(best["scaled"]))
+        _write_outputs(out, job, obj, data, result, start_eval, final_eval, precision, resumed_from)
+    for flag, items in ident.get("flags", {}).items():
+        if items:
+            say(f"identifiability: {flag}: {items}")
+    return result
+
+
+def _write_outputs(out: Path, job: Job, obj: Objective, data, res: FitResult, start, final, precision, resumed_from):
+    """fit.json and fit.png; start, final: ({term: loss}, {term: processed curve [G]})."""
+    (terms0, curves0), (terms1, curves1) = start, final
+    write_summary(out / "fit.json", {
+        "job": job.name, "scene": job.scene, "preset": job.preset,
+        "status": res.status, "stop_reason": res.reason,
+        "fitted": res.params, "start": res.start,
+        "bounds": {p.name: [p.lower, p.upper] for p in job.parameters},
+        "units": {p.name: p.unit for p in job.parameters},
+        "loss": res.loss, "initial_loss": res.initial_loss,
+        "loss_terms": {k: float(v) for k, v in terms1.items()},
+        "initial_loss_terms": {k: float(v) for k, v in terms0.items()},
+        "iterations": res.iterations, "best_iteration": res.best_iteration, "resumed_after": resumed_from,
+        "wall_s": res.wall_s, "gradient_mode": res.gradient_mode, "gradient_mode_requested": job.gradient.mode,
+        "optimizer": dataclasses.asdict(job.optimizer), "loss_spec": dataclasses.asdict(job.loss),
+        "identifiability": res.identifiability, "precision": precision, "device": device_description(),
+    })
+    _plot(out / "fit.png", job, obj, data, res, curves0, curves1)
+
+
+def _plot(path: Path, job: Job, obj: Objective, data, res: FitResult, curves0, curves1):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    terms = obj.terms
+    xlabel = {f"{t.name}:{c}": f"{parse_unit(t.abscissa)[0]} [{t.units['abscissa']}]" for t in job.targets for c in t.curves}
+    fig = Figure(figsize=(7.5, 2.6 * (len(terms) + 1) + 0.6), dpi=110, layout="constrained")
+    axes = fig.subplots(len(terms) + 1, 1, squeeze=False)[:, 0]
+    for ax, t in zip(axes, terms):
+        ax.plot(t.grid, np.asarray(data[t.name].target), "k-", lw=2.0, label="target")
+        ax.plot(t.grid, np.asarray(curves0[t.name]), "--", color="tab:gray", label="initial")
+        ax.plot(t.grid, np.asarray(curves1[t.name]), "-", color="tab:red", label="fitted")
+        ax.set_xlabel(xlabel[t.name])
+        ax.set_ylabel(f"{t.curve} [{t.unit}]")
+        ax.set_title(t.name, fontsize=9)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    ax = axes[-1]
+    its = [r["iteration"] for r in res.history]
+    ax.semilogy(its, [max(r["loss"], 1e-300) for r in res.history], "o-", ms=3)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(f"loss ({job.loss.metric})")
+    ax.grid(True, alpha=0.3)
+    fig.suptitle(f"{job.name}: {res.status}, loss {res.initial_loss:.3g} -> {res.loss:.3g}")
+    FigureCanvasAgg(fig)
+    fig.savefig(path, format="png")
