@@ -76,6 +76,8 @@ def main(argv=None) -> int:
     s = sub.add_parser("scenes", help="list the built-in scenes")
     s.add_argument("--fields", action="store_true", help="describe every scene field with unit and default")
     s.set_defaults(func=_scenes)
+    from .calibration.cli import add_parser as add_calibrate
+    add_calibrate(sub)
     args = parser.parse_args(argv)
     return args.func(args)
 

@@ -29,6 +29,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from .contact.tool import ContactParams, ToolMotion, tool_contact
 from .contact.wall import wall_force
 from .kernel import KernelConfig, KernelParams, KernelState, update as kernel_update
 from .timestep import gerschgorin_rows, power_iteration
@@ -59,7 +60,8 @@ class Model:
     in 0..2 (stress: 0..5 in Voigt order xx, yy, zz, xy, yz, zx; radial: the axis); reduce
     "mean" | "max" | "min" | "sum" over the probe's set;
     kernel: ``kernel.KernelConfig`` when the kernel is updated or bonds can fail (None: the
-    initial kernel for the whole run, ``StepContext.ops``).
+    initial kernel for the whole run, ``StepContext.ops``);
+    tool: whether a rigid moving tool (``contact.tool``: penalty + Coulomb friction) is present.
     """
 
     material: str = "elastic"
@@ -70,6 +72,7 @@ class Model:
     adaptive_dt: bool = False
     probes: tuple = ()
     kernel: KernelConfig | None = None
+    tool: bool = False
 
 
 @partial(
@@ -77,7 +80,8 @@ class Model:
     data_fields=[
         "ops", "mass", "kappa", "material", "dt", "bc_mask", "bc_velocity", "bc_ramp_s", "bc_stop_s",
         "f_ext", "probe_sets", "rate_scale", "wall_point", "wall_normal", "wall_alpha",
-        "wall_damping", "end_time", "x_initial", "kernel_params",
+        "wall_damping", "end_time", "x_initial", "kernel_params", "tool_geometry", "tool_motion",
+        "tool_params",
     ],
     meta_fields=[],
 )
@@ -94,7 +98,9 @@ class StepContext:
     wall_point: [3] m, wall_normal: [3] unit, wall_alpha: penalty factor, wall_damping: fraction
     of critical damping (``contact.wall``); end_time: s, where adaptive runs stop;
     x_initial: [N, 3] initial positions (m, for displacements); kernel_params:
-    ``kernel.KernelParams`` (None without kernel updates and failure).
+    ``kernel.KernelParams`` (None without kernel updates and failure); tool_geometry
+    (``contact.FrictionDrill`` | ``contact.TriangleSurface``), tool_motion (``ToolMotion``),
+    tool_params (``ContactParams``): the tool, None without one.
     """
 
     ops: SPGOperators
@@ -116,6 +122,9 @@ class StepContext:
     end_time: jax.Array
     x_initial: jax.Array
     kernel_params: KernelParams | None = None
+    tool_geometry: object = None
+    tool_motion: ToolMotion | None = None
+    tool_params: ContactParams | None = None
 
 
 @partial(
@@ -272,6 +281,10 @@ def make_step(model: Model):
         if model.wall:
             f_wall = wall_force(s.x, s.v, ctx.mass, ctx.dt, ctx.wall_point, ctx.wall_normal, ctx.wall_alpha, ctx.wall_damping)
             force = force + f_wall
+        if model.tool:  # at t^n, with the velocity v^{n-1/2} for the damping and the slip
+            contact = tool_contact(s.x, s.v, ctx.mass, dt, ctx.tool_geometry, ctx.tool_motion.pose(s.time),
+                                   ctx.tool_params)
+            force = force + contact.force
         v_free = s.v + dt_v * force / ctx.mass[:, None]
         if model.prescribed_motion:
             v_new = jnp.where(ctx.bc_mask, prescribed_velocity(ctx, s.time + 0.5 * dt), v_free)
@@ -282,6 +295,8 @@ def make_step(model: Model):
         applied = reaction + ctx.f_ext if model.external_force else reaction
         if model.wall:
             applied = applied + f_wall
+        if model.tool:
+            applied = applied + contact.force
         new, _ = advance(model, ctx, s, v_new, applied, dt, dt_v)
         if model.adaptive_dt:  # past the end time: the step does nothing
             active = dt > 0
@@ -298,6 +313,14 @@ def make_step(model: Model):
         }
         if model.wall:
             record["wall_force_N"] = jnp.sum(f_wall @ ctx.wall_normal).astype(jnp.float64)
+        if model.tool:
+            pose = ctx.tool_motion.pose(s.time)
+            record["tool_travel_m"] = jnp.dot(ctx.tool_motion.origin - pose.origin, pose.axis).astype(jnp.float64)
+            record["thrust_N"] = contact.thrust.astype(jnp.float64)
+            record["torque_Nm"] = contact.torque.astype(jnp.float64)
+            record["tool_power_W"] = contact.tool_power.astype(jnp.float64)
+            record["friction_power_W"] = contact.friction_dissipation.astype(jnp.float64)
+            record["contact_particles"] = jnp.sum(contact.in_contact).astype(jnp.float64)
         if "eps_p" in new.history:
             record["max_eps_p"] = jnp.max(new.history["eps_p"]).astype(jnp.float64)
         if "T" in new.history:

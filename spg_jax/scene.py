@@ -160,6 +160,31 @@ WALL = {
     "damping": Field(1.0, "-", "contact damping, fraction of critical (like LS-DYNA VDC/100); stops particles bouncing off the penalty spring", float, _range(0.0, 1.0)),
 }
 
+TOOL = {
+    "enabled": Field(False, "-", "rigid moving tool with penalty contact and Coulomb friction (spg_jax.contact.tool)", bool),
+    "shape": Field("drill", "-", "drill (parametric friction drill of revolution) | mesh (closed triangle surface meshio reads)", str, _choice("drill", "mesh")),
+    "path": Field("", "-", "mesh: triangle surface file (STL, OBJ, ...) in the tool frame (axis +z, tip at the origin); relative to the scene file", str),
+    "scale": Field(1.0, "-", "mesh: factor applied to the mesh coordinates", float, positive),
+    "margin": Field(5.0e-4, "m", "mesh: contact is evaluated within this distance of the surface", float, positive),
+    "tip_angle_deg": Field(90.0, "deg", "drill: included angle of the tip cone", float, _range(0.0, 180.0, True, True)),
+    "tip_diameter": Field(2.0e-3, "m", "drill: diameter where the tip cone meets the forming cone (assumption)", float, positive),
+    "forming_length": Field(4.0e-3, "m", "drill: axial length of the forming cone (assumption)", float, positive),
+    "cylinder_diameter": Field(5.3e-3, "m", "drill: diameter of the cylindrical region (M6 class)", float, positive),
+    "cylinder_length": Field(6.0e-3, "m", "drill: axial length of the cylindrical region (assumption)", float, positive),
+    "shoulder_diameter": Field(10.0e-3, "m", "drill: diameter of the shoulder collar (assumption)", float, positive),
+    "shoulder_length": Field(4.0e-3, "m", "drill: axial height of the collar (assumption)", float, positive),
+    "origin": Field([0.0, 0.0, 0.0], "m", "tool tip (tool-frame origin) at t = 0", list, _vec3),
+    "axis": Field([0.0, 0.0, 1.0], "-", "spindle axis from the tip into the tool body; the feed moves the tool along -axis", list, _vec3),
+    "rpm": Field(3000.0, "1/min", "spindle speed, right-handed about the axis", float),
+    "feed": Field(100.0e-3 / 60.0, "m/s", "plunge speed along -axis (100 mm/min = 1.667e-3 m/s)", float),
+    "alpha": Field(0.1, "-", "penalty stiffness k = alpha m / dt^2 (explicit-stable while < 4)", float, _range(0.0, 4.0, True, True)),
+    "damping": Field(0.0, "-", "normal contact damping on approach, fraction of critical (LS-DYNA VDC/100)", float, _range(0.0, 1.0)),
+    "FS": Field(0.2, "-", "static friction coefficient", float, non_negative),
+    "FD": Field(0.2, "-", "dynamic friction coefficient, mu = FD + (FS - FD) exp(-DC |v_t|)", float, non_negative),
+    "DC": Field(0.0, "s/m", "exponential decay coefficient of the friction law", float, non_negative),
+    "v_eps": Field(1.0e-3, "m/s", "friction regularization speed (about 1e-3 of the slowest sliding speed of interest)", float, positive),
+}
+
 OUTPUT = {
     "frames": Field(10, "-", "number of ParaView frames after the initial one (0 = initial and final only)", int, _range(0)),
     "chunk_steps": Field(0, "-", "steps per jitted chunk between host checks (0 = automatic)", int, _range(0)),
@@ -169,7 +194,7 @@ OUTPUT = {
 
 SECTIONS = {
     "geometry": GEOMETRY, "material": MATERIAL, "spg": SPG, "time": TIME, "initial": INITIAL, "wall": WALL,
-    "output": OUTPUT,
+    "tool": TOOL, "output": OUTPUT,
 }
 LISTS = {"bc": BC, "probe": PROBE}
 TOP = {
@@ -385,6 +410,18 @@ def load_scene(scene: str | Path | dict, overrides: list[str] | dict | None = No
         if p.stat().st_size == 0:
             raise SceneError(f"geometry.path = {given!r}: the mesh file {str(p)!r} is empty (0 bytes)")
         g["path"] = str(p)
+    tool = out["tool"]
+    if tool["enabled"] and tool["shape"] == "mesh":
+        if not tool["path"]:
+            raise SceneError("tool.path is empty: tool.shape = 'mesh' needs a triangle surface file")
+        p = Path(tool["path"]).expanduser()
+        if folder is not None and not p.is_absolute():
+            p = folder / p
+        if not p.is_file():
+            raise SceneError(f"tool.path = {tool['path']!r}: no such surface file")
+        tool["path"] = str(p)
+    if tool["enabled"] and sum(c * c for c in tool["axis"]) == 0.0:
+        raise SceneError(f"tool.axis = {tool['axis']} is the zero vector")
     return out
 
 

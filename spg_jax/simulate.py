@@ -21,6 +21,7 @@ from . import particles as particles_mod
 from .integrate import Model, State, StepContext, init_state, run_chunk, voigt_stress, ERROR_QUANTITY
 from .kernel import (DEFAULT_SMSTEP, NO_FAILURE_FS, TOTAL_LAGRANGIAN, KernelConfig, KernelParams,
                      initial_kernel, damage as kernel_damage)
+from .contact import ContactParams, FrictionDrill, ToolMotion, TriangleSurface
 from .kernels import support_shape
 from .materials.johnson_cook import JohnsonCookOptions
 from .materials.library import make_params
@@ -266,6 +267,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     n = ps.X.shape[0]
     spg = scene["spg"]
     kernel_cfg = kernel_config(scene)
+    tool_fields(scene, dtype)  # validates the tool (raises SceneError)
     kb = kernel_build(ps.X, ps.spacing, ps.volume, spg, dtype,
                       headroom=spg["capacity_headroom"] if kernel_cfg is not None else 1.0)
     ops, K = kb.ops, kb.capacity
@@ -311,7 +313,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         material=scene["material"]["model"], jc_options=jc_options(scene),
         prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["enabled"],
         adaptive_dt=t["adaptive"] or (kernel_cfg is not None and kernel_cfg.active),
-        probes=probes, kernel=kernel_cfg,
+        probes=probes, kernel=kernel_cfg, tool=scene["tool"]["enabled"],
     )
     ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}
     return Problem(
@@ -341,7 +343,33 @@ def make_context(problem: Problem, params, dt=None) -> StepContext:
         wall_damping=jnp.asarray(wall["damping"], d),
         end_time=jnp.asarray(problem.n_steps * problem.dt, d),
         x_initial=jnp.asarray(problem.particles.X, d), kernel_params=kernel_params(problem, params),
+        **tool_fields(problem.scene, d),
     )
+
+
+def tool_fields(scene: dict, dtype) -> dict:
+    """StepContext fields of the scene's tool (geometry, motion, contact parameters), or {}."""
+    t = scene["tool"]
+    if not t["enabled"]:
+        return {}
+    try:
+        if t["shape"] == "drill":
+            geom = FrictionDrill(
+                tip_angle=math.radians(t["tip_angle_deg"]), tip_diameter=t["tip_diameter"],
+                forming_length=t["forming_length"], cylinder_diameter=t["cylinder_diameter"],
+                cylinder_length=t["cylinder_length"], shoulder_diameter=t["shoulder_diameter"],
+                shoulder_length=t["shoulder_length"],
+            ).validated()
+            geom = jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), geom)
+        else:
+            geom = TriangleSurface.from_file(t["path"], margin=t["margin"], scale=t["scale"])
+        motion = ToolMotion.create(t["rpm"], t["feed"], origin=t["origin"], axis=t["axis"])
+    except ValueError as e:
+        raise SceneError(f"tool: {e}") from None
+    cast = lambda v: jnp.asarray(v, dtype)
+    params = ContactParams(alpha=cast(t["alpha"]), damping=cast(t["damping"]), fs=cast(t["FS"]), fd=cast(t["FD"]),
+                           dc=cast(t["DC"]), v_eps=cast(t["v_eps"]))
+    return {"tool_geometry": geom, "tool_motion": jax.tree_util.tree_map(cast, motion), "tool_params": params}
 
 
 def kernel_params(problem: Problem, params):
@@ -436,10 +464,16 @@ def energy_error(history: dict, initial_energy: float, scale_before: float = 0.0
     """
     e = history["kinetic_energy_J"] + history["internal_energy_J"] + history["stabilization_energy_J"]
     bal = e - initial_energy - history["external_work_J"]
-    scale = np.maximum.accumulate(np.maximum.reduce([
+    scale = energy_scale(history, initial_energy, scale_before)
+    return bal / np.where(scale > 0, scale, 1.0), float(scale[-1]) if scale.size else scale_before
+
+
+def energy_scale(history: dict, initial_energy: float, scale_before: float = 0.0):
+    """[T] energy scale of ``energy_error`` (J) after each step."""
+    e = history["kinetic_energy_J"] + history["internal_energy_J"] + history["stabilization_energy_J"]
+    return np.maximum.accumulate(np.maximum.reduce([
         np.abs(e), np.abs(history["external_work_J"]), np.full(e.shape, max(abs(initial_energy), scale_before)),
     ]))
-    return bal / np.where(scale > 0, scale, 1.0), float(scale[-1]) if scale.size else scale_before
 
 
 def _raise_state_error(state: State, problem: Problem):
@@ -479,7 +513,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     # adaptive runs: chunks until the end time; a step that collapses below 1/50 of the
     # initial one (extreme compression, inverted particles) stops the run
     max_chunks = problem.n_steps // problem.chunk_steps * (50 if problem.model.adaptive_dt else 1)
-    checked, scale = 0, 0.0
+    checked, scale, loaded_before = 0, 0.0, 0
     try:
         def checked_records(rec, state, keep):
             """Host checks of one chunk (its records kept in the history when ``keep``): raises
@@ -493,7 +527,10 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
             _raise_state_error(state, problem)
             # check only this chunk's rows, carrying the energy scale (no quadratic re-check)
             err, new_scale = energy_error(rec, e0, scale)
-            err[: max(ENERGY_CHECK_START - checked, 0)] = 0.0
+            # the start of loading (t = 0, or the first contact of a run from rest) leaves an
+            # O(1) offset of half a step's work: check from ENERGY_CHECK_START steps after it
+            loaded = loaded_before + np.cumsum(energy_scale(rec, e0, scale) > 0)
+            err[loaded <= ENERGY_CHECK_START] = 0.0
             worst = int(np.argmax(np.abs(err))) if err.size else 0
             if err.size and abs(err[worst]) > tol:
                 v = np.linalg.norm(np.asarray(state.v, float), axis=1)
@@ -503,7 +540,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
                     f"exceeds output.energy_tolerance = {tol:g}; fastest particle {p} at |v| = {v[p]:.4g} m/s: "
                     f"the run is unstable (reduce time.dt / time.safety) or energy is lost"
                 )
-            return rec, err, new_scale
+            return rec, err, new_scale, int(loaded[-1]) if loaded.size else loaded_before
 
         for _ in range(max_chunks):
             before = state
@@ -521,7 +558,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
                 compiled = run_chunk.lower(problem.model, ctx, before, n_steps=problem.chunk_steps).compile()
                 state, rec = compiled(ctx, before)
                 regrown += 1
-            rec, err, scale = checked_records(rec, state, keep=True)
+            rec, err, scale, loaded_before = checked_records(rec, state, keep=True)
             checked += err.size
             bar.update(min(int(state.step), problem.n_steps), float(state.time))
             if frames is not None and float(state.time) > frames.frames[-1][0]:
@@ -545,8 +582,14 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     if hist:
         hist = {"step": np.arange(hist["time_s"].size, dtype=float), **hist}
         hist["energy_error"] = energy_error(hist, e0)[0]
+        checked_mask = np.cumsum(energy_scale(hist, e0) > 0) > ENERGY_CHECK_START
+        if "friction_power_W" in hist:  # work integrals of the tool (J), per step dt
+            dts = np.diff(np.concatenate([[0.0], hist["time_s"]]))
+            hist["tool_work_J"] = np.cumsum(hist["tool_power_W"] * dts)
+            hist["friction_work_J"] = np.cumsum(hist["friction_power_W"] * dts)
     steps_done = int(state.step)
-    summary = summarize(problem, hist, steps_done, wall, compile_s, status, error_msg)
+    summary = summarize(problem, hist, steps_done, wall, compile_s, status, error_msg,
+                        checked_mask if hist else None)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         io.write_summary(out / "summary.json", summary)
@@ -599,7 +642,10 @@ def _smallest_step(hist: dict, dt: float) -> float:
     return float(np.diff(np.concatenate([[0.0], hist["time_s"]]))[:-1].min())
 
 
-def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compile_s: float, status: str, error_msg) -> dict:
+def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compile_s: float, status: str, error_msg,
+              checked_mask=None) -> dict:
+    """summary.json of a run; checked_mask [T] bool: the steps the energy check covers (the
+    first ENERGY_CHECK_START steps after loading starts are not)."""
     from .io import device_description
 
     parts = problem.particles.part
@@ -607,7 +653,7 @@ def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compil
         f"part_{int(p)}": float(problem.added_mass[parts == p].sum() / problem.base_mass[parts == p].sum())
         for p in np.unique(parts)
     }
-    e_err = float(np.max(np.abs(hist["energy_error"][ENERGY_CHECK_START:]), initial=0.0)) if hist else float("nan")
+    e_err = float(np.max(np.abs(hist["energy_error"][checked_mask]), initial=0.0)) if hist else float("nan")
     return {
         "scene": problem.scene["name"],
         "status": status,

@@ -1,0 +1,66 @@
+"""The rigid tool inside the SPG time step: a spinning friction drill pressed into a clamped
+Johnson–Cook plate (equilibrium of thrust and support reaction, torque sign, energy accounting)."""
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+from spg_jax.scene import SceneError, load_scene
+from spg_jax.simulate import run, setup
+
+H = 0.5e-3  # m, lattice spacing
+
+
+def plate(**tool):
+    return {
+        "name": "press",
+        "geometry": {"shape": "box", "lo": [-0.002, -0.002, -0.001], "hi": [0.002, 0.002, 0.0], "spacing": H},
+        "material": {"library": "aisi304_m2", "model": "johnson_cook"},
+        "spg": {"total_lagrangian": True},
+        # tip 0.1 mm above the plate, plunging at 5 m/s (sped up: a contact test, not a process)
+        "tool": {"enabled": True, "origin": [0.0, 0.0, 1.0e-4], "feed": 5.0, "rpm": 30000.0, **tool},
+        "bc": [{"name": "base", "set": {"plane": {"axis": "z", "value": -0.001}}, "fixed": ["x", "y", "z"]}],
+        "probe": [{"name": "base_fz_N", "set": {"plane": {"axis": "z", "value": -0.001}},
+                   "quantity": "reaction_force", "component": "z"}],
+        "time": {"end_time": 1.0e-4},
+        "output": {"frames": 2},
+    }
+
+
+@lru_cache(maxsize=None)
+def pressed(fs: float):
+    problem = setup(plate(FS=fs, FD=fs))
+    return problem, run(problem, progress=False, write_frames=False)
+
+
+def test_thrust_is_carried_by_the_support_and_energy_balances():
+    problem, res = pressed(0.0)
+    h, s = res.history, res.summary
+    assert s["status"] == "completed"
+    assert h["contact_particles"].max() >= 1 and h["thrust_N"][-1] > 0  # the tip indents the plate
+    # nearly quasi-static at the end (kinetic energy < 2 % of the work): the base reaction
+    # balances the thrust; 5 % covers the remaining inertia of the indentation
+    assert h["kinetic_energy_J"][-1] < 2e-2 * h["external_work_J"][-1]
+    assert h["base_fz_N"][-1] == pytest.approx(h["thrust_N"][-1], rel=0.05)
+    # every force on the particles does work accounted in the balance (the run's own check
+    # holds at 5 %; measured 0.2 %)
+    assert s["energy_error"] < 0.02
+    # the tool delivers the work done on the plate, the friction losses and the penalty energy
+    assert h["tool_work_J"][-1] >= h["external_work_J"][-1] + h["friction_work_J"][-1] - 1e-12
+    assert s["mass_kg"] == pytest.approx(problem.base_mass.sum(), rel=1e-15)
+
+
+def test_frictionless_tool_of_revolution_makes_no_torque():
+    _, dry = pressed(0.0)
+    # normal forces on a surface of revolution pass through the axis: torque is round-off
+    assert np.abs(dry.history["torque_Nm"]).max() < 1e-9 * dry.history["thrust_N"].max() * H
+    assert dry.history["friction_work_J"][-1] == 0.0
+
+
+def test_tool_fields_are_validated():
+    with pytest.raises(SceneError, match="tool.axis"):
+        load_scene(plate(axis=[0.0, 0.0, 0.0]))
+    with pytest.raises(SceneError, match="tool.path is empty"):
+        load_scene(plate(shape="mesh"))
+    with pytest.raises(SceneError, match="tool: FrictionDrill needs"):
+        setup(plate(tip_diameter=6.0e-3))
