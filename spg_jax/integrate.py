@@ -434,7 +434,9 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
                                        KERNEL_POWER_ITERATIONS)
             good = stiff & (w2 > 0) & jnp.isfinite(w2)
             dt_max = ctx.kernel_params.safety * 2.0 * jax.lax.rsqrt(KERNEL_OMEGA_MARGIN * jnp.where(good, w2, 1.0))
-            factor = jnp.where(good, jnp.minimum(1.0, dt_max / ctx.dt), 1.0)
+            # a failed estimate (NaN/inf from an inverted particle) keeps the previous factor:
+            # only a kernel with no bonds left (not stiff) may go back to the full step
+            factor = jnp.where(good, jnp.minimum(1.0, dt_max / ctx.dt), jnp.where(stiff, ks.step_factor, 1.0))
             return dataclasses.replace(ks, mode=jnp.where(good, mode, ks.mode), step_factor=factor)
 
         changed = jnp.any(ks.n_broken != s.kernel.n_broken)

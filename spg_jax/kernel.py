@@ -239,7 +239,10 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
     if not cfg.rebases:  # total Lagrangian with failure: same X^ and lists, new mask, F = G x
         new_ops = _operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask, ks.n_broken > 0)
         return dataclasses.replace(ks, ops=new_ops), x_ref, smoothed_gradient(new_ops, x)
-    volume = ops.volume * det3(F)
+    # an inverted particle (det F <= 0) keeps its volume: V^ det F < 0 would give NaN supports
+    # (V / V0)^(1/3) and a NaN stabilization factor V^(2/3) (0 x NaN at an inactive particle)
+    J = det3(F)
+    volume = ops.volume * jnp.where(J > 0, J, 1.0)
     X = x
     if cfg.researches:
         a, _ = supports(cfg, kp, volume)
