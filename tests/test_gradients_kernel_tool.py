@@ -1,0 +1,66 @@
+"""Gradients through kernel updates and through the rotating tool's friction, against central
+finite differences in float64 (fixed steps: the adaptive step is not differentiated)."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from spg_jax.integrate import init_state, run_chunk
+from spg_jax.simulate import initial_state, make_context, material_params, setup
+from test_tool_step import plate
+
+H = 1.0e-3
+
+
+def fixed_steps(problem):
+    return dataclasses.replace(problem, model=dataclasses.replace(problem.model, adaptive_dt=False))
+
+
+def test_gradient_through_kernel_updates_matches_finite_differences():
+    """d(reaction of a compressed JC block)/d(yield A) with an updated-Lagrangian kernel rebuilt
+    every 5 steps (4 rebuilds, new searches and shape functions inside the scan)."""
+    scene = {
+        "name": "g", "geometry": {"shape": "box", "lo": [0, 0, 0], "hi": [3 * H, 3 * H, 3 * H], "spacing": H},
+        "material": {"model": "johnson_cook", "density": 7800.0, "E": 2.0e11, "nu": 0.3, "A": 2.0e8, "B": 5.0e8,
+                     "n": 0.5, "C": 0.0},
+        "spg": {"KERNEL": 0, "SMSTEP": 5},
+        "bc": [{"name": "base", "set": {"plane": {"axis": "z", "value": 0.0}}, "fixed": ["x", "y", "z"]},
+               {"name": "push", "set": {"plane": {"axis": "z", "value": 3 * H}}, "velocity": ["free", "free", -20.0]}],
+        "probe": [{"name": "f", "set": {"plane": {"axis": "z", "value": 0.0}}, "quantity": "reaction_force", "component": "z"}],
+        "time": {"end_time": 1e-5},
+    }
+    problem = fixed_steps(setup(scene))
+    base = material_params(problem.scene, problem.dtype)
+    v0 = jnp.zeros((problem.n, 3))
+
+    def reaction(A):
+        params = dataclasses.replace(base, A=A)
+        _, rec = run_chunk(problem.model, make_context(problem, params), initial_state(problem, params, v0), 20)
+        return jnp.sum(rec["f"])
+
+    A0 = jnp.asarray(2.0e8)
+    g = jax.grad(reaction)(A0)
+    h = 1e-4 * A0  # central difference: truncation O(h^2) ~ 1e-8 relative, round-off ~1e-12/1e-4
+    fd = (reaction(A0 + h) - reaction(A0 - h)) / (2 * h)
+    assert abs(float(fd)) > 0
+    np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
+
+
+def test_gradient_of_torque_with_respect_to_friction_matches_finite_differences():
+    problem = fixed_steps(setup(plate(FS=0.2, FD=0.2, v_eps=1.0, origin=[0.0, 0.0, -2.0e-5])))
+    params = material_params(problem.scene, problem.dtype)
+    ctx0 = make_context(problem, params)
+    s0 = initial_state(problem, params, jnp.zeros((problem.n, 3)))
+
+    def torque(fs):
+        tp = dataclasses.replace(ctx0.tool_params, fs=fs, fd=fs)
+        _, rec = run_chunk(problem.model, dataclasses.replace(ctx0, tool_params=tp), s0, 40)
+        return jnp.sum(rec["torque_Nm"])
+
+    mu = jnp.asarray(0.2)
+    g = jax.grad(torque)(mu)
+    h = 1e-5
+    fd = (torque(mu + h) - torque(mu - h)) / (2 * h)
+    assert float(fd) > 0  # more friction, more resisting torque
+    np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
