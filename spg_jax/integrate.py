@@ -409,10 +409,12 @@ KERNEL_POWER_ITERATIONS, KERNEL_OMEGA_MARGIN = 10, 1.1
 def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
     """Kernel update / bond check at the end of an interval (``kernel.update``).
 
-    After new bond failures the critical step is re-estimated by power iteration on the new
-    kernel: particles that lost neighbours get lopsided shape functions whose stiffness can
-    halve the critical step (measured on a small block: 0.5 of the initial step after 9 % of
-    the bonds broke). The next steps use min(1, safety 2 / omega / dt) of the base step.
+    After every rebuild of a rebased kernel, and after new bond failures, the critical step is
+    re-estimated by warm-started power iteration on the new kernel: a kernel rebuilt in a
+    compressed configuration is stiffer (the critical step fell to 0.72 of the initial one at
+    35 % compression), and particles that lost neighbours get lopsided shape functions (0.5 of
+    the initial step after 9 % of the bonds of a small block broke). The next steps use
+    min(1, safety 2 / omega / dt) of the base step.
     """
     ks, x_ref, F = kernel_update(model.kernel, ctx.kernel_params, s.kernel, s.x, s.x_ref, s.F, s.history)
     mu, lam = ctx.material.shear_modulus, ctx.material.lame_lambda
@@ -421,7 +423,7 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
         ks = dataclasses.replace(ks, kappa=ks.ops.kappa_geo * mu * ks.scale)
     else:
         q = jnp.where(ks.ops.weight[:, None] > 0, s.q, 0.0)  # no stabilization at inactive particles
-    if model.kernel.idam:
+    if model.kernel.idam or model.kernel.rebases:
         def estimate(ks):
             # start: the previous mode plus a random vector weighted by the Gerschgorin row
             # bounds, which points at the particles that just stiffened
@@ -439,7 +441,9 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
             factor = jnp.where(good, jnp.minimum(1.0, dt_max / ctx.dt), jnp.where(stiff, ks.step_factor, 1.0))
             return dataclasses.replace(ks, mode=jnp.where(good, mode, ks.mode), step_factor=factor)
 
-        changed = jnp.any(ks.n_broken != s.kernel.n_broken)
+        # a rebuilt kernel (new positions, neighbours) is always re-estimated; a total-
+        # Lagrangian kernel only changes where bonds broke
+        changed = jnp.any(ks.n_broken != s.kernel.n_broken) | model.kernel.rebases
         ks = jax.lax.cond(changed, estimate, lambda k: k, ks)
         ks = dataclasses.replace(ks, step_factor=jax.lax.stop_gradient(ks.step_factor),
                                  mode=jax.lax.stop_gradient(ks.mode))
