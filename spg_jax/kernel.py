@@ -238,7 +238,9 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
     ops = ks.ops
     if not cfg.rebases:  # total Lagrangian with failure: same X^ and lists, new mask, F = G x
         new_ops = _operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask, ks.n_broken > 0)
-        return dataclasses.replace(ks, ops=new_ops), x_ref, smoothed_gradient(new_ops, x)
+        # an inactive particle has a zero D row: keep F = I there (no force, finite F^-1)
+        F_new = jnp.where(new_ops.weight[:, None, None] > 0, smoothed_gradient(new_ops, x), jnp.eye(3, dtype=F.dtype))
+        return dataclasses.replace(ks, ops=new_ops), x_ref, F_new
     # an inverted particle (det F <= 0) keeps its volume: V^ det F < 0 would give NaN supports
     # (V / V0)^(1/3) and a NaN stabilization factor V^(2/3) (0 x NaN at an inactive particle)
     J = det3(F)

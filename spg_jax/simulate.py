@@ -25,7 +25,7 @@ from .contact import ContactParams, FrictionDrill, ToolMotion, TriangleSurface
 from .kernels import support_shape
 from .materials.johnson_cook import JohnsonCookOptions
 from .materials.library import make_params
-from .neighbors import GridSpec, build_neighbors, build_transpose
+from .neighbors import GridSpec, build_neighbors, build_transpose, row_cell_capacity
 from .scene import SceneError, load_scene
 from .smoothing import SPGOperators, build_operators, interior_second_moment
 from .timestep import critical_dt, mass_scaling
@@ -178,7 +178,6 @@ def kernel_build(X, spacing, volume, spg: dict, dtype, headroom: float = 1.0, gr
         Xc[:, None, :] - Xc[nl.idx], cast(a), cast(volume), cast(spacing), nl.idx, nl.mask, tr.slot, tr.mask,
         ispline=spg["ISPLINE"], m_interior=cast(m_int),
     )
-    from .neighbors import row_cell_capacity
     cells = row_cell_capacity(grid, np.asarray(X, float))
     cells = cells if headroom <= 1.0 else int(math.ceil(headroom * cells)) + 1
     return KernelBuild(ops, nl.idx, nl.mask, grid, cells, int(kt), a, m_int)
