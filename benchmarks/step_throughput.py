@@ -33,6 +33,8 @@ def problem_for(n_target, precision, variant="elastic"):
         "name": f"throughput_{n_target}",
         "geometry": {"shape": "box", "lo": [0.0, 0.0, 0.0], "hi": [(nx - 1) * h, (ny - 1) * h, (nz - 1) * h], "spacing": h},
         "material": {"model": "elastic", "density": 7800.0, "E": 2.0e11, "nu": 0.3},
+        # the bare SPG step on the initial kernel (kernel-update cost: benchmarks/kernel_updates.py)
+        "spg": {"total_lagrangian": True},
         "time": {"end_time": 1e-6},
         "initial": {"velocity": [0.0, 0.0, 0.0]},
         "output": {"precision": precision, "frames": 1},
