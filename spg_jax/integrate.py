@@ -282,8 +282,8 @@ def make_step(model: Model):
             f_wall = wall_force(s.x, s.v, ctx.mass, ctx.dt, ctx.wall_point, ctx.wall_normal, ctx.wall_alpha, ctx.wall_damping)
             force = force + f_wall
         if model.tool:  # at t^n, with the velocity v^{n-1/2} for the damping and the slip
-            contact = tool_contact(s.x, s.v, ctx.mass, dt, ctx.tool_geometry, ctx.tool_motion.pose(s.time),
-                                   ctx.tool_params)
+            pose = ctx.tool_motion.pose(s.time)
+            contact = tool_contact(s.x, s.v, ctx.mass, dt, ctx.tool_geometry, pose, ctx.tool_params)
             force = force + contact.force
         v_free = s.v + dt_v * force / ctx.mass[:, None]
         if model.prescribed_motion:
@@ -314,7 +314,6 @@ def make_step(model: Model):
         if model.wall:
             record["wall_force_N"] = jnp.sum(f_wall @ ctx.wall_normal).astype(jnp.float64)
         if model.tool:
-            pose = ctx.tool_motion.pose(s.time)
             record["tool_travel_m"] = jnp.dot(ctx.tool_motion.origin - pose.origin, pose.axis).astype(jnp.float64)
             record["thrust_N"] = contact.thrust.astype(jnp.float64)
             record["torque_Nm"] = contact.torque.astype(jnp.float64)
