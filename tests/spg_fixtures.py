@@ -2,6 +2,7 @@
 
 Operators are cached by their arguments so that tests reuse compiled functions and results.
 """
+import copy
 from functools import lru_cache
 
 import jax.numpy as jnp
@@ -116,3 +117,14 @@ def assembled_stiffness(ops, lam, mu, volume, stabilized=True, smoothed=True):
 def zero_modes(K, rel=1e-9):
     w = np.linalg.eigvalsh(K)
     return int((w < rel * w.max()).sum()), w
+
+
+def with_sections(base: dict, **sections) -> dict:
+    """A deep copy of the raw scene ``base`` with sections updated (tables) or replaced."""
+    s = copy.deepcopy(base)
+    for key, value in sections.items():
+        if isinstance(value, dict) and isinstance(s.get(key), dict):
+            s[key].update(value)
+        else:
+            s[key] = value
+    return s

@@ -1,6 +1,5 @@
 """Kernel updates (KERNEL, SMSTEP) and bond failure (FS, STRETCH, IDAM): conservation,
 irreversibility, tension-only failure, reproduction after failure, SMSTEP independence, robustness."""
-import copy
 from functools import lru_cache
 
 import jax
@@ -11,6 +10,7 @@ import pytest
 from spg_jax.integrate import update_kernel
 from spg_jax.kernel import damage
 from spg_jax.scene import SceneError, load_scene
+from spg_fixtures import with_sections
 from spg_jax.simulate import ENERGY_CHECK_START, energy_error, initial_state, make_context, material_params, run, setup, simulate
 
 H = 1.0e-3  # m, lattice spacing
@@ -27,13 +27,7 @@ BLOCK = {
 
 
 def block(**sections):
-    s = copy.deepcopy(BLOCK)
-    for key, value in sections.items():
-        if isinstance(value, dict) and isinstance(s.get(key), dict):
-            s[key].update(value)
-        else:
-            s[key] = value
-    return load_scene(s)
+    return load_scene(with_sections(BLOCK, **sections))
 
 
 def pairs(idx, alive):

@@ -4,7 +4,6 @@ Every rejected input must raise SceneError with a message that names the field, 
 what is allowed. The tests that need ``setup`` share one tiny geometry (a 4 x 4 x 4 particle box,
 1 mm spacing) so that its kernel operators and time-step estimate compile once.
 """
-import copy
 import math
 
 import meshio
@@ -16,6 +15,7 @@ from spg_jax.scene import (
     LISTS, SECTIONS, TOP, SceneError, apply_override, describe, load_scene, parse_override, validate,
 )
 from spg_jax.simulate import run, setup
+from spg_fixtures import with_sections
 
 H = 1.0e-3  # m, lattice spacing of the tiny box
 TINY = {
@@ -30,13 +30,7 @@ TINY = {
 
 def scene(**sections):
     """The tiny scene with sections replaced/updated: scene(material={"E": 1.0})."""
-    s = copy.deepcopy(TINY)
-    for key, value in sections.items():
-        if isinstance(value, dict) and isinstance(s.get(key), dict):
-            s[key].update(value)
-        else:
-            s[key] = value
-    return s
+    return with_sections(TINY, **sections)
 
 
 @pytest.fixture(scope="module")
