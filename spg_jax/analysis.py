@@ -118,5 +118,37 @@ def taylor_bar_plot(path, scene: dict, history: dict):
     return plot_panels(path, t_us, panels, xlabel="time [us]", title=f"Taylor bar, spacing {scene['geometry']['spacing'] * 1e3:.3g} mm")
 
 
-ANALYSES = {"bar_wave": bar_wave, "taylor_bar": taylor_bar}
+def drilling(scene: dict, history: dict) -> dict:
+    """Peak thrust and torque of a drilling run (raw and filtered), where they occur in tool
+    travel, and the peak effective plastic strain (validation.md section 1, finding 6)."""
+    travel_mm = history["tool_travel_m"] * 1e3
+    out = {}
+    for name, unit in (("thrust", "N"), ("torque", "Nm")):
+        raw = history[f"{name}_{unit}"]
+        k = int(np.argmax(raw))
+        out[f"peak_{name}_{unit}"] = float(raw[k])
+        out[f"peak_{name}_travel_mm"] = float(travel_mm[k])
+        filt = history.get(f"{name}_filtered_{unit}")
+        if filt is not None:
+            kf = int(np.argmax(filt))
+            out[f"peak_{name}_filtered_{unit}"] = float(filt[kf])
+            out[f"peak_{name}_filtered_travel_mm"] = float(travel_mm[kf])
+            out[f"mean_{name}_filtered_{unit}"] = float(np.mean(filt))
+    out["final_travel_mm"] = float(travel_mm[-1])
+    if "max_eps_p" in history:
+        out["max_eps_p"] = float(np.max(history["max_eps_p"]))
+    if "friction_work_J" in history:
+        out["friction_work_J"] = float(history["friction_work_J"][-1])
+        out["tool_work_J"] = float(history["tool_work_J"][-1])
+    return out
+
+
+def notched_tension(scene: dict, history: dict) -> dict:
+    """Separation of the ``notched_tension`` scene (``spg_jax.fracture``)."""
+    from .fracture import notched_tension_summary
+
+    return notched_tension_summary(scene, history)
+
+
+ANALYSES = {"bar_wave": bar_wave, "taylor_bar": taylor_bar, "drilling": drilling, "notched_tension": notched_tension}
 PLOTS = {"taylor_bar": taylor_bar_plot}

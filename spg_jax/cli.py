@@ -8,7 +8,7 @@ from pathlib import Path
 
 def _run(args) -> int:
     from .analysis import ANALYSES, PLOTS
-    from .io import plot_panels, write_summary
+    from .io import write_summary
     from .scene import SceneError
     from .simulate import SimulationError, run, setup
 
@@ -35,18 +35,33 @@ def _run(args) -> int:
         write_summary(out / "summary.json", summary)
         if kind in PLOTS:
             PLOTS[kind](out / f"{kind}.png", problem.scene, result.history)
-    h = result.history
-    energy = {k: h[k] for k in ("kinetic_energy_J", "internal_energy_J", "stabilization_energy_J", "external_work_J")}
-    probes = {p[0]: h[p[0]] for p in problem.model.probes}
-    panels = [{"series": energy, "ylabel": "energy [J]"}]
-    panels += [{"series": {k: v}, "ylabel": k} for k, v in probes.items()]
-    plot_panels(out / "history.png", h["time_s"], panels, xlabel="time [s]", title=problem.scene["name"])
+    plot_history_png(out / "history.png", problem, result.history)
     keys = ("status", "n_particles", "n_steps", "wall_s", "compile_s", "particle_steps_per_s", "energy_error")
     for k in keys + tuple(k for k in summary if k.endswith("_error") and k != "energy_error"):
         print(f"  {k:24s} {summary[k]}")
     frames = "" if args.no_frames else ", particles.pvd (open in ParaView)"
     print(f"spg-jax: wrote {out}/summary.json, history.csv, history.png{frames}")
     return 0
+
+
+def plot_history_png(path, problem, h):
+    """history.png: thrust and torque (raw and filtered) against tool travel when the scene has
+    a tool, else the energies and probes against time."""
+    from .io import plot_panels
+
+    energy = {k: h[k] for k in ("kinetic_energy_J", "internal_energy_J", "stabilization_energy_J", "external_work_J")}
+    panels = []
+    if "thrust_N" in h:
+        for name, unit in (("thrust", "N"), ("torque", "Nm")):
+            series = {"raw": h[f"{name}_{unit}"]}
+            if f"{name}_filtered_{unit}" in h:
+                series["filtered"] = h[f"{name}_filtered_{unit}"]
+            panels.append({"series": series, "ylabel": f"{name} [{unit.replace('Nm', 'N m')}]"})
+        panels.append({"series": energy, "ylabel": "energy [J]"})
+        return plot_panels(path, h["tool_travel_m"] * 1e3, panels, xlabel="tool travel [mm]", title=problem.scene["name"])
+    panels = [{"series": energy, "ylabel": "energy [J]"}]
+    panels += [{"series": {p[0]: h[p[0]]}, "ylabel": p[0]} for p in problem.model.probes]
+    return plot_panels(path, h["time_s"], panels, xlabel="time [s]", title=problem.scene["name"])
 
 
 def _scenes(args) -> int:
@@ -59,6 +74,26 @@ def _scenes(args) -> int:
         desc = " ".join(load_scene(name)["description"].split())
         print(f"{name:16s} {desc}")
     return 0
+
+
+def _study(args) -> int:
+    from .scene import SceneError
+    from .study import parse_vary, run_study
+
+    try:
+        varies = parse_vary(args.vary)
+        out = Path(args.out or Path("runs") / "study" / Path(args.scene).stem)
+        study = run_study(args.scene, varies, preset=args.preset, overrides=args.set, precision=args.precision,
+                          out_dir=out, progress=not args.quiet)
+    except SceneError as e:
+        print(f"spg-jax: error: {e}", file=sys.stderr)
+        return 2
+    cols = [k for k, _ in varies] + ["status"] + [f"peak_{o}" for o in study.outputs] + ["wall_s"]
+    print("  ".join(f"{c:>22s}" for c in cols))
+    for r in study.rows:
+        print("  ".join(f"{(f'{r[c]:.4g}' if isinstance(r[c], float) else str(r[c])[:22]):>22s}" for c in cols))
+    print(f"spg-jax: wrote {out}/study.csv, study.json, " + ", ".join(f"{o}.png" for o in study.outputs))
+    return 0 if all(r["status"] == "completed" for r in study.rows) else 3
 
 
 def main(argv=None) -> int:
@@ -76,6 +111,16 @@ def main(argv=None) -> int:
     s = sub.add_parser("scenes", help="list the built-in scenes")
     s.add_argument("--fields", action="store_true", help="describe every scene field with unit and default")
     s.set_defaults(func=_scenes)
+    st = sub.add_parser("study", help="run every combination of varied scene fields; overlaid plots and a table of peaks")
+    st.add_argument("scene")
+    st.add_argument("--vary", action="append", default=[], required=True, metavar="FIELD=V1,V2,...",
+                    help="a scene field and its values, e.g. material.library=aisi304_m1,aisi304_m2 (repeatable: all combinations run)")
+    st.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a fixed override for every run")
+    st.add_argument("--preset", help="a preset defined by the scene")
+    st.add_argument("--precision", choices=["f32", "f64"])
+    st.add_argument("--out", help="output folder (default runs/study/SCENE)")
+    st.add_argument("--quiet", action="store_true", help="no per-run lines")
+    st.set_defaults(func=_study)
     from .calibration.cli import add_parser as add_calibrate
     add_calibrate(sub)
     args = parser.parse_args(argv)

@@ -205,10 +205,18 @@ def adaptive_step(ctx: StepContext, s: State):
     ``step_factor`` (local stiffening after bond loss, ``kernel.stiffening_step_factor``).
     The step is not differentiated (stop_gradient): gradients flow at fixed steps.
     """
+    return jax.lax.stop_gradient(jnp.clip(jnp.minimum(stable_step(ctx, s), ctx.end_time - s.time), 0.0, None))
+
+
+def stable_step(ctx: StepContext, s: State):
+    """The adaptive step before its cap at the end time (s): ctx.dt x min(1, sigma_min(F)) x the
+    kernel's step factor. Penalty contacts take their stiffness alpha m / dt^2 from it, so the
+    short last step that lands on the end time does not stiffen them (a smaller step than the
+    one the stiffness was sized for is always stable)."""
     dt = ctx.dt * jnp.minimum(1.0, min_singular_value(s.F))
     if s.kernel is not None:
         dt = dt * s.kernel.step_factor
-    return jax.lax.stop_gradient(jnp.clip(jnp.minimum(dt, ctx.end_time - s.time), 0.0, None))
+    return jax.lax.stop_gradient(dt)
 
 
 def internal_force(ops: SPGOperators, F, sigma, q):
@@ -283,7 +291,8 @@ def make_step(model: Model):
             force = force + f_wall
         if model.tool:  # at t^n, with the velocity v^{n-1/2} for the damping and the slip
             pose = ctx.tool_motion.pose(s.time)
-            contact = tool_contact(s.x, s.v, ctx.mass, dt, ctx.tool_geometry, pose, ctx.tool_params)
+            dt_k = stable_step(ctx, s) if model.adaptive_dt else dt  # stiffness step (stable_step)
+            contact = tool_contact(s.x, s.v, ctx.mass, dt_k, ctx.tool_geometry, pose, ctx.tool_params)
             force = force + contact.force
         v_free = s.v + dt_v * force / ctx.mass[:, None]
         if model.prescribed_motion:

@@ -128,7 +128,9 @@ TIME = {
     "safety": Field(0.9, "-", "time-step safety factor (LS-DYNA TSSFAC)", float, _range(0.0, 1.0, True)),
     "dt_method": Field("power", "-", "critical-step estimate: power (iteration) | gerschgorin (rigorous bound)", str, _choice("power", "gerschgorin")),
     "adaptive": Field(False, "-", "shrink the step as the current configuration compresses (step x smallest stretch of F relative to the kernel reference) and stop exactly at end_time; always on when the kernel is rebuilt in the loop (kernel updates or bond failure), where the step also follows the stiffening of the rebuilt kernel", bool),
-    "mass_scaling_dt": Field(0.0, "s", "target step for mass scaling; 0 = off", float, non_negative),
+    "mass_scaling_dt": Field(0.0, "s", "target step for mass scaling (mass is added to the particles whose critical step is below it, as LS-DYNA DT2MS); 0 = off", float, non_negative),
+    "time_scale": Field(1.0, "-", "process speed-up: prescribed velocities (tool rpm and feed, bc and initial velocities) are multiplied and prescribed times (end_time, bc ramp/stop) divided by this factor, so a process runs in 1/time_scale of its duration; feed per revolution is kept; end_time and the history's time_s stay in physical time", float, _range(1.0)),
+    "rate_physical": Field(True, "-", "with time_scale > 1: evaluate the Johnson-Cook rate term at the physical strain rate (model rate / time_scale) instead of the sped-up one", bool),
 }
 
 INITIAL = {
@@ -183,6 +185,7 @@ TOOL = {
     "FD": Field(0.2, "-", "dynamic friction coefficient, mu = FD + (FS - FD) exp(-DC |v_t|)", float, non_negative),
     "DC": Field(0.0, "s/m", "exponential decay coefficient of the friction law", float, non_negative),
     "v_eps": Field(1.0e-3, "m/s", "friction regularization speed (about 1e-3 of the slowest sliding speed of interest)", float, positive),
+    "filter_window": Field(1.0e-4, "m", "filtered thrust and torque: centred moving average over this much tool travel (0.1 mm = 3 revolutions at 0.033 mm/rev); 0 = no filtered columns", float, non_negative),
 }
 
 OUTPUT = {
@@ -190,6 +193,7 @@ OUTPUT = {
     "chunk_steps": Field(0, "-", "steps per jitted chunk between host checks (0 = automatic)", int, _range(0)),
     "energy_tolerance": Field(0.05, "-", "stop when |energy balance error| exceeds this fraction of the energy scale", float, positive),
     "precision": Field("f64", "-", "f32 | f64", str, _choice("f32", "f64")),
+    "kinetic_warning": Field(0.1, "-", "with time or mass scaling: warn when the kinetic energy exceeds this fraction of the internal energy (the run is no longer quasi-static: the scaling is too aggressive)", float, positive),
 }
 
 SECTIONS = {
@@ -200,7 +204,7 @@ LISTS = {"bc": BC, "probe": PROBE}
 TOP = {
     "name": Field("scene", "-", "scene name", str),
     "description": Field("", "-", "what the scene shows", str),
-    "analysis": Field("", "-", "built-in post-processing of the results: '' | bar_wave | taylor_bar", str, _choice("", "bar_wave", "taylor_bar")),
+    "analysis": Field("", "-", "built-in post-processing of the results: '' | bar_wave | taylor_bar | drilling | notched_tension", str, _choice("", "bar_wave", "taylor_bar", "drilling", "notched_tension")),
 }
 
 

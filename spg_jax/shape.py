@@ -53,7 +53,10 @@ class Ell:
         if self.vals.ndim == 2:
             v = self.vals.reshape(self.vals.shape + (1,) * (g.ndim - 2))
             return jnp.sum(v * g, axis=1)
-        return jnp.einsum("rkc,rk...->r...c", self.vals, g)
+        # broadcast-multiply-reduce, not einsum: XLA:CPU lowers the batched [K, 3] x [K, ...]
+        # contraction to a slow tiny-matrix dot; this form fuses with the gather (2x faster)
+        v = self.vals.reshape(self.vals.shape[:2] + (1,) * (g.ndim - 2) + self.vals.shape[2:])
+        return jnp.sum(v * g[..., None], axis=1)
 
 
 

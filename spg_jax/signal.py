@@ -20,7 +20,7 @@ import numpy as np
 
 __all__ = [
     "resample", "check_increasing", "uniform_spacing", "moving_average", "window_samples", "moving_average_gain",
-    "butterworth_coefficients", "butterworth_lowpass", "butterworth_gain", "lfilter2",
+    "butterworth_coefficients", "butterworth_lowpass", "butterworth_gain", "lfilter2", "travel_average",
 ]
 
 
@@ -125,6 +125,41 @@ def _centred_mean(y, n: int):
     hi = np.clip(np.arange(t) + half + 1, 0, t)
     count = (hi - lo).astype(float).reshape((t,) + (1,) * (y.ndim - 1))
     return (c[hi] - c[lo]) / jnp.asarray(count, y.dtype)
+
+
+def travel_average(x, y, width: float):
+    """Centred moving average of y [T] over a window of ``width`` abscissa units on a possibly
+    non-uniform, non-decreasing abscissa x [T] (host numpy; e.g. tool travel of an adaptive run).
+
+    Value at x_i: (1 / (b - a)) int_a^b y dx with [a, b] = [x_i - width/2, x_i + width/2] cut to
+    the sampled range, y linear between samples (trapezoids), so a constant and a straight line
+    (away from the ends) pass unchanged. Where the cut window has no length (x not yet moving)
+    the sample itself is returned.
+    """
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if x.shape != y.shape or x.ndim != 1:
+        raise ValueError(f"travel_average: x {x.shape} and y {y.shape} must be matching 1-D arrays")
+    if not (width >= 0 and math.isfinite(width)):
+        raise ValueError(f"travel_average: width = {width!r} must be a finite number >= 0")
+    if x.size < 2 or width == 0:
+        return y.copy()
+    if np.any(np.diff(x) < 0):
+        raise ValueError("travel_average: the abscissa must be non-decreasing (a tool that retracts: average over time instead)")
+    dx = np.diff(x)
+    area = np.concatenate([[0.0], np.cumsum(0.5 * (y[1:] + y[:-1]) * dx)])
+    slope = np.where(dx > 0, np.diff(y) / np.where(dx > 0, dx, 1.0), 0.0)
+
+    def integral(q):  # int_{x0}^{q} y dx of the piecewise-linear y (exact: quadratic in q)
+        k = np.clip(np.searchsorted(x, q, side="right") - 1, 0, x.size - 2)
+        h = q - x[k]
+        return area[k] + y[k] * h + 0.5 * slope[k] * h * h
+
+    a = np.clip(x - 0.5 * width, x[0], x[-1])
+    b = np.clip(x + 0.5 * width, x[0], x[-1])
+    length = b - a
+    mean = (integral(b) - integral(a)) / np.where(length > 0, length, 1.0)
+    return np.where(length > 0, mean, y)
 
 
 def moving_average_gain(f, n: int):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -193,6 +194,8 @@ def kernel_operators(X, spacing, volume, spg: dict, dtype):
 
 
 def _bc_arrays(scene, X, n):
+    """BC arrays of the model: velocities x time_scale, ramp/stop times / time_scale."""
+    ts = scene["time"]["time_scale"]
     mask = np.zeros((n, 3), bool)
     vel = np.zeros((n, 3))
     ramp = np.zeros((n, 3))
@@ -208,9 +211,9 @@ def _bc_arrays(scene, X, n):
         comps += [(AXES[c], 0.0) for c in bc["fixed"]]
         for c, v in comps:
             mask[idx, c] = True
-            vel[idx, c] = v
-            ramp[idx, c] = bc["ramp"]
-            stop[idx, c] = bc["stop"]
+            vel[idx, c] = v * ts
+            ramp[idx, c] = bc["ramp"] / ts
+            stop[idx, c] = bc["stop"] / ts
     return dict(bc_mask=mask, bc_velocity=vel, bc_ramp_s=ramp, bc_stop_s=stop), members
 
 
@@ -300,14 +303,15 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         dt = dt_auto
     if t["mass_scaling_dt"] > 0 and t["dt"] == 0:
         dt = min(t["mass_scaling_dt"], dt_auto)
-    n_steps = max(1, math.ceil(t["end_time"] / dt * (1 - 1e-12)))
+    model_end_time = t["end_time"] / t["time_scale"]
+    n_steps = max(1, math.ceil(model_end_time / dt * (1 - 1e-12)))
     n_chunks = max(1, scene["output"]["frames"])
     chunk = scene["output"]["chunk_steps"] or math.ceil(n_steps / n_chunks)
     if kernel_cfg is not None and kernel_cfg.active:  # whole kernel intervals per chunk
         chunk = kernel_cfg.smstep * math.ceil(chunk / kernel_cfg.smstep)
     n_chunks = math.ceil(n_steps / chunk)
     n_steps = n_chunks * chunk
-    dt = t["end_time"] / n_steps
+    dt = model_end_time / n_steps
     model = Model(
         material=scene["material"]["model"], jc_options=jc_options(scene),
         prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["enabled"],
@@ -337,13 +341,19 @@ def make_context(problem: Problem, params, dt=None) -> StepContext:
         bc_mask=jnp.asarray(a["bc_mask"]), bc_velocity=jnp.asarray(a["bc_velocity"], d),
         bc_ramp_s=jnp.asarray(a["bc_ramp_s"], d), bc_stop_s=jnp.asarray(a["bc_stop_s"], d),
         f_ext=jnp.zeros((problem.n, 3), d), probe_sets=tuple(jnp.asarray(w) for w in a["probe_sets"]),
-        rate_scale=jnp.asarray(1.0, d), wall_point=jnp.asarray(wall["point"], d),
+        rate_scale=jnp.asarray(time_scale(problem.scene) if problem.scene["time"]["rate_physical"] else 1.0, d),
+        wall_point=jnp.asarray(wall["point"], d),
         wall_normal=jnp.asarray(normal, d), wall_alpha=jnp.asarray(wall["alpha"], d),
         wall_damping=jnp.asarray(wall["damping"], d),
         end_time=jnp.asarray(problem.n_steps * problem.dt, d),
         x_initial=jnp.asarray(problem.particles.X, d), kernel_params=kernel_params(problem, params),
         **tool_fields(problem.scene, d),
     )
+
+
+def time_scale(scene: dict) -> float:
+    """The scene's process speed-up factor (time.time_scale, >= 1)."""
+    return float(scene["time"]["time_scale"])
 
 
 def tool_fields(scene: dict, dtype) -> dict:
@@ -362,7 +372,8 @@ def tool_fields(scene: dict, dtype) -> dict:
             geom = jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), geom)
         else:
             geom = TriangleSurface.from_file(t["path"], margin=t["margin"], scale=t["scale"])
-        motion = ToolMotion.create(t["rpm"], t["feed"], origin=t["origin"], axis=t["axis"])
+        ts = time_scale(scene)
+        motion = ToolMotion.create(t["rpm"] * ts, t["feed"] * ts, origin=t["origin"], axis=t["axis"])
     except ValueError as e:
         raise SceneError(f"tool: {e}") from None
     cast = lambda v: jnp.asarray(v, dtype)
@@ -400,7 +411,7 @@ def initial_state(problem: Problem, params, v0) -> State:
 
 def initial_velocity(problem: Problem):
     """[N, 3] initial velocity of the scene (m/s), prescribed components at their t=0 value."""
-    v0 = np.broadcast_to(np.asarray(problem.scene["initial"]["velocity"], float), (problem.n, 3)).copy()
+    v0 = np.broadcast_to(np.asarray(problem.scene["initial"]["velocity"], float) * time_scale(problem.scene), (problem.n, 3)).copy()
     return jnp.asarray(v0, problem.dtype)
 
 
@@ -497,6 +508,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     e0 = 0.5 * float(np.sum(np.asarray(ctx.mass, float) * np.sum(v_init * v_init, axis=1)))
     out = Path(out_dir) if out_dir is not None else None
     frames = io.FrameWriter(out, "particles") if (out is not None and write_frames) else None
+    ts = time_scale(problem.scene)
     if frames is not None:
         frames.write(0.0, np.asarray(state.x, float), frame_fields(problem, state))
     t0 = time.perf_counter()
@@ -560,8 +572,8 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
             rec, err, scale, loaded_before = checked_records(rec, state, keep=True)
             checked += err.size
             bar.update(min(int(state.step), problem.n_steps), float(state.time))
-            if frames is not None and float(state.time) > frames.frames[-1][0]:
-                frames.write(float(state.time), np.asarray(state.x, float), frame_fields(problem, state))
+            if frames is not None and float(state.time) * ts > frames.frames[-1][0]:  # physical time
+                frames.write(float(state.time) * ts, np.asarray(state.x, float), frame_fields(problem, state))
             if float(state.time) >= end_time * (1 - 1e-9):
                 break
         else:
@@ -582,13 +594,18 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
         hist = {"step": np.arange(hist["time_s"].size, dtype=float), **hist}
         hist["energy_error"] = energy_error(hist, e0)[0]
         checked_mask = np.cumsum(energy_scale(hist, e0) > 0) > ENERGY_CHECK_START
+        hist = physical_time(hist, ts)
         if "friction_power_W" in hist:  # work integrals of the tool (J), per step dt
             dts = np.diff(np.concatenate([[0.0], hist["time_s"]]))
             hist["tool_work_J"] = np.cumsum(hist["tool_power_W"] * dts)
             hist["friction_work_J"] = np.cumsum(hist["friction_power_W"] * dts)
+        if "thrust_N" in hist and problem.scene["tool"]["filter_window"] > 0:
+            hist.update(filtered_tool_reactions(hist, problem.scene["tool"]["filter_window"]))
     steps_done = int(state.step)
     summary = summarize(problem, hist, steps_done, wall, compile_s, status, error_msg,
-                        checked_mask if hist else None)
+                        checked_mask if hist else None, state)
+    for w in summary["warnings"]:
+        warnings.warn(w, ScalingWarning, stacklevel=2)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         io.write_summary(out / "summary.json", summary)
@@ -601,6 +618,32 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
 
 
 MAX_REGROW = 4
+
+# history columns that are rates (per second): divided by time_scale for physical time
+RATE_COLUMNS = ("tool_power_W", "friction_power_W")
+
+
+def physical_time(hist: dict, ts: float) -> dict:
+    """History in physical time for a run sped up by ``ts`` (time.time_scale): ``time_s`` x ts
+    (the model's own clock kept as ``model_time_s``), power columns / ts. Forces, torques,
+    travel and energies are the same in both clocks."""
+    if ts == 1.0:
+        return hist
+    out = {**hist, "model_time_s": hist["time_s"], "time_s": hist["time_s"] * ts}
+    for k in RATE_COLUMNS:
+        if k in out:
+            out[k] = out[k] / ts
+    return out
+
+
+def filtered_tool_reactions(hist: dict, window: float) -> dict:
+    """Thrust and torque averaged over a centred window of tool travel (m): columns
+    ``thrust_filtered_N`` and ``torque_filtered_Nm`` (``signal.travel_average``)."""
+    from .signal import travel_average
+
+    x = hist["tool_travel_m"]
+    return {"thrust_filtered_N": travel_average(x, hist["thrust_N"], window),
+            "torque_filtered_Nm": travel_average(x, hist["torque_Nm"], window)}
 
 
 def _describe_kernel(problem: Problem) -> str:
@@ -638,13 +681,14 @@ def _smallest_step(hist: dict, dt: float) -> float:
     """Smallest step of a run (s), not counting the final one cut to land on the end time."""
     if not hist or hist["time_s"].size < 2:
         return dt
-    return float(np.diff(np.concatenate([[0.0], hist["time_s"]]))[:-1].min())
+    t = hist.get("model_time_s", hist["time_s"])  # the model's clock (time scaling)
+    return float(np.diff(np.concatenate([[0.0], t]))[:-1].min())
 
 
 def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compile_s: float, status: str, error_msg,
-              checked_mask=None) -> dict:
+              checked_mask=None, state: State | None = None) -> dict:
     """summary.json of a run; checked_mask [T] bool: the steps the energy check covers (the
-    first ENERGY_CHECK_START steps after loading starts are not)."""
+    first ENERGY_CHECK_START steps after loading starts are not); state: the final state."""
     from .io import device_description
 
     parts = problem.particles.part
@@ -653,6 +697,7 @@ def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compil
         for p in np.unique(parts)
     }
     e_err = float(np.max(np.abs(hist["energy_error"][checked_mask]), initial=0.0)) if hist else float("nan")
+    base, added_total = float(problem.base_mass.sum()), float(problem.added_mass.sum())
     return {
         "scene": problem.scene["name"],
         "status": status,
@@ -669,13 +714,61 @@ def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compil
         "precision": problem.scene["output"]["precision"],
         "device": device_description(),
         "energy_error": e_err,
-        "mass_kg": float(problem.base_mass.sum() + problem.added_mass.sum()),
-        "added_mass_fraction": added,
+        "mass_kg": base + added_total,
+        # no particle is ever removed: the mass carried at the end is the mass at the start
+        "mass_error": _mass_error(problem, state),
+        "time_scale": time_scale(problem.scene),
+        "rate_physical": bool(problem.scene["time"]["rate_physical"]),
+        "mass_scale": (base + added_total) / base,
+        "added_mass_fraction": added_total / base,
+        "added_mass_fraction_by_part": added,
+        **_scaling_check(problem, hist),
         "neighbor_capacity": problem.neighbor_capacity,
         "shepard_fallback_particles": problem.degenerate,
         "material": problem.scene["material"]["model"],
         **_kernel_summary(problem, hist),
     }
+
+
+def _mass_error(problem: Problem, state: State | None) -> float:
+    """Fraction of the model mass not carried by the final state: particles are never removed,
+    so only a particle whose position is no longer finite could lose its mass (0 exactly when
+    all N particles are there)."""
+    if state is None:
+        return 0.0
+    mass = problem.base_mass + problem.added_mass
+    carried = np.all(np.isfinite(np.asarray(state.x, float)), axis=1)
+    return float(1.0 - mass[carried].sum() / mass.sum())
+
+
+class ScalingWarning(UserWarning):
+    """Time or mass scaling too aggressive for a quasi-static process."""
+
+
+# the kinetic-to-internal energy ratio is taken where the internal energy has reached this
+# fraction of its maximum (before, both are round-off and their ratio means nothing)
+KINETIC_CHECK_FROM = 0.05
+
+
+def _scaling_check(problem: Problem, hist: dict) -> dict:
+    """kinetic_to_internal_max (max E_kin / E_int once E_int > 5 % of its maximum) and the
+    warnings of a scaled run whose kinetic energy exceeds output.kinetic_warning of E_int."""
+    out = {"kinetic_to_internal_max": float("nan"), "warnings": []}
+    if not hist:
+        return out
+    e_int = hist["internal_energy_J"]
+    big = e_int >= KINETIC_CHECK_FROM * np.max(e_int, initial=0.0)
+    if np.max(e_int, initial=0.0) > 0 and big.any():
+        out["kinetic_to_internal_max"] = float(np.max(hist["kinetic_energy_J"][big] / e_int[big]))
+    limit = problem.scene["output"]["kinetic_warning"]
+    scaled = time_scale(problem.scene) > 1.0 or float(problem.added_mass.sum()) > 0.0
+    if scaled and out["kinetic_to_internal_max"] > limit:
+        out["warnings"].append(
+            f"kinetic energy reached {out['kinetic_to_internal_max']:.3g} of the internal energy "
+            f"(output.kinetic_warning = {limit:g}) with time_scale = {time_scale(problem.scene):g} and "
+            f"{float(problem.added_mass.sum() / problem.base_mass.sum()):.3g} added mass: the scaling is too "
+            f"aggressive for a quasi-static process (lower time.time_scale or time.mass_scaling_dt)")
+    return out
 
 
 KERNEL_NAMES = {-1: "total Lagrangian", 0: "updated Lagrangian", 1: "Eulerian", 2: "pseudo-Lagrangian"}

@@ -101,7 +101,8 @@ def smoothed_gradient_T(ops: SPGOperators, T):
 
 def apply_DT(ops: SPGOperators, T):
     """D^T T for T [N, 3, 3]: (D^T T)_I,a = sum over slots (N, k) of I of sum_c D[N,k,c] T_N,ac."""
-    return ops.T.sum(jnp.einsum("nkc,nac->nka", ops.D.vals, T))
+    # multiply-reduce rather than einsum: fuses on XLA:CPU (the batched tiny dot is 2x slower)
+    return ops.T.sum(jnp.sum(ops.D.vals[:, :, None, :] * T[:, None, :, :], axis=-1))
 
 
 def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: int, m_interior, guard=None):

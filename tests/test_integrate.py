@@ -184,7 +184,7 @@ def test_mass_scaling_reaches_target_and_reports_added_mass():
     frac = scaled.added_mass.sum() / scaled.base_mass.sum()
     assert frac > 0.5  # doubling dt needs roughly 4x the stiffest particles' mass
     res = run(scaled, progress=False)
-    assert res.summary["added_mass_fraction"]["part_0"] == pytest.approx(frac)
+    assert res.summary["added_mass_fraction_by_part"]["part_0"] == pytest.approx(frac)
     assert res.summary["status"] == "completed"
 
 

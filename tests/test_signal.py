@@ -116,3 +116,27 @@ def test_uniform_spacing_refuses_a_nonuniform_abscissa():
     assert signal.uniform_spacing(np.linspace(0, 1, 11)) == pytest.approx(0.1)
     with pytest.raises(ValueError, match="not uniform"):
         signal.uniform_spacing(np.array([0.0, 0.1, 0.3]))
+
+
+def test_travel_average_on_a_non_uniform_abscissa():
+    from spg_jax.signal import travel_average
+
+    rng = np.random.default_rng(3)
+    x = np.cumsum(rng.uniform(0.01, 0.05, 4000))  # non-uniform, increasing (an adaptive run)
+    w = 5.0
+    # a constant and a straight line pass unchanged (trapezoids are exact for linear data);
+    # the line only away from the ends, where the cut window is no longer centred
+    np.testing.assert_allclose(travel_average(x, np.full_like(x, 3.0), w), 3.0, rtol=1e-12)
+    line = 2.0 * x + 1.0
+    inner = (x > x[0] + w) & (x < x[-1] - w)
+    np.testing.assert_allclose(travel_average(x, line, w)[inner], line[inner], rtol=1e-12)
+    # a sine of period << window is damped by the box filter's gain |sinc(w / period)|
+    period = 1.3
+    y = np.sin(2 * np.pi * x / period)
+    gain = abs(np.sinc(w / period))
+    # + the piecewise-linear representation of the sine: (h omega)^2 / 8 < 0.01 at h <= 0.05
+    assert np.max(np.abs(travel_average(x, y, w)[inner])) < gain + 0.01
+    # x that has not moved yet (a tool before it starts): the samples themselves
+    np.testing.assert_array_equal(travel_average(np.zeros(5), np.arange(5.0), w), np.arange(5.0))
+    with pytest.raises(ValueError, match="non-decreasing"):
+        travel_average(x[::-1], y, w)

@@ -1,0 +1,153 @@
+"""The paper's friction-drilling findings (validation.md section 1) on the quick preset, the effect
+of time and mass scaling, and of the modelled outer boundary; writes a markdown report.
+
+Each variant is one run of ``drilling --preset quick`` with overrides; results are kept in
+``--out`` (default runs/drilling_findings/NAME) and a finished variant is not run again, so the
+script can be stopped and resumed. The report (``--report``, default docs/drilling_findings.md)
+lists peak and mean filtered thrust and torque, their change against the base run, run times,
+and checks each finding. Machine, precision and device are stated in it.
+
+    python benchmarks/drilling_findings.py [--only base m1 ...] [--report docs/drilling_findings.md]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from spg_jax.io import device_description, plot_history, read_history_csv
+from spg_jax.simulate import ScalingWarning, SimulationError, run, setup
+
+
+def box(half_width: float) -> list[str]:
+    """Overrides for a plate of the given half-width (m), clamped on its lateral faces."""
+    L = half_width
+    sets = [f"geometry.lo=[{-L!r},{-L!r},-1.5e-3]", f"geometry.hi=[{L!r},{L!r},0.0]"]
+    for i, (axis, v) in enumerate((("x", -L), ("x", L), ("y", -L), ("y", L))):
+        sets.append(f'bc.{i}.set={{plane={{axis="{axis}",value={v!r}}}}}')
+    return sets
+
+
+# name -> (overrides, group, label). The quick preset: 0.5 mm, SMSTEP 30, time_scale 1600,
+# mass_scaling_dt 1.2e-6 s, m2, COF 0.2 (DC = 0: mu = tool.FS), FS 0.4, DX 1.6, 12 x 12 mm.
+VARIANTS = {
+    "base": ([], "all", "quick preset (m2, COF 0.2)"),
+    "m1": (["material.library=\"aisi304_m1\""], "material/COF", "m1 (E 207.8 GPa, yield 280 MPa)"),
+    "cof015": (["tool.FS=0.15", "tool.FD=0.15"], "material/COF", "COF 0.15"),
+    "cof030": (["tool.FS=0.3", "tool.FD=0.3"], "material/COF", "COF 0.30"),
+    "fs07": (["spg.FS=0.7"], "FS", "FS 0.7"),
+    "smstep15": (["spg.SMSTEP=15"], "SMSTEP", "SMSTEP 15"),
+    "dx18": (["spg.DX=1.8", "spg.DY=1.8", "spg.DZ=1.8"], "DX", "DX 1.8"),
+    "plate15": (box(7.5e-3), "boundary", "plate 15 x 15 mm"),
+    "plate9": (box(4.5e-3), "boundary", "plate 9 x 9 mm"),
+    "ts800": (["time.time_scale=800.0"], "time scaling", "time_scale 800"),
+    "ts3200": (["time.time_scale=3200.0"], "time scaling", "time_scale 3200"),
+    "ms06": (["time.mass_scaling_dt=0.6e-6"], "mass scaling", "mass_scaling_dt 0.6 us"),
+    "ms24": (["time.mass_scaling_dt=2.4e-6"], "mass scaling", "mass_scaling_dt 2.4 us"),
+    "smstep5": (["spg.SMSTEP=5"], "SMSTEP", "SMSTEP 5"),
+}
+OUTPUTS = (("thrust_filtered_N", "thrust [N]"), ("torque_filtered_Nm", "torque [N m]"))
+
+
+def run_variant(name: str, root: Path) -> dict | None:
+    out = root / name
+    if (out / "summary.json").is_file():
+        return json.loads((out / "summary.json").read_text())
+    overrides, _, _ = VARIANTS[name]
+    problem = setup("drilling", overrides=overrides, preset="quick")
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ScalingWarning)  # recorded in the summary
+            res = run(problem, out, progress=False, write_frames=False)
+    except SimulationError as e:
+        print(f"{name}: stopped: {e}", flush=True)
+        return json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else None
+    from spg_jax.analysis import drilling
+
+    summary = {**res.summary, **drilling(problem.scene, res.history), "total_s": time.perf_counter() - t0}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    print(f"{name}: {summary['wall_s']:.0f} s, peak thrust {summary['peak_thrust_filtered_N']:.0f} N, "
+          f"peak torque {summary['peak_torque_filtered_Nm']:.3f} N m", flush=True)
+    return summary
+
+
+def change(s: dict, base: dict, key: str) -> float:
+    return s[key] / base[key] - 1.0
+
+
+def report(root: Path, path: Path, summaries: dict) -> None:
+    base = summaries.get("base")
+    lines = [
+        "# Friction drilling: the paper's findings, scaling and boundary effects (quick preset)",
+        "",
+        f"Machine: {device_description()}; float64; `drilling --preset quick` (0.5 mm spacing, 2,500 particles, "
+        "Eulerian kernel, SMSTEP 30, time_scale 1600, mass_scaling_dt 1.2 us, 6 mm of travel) with the overrides "
+        "listed. Peaks and means are of the filtered curves (0.1 mm travel moving average). Produced by "
+        "`python benchmarks/drilling_findings.py`.",
+        "",
+        "| variant | peak thrust (N) | vs base | mean thrust (N) | peak torque (N m) | vs base | max eps_p | KE/IE max | energy error | steps | run s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, s in summaries.items():
+        if s is None or "peak_thrust_filtered_N" not in s:
+            lines.append(f"| {VARIANTS[name][2]} | failed: {s.get('error') if s else 'no result'} |||||||||")
+            continue
+        dt = f"{change(s, base, 'peak_thrust_filtered_N'):+.1%}" if base and name != "base" else ""
+        dq = f"{change(s, base, 'peak_torque_filtered_Nm'):+.1%}" if base and name != "base" else ""
+        lines.append(
+            f"| {VARIANTS[name][2]} | {s['peak_thrust_filtered_N']:.0f} | {dt} | {s['mean_thrust_filtered_N']:.0f} | "
+            f"{s['peak_torque_filtered_Nm']:.3f} | {dq} | {s['max_eps_p']:.2f} | {s['kinetic_to_internal_max']:.1e} | "
+            f"{s['energy_error']:.3f} | {s['n_steps']} | {s['wall_s']:.0f} |")
+    lines += ["", "## Findings", ""]
+    ok = lambda b: "yes" if b else "**no**"
+    got = {k: v for k, v in summaries.items() if v is not None and "peak_thrust_filtered_N" in v}
+    if base and "m1" in got and "cof015" in got:
+        dm, dc = abs(change(got["m1"], base, "peak_thrust_filtered_N")), abs(change(got["cof015"], base, "peak_thrust_filtered_N"))
+        lines.append(f"- Thrust changes much more between m1 and m2 ({dm:.1%}) than between COF 0.15 and 0.20 ({dc:.1%}): {ok(dm > 2 * dc)}")
+    if base and "cof015" in got and "cof030" in got:
+        t = [got["cof015"]["peak_torque_filtered_Nm"], base["peak_torque_filtered_Nm"], got["cof030"]["peak_torque_filtered_Nm"]]
+        lines.append(f"- Torque grows with COF (0.15, 0.20, 0.30: {t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f} N m): {ok(t[0] < t[1] < t[2])}")
+    for name in ("fs07", "smstep5", "smstep15", "dx18"):
+        if base and name in got:
+            a, b = change(got[name], base, "peak_thrust_filtered_N"), change(got[name], base, "peak_torque_filtered_Nm")
+            lines.append(f"- {VARIANTS[name][2]} vs base: peak thrust {a:+.1%}, peak torque {b:+.1%}; both within 10 %: {ok(max(abs(a), abs(b)) < 0.1)}")
+    if base:
+        lines.append(f"- Peak effective plastic strain {base['max_eps_p']:.2f} exceeds FS = 0.4 (the paper: 0.7 or more): {ok(base['max_eps_p'] > 0.4)}")
+        lines.append(f"- Mass error of the base run: {base['mass_error']:g} (no particle is removed)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    for group in dict.fromkeys(g for _, g, _ in VARIANTS.values()):
+        names = ["base"] + [n for n, (_, g, _) in VARIANTS.items() if g == group and n != "base"]
+        names = [n for n in names if (root / n / "history.csv").is_file()]
+        if len(names) < 2:
+            continue
+        hists = {VARIANTS[n][2]: read_history_csv(root / n / "history.csv") for n in names}
+        grid = np.linspace(0.0, min(h["tool_travel_m"][-1] for h in hists.values()) * 1e3, 300)
+        for col, ylabel in OUTPUTS:
+            series = {k: np.interp(grid, h["tool_travel_m"] * 1e3, h[col]) for k, h in hists.items()}
+            slug = group.replace("/", "_").replace(" ", "_")
+            plot_history(path.parent / "figures" / f"drilling_{slug}_{col.split('_')[0]}.png", grid, series,
+                         xlabel="tool travel [mm]", ylabel=ylabel, title=f"drilling, quick preset: {group}")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--only", nargs="+", choices=sorted(VARIANTS), help="run only these variants")
+    ap.add_argument("--out", default="runs/drilling_findings")
+    ap.add_argument("--report", default="docs/drilling_findings.md")
+    args = ap.parse_args()
+    root = Path(args.out)
+    names = ["base"] + [n for n in (args.only or VARIANTS) if n != "base"]  # the reference first
+    summaries = {}
+    for name in names:
+        summaries[name] = run_variant(name, root)
+        report(root, Path(args.report), summaries)
+
+
+if __name__ == "__main__":
+    main()

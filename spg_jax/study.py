@@ -1,0 +1,232 @@
+"""Parameter studies: ``spg-jax study SCENE --vary FIELD=V1,V2,... [--vary ...]``.
+
+Every combination of the varied scene fields is set up and run (``simulate.run``) one after the
+other; a run that stops (``SimulationError``) is recorded with its message and the study goes
+on. Outputs in the study folder:
+
+* ``study.csv``: one row per run: the varied values, status, wall and compile time (s), and the
+  peak (and mean) of every study output;
+* ``OUTPUT.png`` per output: the runs' curves overlaid, against tool travel (mm) for scenes
+  with a tool, else against time (s);
+* ``study.json``: the same table with each run's full summary;
+* ``runs/NN/``: each run's summary.json and history.csv.
+
+Study outputs: filtered thrust (N) and torque (N m) when the scene has a tool (raw if no filter
+is set), else the scene's probes.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import itertools
+import json
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .scene import SceneError, load_raw, parse_override
+
+__all__ = ["Study", "parse_vary", "combinations", "run_study"]
+
+
+def parse_vary(items) -> list[tuple[str, list]]:
+    """['material.A=2e8,3e8', ...] -> [('material.A', [2e8, 3e8]), ...] (values as TOML literals).
+
+    A value list is split at commas outside brackets and quotes, so a list value can be varied:
+    ``tool.origin=[0,0,1e-4],[0,0,2e-4]``. Fields joined by ``+`` are varied together (each run
+    sets all of them to the value): ``spg.DX+spg.DY+spg.DZ=1.6,1.8``.
+    """
+    out = []
+    for item in items:
+        if "=" not in item:
+            raise SceneError(f"--vary {item!r}: expected FIELD=V1,V2,..., e.g. material.A=2.05e8,2.8e8")
+        key, text = item.split("=", 1)
+        if any(not k.strip() for k in key.split("+")):
+            raise SceneError(f"--vary {item!r}: an empty field name in {key!r}")
+        values = [parse_override(f"{key.split('+')[0]}={v}")[1] for v in _split_values(text)]
+        if not values or any(v == "" for v in values):
+            raise SceneError(f"--vary {item!r}: give at least one value after '='")
+        if key.strip() in (k for k, _ in out):
+            raise SceneError(f"--vary {key.strip()!r} is given twice: list all its values in one --vary")
+        out.append((key.strip(), values))
+    return out
+
+
+def _split_values(text: str) -> list[str]:
+    parts, depth, quote, cur = [], 0, None, ""
+    for ch in text:
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            parts.append(cur.strip())
+            cur = ""
+            continue
+        cur += ch
+    parts.append(cur.strip())
+    return parts
+
+
+def combinations(varies) -> list[dict]:
+    """Cartesian product of the varied values: [{field: value, ...}, ...] in --vary order."""
+    keys = [k for k, _ in varies]
+    return [dict(zip(keys, combo)) for combo in itertools.product(*(v for _, v in varies))]
+
+
+@dataclasses.dataclass
+class Study:
+    """Results of ``run_study``: rows (one dict per run: varied values, status, peaks) and each
+    run's history (None for a run that failed before its first chunk)."""
+
+    rows: list
+    histories: list
+    outputs: tuple
+    abscissa: str
+    out_dir: Path | None
+
+
+def _outputs(scene: dict) -> tuple[str, ...]:
+    if scene["tool"]["enabled"]:
+        suffix = "_filtered" if scene["tool"]["filter_window"] > 0 else ""
+        return (f"thrust{suffix}_N", f"torque{suffix}_Nm")
+    return tuple(p["name"] for p in scene["probe"])
+
+
+def _label(values: dict) -> str:
+    return ", ".join(f"{k}={v}" for k, v in values.items())
+
+
+def run_study(scene, varies, preset=None, overrides=None, precision=None, out_dir=None, progress=False) -> Study:
+    """Run every combination of ``varies`` ([(field, [values])], see ``parse_vary``) on ``scene``
+    (name, path or dict) with ``preset`` and ``overrides`` (--set items) applied first."""
+    from .io import write_history_csv, write_summary
+    from .simulate import SimulationError, run, setup
+
+    if not varies:
+        raise SceneError("a study needs at least one --vary FIELD=V1,V2,...")
+    raw = scene if isinstance(scene, dict) else load_raw(scene)[0]
+    combos = combinations(varies)
+    for values in combos:  # every combination must be a valid scene before anything runs
+        _check(scene, preset, overrides, values)
+    out = Path(out_dir) if out_dir is not None else None
+    rows, histories, outputs, abscissa = [], [], None, "time_s"
+    for i, values in enumerate(combos):
+        sets = list(overrides or []) + _sets(values)
+        problem = setup(scene, overrides=sets, preset=preset, precision=precision)
+        if outputs is None:
+            outputs = _outputs(problem.scene)
+            abscissa = "tool_travel_m" if problem.scene["tool"]["enabled"] else "time_s"
+        run_dir = out / "runs" / f"{i:02d}" if out is not None else None
+        row = {**values}
+        t0 = time.perf_counter()
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                res = run(problem, run_dir, progress=progress, write_frames=False)
+            summary, hist = res.summary, res.history
+            row["status"] = "completed"
+            row["warnings"] = "; ".join(str(w.message) for w in caught)
+        except SimulationError as e:
+            summary, hist = _read_back(run_dir), None
+            row["status"] = f"failed: {e}"
+        row["wall_s"] = time.perf_counter() - t0
+        row["compile_s"] = summary.get("compile_s", float("nan")) if summary else float("nan")
+        row["n_particles"] = problem.n
+        for name in outputs:
+            y = hist.get(name) if hist else None
+            row[f"peak_{name}"] = float(np.max(y)) if y is not None and y.size else float("nan")
+            row[f"mean_{name}"] = float(np.mean(y)) if y is not None and y.size else float("nan")
+        rows.append({**row, "summary": summary})
+        histories.append(hist)
+        if progress:
+            print(f"study {i + 1}/{len(combos)} {_label(values)}: {row['status'][:60]}, {row['wall_s']:.1f} s", flush=True)
+    study = Study([{k: v for k, v in r.items() if k != "summary"} for r in rows], histories, outputs, abscissa, out)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        write_table(out / "study.csv", study.rows)
+        write_summary(out / "study.json", {"scene": raw.get("name", str(scene)), "preset": preset,
+                                           "vary": {k: v for k, v in varies}, "runs": rows})
+        plot_study(study)
+    return study
+
+
+def _toml(v) -> str:
+    """A value back as the TOML literal that ``parse_override`` reads."""
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(_toml(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ",".join(f"{k}={_toml(x)}" for k, x in v.items()) + "}"
+    return repr(v)
+
+
+def _sets(values: dict) -> list[str]:
+    """--set items of one combination (a 'a+b' key sets both fields)."""
+    return [f"{k.strip()}={_toml(v)}" for key, v in values.items() for k in key.split("+")]
+
+
+def _check(scene, preset, overrides, values):
+    from .scene import load_scene
+
+    try:
+        load_scene(scene, list(overrides or []) + _sets(values), preset)
+    except SceneError as e:
+        raise SceneError(f"study combination {_label(values)}: {e}") from None
+
+
+def _read_back(run_dir) -> dict:
+    if run_dir is None or not (Path(run_dir) / "summary.json").is_file():
+        return {}
+    return json.loads((Path(run_dir) / "summary.json").read_text())
+
+
+def write_table(path, rows) -> Path:
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, keys)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (_toml(v) if isinstance(v, (list, dict)) else v) for k, v in r.items()})
+    return Path(path)
+
+
+def plot_study(study: Study) -> list[Path]:
+    """One PNG per output with every completed run's curve overlaid."""
+    from .io import plot_history
+
+    paths = []
+    scale, xlabel = (1e3, "tool travel [mm]") if study.abscissa == "tool_travel_m" else (1.0, "time [s]")
+    for name in study.outputs:
+        xs = [h[study.abscissa] * scale for h in study.histories if h is not None]
+        if not xs:
+            continue
+        grid = np.linspace(min(x.min() for x in xs), max(x.max() for x in xs), 400)
+        series = {}
+        for row, h in zip(study.rows, study.histories):
+            if h is None:
+                continue
+            label = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in row.items() if k not in _NOT_VARIED and not k.startswith(("peak_", "mean_")))
+            series[label] = _on_grid(h[study.abscissa] * scale, h[name], grid)
+        paths.append(plot_history(study.out_dir / f"{name}.png", grid, series, xlabel=xlabel, ylabel=name))
+    return paths
+
+
+_NOT_VARIED = {"status", "warnings", "wall_s", "compile_s", "n_particles"}
+
+
+def _on_grid(x, y, grid):
+    """y(x) on a common grid (NaN outside the run's range), for overlaying runs of other lengths."""
+    order = np.argsort(x, kind="stable")
+    out = np.interp(grid, x[order], y[order])
+    out[(grid < x.min()) | (grid > x.max())] = np.nan
+    return out

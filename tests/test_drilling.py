@@ -1,0 +1,93 @@
+"""The built-in friction-drilling scene (validation.md section 1) from the command line: its set-up,
+its outputs, and (slow) the shape of the thrust and torque curves of the quick preset."""
+import json
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+from spg_jax.cli import main
+from spg_jax.io import read_history_csv
+from spg_jax.simulate import setup
+
+FEED = 100e-3 / 60  # m/s, the scene's physical plunge speed
+
+
+def test_quick_preset_is_the_paper_process_sped_up():
+    p = setup("drilling", preset="quick")
+    s, t = p.scene, p.scene["tool"]
+    # the paper's process and SPG settings (validation.md section 1)
+    assert t["rpm"] == 3000.0 and t["feed"] == pytest.approx(FEED, rel=1e-4) and t["FS"] == t["FD"] == 0.2
+    assert s["spg"]["KERNEL"] == 1 and s["spg"]["FS"] == 0.4 and s["spg"]["DX"] == 1.6
+    assert s["material"]["E"] == 193e9 and s["material"]["A"] == 205e6
+    assert (s["geometry"]["hi"][2] - s["geometry"]["lo"][2]) == pytest.approx(1.5e-3)
+    # the tip starts above the plate; the feed per revolution is kept by the time scaling
+    assert t["origin"][2] > s["geometry"]["hi"][2]
+    ts = s["time"]["time_scale"]
+    assert ts > 1 and p.n_steps * p.dt == pytest.approx(s["time"]["end_time"] / ts, rel=1e-12)
+    # every lateral face is clamped, nothing else
+    clamped = p.ctx_arrays["bc_mask"].all(axis=1)
+    X, lo, hi = p.particles.X, np.array(s["geometry"]["lo"]), np.array(s["geometry"]["hi"])
+    lateral = np.any(np.isclose(X[:, :2], lo[:2]) | np.isclose(X[:, :2], hi[:2]), axis=1)
+    np.testing.assert_array_equal(clamped, lateral)
+
+
+@lru_cache(maxsize=None)
+def cli_run(out, *extra):
+    code = main(["run", "drilling", "--preset", "quick", "--out", str(out), "--quiet", *extra])
+    assert code == 0
+    return json.loads((out / "summary.json").read_text()), read_history_csv(out / "history.csv")
+
+
+@pytest.mark.filterwarnings("ignore::spg_jax.simulate.ScalingWarning")  # the first-contact transient
+def test_first_contact_outputs(tmp_path_factory):
+    """0.35 mm of travel (the tip 0.25 mm into the plate): every output the issue names."""
+    out = tmp_path_factory.mktemp("drill_short")
+    end = 0.35e-3 / FEED  # s of physical time
+    s, h = cli_run(out, "--no-frames", "--set", f"time.end_time={end!r}")
+    for key in ("peak_thrust_N", "peak_torque_Nm", "time_scale", "mass_scale", "added_mass_fraction", "mass_error",
+                "kinetic_to_internal_max", "max_eps_p"):
+        assert key in s, key
+    for col in ("time_s", "tool_travel_m", "thrust_N", "torque_Nm", "thrust_filtered_N", "torque_filtered_Nm",
+                "kinetic_energy_J", "internal_energy_J", "broken_bonds", "broken_fraction"):
+        assert col in h, col
+    assert (out / "history.png").stat().st_size > 0
+    # physical time and travel: the tool advanced at the physical feed
+    assert h["time_s"][-1] == pytest.approx(end, rel=1e-9)
+    assert h["tool_travel_m"][-1] == pytest.approx(FEED * h["time_s"][-1], rel=1e-2)  # travel at t^n of the last step
+    # the tip is in the plate: it pushes (thrust > 0) and the spindle drives the friction (torque > 0)
+    assert s["peak_thrust_N"] > 0 and s["peak_torque_Nm"] > 0
+    assert s["mass_error"] == 0.0 and s["status"] == "completed"
+    assert s["mass_scale"] == pytest.approx(1 + s["added_mass_fraction"])
+
+
+@pytest.mark.slow
+def test_quick_preset_thrust_and_torque_have_the_shape_of_a_drilling_test(tmp_path_factory):
+    """The README's headline run: thrust rises as the tip enters, peaks and falls after
+    breakthrough; torque rises as the forming cone and cylinder engage; no mass is lost; the
+    plastic strain exceeds FS (validation.md section 1, findings 1 and 6)."""
+    out = tmp_path_factory.mktemp("drill_quick")
+    s, h = cli_run(out)
+    x = h["tool_travel_m"] * 1e3  # mm
+    thrust, torque = h["thrust_filtered_N"], h["torque_filtered_Nm"]
+    # the tip (1 mm cone) passes the 1.5 mm plate between 0.1 and ~2.6 mm of travel: the thrust
+    # peak lies there
+    k = int(np.argmax(np.where(x < 3.0, thrust, -np.inf)))
+    assert 1.0 < x[k] < 3.0
+    # after breakthrough it falls: at least 10 % below the peak within the next 2 mm (only the
+    # radial pushing of the slender forming cone is left; 10 % is far above the filtered noise,
+    # ~2 %)
+    after = (x > x[k]) & (x < x[k] + 2.0)
+    assert thrust[after].min() < 0.9 * thrust[k]
+    # ... and does not exceed that peak later (no boundary build-up)
+    assert thrust[x > x[k] + 2.0].max() < 1.05 * thrust[k]
+    # torque rises as the forming cone and the cylinder engage: twice its value at the thrust
+    # peak by the end, and rising on average over the last 3 mm
+    assert torque[-1] > 2.0 * torque[k]
+    late = x > x[-1] - 3.0
+    assert np.polyfit(x[late], torque[late], 1)[0] > 0
+    # particles keep straining after their bonds fail: eps_p beyond FS = 0.4 (the paper: >= 0.7)
+    assert s["max_eps_p"] > 0.7
+    assert s["mass_error"] == 0.0 and s["broken_bonds"] > 0
+    # quasi-static despite the scaling
+    assert s["kinetic_to_internal_max"] < 0.1 and not s["warnings"]

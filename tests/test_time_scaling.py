@@ -1,0 +1,128 @@
+"""Time and mass scaling (``time.time_scale``, ``time.mass_scaling_dt``): the scaled model, the
+physical-time history, the quasi-static warning, and the contact stiffness at the last step."""
+import dataclasses
+import warnings
+from functools import lru_cache
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from spg_jax.integrate import make_step
+from spg_jax.scene import SceneError
+from spg_jax.simulate import (ScalingWarning, _scaling_check, initial_state, make_context, material_params, run,
+                              setup)
+from test_tool_step import plate
+
+FEED, RPM, END = 1.25, 7500.0, 4.0e-4  # physical process of the scaled plate (m/s, 1/min, s)
+SCALE = 4.0
+
+
+def scaled_plate(ts, feed, rpm, end, **extra):
+    scene = plate(feed=feed, rpm=rpm, FS=0.2, FD=0.2)
+    # rate-independent material: the scaled and the sped-up model are then the same model
+    scene["material"] = {**scene["material"], "C": 0.0}
+    scene["time"] = {"end_time": end, "time_scale": ts, **extra}
+    return scene
+
+
+@lru_cache(maxsize=None)
+def plate_run(ts, feed, rpm, end):
+    problem = setup(scaled_plate(ts, feed, rpm, end))
+    return problem, run(problem, progress=False, write_frames=False)
+
+
+def test_time_scaling_is_the_sped_up_process_reported_in_physical_time():
+    """time_scale = 4 on (feed, rpm, end) runs exactly the model of (4 feed, 4 rpm, end / 4) at
+    time_scale 1 (bit for bit: same steps, same forces); only the report differs: time x 4,
+    power / 4, forces, travel and work unchanged."""
+    p_scaled, scaled = plate_run(SCALE, FEED, RPM, END)
+    p_fast, fast = plate_run(1.0, FEED * SCALE, RPM * SCALE, END / SCALE)
+    assert p_scaled.n_steps == p_fast.n_steps and p_scaled.dt == p_fast.dt
+    hs, hf = scaled.history, fast.history
+    assert hs["thrust_N"].max() > 0 and hs["torque_Nm"].max() > 0  # the tool cut in and turned
+    for k in ("thrust_N", "torque_Nm", "tool_travel_m", "external_work_J", "tool_work_J", "friction_work_J"):
+        np.testing.assert_array_equal(hs[k], hf[k], err_msg=k)
+    np.testing.assert_allclose(hs["time_s"], SCALE * hf["time_s"], rtol=1e-15)
+    np.testing.assert_array_equal(hs["model_time_s"], hf["time_s"])
+    np.testing.assert_allclose(hs["tool_power_W"], hf["tool_power_W"] / SCALE, rtol=1e-15)
+    assert hs["time_s"][-1] == pytest.approx(END, rel=1e-12)  # the physical end time
+    # travel = feed x physical time of the contact evaluation (t^n, the start of the last step)
+    assert hs["tool_travel_m"][-1] == pytest.approx(FEED * (END - SCALE * p_scaled.dt), rel=1e-9)
+    s = scaled.summary
+    assert s["time_scale"] == SCALE and fast.summary["time_scale"] == 1.0
+    assert s["mass_scale"] == 1.0 and s["added_mass_fraction"] == 0.0 and s["mass_error"] == 0.0
+
+
+def test_the_rate_term_sees_the_physical_rate_unless_asked_otherwise():
+    for physical, expected in ((True, SCALE), (False, 1.0)):
+        problem = setup(scaled_plate(SCALE, FEED, RPM, END, rate_physical=physical))
+        ctx = make_context(problem, material_params(problem.scene, problem.dtype))
+        assert float(ctx.rate_scale) == expected
+
+
+def test_prescribed_velocities_and_times_are_scaled():
+    scene = scaled_plate(SCALE, FEED, RPM, END)
+    scene["bc"].append({"name": "pull", "set": {"plane": {"axis": "x", "value": 0.002}},
+                        "velocity": [0.5, "free", "free"], "ramp": 1e-4, "stop": 3e-4})
+    scene["initial"] = {"velocity": [0.0, 0.0, -0.1]}
+    problem = setup(scene)
+    a = problem.ctx_arrays
+    pulled = a["bc_mask"][:, 0] & (a["bc_velocity"][:, 0] != 0)
+    assert pulled.any()
+    np.testing.assert_allclose(a["bc_velocity"][pulled, 0], 0.5 * SCALE)
+    np.testing.assert_allclose(a["bc_ramp_s"][pulled, 0], 1e-4 / SCALE)
+    np.testing.assert_allclose(a["bc_stop_s"][pulled, 0], 3e-4 / SCALE)
+    ctx = make_context(problem, material_params(problem.scene, problem.dtype))
+    assert float(np.ravel(ctx.tool_motion.feed)[0]) == pytest.approx(FEED * SCALE)
+    assert problem.n_steps * problem.dt == pytest.approx(END / SCALE, rel=1e-12)
+
+
+def test_time_scale_below_one_is_refused():
+    with pytest.raises(SceneError, match="time.time_scale"):
+        setup(scaled_plate(0.5, FEED, RPM, END))
+
+
+def test_kinetic_energy_warning_of_an_aggressive_scaling():
+    problem, res = plate_run(SCALE, FEED, RPM, END)
+    h = dict(res.history)
+    calm = _scaling_check(problem, h)
+    assert calm["kinetic_to_internal_max"] < 0.1 and not calm["warnings"]
+    # the same history with the kinetic energy raised to half the internal energy: warned
+    h["kinetic_energy_J"] = 0.5 * h["internal_energy_J"]
+    loud = _scaling_check(problem, h)
+    assert loud["kinetic_to_internal_max"] == pytest.approx(0.5)
+    assert "too aggressive" in loud["warnings"][0]
+    # an unscaled run (impact, a dynamic process by nature) is not warned
+    unscaled = dataclasses.replace(problem, scene={**problem.scene, "time": {**problem.scene["time"], "time_scale": 1.0}})
+    assert not _scaling_check(unscaled, h)["warnings"]
+    assert issubclass(ScalingWarning, UserWarning)
+
+
+def test_mass_scaling_is_reported():
+    problem = setup(scaled_plate(1.0, FEED, RPM, 2e-6, mass_scaling_dt=2.0e-7))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ScalingWarning)
+        s = run(problem, progress=False, write_frames=False).summary
+    added = problem.added_mass.sum() / problem.base_mass.sum()
+    assert added > 1.0  # 2e-7 s is several times the critical step of the 0.5 mm lattice
+    assert s["added_mass_fraction"] == pytest.approx(added) and s["mass_scale"] == pytest.approx(1 + added)
+    assert s["mass_kg"] == pytest.approx(problem.base_mass.sum() * (1 + added))
+
+
+def test_the_last_short_step_does_not_stiffen_the_tool_contact():
+    """A step cut short to land on the end time keeps the penalty stiffness of the stable step:
+    alpha m / dt^2 with the cut step would multiply the contact force by (dt / dt_cut)^2."""
+    problem = setup(scaled_plate(1.0, FEED * SCALE, RPM * SCALE, END / SCALE, adaptive=True))
+    params = material_params(problem.scene, problem.dtype)
+    res = run(problem, progress=False, write_frames=False)
+    assert res.history["thrust_N"][-1] > 0
+    ctx = make_context(problem, params)
+    step = make_step(problem.model)
+    s = res.state
+    thrust = {}
+    for left in (10.0, 1e-3):  # steps left to the end time: a full step, a 1/1000 step
+        c = dataclasses.replace(ctx, end_time=s.time + left * ctx.dt)
+        thrust[left] = float(step(c, s)[1]["thrust_N"])
+    assert thrust[10.0] > 0
+    assert thrust[1e-3] == pytest.approx(thrust[10.0], rel=1e-12)
