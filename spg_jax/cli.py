@@ -84,7 +84,7 @@ def _study(args) -> int:
         varies = parse_vary(args.vary)
         out = Path(args.out or Path("runs") / "study" / Path(args.scene).stem)
         study = run_study(args.scene, varies, preset=args.preset, overrides=args.set, precision=args.precision,
-                          out_dir=out, progress=not args.quiet)
+                          out_dir=out, progress=not args.quiet, batch=not args.no_batch)
     except SceneError as e:
         print(f"spg-jax: error: {e}", file=sys.stderr)
         return 2
@@ -119,6 +119,7 @@ def main(argv=None) -> int:
     st.add_argument("--preset", help="a preset defined by the scene")
     st.add_argument("--precision", choices=["f32", "f64"])
     st.add_argument("--out", help="output folder (default runs/study/SCENE)")
+    st.add_argument("--no-batch", action="store_true", help="run the combinations one by one even where they could be vmapped together")
     st.add_argument("--quiet", action="store_true", help="no per-run lines")
     st.set_defaults(func=_study)
     from .calibration.cli import add_parser as add_calibrate

@@ -233,13 +233,20 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
     deformation gradient relative to X^; history: material history (failure quantity).
     Returns (KernelState, new X^ [N, 3], new F [N, 3, 3]).
     """
+    n_broken_before = ks.n_broken
     if cfg.idam:
         ks = break_bonds(cfg, kp, ks, x, jax.lax.stop_gradient(failure_quantity(cfg.idam, history)))
     ops = ks.ops
     if not cfg.rebases:  # total Lagrangian with failure: same X^ and lists, new mask, F = G x
-        new_ops = _operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask, ks.n_broken > 0)
-        # an inactive particle has a zero D row: keep F = I there (no force, finite F^-1)
-        F_new = jnp.where(new_ops.weight[:, None, None] > 0, smoothed_gradient(new_ops, x), jnp.eye(3, dtype=F.dtype))
+        def rebuild(_):
+            new_ops = _operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask, ks.n_broken > 0)
+            # an inactive particle has a zero D row: keep F = I there (no force, finite F^-1)
+            F_new = jnp.where(new_ops.weight[:, None, None] > 0, smoothed_gradient(new_ops, x), jnp.eye(3, dtype=F.dtype))
+            return new_ops, F_new
+
+        # the operators only change where a bond broke: unchanged lists keep them (and F) as they are
+        broke = jnp.any(ks.n_broken != n_broken_before)
+        new_ops, F_new = jax.lax.cond(broke, rebuild, lambda _: (ops, F), None)
         return dataclasses.replace(ks, ops=new_ops), x_ref, F_new
     # an inverted particle (det F <= 0) keeps its volume: V^ det F < 0 would give NaN supports
     # (V / V0)^(1/3) and a NaN stabilization factor V^(2/3) (0 x NaN at an inactive particle)

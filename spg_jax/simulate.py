@@ -497,6 +497,93 @@ def _raise_state_error(state: State, problem: Problem):
         )
 
 
+class RunMonitor:
+    """Host side of one run: checks each chunk (non-finite values, energy balance), keeps its
+    records, and builds the history and summary at the end (``finish``).
+
+    e0: initial kinetic energy (J). The energy check covers the steps from ENERGY_CHECK_START
+    steps after loading starts (t = 0, or the first contact of a run from rest).
+    """
+
+    def __init__(self, problem: Problem, ctx: StepContext, state: State):
+        v = np.asarray(state.v, float)
+        self.problem = problem
+        self.e0 = 0.5 * float(np.sum(np.asarray(ctx.mass, float) * np.sum(v * v, axis=1)))
+        self.tol = problem.scene["output"]["energy_tolerance"]
+        self.records, self.checked, self.scale, self.loaded = [], 0, 0.0, 0
+
+    def check(self, rec, state: State, keep: bool = True):
+        """Check one chunk's records (kept in the history when ``keep``); raises SimulationError."""
+        problem = self.problem
+        rec = jax.tree_util.tree_map(np.asarray, rec)
+        if problem.model.adaptive_dt:  # drop the frozen steps past the end time
+            moved = np.concatenate([[True], np.diff(rec["time_s"]) > 0])
+            rec = {k: v[moved] for k, v in rec.items()}
+        _raise_state_error(state, problem)
+        # only this chunk's rows, carrying the energy scale (no quadratic re-check)
+        err, new_scale = energy_error(rec, self.e0, self.scale)
+        loaded = self.loaded + np.cumsum(energy_scale(rec, self.e0, self.scale) > 0)
+        err[loaded <= ENERGY_CHECK_START] = 0.0
+        worst = int(np.argmax(np.abs(err))) if err.size else 0
+        if err.size and abs(err[worst]) > self.tol:
+            v = np.linalg.norm(np.asarray(state.v, float), axis=1)
+            p = int(np.argmax(v))
+            raise SimulationError(
+                f"energy balance error {err[worst]:+.1%} at step {self.checked + worst} (t = {rec['time_s'][worst]:.4g} s) "
+                f"exceeds output.energy_tolerance = {self.tol:g}; fastest particle {p} at |v| = {v[p]:.4g} m/s: "
+                f"the run is unstable (reduce time.dt / time.safety) or energy is lost"
+            )
+        if keep:
+            self.records.append(rec)
+            self.checked += err.size
+            self.scale = new_scale
+            self.loaded = int(loaded[-1]) if loaded.size else self.loaded
+
+    def finish(self, state: State, wall: float, compile_s: float, status: str, error_msg) -> tuple[dict, dict]:
+        """(summary, history) of the run: history in physical time, tool work integrals and
+        filtered thrust and torque."""
+        problem, e0 = self.problem, self.e0
+        hist = {k: np.concatenate([r[k] for r in self.records]) for k in self.records[0]} if self.records else {}
+        checked_mask = None
+        if hist:
+            hist = {"step": np.arange(hist["time_s"].size, dtype=float), **hist}
+            hist["energy_error"] = energy_error(hist, e0)[0]
+            checked_mask = np.cumsum(energy_scale(hist, e0) > 0) > ENERGY_CHECK_START
+            hist = physical_time(hist, time_scale(problem.scene))
+            if "friction_power_W" in hist:  # work integrals of the tool (J), per step dt
+                dts = np.diff(np.concatenate([[0.0], hist["time_s"]]))
+                hist["tool_work_J"] = np.cumsum(hist["tool_power_W"] * dts)
+                hist["friction_work_J"] = np.cumsum(hist["friction_power_W"] * dts)
+            if "thrust_N" in hist and problem.scene["tool"]["filter_window"] > 0:
+                hist.update(filtered_tool_reactions(hist, problem.scene["tool"]["filter_window"]))
+        summary = summarize(problem, hist, int(state.step), wall, compile_s, status, error_msg, checked_mask, state)
+        return summary, hist
+
+
+def _write_outputs(out: Path | None, summary: dict, hist: dict) -> None:
+    from . import io
+
+    if out is None:
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    io.write_summary(out / "summary.json", summary)
+    if hist:
+        io.write_history_csv(out / "history.csv", hist)
+
+
+def _max_chunks(problem: Problem) -> int:
+    # adaptive runs: chunks until the end time; a step that collapses below 1/50 of the
+    # initial one (extreme compression, inverted particles) stops the run
+    return problem.n_steps // problem.chunk_steps * (50 if problem.model.adaptive_dt else 1)
+
+
+def _collapsed(problem: Problem, state: State) -> SimulationError:
+    return SimulationError(
+        f"time step collapsed: t = {float(state.time):.4g} s of {problem.n_steps * problem.dt:.4g} s after "
+        f"{int(state.step)} steps (the current configuration is compressed or inverted)"
+    )
+
+
 def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = True, write_frames: bool = True) -> RunResult:
     """Chunked run with host checks between chunks; writes outputs when ``out_dir`` is given."""
     from . import io  # host-side I/O only
@@ -504,8 +591,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     params = material_params(problem.scene, problem.dtype)
     ctx = make_context(problem, params)
     state = initial_state(problem, params, initial_velocity(problem))
-    v_init = np.asarray(state.v, float)
-    e0 = 0.5 * float(np.sum(np.asarray(ctx.mass, float) * np.sum(v_init * v_init, axis=1)))
+    monitor = RunMonitor(problem, ctx, state)
     out = Path(out_dir) if out_dir is not None else None
     frames = io.FrameWriter(out, "particles") if (out is not None and write_frames) else None
     ts = time_scale(problem.scene)
@@ -514,63 +600,29 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     t0 = time.perf_counter()
     compiled = run_chunk.lower(problem.model, ctx, state, n_steps=problem.chunk_steps).compile()
     compile_s = time.perf_counter() - t0
-    records = []
     bar = io.Progress(problem.n_steps, problem.n_steps * problem.dt, disable=not progress)
-    tol = problem.scene["output"]["energy_tolerance"]
-    status = "completed"
-    error_msg = None
+    status, error_msg = "completed", None
     t_run = time.perf_counter()
     end_time = problem.n_steps * problem.dt
-    # adaptive runs: chunks until the end time; a step that collapses below 1/50 of the
-    # initial one (extreme compression, inverted particles) stops the run
-    max_chunks = problem.n_steps // problem.chunk_steps * (50 if problem.model.adaptive_dt else 1)
-    checked, scale, loaded_before = 0, 0.0, 0
     try:
-        def checked_records(rec, state, keep):
-            """Host checks of one chunk (its records kept in the history when ``keep``): raises
-            on non-finite values or energy growth."""
-            rec = jax.tree_util.tree_map(np.asarray, rec)
-            if problem.model.adaptive_dt:  # drop the frozen steps past the end time
-                moved = np.concatenate([[True], np.diff(rec["time_s"]) > 0])
-                rec = {k: v[moved] for k, v in rec.items()}
-            if keep:
-                records.append(rec)
-            _raise_state_error(state, problem)
-            # check only this chunk's rows, carrying the energy scale (no quadratic re-check)
-            err, new_scale = energy_error(rec, e0, scale)
-            # the start of loading (t = 0, or the first contact of a run from rest) leaves an
-            # O(1) offset of half a step's work: check from ENERGY_CHECK_START steps after it
-            loaded = loaded_before + np.cumsum(energy_scale(rec, e0, scale) > 0)
-            err[loaded <= ENERGY_CHECK_START] = 0.0
-            worst = int(np.argmax(np.abs(err))) if err.size else 0
-            if err.size and abs(err[worst]) > tol:
-                v = np.linalg.norm(np.asarray(state.v, float), axis=1)
-                p = int(np.argmax(v))
-                raise SimulationError(
-                    f"energy balance error {err[worst]:+.1%} at step {checked + worst} (t = {rec['time_s'][worst]:.4g} s) "
-                    f"exceeds output.energy_tolerance = {tol:g}; fastest particle {p} at |v| = {v[p]:.4g} m/s: "
-                    f"the run is unstable (reduce time.dt / time.safety) or energy is lost"
-                )
-            return rec, err, new_scale, int(loaded[-1]) if loaded.size else loaded_before
-
-        for _ in range(max_chunks):
+        for _ in range(_max_chunks(problem)):
             before = state
             state, rec = compiled(ctx, state)
             regrown = 0
             while state.kernel is not None and int(state.kernel.overflow):
                 # an unstable run overflows the neighbour grid too: report the instability first
-                checked_records(rec, state, keep=False)
+                monitor.check(rec, state, keep=False)
                 if regrown == MAX_REGROW:
                     raise SimulationError(
                         f"kernel capacity still overflows after {MAX_REGROW} reallocations "
                         f"(flags {int(state.kernel.overflow)}, {_describe_kernel(problem)})")
                 problem, before = _grow_kernel(problem, int(state.kernel.overflow), before, state)
+                monitor.problem = problem
                 ctx = make_context(problem, params)
                 compiled = run_chunk.lower(problem.model, ctx, before, n_steps=problem.chunk_steps).compile()
                 state, rec = compiled(ctx, before)
                 regrown += 1
-            rec, err, scale, loaded_before = checked_records(rec, state, keep=True)
-            checked += err.size
+            monitor.check(rec, state)
             bar.update(min(int(state.step), problem.n_steps), float(state.time))
             if frames is not None and float(state.time) * ts > frames.frames[-1][0]:  # physical time
                 frames.write(float(state.time) * ts, np.asarray(state.x, float), frame_fields(problem, state))
@@ -578,43 +630,99 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
                 break
         else:
             if problem.model.adaptive_dt:
-                raise SimulationError(
-                    f"time step collapsed: t = {float(state.time):.4g} s of {end_time:.4g} s after "
-                    f"{int(state.step)} steps (the current configuration is compressed or inverted)"
-                )
+                raise _collapsed(problem, state)
     except SimulationError as e:
         status, error_msg = "failed", str(e)
     finally:
         bar.close()
         if frames is not None:
             frames.close()
-    wall = time.perf_counter() - t_run
-    hist = {k: np.concatenate([r[k] for r in records]) for k in records[0]} if records else {}
-    if hist:
-        hist = {"step": np.arange(hist["time_s"].size, dtype=float), **hist}
-        hist["energy_error"] = energy_error(hist, e0)[0]
-        checked_mask = np.cumsum(energy_scale(hist, e0) > 0) > ENERGY_CHECK_START
-        hist = physical_time(hist, ts)
-        if "friction_power_W" in hist:  # work integrals of the tool (J), per step dt
-            dts = np.diff(np.concatenate([[0.0], hist["time_s"]]))
-            hist["tool_work_J"] = np.cumsum(hist["tool_power_W"] * dts)
-            hist["friction_work_J"] = np.cumsum(hist["friction_power_W"] * dts)
-        if "thrust_N" in hist and problem.scene["tool"]["filter_window"] > 0:
-            hist.update(filtered_tool_reactions(hist, problem.scene["tool"]["filter_window"]))
-    steps_done = int(state.step)
-    summary = summarize(problem, hist, steps_done, wall, compile_s, status, error_msg,
-                        checked_mask if hist else None, state)
+    summary, hist = monitor.finish(state, time.perf_counter() - t_run, compile_s, status, error_msg)
     for w in summary["warnings"]:
         warnings.warn(w, ScalingWarning, stacklevel=2)
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        io.write_summary(out / "summary.json", summary)
-        if hist:
-            io.write_history_csv(out / "history.csv", hist)
-    result = RunResult(summary, hist, state, out)
+    _write_outputs(out, summary, hist)
     if status == "failed":
         raise SimulationError(error_msg)
-    return result
+    return RunResult(summary, hist, state, out)
+
+
+class BatchUnavailable(ValueError):
+    """Problems that cannot run as one vmapped batch (different shapes or static settings), or a
+    batch member whose kernel capacity overflowed: run them one by one."""
+
+
+def batchable(problems) -> str | None:
+    """None if ``problems`` can run as one vmapped batch, else the reason they cannot."""
+    p0 = problems[0]
+    for p in problems[1:]:
+        if p.model != p0.model:
+            return "the static model differs (material model, kernel settings or capacities, tool, probes)"
+        if p.n != p0.n or p.dtype != p0.dtype or p.chunk_steps != p0.chunk_steps:
+            return "the particle count, precision or chunk length differs"
+        if not p0.model.adaptive_dt and p.n_steps != p0.n_steps:
+            return "the number of (fixed) steps differs"
+        shapes = lambda q: [a.shape for a in jax.tree_util.tree_leaves(q.ops)]
+        if shapes(p) != shapes(p0):
+            return "the kernel arrays differ in shape"
+    return None
+
+
+def run_batch(problems, out_dirs=None) -> list:
+    """Run problems that differ only in values (material, contact, failure parameters, BC and
+    tool values) as one ``vmap``-ed batch: one compile, every chunk advances all members. Each
+    member is checked as in ``run``; a member that fails is reported (its result is the
+    SimulationError) while the others go on. Returns [RunResult | SimulationError].
+
+    Raises BatchUnavailable when the problems cannot be batched (``batchable``) or when a
+    member's kernel capacity overflows (the caller then runs them one by one with ``run``,
+    which regrows capacities).
+    """
+    reason = batchable(problems)
+    if reason:
+        raise BatchUnavailable(reason)
+    p0 = problems[0]
+    params = [material_params(p.scene, p.dtype) for p in problems]
+    ctxs = [make_context(p, prm) for p, prm in zip(problems, params)]
+    states = [initial_state(p, prm, initial_velocity(p)) for p, prm in zip(problems, params)]
+    monitors = [RunMonitor(p, c, s) for p, c, s in zip(problems, ctxs, states)]
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+    ctx, state = stack(ctxs), stack(states)
+    t0 = time.perf_counter()
+    step = jax.jit(jax.vmap(lambda c, s: run_chunk(p0.model, c, s, n_steps=p0.chunk_steps)))
+    compiled = step.lower(ctx, state).compile()
+    compile_s = time.perf_counter() - t0
+    t_run = time.perf_counter()
+    failed = [None] * len(problems)
+    done = [False] * len(problems)
+    member = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
+    for _ in range(max(_max_chunks(p) for p in problems)):
+        state, rec = compiled(ctx, state)
+        for i, p in enumerate(problems):
+            if failed[i] is not None or done[i]:
+                continue
+            s_i = member(state, i)
+            if s_i.kernel is not None and int(s_i.kernel.overflow):
+                raise BatchUnavailable(f"member {i}: kernel capacity overflow (run it alone to regrow)")
+            try:
+                monitors[i].check(member(rec, i), s_i)
+            except SimulationError as e:
+                failed[i] = e
+            done[i] = float(s_i.time) >= p.n_steps * p.dt * (1 - 1e-9)
+        if all(d or f is not None for d, f in zip(done, failed)):
+            break
+    wall = time.perf_counter() - t_run
+    results = []
+    for i, p in enumerate(problems):
+        s_i = member(state, i)
+        if failed[i] is None and not done[i]:
+            failed[i] = _collapsed(p, s_i)
+        status, msg = ("failed", str(failed[i])) if failed[i] is not None else ("completed", None)
+        # the batch's wall time is shared: each member is charged its share
+        summary, hist = monitors[i].finish(s_i, wall / len(problems), compile_s, status, msg)
+        summary["batch_size"] = len(problems)
+        _write_outputs(Path(out_dirs[i]) if out_dirs else None, summary, hist)
+        results.append(failed[i] if failed[i] is not None else RunResult(summary, hist, s_i, None))
+    return results
 
 
 MAX_REGROW = 4

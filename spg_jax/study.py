@@ -1,8 +1,11 @@
 """Parameter studies: ``spg-jax study SCENE --vary FIELD=V1,V2,... [--vary ...]``.
 
-Every combination of the varied scene fields is set up and run (``simulate.run``) one after the
-other; a run that stops (``SimulationError``) is recorded with its message and the study goes
-on. Outputs in the study folder:
+Every combination of the varied scene fields is set up; combinations that differ only in
+values (material, contact or failure parameters: same particles, capacities and static settings)
+run as one ``vmap``-ed batch (``simulate.run_batch``: one compile, all members advance together,
+which amortizes the per-step overhead that dominates small scenes on a CPU), the others one after
+the other (``simulate.run``). A run that stops (``SimulationError``) is recorded with its message
+and the study goes on. Outputs in the study folder:
 
 * ``study.csv``: one row per run: the varied values, status, wall and compile time (s), and the
   peak (and mean) of every study output;
@@ -103,11 +106,16 @@ def _label(values: dict) -> str:
     return ", ".join(f"{k}={v}" for k, v in values.items())
 
 
-def run_study(scene, varies, preset=None, overrides=None, precision=None, out_dir=None, progress=False) -> Study:
+def run_study(scene, varies, preset=None, overrides=None, precision=None, out_dir=None, progress=False,
+              batch=True) -> Study:
     """Run every combination of ``varies`` ([(field, [values])], see ``parse_vary``) on ``scene``
-    (name, path or dict) with ``preset`` and ``overrides`` (--set items) applied first."""
-    from .io import write_history_csv, write_summary
-    from .simulate import SimulationError, run, setup
+    (name, path or dict) with ``preset`` and ``overrides`` (--set items) applied first.
+
+    batch: run the combinations as one ``vmap``-ed batch when they differ only in values (same
+    particles, kernel capacities and static settings: ``simulate.batchable``), else one by one.
+    A batch whose kernel capacity overflows is rerun one by one (``run`` regrows capacities)."""
+    from .io import write_summary
+    from .simulate import BatchUnavailable, SimulationError, batchable, run, run_batch, setup
 
     if not varies:
         raise SceneError("a study needs at least one --vary FIELD=V1,V2,...")
@@ -116,27 +124,47 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
     for values in combos:  # every combination must be a valid scene before anything runs
         _check(scene, preset, overrides, values)
     out = Path(out_dir) if out_dir is not None else None
-    rows, histories, outputs, abscissa = [], [], None, "time_s"
-    for i, values in enumerate(combos):
-        sets = list(overrides or []) + _sets(values)
-        problem = setup(scene, overrides=sets, preset=preset, precision=precision)
-        if outputs is None:
-            outputs = _outputs(problem.scene)
-            abscissa = "tool_travel_m" if problem.scene["tool"]["enabled"] else "time_s"
-        run_dir = out / "runs" / f"{i:02d}" if out is not None else None
-        row = {**values}
+    problems = [setup(scene, overrides=list(overrides or []) + _sets(v), preset=preset, precision=precision) for v in combos]
+    outputs = _outputs(problems[0].scene)
+    abscissa = "tool_travel_m" if problems[0].scene["tool"]["enabled"] else "time_s"
+    run_dirs = [out / "runs" / f"{i:02d}" if out is not None else None for i in range(len(combos))]
+    results, batched = None, False
+    if batch and len(problems) > 1 and batchable(problems) is None:
         t0 = time.perf_counter()
         try:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
-                res = run(problem, run_dir, progress=progress, write_frames=False)
+                results = run_batch(problems, run_dirs)
+            batched = True
+            walls = [(time.perf_counter() - t0) / len(problems)] * len(problems)
+        except BatchUnavailable as e:  # a capacity overflow: one by one, with regrowth
+            if progress:
+                print(f"study: batch abandoned ({e}); running one by one", flush=True)
+    if results is None:
+        results, walls = [], []
+        for i, problem in enumerate(problems):
+            t0 = time.perf_counter()
+            try:
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always")
+                    results.append(run(problem, run_dirs[i], progress=False, write_frames=False))
+            except SimulationError as e:
+                results.append(e)
+            walls.append(time.perf_counter() - t0)
+            if progress:
+                print(f"study {i + 1}/{len(combos)} {_label(combos[i])}: {walls[-1]:.1f} s", flush=True)
+    rows, histories = [], []
+    for i, (values, problem, res) in enumerate(zip(combos, problems, results)):
+        row = {**values}
+        if isinstance(res, SimulationError):
+            summary, hist = _read_back(run_dirs[i]), None
+            row["status"] = f"failed: {res}"
+        else:
             summary, hist = res.summary, res.history
             row["status"] = "completed"
-            row["warnings"] = "; ".join(str(w.message) for w in caught)
-        except SimulationError as e:
-            summary, hist = _read_back(run_dir), None
-            row["status"] = f"failed: {e}"
-        row["wall_s"] = time.perf_counter() - t0
+        row["warnings"] = "; ".join(summary.get("warnings", [])) if summary else ""
+        row["batched"] = batched
+        row["wall_s"] = walls[i]
         row["compile_s"] = summary.get("compile_s", float("nan")) if summary else float("nan")
         row["n_particles"] = problem.n
         for name in outputs:
@@ -145,8 +173,6 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
             row[f"mean_{name}"] = float(np.mean(y)) if y is not None and y.size else float("nan")
         rows.append({**row, "summary": summary})
         histories.append(hist)
-        if progress:
-            print(f"study {i + 1}/{len(combos)} {_label(values)}: {row['status'][:60]}, {row['wall_s']:.1f} s", flush=True)
     study = Study([{k: v for k, v in r.items() if k != "summary"} for r in rows], histories, outputs, abscissa, out)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -221,7 +247,7 @@ def plot_study(study: Study) -> list[Path]:
     return paths
 
 
-_NOT_VARIED = {"status", "warnings", "wall_s", "compile_s", "n_particles"}
+_NOT_VARIED = {"status", "warnings", "batched", "wall_s", "compile_s", "n_particles"}
 
 
 def _on_grid(x, y, grid):

@@ -35,6 +35,15 @@ def test_a_bad_combination_is_refused_before_anything_runs(tmp_path):
 def test_yield_study_thrust_grows_with_the_yield_stress(tmp_path):
     study = run_study(plate(), parse_vary(["material.A=2.0e8,4.0e8"]), out_dir=tmp_path)
     assert [r["status"] for r in study.rows] == ["completed", "completed"]
+    assert all(r["batched"] for r in study.rows)  # values only: one vmapped batch
+    # the batch computes what one-by-one runs compute: vmap batches the same operations, but the
+    # batched reductions may sum in another order; that round-off (1e-16) grows through the
+    # contact over 1,200 steps to 1.2e-10 (measured), so 1e-8 (a mixed-up member would be O(1))
+    alone = run_study(plate(), parse_vary(["material.A=2.0e8,4.0e8"]), batch=False)
+    assert not any(r["batched"] for r in alone.rows)
+    for hb, ha in zip(study.histories, alone.histories):
+        np.testing.assert_allclose(hb["thrust_N"], ha["thrust_N"], rtol=1e-8, atol=1e-9)
+        np.testing.assert_allclose(hb["internal_energy_J"], ha["internal_energy_J"], rtol=1e-8, atol=1e-15)
     low, high = (r["peak_thrust_filtered_N"] for r in study.rows)
     # a plastic indentation carries a load proportional to the flow stress (hardness ~ 3 sigma_y):
     # doubling A at most doubles the thrust; the elastic part of the response and the hardening
@@ -47,6 +56,12 @@ def test_yield_study_thrust_grows_with_the_yield_stress(tmp_path):
         assert (tmp_path / f"{name}.png").stat().st_size > 0
     assert (tmp_path / "runs" / "00" / "history.csv").is_file()
     assert np.isfinite([r["wall_s"] for r in study.rows]).all()
+
+
+def test_shape_changing_variations_run_one_by_one():
+    from spg_jax.simulate import batchable, setup
+    problems = [setup(plate(), overrides=[f"geometry.spacing={h}"]) for h in (0.5e-3, 1.0e-3)]
+    assert "particle count" in batchable(problems)
 
 
 def test_study_command_line_reports_a_bad_field(capsys):
