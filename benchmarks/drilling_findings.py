@@ -7,7 +7,7 @@ script can be stopped and resumed. The report (``--report``, default docs/drilli
 lists peak and mean filtered thrust and torque, their change against the base run, run times,
 and checks each finding. Machine, precision and device are stated in it.
 
-    python benchmarks/drilling_findings.py [--only base m1 ...] [--report docs/drilling_findings.md]
+    python benchmarks/drilling_findings.py [--only base m1 ...] [--report docs/drilling_findings.md] [--report-only]
 """
 from __future__ import annotations
 
@@ -32,6 +32,13 @@ def box(half_width: float) -> list[str]:
     return sets
 
 
+def disk(radius: float) -> list[str]:
+    """Overrides for the whole disk (radius in m) clamped at its perimeter, as in the test."""
+    rim = f'{{cylinder={{axis="z",center=[0.0,0.0],r_min={radius - 0.05e-3!r},r_max=1.0}}}}'
+    return ['geometry.shape="cylinder"', f"geometry.radius={radius!r}", "geometry.length=1.5e-3",
+            'geometry.axis="z"', "geometry.base=[0.0,0.0,-1.5e-3]"] + [f"bc.{i}.set={rim}" for i in range(4)]
+
+
 # name -> (overrides, group, label). The quick preset: 0.5 mm, SMSTEP 30, time_scale 1600,
 # mass_scaling_dt 1.2e-6 s, m2, COF 0.2 (DC = 0: mu = tool.FS), FS 0.4, DX 1.6, 12 x 12 mm.
 VARIANTS = {
@@ -44,6 +51,7 @@ VARIANTS = {
     "dx18": (["spg.DX=1.8", "spg.DY=1.8", "spg.DZ=1.8"], "DX", "DX 1.8"),
     "plate15": (box(7.5e-3), "boundary", "plate 15 x 15 mm"),
     "plate9": (box(4.5e-3), "boundary", "plate 9 x 9 mm"),
+    "disk18": (disk(9.0e-3), "boundary", "whole 18 mm disk, perimeter clamped"),
     "ts800": (["time.time_scale=800.0"], "time scaling", "time_scale 800"),
     "ts3200": (["time.time_scale=3200.0"], "time scaling", "time_scale 3200"),
     "ms06": (["time.mass_scaling_dt=0.6e-6"], "mass scaling", "mass_scaling_dt 0.6 us"),
@@ -76,12 +84,24 @@ def run_variant(name: str, root: Path) -> dict | None:
     return summary
 
 
+def partial(run_dir: Path, summary: dict) -> dict:
+    """Summary of a run that stopped, with the drilling analysis of the history it wrote."""
+    from spg_jax.analysis import drilling
+    from spg_jax.simulate import filtered_tool_reactions
+
+    h = read_history_csv(run_dir / "history.csv")
+    if "thrust_filtered_N" not in h:
+        h.update(filtered_tool_reactions(h, 1e-4))
+    return {**summary, **drilling({}, h)}
+
+
 def change(s: dict, base: dict, key: str) -> float:
     return s[key] / base[key] - 1.0
 
 
 def report(root: Path, path: Path, summaries: dict) -> None:
     base = summaries.get("base")
+    failures = []
     lines = [
         "# Friction drilling: the paper's findings, scaling and boundary effects (quick preset)",
         "",
@@ -93,19 +113,26 @@ def report(root: Path, path: Path, summaries: dict) -> None:
         "| variant | peak thrust (N) | vs base | mean thrust (N) | peak torque (N m) | vs base | max eps_p | KE/IE max | energy error | steps | run s |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for name, s in summaries.items():
+    for name, s in list(summaries.items()):
+        if s is not None and "peak_thrust_filtered_N" not in s and (root / name / "history.csv").is_file():
+            s = summaries[name] = partial(root / name, s)  # a run that stopped: its curves up to there
         if s is None or "peak_thrust_filtered_N" not in s:
             lines.append(f"| {VARIANTS[name][2]} | failed: {s.get('error') if s else 'no result'} |||||||||")
             continue
+        if s.get("status") == "failed":
+            failures.append(f"- {VARIANTS[name][2]}: stopped at {s['final_travel_mm']:.2f} mm of travel: {s['error']}")
         dt = f"{change(s, base, 'peak_thrust_filtered_N'):+.1%}" if base and name != "base" else ""
         dq = f"{change(s, base, 'peak_torque_filtered_Nm'):+.1%}" if base and name != "base" else ""
         lines.append(
             f"| {VARIANTS[name][2]} | {s['peak_thrust_filtered_N']:.0f} | {dt} | {s['mean_thrust_filtered_N']:.0f} | "
             f"{s['peak_torque_filtered_Nm']:.3f} | {dq} | {s['max_eps_p']:.2f} | {s['kinetic_to_internal_max']:.1e} | "
             f"{s['energy_error']:.3f} | {s['n_steps']} | {s['wall_s']:.0f} |")
+    if failures:
+        lines += ["", "Runs that stopped (their peaks are over the travel they reached):", ""] + failures
     lines += ["", "## Findings", ""]
     ok = lambda b: "yes" if b else "**no**"
-    got = {k: v for k, v in summaries.items() if v is not None and "peak_thrust_filtered_N" in v}
+    got = {k: v for k, v in summaries.items()
+           if v is not None and "peak_thrust_filtered_N" in v and v.get("status") != "failed"}
     if base and "m1" in got and "cof015" in got:
         dm, dc = abs(change(got["m1"], base, "peak_thrust_filtered_N")), abs(change(got["cof015"], base, "peak_thrust_filtered_N"))
         lines.append(f"- Thrust changes much more between m1 and m2 ({dm:.1%}) than between COF 0.15 and 0.20 ({dc:.1%}): {ok(dm > 2 * dc)}")
@@ -116,6 +143,16 @@ def report(root: Path, path: Path, summaries: dict) -> None:
         if base and name in got:
             a, b = change(got[name], base, "peak_thrust_filtered_N"), change(got[name], base, "peak_torque_filtered_Nm")
             lines.append(f"- {VARIANTS[name][2]} vs base: peak thrust {a:+.1%}, peak torque {b:+.1%}; both within 10 %: {ok(max(abs(a), abs(b)) < 0.1)}")
+    for name in ("fs07", "smstep5", "smstep15", "dx18"):
+        if name in summaries and name not in got and summaries[name] is not None:
+            lines.append(f"- {VARIANTS[name][2]}: not compared (the run stopped, see above)")
+    if "ts3200" in got and "ms24" in got:
+        a, b = got["ts3200"], got["ms24"]
+        worst = max(abs(a[k] / b[k] - 1) for k in ("peak_thrust_filtered_N", "peak_torque_filtered_Nm", "energy_error"))
+        lines.append(f"- time_scale x 2 and added mass x 4 are the same model (m d2x/dt2 is invariant, the rate term "
+                     f"sees the physical rate in both, the steps are the same): peaks and energy error agree to "
+                     f"{worst:.1e} relative (round-off grown through 1,700 steps of contact; < 1e-4), same step count: {ok(worst < 1e-4 and a['n_steps'] == b['n_steps'])} "
+                     f"(a consistency check of the two scalings)")
     if base:
         lines.append(f"- Peak effective plastic strain {base['max_eps_p']:.2f} exceeds FS = 0.4 (the paper: 0.7 or more): {ok(base['max_eps_p'] > 0.4)}")
         lines.append(f"- Mass error of the base run: {base['mass_error']:g} (no particle is removed)")
@@ -140,12 +177,19 @@ def main():
     ap.add_argument("--only", nargs="+", choices=sorted(VARIANTS), help="run only these variants")
     ap.add_argument("--out", default="runs/drilling_findings")
     ap.add_argument("--report", default="docs/drilling_findings.md")
+    ap.add_argument("--report-only", action="store_true", help="write the report from the runs already in --out")
     args = ap.parse_args()
     root = Path(args.out)
     names = ["base"] + [n for n in (args.only or VARIANTS) if n != "base"]  # the reference first
     summaries = {}
     for name in names:
+        if args.report_only:
+            if (root / name / "summary.json").is_file():
+                summaries[name] = json.loads((root / name / "summary.json").read_text())
+            continue
         summaries[name] = run_variant(name, root)
+        report(root, Path(args.report), summaries)
+    if args.report_only:
         report(root, Path(args.report), summaries)
 
 

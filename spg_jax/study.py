@@ -115,7 +115,7 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
     particles, kernel capacities and static settings: ``simulate.batchable``), else one by one.
     A batch whose kernel capacity overflows is rerun one by one (``run`` regrows capacities)."""
     from .io import write_summary
-    from .simulate import BatchUnavailable, SimulationError, batchable, run, run_batch, setup
+    from .simulate import BatchUnavailable, ScalingWarning, SimulationError, batchable, run, run_batch, setup
 
     if not varies:
         raise SceneError("a study needs at least one --vary FIELD=V1,V2,...")
@@ -132,9 +132,7 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
     if batch and len(problems) > 1 and batchable(problems) is None:
         t0 = time.perf_counter()
         try:
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                results = run_batch(problems, run_dirs)
+            results = run_batch(problems, run_dirs)
             batched = True
             walls = [(time.perf_counter() - t0) / len(problems)] * len(problems)
         except BatchUnavailable as e:  # a capacity overflow: one by one, with regrowth
@@ -145,8 +143,8 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
         for i, problem in enumerate(problems):
             t0 = time.perf_counter()
             try:
-                with warnings.catch_warnings(record=True) as caught:
-                    warnings.simplefilter("always")
+                with warnings.catch_warnings():  # a scaling warning is in the run's summary and row
+                    warnings.simplefilter("ignore", ScalingWarning)
                     results.append(run(problem, run_dirs[i], progress=False, write_frames=False))
             except SimulationError as e:
                 results.append(e)
