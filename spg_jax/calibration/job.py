@@ -30,7 +30,7 @@ A job file::
     shape_gamma = 1.0   # shape: soft-min temperature, in squared (normalized) sample spacings
 
     [[parameter]]
-    name = "material.A" # any scene field path
+    name = "material.A" # a scene field path, or tool.COF (sets tool.FS = tool.FD; see calibration.forward)
     start = 2.8e8
     lower = 1.0e8       # bounds: start must lie strictly inside
     upper = 6.0e8
@@ -322,11 +322,18 @@ def _parse_loss(raw: dict, where: str) -> LossSpec:
 _SECTION_PARSERS = {"gradient": _parse_gradient, "optimizer": _parse_optimizer, "loss": _parse_loss}
 
 
+# parameter names that are no scene field but a shorthand the forward model expands -> unit
+# (tool.COF: one Coulomb friction coefficient, sets tool.FS = tool.FD; calibration.forward)
+PARAMETER_ALIASES = {"tool.COF": "-"}
+
+
 def _schema_unit(name: str) -> str | None:
-    """Unit of a scene field from the scene schema; None when the section is not in the schema.
-    Raises JobError for an unknown key of a known section."""
+    """Unit of a scene field from the scene schema (or of an alias, ``PARAMETER_ALIASES``); None
+    when the section is not in the schema. Raises JobError for an unknown key of a known section."""
     from ..scene import SECTIONS
 
+    if name in PARAMETER_ALIASES:
+        return PARAMETER_ALIASES[name]
     sec, _, key = name.partition(".")
     if sec not in SECTIONS:
         return None

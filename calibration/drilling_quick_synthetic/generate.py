@@ -1,0 +1,155 @@
+"""Generate the synthetic drilling targets of this folder with spg-jax itself.
+
+Runs the calibration forward model (``spg_jax.calibration.forward``: the same host set-up and
+fixed steps a fit of ``job.toml`` uses) of the built-in ``drilling`` scene, preset ``quick``,
+at the true values ``TRUE``, and writes
+
+* ``target.csv``: travel_mm, time_s (physical), thrust_N, torque_N_m at every time step;
+* ``target_noise5.csv``: the same with Gaussian noise of 5 % of each curve's RMS (over the job's
+  range) added to thrust and torque (seed ``SEED``);
+* ``job.toml``: the job fitting material.A and tool.COF from 30 % off (``START``);
+* ``scene.json``: the validated scene the targets come from (preset and overrides applied), so
+  that a change of the built-in scene shows (the slow recovery test skips until regenerated).
+
+    python calibration/drilling_quick_synthetic/generate.py            # this folder (2 mm travel)
+    python calibration/drilling_quick_synthetic/generate.py --out /tmp/short \
+        --set time.end_time=0.36 --set "tool.origin=[2.5e-4, 2.5e-4, -3.2e-4]"   # a shorter variant
+
+``--set`` replaces or adds scene overrides (as ``spg-jax run --set``); ``--range LO HI`` (mm)
+sets the job's abscissa window (default: from the first contact to the end of the run).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+SCENE, PRESET = "drilling", "quick"
+# the quick preset's full plunge is 3.6 s (6 mm); this data set stops at 1.2 s = 2.0 mm of travel
+# (feed 100 mm/min), past the tip's piercing of the 1.5 mm plate (see README.md)
+OVERRIDES = {"time.end_time": 1.2, "time.dt": 8.0e-7}
+TRUE = {"material.A": 205.0e6, "tool.COF": 0.2}          # aisi304_m2 yield, the paper's COF
+START = {"material.A": 266.5e6, "tool.COF": 0.14}       # +30 %, -30 %
+BOUNDS = {"material.A": (1.0e8, 5.0e8), "tool.COF": (0.05, 0.6)}
+UNITS = {"material.A": "Pa", "tool.COF": "-"}
+RANGE_MM = (0.2, 2.0)       # job window of this folder's variant (first contact at 0.1 mm)
+NOISE, SEED = 0.05, 5
+FILTER_WINDOW = 1.0e-4      # m: moving average over 0.1 mm of travel (the scene's tool.filter_window)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(float(v)) if isinstance(v, float) else repr(v)
+
+
+def job_text(overrides: dict, range_m: tuple) -> str:
+    """job.toml for these targets (scene overrides, abscissa window in m)."""
+    ov = ", ".join(f'"{k}" = {_toml_value(v)}' for k, v in overrides.items())
+    lines = [
+        "# Written by generate.py (edits here are lost when it runs again): fit material.A and tool.COF",
+        "# of the quick drilling preset, started 30 % off, to targets spg-jax generated at",
+        f"# material.A = {TRUE['material.A']:g} Pa, tool.COF = {TRUE['tool.COF']:g} (see README.md).",
+        'name = "drilling_quick_synthetic"',
+        f'scene = "{SCENE}"',
+        f'preset = "{PRESET}"',
+        f"overrides = {{ {ov} }}",
+        "",
+        "[gradient]",
+        'mode = "auto"       # 2 parameters: forward mode',
+        "",
+        "[optimizer]",
+        'method = "lbfgs"',
+        "max_iter = 30",
+        "",
+        "[loss]",
+        'metric = "mse"',
+        'normalize = "rms"',
+    ]
+    for n in TRUE:
+        lines += ["", "[[parameter]]", f'name = "{n}"', f"start = {START[n]!r}",
+                  f"lower = {BOUNDS[n][0]!r}", f"upper = {BOUNDS[n][1]!r}", f'unit = "{UNITS[n]}"']
+    lines += [
+        "", "[[target]]", 'name = "synthetic"', 'file = "target.csv"', 'abscissa = "travel_mm"',
+        'curves = { thrust = "thrust_N", torque = "torque_N_m" }',
+        f"range = [{range_m[0]!r}, {range_m[1]!r}]   # m of tool travel",
+        "points = 200",
+        f'filter = {{ kind = "moving_average", window = {FILTER_WINDOW!r} }}   # m', "",
+    ]
+    return "\n".join(lines)
+
+
+def write_csv(path: Path, travel, t, thrust, torque, note: str) -> None:
+    table = np.stack([np.asarray(travel) * 1e3, np.asarray(t), np.asarray(thrust), np.asarray(torque)], axis=1)
+    header = (f"# {note}\n# spg-jax drilling --preset quick, forward model of spg_jax.calibration.forward at "
+              f"material.A = {TRUE['material.A']:g} Pa, tool.COF = {TRUE['tool.COF']:g}\n"
+              "travel_mm,time_s,thrust_N,torque_N_m")
+    np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.10e")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default=str(HERE), help="output folder (default: this folder)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="scene override")
+    p.add_argument("--range", nargs=2, type=float, metavar=("LO", "HI"), help="job window, mm of travel")
+    args = p.parse_args(argv)
+
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    from spg_jax.calibration.forward import make_scene_forward
+    from spg_jax.calibration.job import ParameterSpec
+    from spg_jax.scene import load_scene, parse_override
+
+    overrides = dict(OVERRIDES)
+    overrides.update(parse_override(s) for s in args.set)
+    params = [ParameterSpec(n, TRUE[n], *BOUNDS[n], UNITS[n]) for n in TRUE]
+    t0 = time.perf_counter()
+    fwd = make_scene_forward(SCENE, params, ["thrust", "torque"], "travel", PRESET, overrides)
+    print(f"{fwd} (set-up and start check {time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    theta = {n: jnp.asarray(v) for n, v in TRUE.items()}
+    t0 = time.perf_counter()
+    state, rec = jax.block_until_ready(jax.jit(fwd.run)(theta))
+    print(f"forward run: {time.perf_counter() - t0:.1f} s (with compilation)", file=sys.stderr)
+    if any(int(f) for f in fwd.flags(state)):
+        raise SystemExit(f"the run is not usable (error, overflow flags {[int(f) for f in fwd.flags(state)]})")
+    # exactly the forward's curves: travel, and the physical time t^n x time_scale of each step
+    travel, thrust, torque = (np.asarray(rec[k]) for k in ("tool_travel_m", "thrust_N", "torque_Nm"))
+    t = np.asarray(rec["t_n"]) * fwd.time_scale
+    if args.range:
+        lo, hi = args.range[0] * 1e-3, args.range[1] * 1e-3
+    elif Path(args.out).resolve() == HERE and not args.set:
+        lo, hi = RANGE_MM[0] * 1e-3, RANGE_MM[1] * 1e-3  # clipped to the run below
+    else:  # from the first contact (rounded down to 0.01 mm) to the end
+        first = travel[np.argmax(thrust > 0)]
+        lo, hi = math.floor(first * 1e5) / 1e5, math.floor(travel[-1] * 1e5) / 1e5
+    lo, hi = max(lo, float(travel[0])), math.floor(min(hi, float(travel[-1])) * 1e5) / 1e5
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "target.csv", travel, t, thrust, torque, "synthetic, noise-free")
+    rng = np.random.default_rng(SEED)
+    win = (travel >= lo) & (travel <= hi)
+    noisy = [y + NOISE * np.sqrt(np.mean(y[win] ** 2)) * rng.standard_normal(y.size) for y in (thrust, torque)]
+    write_csv(out / "target_noise5.csv", travel, t, *noisy,
+              f"synthetic with Gaussian noise of {NOISE:.0%} of each curve's RMS over [{lo * 1e3:g}, {hi * 1e3:g}] mm, seed {SEED}")
+    (out / "job.toml").write_text(job_text(overrides, (lo, hi)), encoding="utf-8")
+    scene = {k: v for k, v in load_scene(SCENE, overrides, PRESET).items() if k != "preset"}
+    (out / "scene.json").write_text(json.dumps(scene, indent=1) + "\n", encoding="utf-8")
+    print(f"wrote {out}/target.csv, target_noise5.csv, job.toml, scene.json: {travel.size} steps, travel "
+          f"{travel[0] * 1e3:.3f}..{travel[-1] * 1e3:.3f} mm, peak thrust {thrust.max():.4g} N, peak torque "
+          f"{torque.max():.4g} N m, window [{lo * 1e3:g}, {hi * 1e3:g}] mm", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

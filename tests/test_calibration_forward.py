@@ -1,0 +1,384 @@
+"""The simulator's forward model for calibration jobs (``spg_jax.calibration.forward``).
+
+Default suite (float64, conftest):
+
+* issue 5: d(mean torque)/d(COF) and d(mean thrust)/d(yield A) of a short drilling run (the
+  quick preset, tip started just clear of the plate's particles, 0.3 mm of travel, 210 fixed
+  steps in 7 Eulerian kernel intervals with bond checks) in forward mode, against central
+  finite differences;
+* issue 6: the gradient of a calibration loss (thrust and torque, mse) with respect to A and
+  COF through ``calibrate``'s compiled gradient in forward and in reverse mode (checkpointed
+  scan), against central differences, and the two modes against each other; on the tiny
+  clamped plate of ``test_tool_step`` (243 particles, 390 steps: the reverse compile of the
+  drilling step with kernel updates takes ~4 min on 2 cores, so the drilling version is slow);
+* the time abscissa (physical time of a sped-up run), the refusal of unfittable fields and
+  the job checks of ``make_forward``.
+
+Slow (``-m slow``): the drilling loss gradient in both modes, and the recovery of A and COF
+from 30 % off on the data set ``calibration/drilling_quick_synthetic`` (noise-free within 2 %,
+5 % noise within 5 %, <= 30 iterations). ``SPG_CALIB_DATASET=DIR`` runs the recovery on another
+folder written by that data set's ``generate.py`` (e.g. a shorter variant).
+
+Compiled functions are shared through module-scoped fixtures (one set-up and one compile per
+forward and mode).
+"""
+import dataclasses
+import json
+import os
+import time
+import tomllib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from spg_jax.calibration import JobError, calibrate, load_job, make_forward, make_objective
+from spg_jax.calibration import cli as calib_cli
+from spg_jax.calibration import optimize
+from spg_jax.calibration.forward import SimulatorForward, fittable_fields, make_scene_forward
+from spg_jax.calibration.job import ParameterSpec
+from spg_jax.scene import load_scene
+
+REPO = Path(__file__).resolve().parents[1]
+DATASET = Path(os.environ.get("SPG_CALIB_DATASET", REPO / "calibration" / "drilling_quick_synthetic"))
+
+TRUE = {"material.A": 205.0e6, "tool.COF": 0.2}
+START = {"material.A": 266.5e6, "tool.COF": 0.14}        # +30 %, -30 %
+BOUNDS = {"material.A": (1.0e8, 5.0e8), "tool.COF": (0.05, 0.6)}
+UNITS = {"material.A": "Pa", "tool.COF": "-"}
+
+
+# PIECEWISE: the forward is smooth between small jumps. The stabilization stiffness of a particle
+# switches between its elastic value and the plastic tangent (integrate.material_update: scale
+# H / (3 G + H) while it yields, 1 while elastic), and in the drilling run bonds break and the
+# kernel is rebuilt; in discrete time the step at which a particle switches is an integer
+# function of the parameters, so the curves jump (by ~1e-6 of their size here) where it
+# changes. The AD gradient is the exact derivative of the smooth pieces (what a gradient-based
+# fit can use); a difference quotient agrees with it only when its interval holds no jump, so
+# the steps below are small, with round-off still far below the tolerances.
+
+
+def specs(values):
+    return [ParameterSpec(n, values[n], *BOUNDS[n], UNITS[n]) for n in TRUE]
+
+
+def theta(values):
+    return {n: jnp.asarray(v) for n, v in values.items()}
+
+
+# ----------------------------------------------------------------------------- scenes
+
+# Short drilling run: the quick preset with the settings the test relies on pinned (the preset
+# is being tuned). The scene's plate is a box lattice with a particle on the tool axis; the
+# test moves the axis half a spacing off it in x and y, between four top particles at r =
+# 0.354 mm (so friction makes torque), and starts the 90° tip cone 0.32 mm below the top face:
+# clear of them by 0.034 mm of travel. The run stops at 0.3 mm: 210 steps of 1.07 us (model
+# time), 7 Eulerian kernel intervals with bond checks.
+DRILL_FEED = 1.6667e-3  # m/s, the scene's tool.feed
+DRILL_OVERRIDES = {
+    "geometry.spacing": 0.5e-3, "time.time_scale": 800.0, "time.mass_scaling_dt": 1.2e-6, "spg.SMSTEP": 30,
+    "spg.capacity_headroom": 1.25, "tool.origin": [2.5e-4, 2.5e-4, -3.2e-4], "time.end_time": 0.3e-3 / DRILL_FEED,
+}
+
+# The clamped plate of test_tool_step with the tool axis between four particles (lever arm
+# 0.354 mm, so friction makes torque), its tip 0.32 mm below the top face (contact after
+# 0.034 mm), sped up 4 x (time.time_scale: model feed 5 m/s, physical 1.25 m/s). It stops at
+# 0.16 mm of travel: beyond ~0.17 mm the coarse total-Lagrangian plate under the spinning tip
+# turns chaotic (a 1e-13 change of A grows to 1e-3 of the thrust by 0.3 mm), where no
+# derivative describes a finite difference; up to 0.16 mm the response stays linear (1e-13 ->
+# 7e-14, 1e-6 -> 7e-7 of the thrust).
+PLATE_TOML = """
+name = "press_offset"
+[geometry]
+shape = "box"
+lo = [-0.002, -0.002, -0.001]
+hi = [0.002, 0.002, 0.0]
+spacing = 0.5e-3
+[material]
+library = "aisi304_m2"
+model = "johnson_cook"
+[spg]
+total_lagrangian = true
+[tool]
+enabled = true
+origin = [2.5e-4, 2.5e-4, -3.2e-4]
+feed = 1.25
+rpm = 7500.0
+[[bc]]
+name = "base"
+set = { plane = { axis = "z", value = -0.001 } }
+fixed = ["x", "y", "z"]
+[time]
+end_time = 1.28e-4
+time_scale = 4.0
+"""
+PLATE_FEED, PLATE_TS = 1.25, 4.0
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    d = tmp_path_factory.mktemp("calib_forward")
+    (d / "plate.toml").write_text(PLATE_TOML)
+    return d
+
+
+@pytest.fixture(scope="module")
+def drill():
+    """(forward, jitted primal) of the short drilling run, parameters A and COF."""
+    fwd = make_scene_forward("drilling", specs(TRUE), ["thrust", "torque"], "travel", "quick", DRILL_OVERRIDES,
+                             check=False)
+    return fwd, jax.jit(fwd)
+
+
+@pytest.fixture(scope="module")
+def plate(folder):
+    """(forward, jitted primal) of the plate, parameters A and COF, against tool travel."""
+    fwd = make_scene_forward(str(folder / "plate.toml"), specs(TRUE), ["thrust", "torque"], "travel", check=False)
+    return fwd, jax.jit(fwd)
+
+
+def plate_job(folder, target="plate_target.csv", **changes):
+    job = {
+        "name": "plate", "scene": "plate.toml",
+        "parameter": [{"name": n, "start": START[n], "lower": BOUNDS[n][0], "upper": BOUNDS[n][1], "unit": UNITS[n]}
+                      for n in TRUE],
+        # the first contact is at 0.034 mm; torque in N mm to exercise the unit conversion
+        "target": [{"name": "press", "file": target, "abscissa": "travel_mm", "range": [4.0e-5, 1.55e-4],
+                    "points": 100, "curves": {"thrust": "thrust_N", "torque": "torque_N_mm"}}],
+        "optimizer": {"method": "lbfgs", "max_iter": 30},
+    }
+    job.update(changes)
+    return job
+
+
+@pytest.fixture(scope="module")
+def plate_target(folder, plate):
+    """Target CSV of the plate at the true values (every step)."""
+    _, f = plate
+    c = f(theta(TRUE))
+    x, thrust = (np.asarray(a) for a in c["thrust"])
+    torque = np.asarray(c["torque"][1])
+    np.savetxt(folder / "plate_target.csv", np.stack([x * 1e3, thrust, torque * 1e3], 1), delimiter=",",
+               header="travel_mm,thrust_N,torque_N_mm", comments="")
+    return c
+
+
+# ----------------------------------------------------------------------------- issue 5
+
+
+def test_drilling_torque_and_thrust_gradients_match_finite_differences(drill):
+    """d(mean torque)/d(COF) and d(mean thrust)/d(A) of the short drilling run, forward mode."""
+    fwd, f = drill
+    assert fwd.n_steps == 210 and fwd.unit_steps == 30 and fwd.model.kernel.idam == 1
+    assert not fwd.model.adaptive_dt  # the forward runs at the set-up's fixed step
+
+    def means(curves):
+        return jnp.stack([jnp.mean(curves["thrust"][1]), jnp.mean(curves["torque"][1])])
+
+    A0, mu0 = TRUE["material.A"], TRUE["tool.COF"]
+    c0 = f(theta(TRUE))
+    x = np.asarray(c0["thrust"][0])
+    assert x[0] == 0.0 and np.all(np.diff(x) > 0) and x[-1] == pytest.approx(0.3e-3, rel=0.01)
+    thrust = np.asarray(c0["thrust"][1])
+    assert np.all(np.isfinite(thrust))
+    assert np.all(thrust[x < 0.03e-3] == 0.0) and np.all(thrust[x > 0.04e-3] > 0.0)  # contact from 0.034 mm
+    assert thrust[-1] > 100.0 and np.asarray(c0["torque"][1])[-1] > 0.0  # the tip is in the plate
+    jac = jax.jit(jax.jacfwd(lambda a, mu: means(fwd({"material.A": a, "tool.COF": mu})), argnums=(0, 1)))
+    dA, dmu = (np.asarray(j) for j in jac(jnp.asarray(A0), jnp.asarray(mu0)))
+    # central differences with relative steps 1e-6. The run is piecewise smooth with small jumps
+    # (PIECEWISE above): steps of 1e-4 .. 1e-3 can straddle one (at the start values of the fit,
+    # A +30 % and COF -30 %, they gave errors of 1e-2 .. 1), 1e-5 .. 1e-7 found none there. At
+    # 1e-6, truncation ~ C (h/θ)^2 ~ 1e-11 (C ~ 24 from the h^2 error 2.4e-5 measured at 1e-3 on
+    # a smooth stretch), round-off ~ 1e-13 / (h/θ · θ q'/q) ~ 1e-7 (the run's relative rounding
+    # ~1e-13 over the step and the elasticity θ q'/q ~ 0.5): both far below the 1e-3 asked for
+    hA, hm = 1e-6 * A0, 1e-6 * mu0
+    fd_A = (means(f(theta({**TRUE, "material.A": A0 + hA}))) - means(f(theta({**TRUE, "material.A": A0 - hA})))) / (2 * hA)
+    fd_mu = (means(f(theta({**TRUE, "tool.COF": mu0 + hm}))) - means(f(theta({**TRUE, "tool.COF": mu0 - hm})))) / (2 * hm)
+    assert dA[0] > 0          # a higher yield stress: more thrust
+    assert dmu[1] > 0         # more friction: more torque
+    np.testing.assert_allclose(dA[0], float(fd_A[0]), rtol=1e-3)   # d thrust / d A
+    np.testing.assert_allclose(dmu[1], float(fd_mu[1]), rtol=1e-3)  # d torque / d COF
+    # the cross terms too
+    np.testing.assert_allclose(dA[1], float(fd_A[1]), rtol=1e-3)
+    np.testing.assert_allclose(dmu[0], float(fd_mu[0]), rtol=1e-3)
+
+
+# ----------------------------------------------------------------------------- issue 6
+
+
+@pytest.fixture(scope="module")
+def plate_objective(folder, plate, plate_target):
+    fwd, _ = plate
+    job = load_job(plate_job(folder), folder=folder)
+    return make_objective(job, fwd)
+
+
+def test_loss_gradient_forward_and_reverse_match_finite_differences(plate_objective):
+    """∇_u L of calibrate's compiled gradient (u: the optimizer's scaled parameters, θ = lo +
+    (hi - lo) sigmoid(u), so ∂L/∂u_i = ∂L/∂θ_i dθ_i/du_i: one per fitted parameter) in forward
+    and reverse mode, against central differences of the loss in u."""
+    obj, data = plate_objective
+    u = jnp.asarray(obj.space.scaled([START[n] for n in obj.space.names]))
+    v_f, g_f = optimize._value_and_grad(obj, "forward", data, u)
+    v_r, g_r = optimize._value_and_grad(obj, "reverse", data, u)
+    loss = jax.jit(obj.loss)
+    # h = 1e-6 in u (θ steps of 3.6e-7 of A, 4.6e-7 of COF, relative): truncation ~h^2 |L'''| /
+    # (6 |L'|) ~ 1e-12, round-off ~1e-13 L / (h |∂L/∂u|) ~ 4e-7 for A (L = 0.015, ∂L/∂u_A =
+    # -3.5e-3; the run's relative rounding ~1e-13), so 1e-4 bounds both. Larger steps straddle
+    # jumps of the piecewise smooth run (PIECEWISE): with h = 1e-4 the difference quotient in A
+    # was 6.6 x the derivative, with 1e-5 60 x (COF: 4e-2, 3e-10 off); 1e-6 .. 1e-8 agreed to
+    # < 5e-6 in both.
+    h = 1e-6
+    fd = np.array([(loss(u.at[i].add(h), data) - loss(u.at[i].add(-h), data)) / (2 * h) for i in range(u.size)])
+    assert float(v_f) > 1e-3  # 30 % off: far from the optimum
+    assert float(v_r) == pytest.approx(float(v_f), rel=1e-12)
+    for i, name in enumerate(obj.space.names):
+        assert abs(float(g_f[i])) > 1e-3, name   # both parameters matter
+        assert float(g_f[i]) == pytest.approx(fd[i], rel=1e-4), name
+        assert float(g_r[i]) == pytest.approx(fd[i], rel=1e-4), name
+    # two exact derivatives of the same computation: equal up to the rounding of 390 steps
+    np.testing.assert_allclose(np.asarray(g_r), np.asarray(g_f), rtol=1e-9)
+
+
+def test_time_abscissa_is_physical_time(plate, plate_target):
+    """Against time: the physical time t^n x time_scale of each step's contact evaluation, the
+    same forces; travel = physical feed x physical time."""
+    fwd, _ = plate
+    assert fwd.time_scale == PLATE_TS
+    by_time = SimulatorForward(fwd.problem, fwd.parameters, "time", fwd.curves)
+    c = jax.jit(by_time)(theta(TRUE))
+    t, x = np.asarray(c["thrust"][0]), np.asarray(plate_target["thrust"][0])
+    np.testing.assert_allclose(t, np.arange(fwd.n_steps) * fwd.dt * PLATE_TS, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(x, PLATE_FEED * t, rtol=1e-12, atol=1e-18)
+    np.testing.assert_array_equal(np.asarray(c["torque"][1]), np.asarray(plate_target["torque"][1]))
+    assert t[-1] == pytest.approx(1.28e-4, rel=0.01)  # the scene's end_time is physical
+
+
+# ----------------------------------------------------------------------------- job checks
+
+
+def dummy_job(folder, parameters):
+    """A job on the plate scene with a small target file (for the checks before any set-up)."""
+    (folder / "dummy.csv").write_text("travel_mm,thrust_N,torque_N_mm\n0,0,0\n0.1,1,1\n0.2,2,2\n")
+    return {"scene": "plate.toml", "parameter": parameters,
+            "target": [{"file": "dummy.csv", "abscissa": "travel_mm", "curves": {"thrust": "thrust_N"}}]}
+
+
+def test_unfittable_fields_are_refused_with_the_fittable_list(folder):
+    for name in ("geometry.spacing", "spg.DX", "spg.SMSTEP", "time.end_time", "tool.rpm"):
+        job = load_job(dummy_job(folder, [{"name": name, "start": 1.5, "lower": 1.0, "upper": 2.0}]), folder=folder)
+        with pytest.raises(JobError) as e:
+            make_forward(job)
+        msg = str(e.value)
+        assert f"parameter {name!r} cannot be fitted" in msg and "changes shapes or the host set-up" in msg, msg
+        assert "'material.A'" in msg and "'tool.COF'" in msg and "'tool.FS'" in msg  # what can be fitted
+    job = load_job(dummy_job(folder, [{"name": "material.heating", "start": 0.5, "lower": 0.0, "upper": 1.0}]),
+                   folder=folder)
+    with pytest.raises(JobError, match="'material.heating' cannot be fitted.*a switch"):
+        make_forward(job)
+    sc = load_scene(str(folder / "plate.toml"))
+    assert {"material.A", "material.E", "tool.COF", "tool.FS", "tool.FD", "tool.DC"} <= set(fittable_fields(sc))
+    assert "geometry.spacing" not in fittable_fields(sc)
+
+
+def test_tool_cof_alias_is_accepted_and_sets_both_coefficients(folder, plate, plate_target):
+    job = load_job(plate_job(folder), folder=folder)
+    assert [p.name for p in job.parameters] == ["material.A", "tool.COF"] and job.parameters[1].unit == "-"
+    fwd, _ = plate
+    ctx, _ = fwd.contexts(theta({"material.A": 3.0e8, "tool.COF": 0.31}))
+    assert float(ctx.tool_params.fs) == float(ctx.tool_params.fd) == 0.31
+    assert float(ctx.material.A) == 3.0e8
+    assert float(ctx.material.shear_modulus) == pytest.approx(193e9 / (2 * 1.29))  # derived from E, nu
+
+
+def test_job_abscissa_and_curve_checks(folder):
+    params = [{"name": "material.A", "start": 2e8, "lower": 1e8, "upper": 3e8}]
+    (folder / "timed.csv").write_text("time_ms,thrust_N\n0,1\n1,2\n2,3\n")
+    mixed = dummy_job(folder, params)
+    mixed["target"].append({"name": "timed", "file": "timed.csv", "abscissa": "time_ms", "curves": {"thrust": "thrust_N"}})
+    with pytest.raises(JobError, match=r"abscissas are in \['m', 's'\].*same kind"):
+        make_forward(load_job(mixed, folder=folder))
+    unknown = dummy_job(folder, params)
+    unknown["target"][0]["curves"] = {"power": "thrust_N"}
+    with pytest.raises(JobError, match=r"curve 'power' is not a forward curve.*available: \['thrust', 'torque'\]"):
+        make_forward(load_job(unknown, folder=folder))
+
+
+def test_cli_hook_uses_the_simulator_forward_for_scene_files(folder, monkeypatch):
+    monkeypatch.delattr("spg_jax.simulate.make_forward", raising=False)
+    job = load_job(dummy_job(folder, [{"name": "spg.DX", "start": 1.6, "lower": 1.2, "upper": 2.0}]), folder=folder)
+    with pytest.raises(JobError, match="'spg.DX' cannot be fitted"):  # reached calibration.forward
+        calib_cli.default_make_forward(job)
+    with pytest.raises(calib_cli.ForwardNotAvailable, match="scene 'toy' has no calibration forward model"):
+        calib_cli.default_make_forward(dataclasses.replace(job, scene="toy"))
+
+
+# ----------------------------------------------------------------------------- slow
+
+
+@pytest.mark.slow
+def test_drilling_loss_gradient_forward_and_reverse_match_finite_differences(drill, tmp_path):
+    """Issue 6 on the short drilling run (kernel intervals under the checkpointed scan)."""
+    fwd, f = drill
+    c = f(theta(TRUE))
+    x, thrust = (np.asarray(a) for a in c["thrust"])
+    np.savetxt(tmp_path / "t.csv", np.stack([x * 1e3, thrust, np.asarray(c["torque"][1])], 1), delimiter=",",
+               header="travel_mm,thrust_N,torque_N_m", comments="")
+    raw = plate_job(tmp_path, target="t.csv", scene="drilling")
+    raw["target"][0]["curves"] = {"thrust": "thrust_N", "torque": "torque_N_m"}
+    raw["target"][0]["range"] = [4.0e-5, 2.9e-4]
+    obj, data = make_objective(load_job(raw, folder=tmp_path), fwd)
+    u = jnp.asarray(obj.space.scaled([START[n] for n in obj.space.names]))
+    t0 = time.perf_counter()
+    v_f, g_f = optimize._value_and_grad(obj, "forward", data, u)
+    t1 = time.perf_counter()
+    v_r, g_r = optimize._value_and_grad(obj, "reverse", data, u)
+    t2 = time.perf_counter()
+    print(f"drilling loss gradient, compile + run: forward {t1 - t0:.1f} s, reverse {t2 - t1:.1f} s")
+    loss = jax.jit(obj.loss)
+    h = 1e-6  # as in the plate test
+    fd = np.array([(loss(u.at[i].add(h), data) - loss(u.at[i].add(-h), data)) / (2 * h) for i in range(u.size)])
+    for i, name in enumerate(obj.space.names):
+        assert abs(float(g_f[i])) > 1e-3, name
+        assert float(g_f[i]) == pytest.approx(fd[i], rel=1e-4), name
+        assert float(g_r[i]) == pytest.approx(fd[i], rel=1e-4), name
+    np.testing.assert_allclose(np.asarray(g_r), np.asarray(g_f), rtol=1e-9)
+    assert float(v_r) == pytest.approx(float(v_f), rel=1e-12)
+
+
+def _dataset_scene_unchanged():
+    """The data set's scene (preset + job overrides, validated) is the one it was generated on."""
+    raw = tomllib.loads((DATASET / "job.toml").read_text())
+    saved = json.loads((DATASET / "scene.json").read_text())
+    now = load_scene(raw["scene"], raw.get("overrides", {}), raw.get("preset") or None)
+    return saved == json.loads(json.dumps({k: v for k, v in now.items() if k != "preset"}))
+
+
+@pytest.fixture(scope="module")
+def dataset_forward():
+    if not _dataset_scene_unchanged():
+        pytest.skip(f"the scene of {DATASET} changed since its targets were generated: run its generate.py")
+    job = load_job(DATASET / "job.toml")
+    t0 = time.perf_counter()
+    fwd = make_forward(job)
+    print(f"{fwd}: set-up and start check {time.perf_counter() - t0:.1f} s")
+    return job, fwd
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("target, tolerance", [("target.csv", 0.02), ("target_noise5.csv", 0.05)])
+def test_recovery_of_yield_and_friction_from_30_percent_off(dataset_forward, target, tolerance):
+    job, fwd = dataset_forward
+    raw = tomllib.loads((DATASET / "job.toml").read_text())
+    raw["target"][0]["file"] = target
+    job = load_job(raw, folder=DATASET)
+    t0 = time.perf_counter()
+    res = calibrate(job, fwd, progress=True, report_identifiability=False)
+    errors = {n: res.params[n] / TRUE[n] - 1 for n in TRUE}
+    print(f"{target}: {res.status} after {res.iterations} iterations, {time.perf_counter() - t0:.0f} s, "
+          f"errors {errors}")
+    assert all(abs(res.start[n] / TRUE[n] - 1) > 0.29 for n in TRUE)  # started 30 % off
+    assert res.iterations <= 30
+    assert all(abs(e) < tolerance for e in errors.values()), errors
