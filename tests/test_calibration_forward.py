@@ -54,10 +54,11 @@ UNITS = {"material.A": "Pa", "tool.COF": "-"}
 # switches between its elastic value and the plastic tangent (integrate.material_update: scale
 # H / (3 G + H) while it yields, 1 while elastic), and in the drilling run bonds break and the
 # kernel is rebuilt; in discrete time the step at which a particle switches is an integer
-# function of the parameters, so the curves jump (by ~1e-6 of their size here) where it
-# changes. The AD gradient is the exact derivative of the smooth pieces (what a gradient-based
-# fit can use); a difference quotient agrees with it only when its interval holds no jump, so
-# the steps below are small, with round-off still far below the tolerances.
+# function of the parameters, so the curves jump where it changes (measured: ~1e-8 of the mean
+# thrust of the drilling run, ~2e-4 of the plate's loss). The AD gradient is the exact
+# derivative of the smooth pieces (what a gradient-based fit can use); a difference quotient
+# agrees with it only when its interval holds no jump, so the steps below are small, with
+# round-off still far below the tolerances.
 
 
 def specs(values):
@@ -187,12 +188,13 @@ def test_drilling_torque_and_thrust_gradients_match_finite_differences(drill):
     assert thrust[-1] > 100.0 and np.asarray(c0["torque"][1])[-1] > 0.0  # the tip is in the plate
     jac = jax.jit(jax.jacfwd(lambda a, mu: means(fwd({"material.A": a, "tool.COF": mu})), argnums=(0, 1)))
     dA, dmu = (np.asarray(j) for j in jac(jnp.asarray(A0), jnp.asarray(mu0)))
-    # central differences with relative steps 1e-6. The run is piecewise smooth with small jumps
-    # (PIECEWISE above): steps of 1e-4 .. 1e-3 can straddle one (at the start values of the fit,
-    # A +30 % and COF -30 %, they gave errors of 1e-2 .. 1), 1e-5 .. 1e-7 found none there. At
-    # 1e-6, truncation ~ C (h/θ)^2 ~ 1e-11 (C ~ 24 from the h^2 error 2.4e-5 measured at 1e-3 on
-    # a smooth stretch), round-off ~ 1e-13 / (h/θ · θ q'/q) ~ 1e-7 (the run's relative rounding
-    # ~1e-13 over the step and the elasticity θ q'/q ~ 0.5): both far below the 1e-3 asked for
+    # central differences with relative steps h/θ = 1e-6. Truncation ~ C (h/θ)^2 with C ~ 30
+    # (measured here: 3.3e-5 at 1e-3, 2.9e-8 at 1e-4, the h^2 scaling), i.e. 3e-11; round-off
+    # ~ 1e-13 / ((h/θ) θ q'/q) (the run's relative rounding ~1e-13, elasticity θ q'/q ~ 0.5),
+    # measured 2.6e-8 at 1e-7, so ~3e-9 at 1e-6. Why not 1e-4 .. 1e-3: the run is piecewise
+    # smooth with small jumps (PIECEWISE above), and at the fit's start values (A +30 %, COF
+    # -30 %) a step of 1e-4 already straddled one (error 9e-5), 1e-5 .. 1e-7 none (< 4e-8).
+    # Both errors are far below the 1e-3 asked for.
     hA, hm = 1e-6 * A0, 1e-6 * mu0
     fd_A = (means(f(theta({**TRUE, "material.A": A0 + hA}))) - means(f(theta({**TRUE, "material.A": A0 - hA})))) / (2 * hA)
     fd_mu = (means(f(theta({**TRUE, "tool.COF": mu0 + hm}))) - means(f(theta({**TRUE, "tool.COF": mu0 - hm})))) / (2 * hm)

@@ -45,8 +45,9 @@ particle's stabilization stiffness switches between its elastic value and the pl
 when it yields or unloads (``integrate.material_update``), bonds break, neighbours enter and
 leave at kernel rebuilds, and in discrete time the step of each switch is an integer function
 of the parameters. The gradient is the exact derivative of the smooth pieces; the jumps are
-~1e-6 of the curves on the short drilling run of the tests (difference quotients over 1e-4 of
-A straddle some). Some configurations are chaotic (a coarse total-Lagrangian plate under a
+small (measured: ~1e-8 of the mean thrust of the short drilling run of the tests, ~2e-4 of the
+loss of its plate test), but difference quotients over 1e-5 .. 1e-4 of A can straddle some, so
+finite-difference checks need small steps. Some configurations are chaotic (a coarse total-Lagrangian plate under a
 spinning tip beyond ~0.2 mm of indentation: a 1e-13 change grows to 1e-3): there no local
 derivative describes the response, and a fit should use shorter or smoother runs.
 
