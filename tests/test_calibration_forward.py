@@ -217,6 +217,7 @@ def plate_objective(folder, plate, plate_target):
     return make_objective(job, fwd)
 
 
+@pytest.mark.slow  # ~1 min: keeps the default suite within its 15 min on 2 cores
 def test_loss_gradient_forward_and_reverse_match_finite_differences(plate_objective):
     """∇_u L of calibrate's compiled gradient (u: the optimizer's scaled parameters, θ = lo +
     (hi - lo) sigmoid(u), so ∂L/∂u_i = ∂L/∂θ_i dθ_i/du_i: one per fitted parameter) in forward
