@@ -205,7 +205,12 @@ def adaptive_step(ctx: StepContext, s: State):
     ``step_factor`` (local stiffening after bond loss, ``kernel.stiffening_step_factor``).
     The step is not differentiated (stop_gradient): gradients flow at fixed steps.
     """
-    return jax.lax.stop_gradient(jnp.clip(jnp.minimum(stable_step(ctx, s), ctx.end_time - s.time), 0.0, None))
+    return capped_step(ctx, s, stable_step(ctx, s))
+
+
+def capped_step(ctx: StepContext, s: State, dt_stable):
+    """The step dt_stable (s) capped at the time left to the end time (never negative)."""
+    return jax.lax.stop_gradient(jnp.clip(jnp.minimum(dt_stable, ctx.end_time - s.time), 0.0, None))
 
 
 def stable_step(ctx: StepContext, s: State):
@@ -277,10 +282,11 @@ def make_step(model: Model):
     """Build the pure step function ``step(ctx, state) -> (state, record)`` for this model."""
 
     def step(ctx: StepContext, s: State):
-        if model.adaptive_dt:
-            dt = adaptive_step(ctx, s)
+        if model.adaptive_dt:  # the stable step, once: the contact stiffness uses it uncapped
+            dt_stable = stable_step(ctx, s)
+            dt = capped_step(ctx, s, dt_stable)
         else:
-            dt = ctx.dt
+            dt_stable = dt = ctx.dt
         # velocity interval (dt^{n-1/2} + dt^{n+1/2}) / 2; the first step uses dt (v0 = v^{-1/2})
         dt_v = jnp.where(s.dt_prev >= 0, 0.5 * (s.dt_prev + dt), dt) if model.adaptive_dt else dt
         force = -internal_force(operators(ctx, s), s.F, s.sigma, s.q)
@@ -291,8 +297,7 @@ def make_step(model: Model):
             force = force + f_wall
         if model.tool:  # at t^n, with the velocity v^{n-1/2} for the damping and the slip
             pose = ctx.tool_motion.pose(s.time)
-            dt_k = stable_step(ctx, s) if model.adaptive_dt else dt  # stiffness step (stable_step)
-            contact = tool_contact(s.x, s.v, ctx.mass, dt_k, ctx.tool_geometry, pose, ctx.tool_params)
+            contact = tool_contact(s.x, s.v, ctx.mass, dt_stable, ctx.tool_geometry, pose, ctx.tool_params)
             force = force + contact.force
         v_free = s.v + dt_v * force / ctx.mass[:, None]
         if model.prescribed_motion:
