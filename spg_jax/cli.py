@@ -96,6 +96,20 @@ def _study(args) -> int:
     return 0 if all(r["status"] == "completed" for r in study.rows) else 3
 
 
+def _bench(args) -> int:
+    from .tradeoff import PLANS, run_tradeoff
+
+    unknown = [s for s in args.scenes if s not in PLANS]
+    if unknown:
+        print(f"spg-jax: error: no trade-off plan for {unknown}; plans: {sorted(PLANS)}", file=sys.stderr)
+        return 2
+    for scene in args.scenes or ["taylor_bar", "bar_wave"]:
+        res = run_tradeoff(scene, out_dir=args.out, only=args.only, report_only=args.report_only)
+        print((Path(args.out) / scene / "tradeoff.md").read_text())
+        print("spg-jax: wrote " + ", ".join(str(f) for f in res["files"]))
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="spg-jax", description="Smoothed Particle Galerkin simulations on JAX")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -122,6 +136,15 @@ def main(argv=None) -> int:
     st.add_argument("--no-batch", action="store_true", help="run the combinations one by one even where they could be vmapped together")
     st.add_argument("--quiet", action="store_true", help="no per-run lines")
     st.set_defaults(func=_study)
+    b = sub.add_parser("bench", help="benchmarks: the speed-accuracy map")
+    bsub = b.add_subparsers(dest="bench", required=True)
+    t = bsub.add_parser("tradeoff", help="sweep spacing, DX, SMSTEP, precision, time and mass scaling; table and Pareto plot")
+    t.add_argument("scenes", nargs="*", metavar="SCENE",
+                   help="taylor_bar, bar_wave, drilling (default: taylor_bar bar_wave; drilling takes about an hour on 2 cores)")
+    t.add_argument("--out", default="runs/tradeoff", help="output folder (default runs/tradeoff); finished points are reused")
+    t.add_argument("--only", nargs="+", metavar="POINT", help="run only these points (others are reported if done)")
+    t.add_argument("--report-only", action="store_true", help="write the report from the finished points, run nothing")
+    t.set_defaults(func=_bench)
     from .calibration.cli import add_parser as add_calibrate
     add_calibrate(sub)
     args = parser.parse_args(argv)
