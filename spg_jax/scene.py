@@ -109,7 +109,7 @@ MATERIAL = {
 }
 
 SPG = {
-    "DX": Field(1.6, "-", "normalized support size along x (support / nodal spacing); LS-DYNA forbids < 1.0", float, _range(1.0)),
+    "DX": Field(1.6, "-", "normalized support size along x (support / nodal spacing); LS-DYNA forbids < 1.0, and setup refuses 1.0 (the kernel vanishes at the nearest neighbours) and supports that leave most particles without a linear basis", float, _range(1.0)),
     "DY": Field(1.6, "-", "normalized support size along y", float, _range(1.0)),
     "DZ": Field(1.6, "-", "normalized support size along z", float, _range(1.0)),
     "ISPLINE": Field(0, "-", "0 cubic spline cubical support, 1 quadratic spline cubical, 2 cubic spline spherical", int, _choice(0, 1, 2)),

@@ -145,6 +145,80 @@ def _round8(v: float) -> int:
     return max(8, int(math.ceil(v / 8.0)) * 8)
 
 
+def check_support_size(spg: dict) -> None:
+    """Refuse a support of one nodal spacing or less (spg.DX, DY, DZ <= 1), SceneError.
+
+    The scene schema admits DX = 1.0 (LS-DYNA's bound), but every window vanishes at the edge
+    of its support: with a = 1.0 h the nearest lattice neighbours get zero weight, no particle
+    has a neighbour, and the moment matrix of the reproducing kernel is singular everywhere
+    (``interior_second_moment`` failed with a bare numpy LinAlgError).
+    """
+    for key in ("DX", "DY", "DZ"):
+        if spg[key] <= 1.0:
+            raise SceneError(
+                f"spg.{key} = {spg[key]:g}: a support of one nodal spacing ends exactly at the nearest "
+                f"neighbours, where the kernel is zero, so no particle has a neighbour and the "
+                f"reproducing-kernel moment matrix is singular; use spg.{key} > 1.0 (LS-DYNA recommends 1.4-1.8)")
+
+
+# The Shepard fallback is meant for isolated particles (free corners, particles that lost their
+# bonds); an initial kernel that leaves most particles without a linear basis has no consistent
+# strain anywhere (a block at DX = 1.05 carried 2.5 % of the stress of DX = 1.6 under the same
+# push) and is refused.
+SHEPARD_MAJORITY = 0.5
+
+
+def check_linear_basis(problem_ops, n: int, spg: dict) -> None:
+    """SceneError when more than half of the n particles start on the Shepard fallback."""
+    bad = int(np.asarray(problem_ops.degenerate).sum())
+    if bad > SHEPARD_MAJORITY * n:
+        raise SceneError(
+            f"spg.DX, DY, DZ = {spg['DX']:g}, {spg['DY']:g}, {spg['DZ']:g}: {bad} of {n} particles have no "
+            f"linear basis in the initial kernel (too few neighbours with weight inside the support; they "
+            f"fall back to Shepard functions, which reproduce no strain): the support is too small for this "
+            f"particle spacing; raise spg.DX, DY, DZ (LS-DYNA recommends 1.4-1.8)")
+
+
+def tool_sweep_per_step(scene: dict, dt: float, tool_ctx: dict) -> tuple[float, str]:
+    """(distance in m, description) the tool surface moves in one step of dt (s, model time).
+
+    The feed moves every tool along its axis at feed x time_scale. The spin moves the surface of
+    a parametric drill not at all (a surface of revolution turning about its own axis stays in
+    place: the rim speed is a sliding speed, for the friction), but a triangle surface (``mesh``,
+    of any shape) sweeps up to omega r_max, r_max the largest distance of a vertex from the axis.
+    """
+    t = scene["tool"]
+    ts = time_scale(scene)
+    feed = abs(t["feed"]) * ts
+    what = f"tool.feed = {t['feed']:g} m/s x time.time_scale = {ts:g}"
+    speed = feed
+    if t["shape"] == "mesh":
+        v = np.asarray(tool_ctx["tool_geometry"].vertices, float).reshape(-1, 3)
+        r_max = float(np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2).max())
+        rim = abs(t["rpm"]) * ts * 2.0 * math.pi / 60.0 * r_max
+        speed = feed + rim
+        what += (f" plus the rim speed of the mesh tool, tool.rpm = {t['rpm']:g} /min x time_scale at "
+                 f"r = {r_max:.4g} m ({rim:.4g} m/s)")
+    return speed * dt, what
+
+
+def check_tool_speed(scene: dict, dt: float, spacing: float, tool_ctx: dict) -> None:
+    """SceneError when the tool surface moves more than one particle spacing (m) per step dt (s).
+
+    The penalty contact only sees particles that are inside the tool at the start of a step; a
+    tool that advances more than a spacing per step passes whole particle layers between two
+    contact evaluations, so it would go through the material undetected. The step of ``setup``
+    is the largest one of the run (adaptive steps only shrink it), so the check is done once.
+    """
+    sweep, what = tool_sweep_per_step(scene, dt, tool_ctx)
+    if sweep > spacing:
+        raise SceneError(
+            f"{what} moves the tool {sweep:.4g} m per time step (dt = {dt:.4g} s), more than one particle "
+            f"spacing ({spacing:.4g} m): the tool would pass through particles between two contact checks "
+            f"undetected; lower tool.feed, tool.rpm or time.time_scale, or the step (time.dt, time.safety, "
+            f"time.mass_scaling_dt)")
+
+
 def kernel_build(X, spacing, volume, spg: dict, dtype, headroom: float = 1.0, grid=None) -> KernelBuild:
     """Neighbour search and SPG operators at reference positions X [N, 3] (m), host side.
 
@@ -152,6 +226,7 @@ def kernel_build(X, spacing, volume, spg: dict, dtype, headroom: float = 1.0, gr
     runs whose kernel is rebuilt in the loop (1 = the exact width). grid: a GridSpec to search
     on (default: one around X with room for motion when headroom > 1).
     """
+    check_support_size(spg)
     dil = np.array([spg["DX"], spg["DY"], spg["DZ"]])
     a = spacing * dil[None, :]
     shape = support_shape(spg["ISPLINE"])
@@ -269,10 +344,11 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     n = ps.X.shape[0]
     spg = scene["spg"]
     kernel_cfg = kernel_config(scene)
-    tool_fields(scene, dtype)  # validates the tool (raises SceneError)
+    tool_ctx = tool_fields(scene, dtype)  # validates the tool (raises SceneError)
     kb = kernel_build(ps.X, ps.spacing, ps.volume, spg, dtype,
                       headroom=spg["capacity_headroom"] if kernel_cfg is not None else 1.0)
     ops, K = kb.ops, kb.capacity
+    check_linear_basis(ops, n, spg)
     if kernel_cfg is not None:
         kernel_cfg = dataclasses.replace(
             kernel_cfg, capacity=K, transpose_capacity=kb.transpose_capacity,
@@ -312,6 +388,8 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     n_chunks = math.ceil(n_steps / chunk)
     n_steps = n_chunks * chunk
     dt = model_end_time / n_steps
+    if scene["tool"]["enabled"]:
+        check_tool_speed(scene, dt, float(ps.spacing.min()), tool_ctx)
     model = Model(
         material=scene["material"]["model"], jc_options=jc_options(scene),
         prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["enabled"],
