@@ -6,7 +6,8 @@ speed and fixed at the other; its "thrust" is the reaction force at the fixed en
 MSE against the curve at the true parameters. One gradient of that loss is measured for
 increasing step counts in
 
-* forward mode (``jax.jacfwd``, P tangents, no stored history),
+* forward mode (``gradients.value_and_grad(loss, "forward")``: P tangents one after the other,
+  no stored history),
 * reverse mode through a plain ``lax.scan`` (every step's residuals stored),
 * reverse mode through ``checkpointed_scan`` (segments of ceil(sqrt(n)) steps).
 
@@ -33,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import spg_jax  # noqa: F401  (enables float64)
-from spg_jax.calibration.gradients import checkpointed_scan, default_segment
+from spg_jax.calibration.gradients import checkpointed_scan, default_segment, value_and_grad
 from spg_jax.io import device_description
 
 DT, SPEED, DAMPING, NONLINEAR = 0.5, 0.05, 0.01, 0.5  # chain units: m = k = 1, stable below dt = 1
@@ -67,9 +68,8 @@ def make_loss(dofs: int, n_steps: int, n_params: int, scan_kind: str):
 
 
 def gradient_fn(loss, mode: str):
-    if mode == "forward":
-        return jax.jacfwd(loss)
-    return jax.grad(loss)
+    """The loss gradient as ``spg-jax calibrate`` computes it (``gradients.value_and_grad``)."""
+    return value_and_grad(loss, mode)
 
 
 def measure(dofs: int, n_steps: int, n_params: int, mode: str):
@@ -80,11 +80,11 @@ def measure(dofs: int, n_steps: int, n_params: int, mode: str):
     p = jnp.full(n_params, 1.1)
     compiled = f.lower(p).compile()
     temp = compiled.memory_analysis().temp_size_in_bytes
-    compiled(p).block_until_ready()
+    jax.block_until_ready(compiled(p))
     times = []
     for _ in range(3):
         t0 = time.perf_counter()
-        compiled(p).block_until_ready()
+        jax.block_until_ready(compiled(p))
         times.append(time.perf_counter() - t0)
     return temp, statistics.median(times)
 

@@ -1,8 +1,11 @@
 """Gradients that fit in memory: forward mode, reverse mode through a checkpointed scan, and the
 rule that picks one.
 
-* **forward** (``jax.jacfwd``): one tangent per parameter, pushed through the run alongside the
-  primal; nothing of the history is stored, memory ~ (1 + P) states, cost ~ P primal runs.
+* **forward** (``jax.jvp``): one tangent per parameter pushed through the run alongside the
+  primal, one parameter after the other (``lax.map``); nothing of the history is stored, and the
+  peak memory is that of a single tangent run, about twice a primal run whatever P; cost ~ P
+  tangent runs (each about 1.5-2 primal runs). ``_forward_value_and_grad(f, "batched")``
+  pushes all P tangents at once (``jax.jacfwd``): less compute, memory ~ (1 + P) primal runs.
 * **reverse** (``jax.grad``): one backward sweep whatever P, but it needs the history. A forward
   model that scans its time steps with ``checkpointed_scan`` stores only the carry at segment
   boundaries and recomputes one segment at a time in the backward sweep: memory
@@ -41,11 +44,23 @@ def choose_mode(mode: str, n_params: int) -> str:
     return mode
 
 
-def _forward_value_and_grad(f):
-    def vg(u):
-        grad, value = jax.jacfwd(lambda v: (lambda y: (y, y))(f(v)), has_aux=True)(u)
-        return value, grad
-
+def _forward_value_and_grad(f, tangents: str = "sequential"):
+    """u [P] -> (f(u), df/du [P]) in forward mode. ``tangents``: "sequential" (default) pushes one
+    tangent at a time through the run (``lax.map`` over the P unit vectors of ``jax.jvp``), so
+    the peak memory is that of one tangent run, about twice a primal run, whatever P; "batched"
+    pushes all P together (``jax.jacfwd``): memory ~ (1 + P) primal runs, compute less than P
+    sequential tangent runs."""
+    if tangents == "batched":
+        def vg(u):
+            grad, value = jax.jacfwd(lambda v: (lambda y: (y, y))(f(v)), has_aux=True)(u)
+            return value, grad
+    elif tangents == "sequential":
+        def vg(u):
+            basis = jnp.eye(u.shape[0], dtype=u.dtype)
+            values, grad = jax.lax.map(lambda e: jax.jvp(f, (u,), (e,)), basis)
+            return values[0], grad
+    else:
+        raise ValueError(f"forward-mode tangents must be 'sequential' or 'batched', got {tangents!r}")
     return vg
 
 
