@@ -13,10 +13,9 @@ rule that picks one.
   for about one extra forward run of compute.
 * **auto**: forward for P <= ``FORWARD_MAX_PARAMS`` (4) parameters, reverse above. A reverse
   gradient through the checkpointed scan costs a fixed few primal runs (forward, recompute,
-  backward), a forward one grows with P (the P tangents are vectorised, so less than P runs).
-  Measured by ``benchmarks/calibration_memory.py`` (2000-dof chain, 2000 steps, 2-core CPU,
-  float64): forward / reverse-checkpointed time = 0.26, 0.56, 1.0, 2.8, 3.8 for P = 1, 2, 4,
-  8, 16, so the break-even is P = 4, and forward mode needs no stored history at all.
+  backward), a forward one grows with P. Measured by ``benchmarks/calibration_memory.py``
+  (2000-dof chain, 2000 steps, 2-core CPU under load, float64, sequential tangents): forward /
+  reverse-checkpointed time = 0.26, 0.76, 0.65, 2.3 for P = 1, 2, 4, 8 (docs/benchmarks.md).
 
 ``value_and_grad(f, mode)`` hides the mode behind ``jax.custom_vjp``, so code that calls
 ``jax.value_and_grad`` itself (optax's L-BFGS line search) gets the chosen mode too.
