@@ -662,6 +662,13 @@ def _collapsed(problem: Problem, state: State) -> SimulationError:
     )
 
 
+def _reached(problem: Problem, t: float) -> bool:
+    """Whether the model clock t (s) has reached the end time n_steps x dt, up to the rounding of
+    the run's precision (a float32 clock lands within a few ulps of a float64 end time)."""
+    tol = max(1e-9, 8 * float(np.finfo(problem.dtype).eps))
+    return t >= problem.n_steps * problem.dt * (1 - tol)
+
+
 def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = True, write_frames: bool = True) -> RunResult:
     """Chunked run with host checks between chunks; writes outputs when ``out_dir`` is given."""
     from . import io  # host-side I/O only
@@ -681,7 +688,6 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     bar = io.Progress(problem.n_steps, problem.n_steps * problem.dt, disable=not progress)
     status, error_msg = "completed", None
     t_run = time.perf_counter()
-    end_time = problem.n_steps * problem.dt
     try:
         for _ in range(_max_chunks(problem)):
             before = state
@@ -704,7 +710,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
             bar.update(min(int(state.step), problem.n_steps), float(state.time))
             if frames is not None and float(state.time) * ts > frames.frames[-1][0]:  # physical time
                 frames.write(float(state.time) * ts, np.asarray(state.x, float), frame_fields(problem, state))
-            if float(state.time) >= end_time * (1 - 1e-9):
+            if _reached(problem, float(state.time)):
                 break
         else:
             if problem.model.adaptive_dt:
@@ -785,7 +791,7 @@ def run_batch(problems, out_dirs=None) -> list:
                 monitors[i].check(member(rec, i), s_i)
             except SimulationError as e:
                 failed[i] = e
-            done[i] = float(s_i.time) >= p.n_steps * p.dt * (1 - 1e-9)
+            done[i] = _reached(p, float(s_i.time))
         if all(d or f is not None for d, f in zip(done, failed)):
             break
     wall = time.perf_counter() - t_run

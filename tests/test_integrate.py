@@ -372,3 +372,22 @@ def test_gradients_through_plasticity_and_wall_contact():
     assert float(jnp.max(simulate(problem, base, jnp.zeros((problem.n, 3)).at[:, 2].set(-s0), 40)[0].history["eps_p"])) > 0
     assert float(gA) == pytest.approx(float(fdA), rel=1e-4)
     assert float(gs) == pytest.approx(float(fds), rel=1e-4)
+
+
+def test_float32_clock_reaches_the_end_time():
+    """A float32 run's clock lands within a few ulps of the float64 end time n_steps x dt (an
+    adaptive Taylor bar in f32 used to stop with "time step collapsed" at t = 8e-05 of 8e-05 s);
+    a float64 clock one step short of the end has not reached it."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from spg_jax.simulate import _reached
+
+    f32 = SimpleNamespace(n_steps=648, dt=80e-6 / 648, dtype=np.float32)
+    clock = float(np.float32(0.0) + np.sum(np.full(648, np.float32(80e-6 / 648)), dtype=np.float32))
+    assert clock != 80e-6 and abs(clock / 80e-6 - 1) < 1e-5  # the float32 sum misses by round-off
+    assert _reached(f32, clock)
+    f64 = SimpleNamespace(n_steps=648, dt=80e-6 / 648, dtype=np.float64)
+    assert not _reached(f64, 80e-6 * (1 - 1 / 648))
+    assert _reached(f64, 80e-6)
