@@ -169,6 +169,9 @@ def plate_target(folder, plate):
 # ----------------------------------------------------------------------------- issue 5
 
 
+# slow (about 100 s: forward and reverse compiles of the drilling run); default-suite time. The torque/COF
+# gradient of a drilling run is also checked by test_gradients_kernel_tool.py in the default suite.
+@pytest.mark.slow
 def test_drilling_torque_and_thrust_gradients_match_finite_differences(drill):
     """d(mean torque)/d(COF) and d(mean thrust)/d(A) of the short drilling run, forward mode."""
     fwd, f = drill

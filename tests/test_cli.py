@@ -168,6 +168,9 @@ fixed = ["x", "y", "z"]
 """
 
 
+# slow (about 30 s: compiles the float32 step); default-suite time. Float32 runs stay in the default suite
+# through test_integrate.py::test_bar_wave_runs_in_float32
+@pytest.mark.slow
 def test_run_a_scene_file_in_f32_into_the_default_folder(tmp_path, monkeypatch, capsys):
     (tmp_path / "cube.toml").write_text(TINY_TOML)
     monkeypatch.chdir(tmp_path)

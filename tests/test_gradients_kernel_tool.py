@@ -1,3 +1,4 @@
+import pytest
 """Gradients through kernel updates and through the rotating tool's friction, against central
 finite differences in float64 (fixed steps: the adaptive step is not differentiated)."""
 import dataclasses
@@ -6,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from spg_jax.integrate import init_state, run_chunk
+from spg_jax.integrate import run_chunk
 from spg_jax.simulate import initial_state, make_context, material_params, setup
 from test_tool_step import plate
 
@@ -17,6 +18,8 @@ def fixed_steps(problem):
     return dataclasses.replace(problem, model=dataclasses.replace(problem.model, adaptive_dt=False))
 
 
+# slow (about 90 s: the gradient through in-loop kernel rebuilds compiles the rebuild twice); default-suite time
+@pytest.mark.slow
 def test_gradient_through_kernel_updates_matches_finite_differences():
     """d(reaction of a compressed JC block)/d(yield A) with an updated-Lagrangian kernel rebuilt
     every 5 steps (4 rebuilds, new searches and shape functions inside the scan)."""

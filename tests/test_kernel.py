@@ -2,7 +2,6 @@
 irreversibility, tension-only failure, reproduction after failure, SMSTEP independence, robustness."""
 from functools import lru_cache
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -11,7 +10,7 @@ from spg_jax.integrate import update_kernel
 from spg_jax.kernel import damage
 from spg_jax.scene import SceneError, load_scene
 from spg_fixtures import with_sections
-from spg_jax.simulate import ENERGY_CHECK_START, energy_error, initial_state, make_context, material_params, run, setup, simulate
+from spg_jax.simulate import initial_state, make_context, material_params, run, setup, simulate
 
 H = 1.0e-3  # m, lattice spacing
 L = 4 * H   # m, block edge (5 x 5 x 5 particles)
@@ -92,7 +91,8 @@ def test_reproduction_holds_for_particles_that_lost_bonds():
         assert not gone & {int(c) for c, w in zip(cols[n], phi[n]) if w != 0.0}
 
 
-@pytest.mark.parametrize("kernel", [0, 1, 2, "total"])
+# the total-Lagrangian case is slow (about 25 s); default-suite time
+@pytest.mark.parametrize("kernel", [0, 1, 2, pytest.param("total", marks=pytest.mark.slow)])
 def test_broken_pairs_stay_broken_through_updates_and_recontact(kernel):
     spg = {"KERNEL": 0, "total_lagrangian": True} if kernel == "total" else {"KERNEL": kernel}
     problem = setup(block(spg={**spg, "FS": 0.0, "STRETCH": 1.0}))

@@ -128,6 +128,9 @@ def drive(ctx, state, smstep, step, update):
     return force_curve(times, forces), state
 
 
+# slow (about 35 s: SMSTEP 1 rebuilds the kernel every step); default-suite time. SMSTEP independence is
+# also shown by benchmarks/kernel_updates.py (docs/kernel_updates.md)
+@pytest.mark.slow
 def test_smstep_1_and_15_agree_at_small_strain():
     """5 x 5 x 5 block (4 mm) compressed to 5 % (max eps_p ~ 0.1), ramp 5 us (seven elastic
     transits: a quasi-static start; with a 2 us ramp the ringing of the first microseconds

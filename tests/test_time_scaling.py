@@ -108,6 +108,8 @@ def test_mass_scaling_is_reported():
     assert s["mass_kg"] == pytest.approx(problem.base_mass.sum() * (1 + added))
 
 
+# slow (about 35 s: a drilling run to first contact at two end times); default-suite time
+@pytest.mark.slow
 def test_the_last_short_step_does_not_stiffen_the_tool_contact():
     """A step cut short to land on the end time keeps the penalty stiffness of the stable step:
     alpha m / dt^2 with the cut step would multiply the contact force by (dt / dt_cut)^2."""
