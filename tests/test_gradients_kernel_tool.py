@@ -1,4 +1,3 @@
-import pytest
 """Gradients through kernel updates and through the rotating tool's friction, against central
 finite differences in float64 (fixed steps: the adaptive step is not differentiated)."""
 import dataclasses
@@ -6,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from spg_jax.integrate import run_chunk
 from spg_jax.simulate import initial_state, make_context, material_params, setup
