@@ -15,7 +15,8 @@ notebook gets ``TIMEOUT_S`` per cell.
 
 ``02_calibration`` is marked slow: even at its smallest settings a fit compiles the drilling
 forward run, its forward-mode tangents (loss gradient, L-BFGS line search, identifiability
-Jacobian) several times, a few minutes on 2 cores; run it with ``-m slow``.
+Jacobian) several times, a few minutes on 2 cores; run it with ``-m slow``. ``03_speed_accuracy``
+(about 60 s) is slow too, for the default suite's 15-minute budget.
 """
 import json
 import math
@@ -126,7 +127,8 @@ def check_verification(r: dict, out: Path):
 NOTEBOOK_CHECKS = [
     pytest.param("01_friction_drilling", check_friction_drilling, id="01_friction_drilling"),
     pytest.param("02_calibration", check_calibration, id="02_calibration", marks=pytest.mark.slow),
-    pytest.param("03_speed_accuracy", check_speed_accuracy, id="03_speed_accuracy"),
+    # slow for the default suite's 15-minute budget (about 60 s: two Taylor-bar compiles, f64 and f32)
+    pytest.param("03_speed_accuracy", check_speed_accuracy, id="03_speed_accuracy", marks=pytest.mark.slow),
     pytest.param("04_verification", check_verification, id="04_verification"),
 ]
 
