@@ -1,9 +1,13 @@
 """Taylor-bar convergence table: final length and impact-face radius against validation.md §2.
 
     python benchmarks/taylor_convergence.py [--spacings 1.067e-3 0.8e-3 0.6e-3] [--precision f64]
+                                            [--perturb 0.01]
 
 Each row is one `taylor_bar` run (the scene as shipped, with geometry.spacing overridden).
-Prints a markdown table with wall and compile times, machine and precision.
+Prints a markdown table with wall and compile times, machine and precision. ``--perturb F``
+adds, per spacing, a run at time.safety x (1 - F): the change of the final length and radius
+under a perturbation that does not change the discretization's order (a step F shorter) shows
+how sensitive the answer at that resolution is to small perturbations.
 """
 from __future__ import annotations
 
@@ -11,6 +15,7 @@ import argparse
 
 from spg_jax.analysis import TAYLOR_BAND, taylor_bar
 from spg_jax.io import device_description
+from spg_jax.scene import load_scene
 from spg_jax.simulate import run, setup
 
 
@@ -18,20 +23,25 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--spacings", type=float, nargs="+", default=[1.067e-3, 0.8e-3, 0.6e-3])
     ap.add_argument("--precision", default="f64")
+    ap.add_argument("--perturb", type=float, default=0.0, help="also run at time.safety x (1 - F)")
     args = ap.parse_args()
     print(f"device: {device_description()}, precision {args.precision}")
     print(f"acceptance: radius {TAYLOR_BAND['final_radius_mm']} mm, length {TAYLOR_BAND['final_length_mm']} mm\n")
-    print("| spacing mm | particles | steps | final length mm | final radius mm | max eps_p | energy error | wall s | compile s |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| spacing mm | safety | particles | steps | final length mm | final radius mm | max eps_p | energy error "
+          "| wall s | compile s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for h in args.spacings:
-        problem = setup("taylor_bar", overrides={"geometry.spacing": h, "output.frames": 8}, precision=args.precision)
-        res = run(problem, progress=False, write_frames=False)
-        m = taylor_bar(problem.scene, res.history)
-        s = res.summary
-        print(f"| {h * 1e3:.3g} | {s['n_particles']} | {s['n_steps']} | {m['final_length_mm']:.2f} | "
-              f"{m['final_radius_mm']:.2f} | {m['max_eps_p']:.2f} | {s['energy_error']:.2%} | {s['wall_s']:.1f} | "
-              f"{s['compile_s']:.1f} |", flush=True)
-
+        for f in ([0.0, args.perturb] if args.perturb else [0.0]):
+            over = {"geometry.spacing": h, "output.frames": 8}
+            if f:
+                over["time.safety"] = load_scene("taylor_bar", over)["time"]["safety"] * (1 - f)
+            problem = setup("taylor_bar", overrides=over, precision=args.precision)
+            res = run(problem, progress=False, write_frames=False)
+            m = taylor_bar(problem.scene, res.history)
+            s = res.summary
+            print(f"| {h * 1e3:.3g} | {problem.scene['time']['safety']:.4g} | {s['n_particles']} | {s['n_steps']} | "
+                  f"{m['final_length_mm']:.3f} | {m['final_radius_mm']:.3f} | {m['max_eps_p']:.2f} | "
+                  f"{s['energy_error']:.2%} | {s['wall_s']:.1f} | {s['compile_s']:.1f} |", flush=True)
 
 if __name__ == "__main__":
     main()

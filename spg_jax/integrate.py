@@ -18,7 +18,8 @@ velocity, as LS-DYNA's GLSTAT; it changes by exactly the work of all forces with
 node-centred velocity); internal from the midpoint rule V_mid (sigma^n + sigma^{n+1})/2 : d_eps,
 stabilization (q^n + q^{n+1})/2 . dr (= 1/2 kappa |r|^2 exactly), both averaged between t^n and
 t^{n+1}; external work of applied forces and of the reactions of prescribed motion up to step n,
-sum_k f^k . (v^{k-½} + v^{k+½})/2 dt. Errors inside the loop become codes in the state (first step, particle, quantity) that
+sum_k f^k . (v^{k-½} + v^{k+½})/2 dt. The energy check balances instead the energy central
+difference conserves, at t^n (``leapfrog_balance``: kinetic 1/2 v^{n-½} . M v^{n+½}). Errors inside the loop become codes in the state (first step, particle, quantity) that
 the host raises after the chunk.
 """
 from __future__ import annotations
@@ -278,6 +279,21 @@ def voigt_stress(sigma):
     )
 
 
+def leapfrog_balance(ctx: StepContext, s: State, v_new, applied_force, dt_v):
+    """E^n - W^n (J) at t^n: the energy that central difference conserves, less the work done.
+
+    E^n = 1/2 v^{n-1/2} . M v^{n+1/2} + e_int^n + e_stab^n; W^n = w_ext^{n-1} + 1/2 dt_v
+    g^n . v^{n-1/2} (g: applied forces and reactions, [N, 3] N). For a linear system E^n - W^n
+    is exact to rounding at any stable step (v^{n+1/2} - v^{n-1/2} = dt M^-1 f^n and the midpoint
+    internal energy telescope); the half-step kinetic energy 1/2 |v^{n+1/2}|^2_M is instead
+    weighted by 1 / (1 - (omega dt / 2)^2) per mode, which near the stability limit looks like a
+    large energy error in a stable run. Nonlinear response and varying steps leave an O(dt^2) error.
+    """
+    kinetic = 0.5 * jnp.sum(ctx.mass * jnp.sum(s.v * v_new, axis=-1))
+    work = s.w_ext + (0.5 * dt_v * jnp.sum(applied_force * s.v)).astype(jnp.float64)
+    return kinetic.astype(jnp.float64) + s.e_int + s.e_stab - work
+
+
 def make_step(model: Model):
     """Build the pure step function ``step(ctx, state) -> (state, record)`` for this model."""
 
@@ -324,6 +340,8 @@ def make_step(model: Model):
             "internal_energy_J": 0.5 * (s.e_int + new.e_int),
             "stabilization_energy_J": 0.5 * (s.e_stab + new.e_stab),
             "external_work_J": new.w_ext,
+            # what the energy check balances: the energy central difference conserves, at t^n
+            "energy_balance_J": leapfrog_balance(ctx, s, v_new, applied, dt_v),
         }
         if model.wall:
             record["wall_force_N"] = jnp.sum(f_wall @ ctx.wall_normal).astype(jnp.float64)

@@ -50,8 +50,10 @@ class Problem:
 
     scene: validated scene dict; model: static Model; particles: ParticleSet (host arrays);
     ops: SPGOperators; base_mass: [N] kg (density x volume, unscaled);
-    added_mass: [N] kg from mass scaling; dt: s; dt_critical: s (estimate without safety);
-    n_steps, chunk_steps; dtype; ctx_arrays: BC and probe arrays; degenerate: count of particles
+    added_mass: [N] kg from mass scaling; dt: s (the initial step of an adaptive run);
+    dt_critical: s (estimate without safety); end_time: s of model time; n_steps (fixed-step
+    runs: n_steps x dt = end_time; adaptive runs: end_time / dt rounded up, the step count at
+    the initial step), chunk_steps; dtype; ctx_arrays: BC and probe arrays; degenerate: count of particles
     on the Shepard fallback; neighbor_capacity: K; kernel_build: the initial kernel's lists
     (for kernel updates and bond failure).
     """
@@ -64,6 +66,7 @@ class Problem:
     added_mass: np.ndarray
     dt: float
     dt_critical: float
+    end_time: float
     n_steps: int
     chunk_steps: int
     dtype: object
@@ -385,22 +388,26 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     chunk = scene["output"]["chunk_steps"] or math.ceil(n_steps / n_chunks)
     if kernel_cfg is not None and kernel_cfg.active:  # whole kernel intervals per chunk
         chunk = kernel_cfg.smstep * math.ceil(chunk / kernel_cfg.smstep)
-    n_chunks = math.ceil(n_steps / chunk)
-    n_steps = n_chunks * chunk
-    dt = model_end_time / n_steps
+    adaptive = t["adaptive"] or (kernel_cfg is not None and kernel_cfg.active)
+    if not adaptive:
+        # fixed steps: whole chunks of equal steps land on the end time (the output settings
+        # shorten the step by less than chunk / n_steps). An adaptive run keeps its step, which
+        # the output must not change: its last step is cut short at the end time instead.
+        n_steps = math.ceil(n_steps / chunk) * chunk
+        dt = model_end_time / n_steps
     if scene["tool"]["enabled"]:
         check_tool_speed(scene, dt, float(ps.spacing.min()), tool_ctx)
     model = Model(
         material=scene["material"]["model"], jc_options=jc_options(scene),
         prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["enabled"],
-        adaptive_dt=t["adaptive"] or (kernel_cfg is not None and kernel_cfg.active),
+        adaptive_dt=adaptive,
         probes=probes, kernel=kernel_cfg, tool=scene["tool"]["enabled"],
     )
     ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}
     return Problem(
         scene=scene, model=model, particles=ps, ops=ops, base_mass=base_mass,
         added_mass=np.asarray(mass) - base_mass, dt=float(dt), dt_critical=float(dt_crit),
-        n_steps=int(n_steps), chunk_steps=int(chunk), dtype=dtype, ctx_arrays=ctx_arrays,
+        end_time=float(model_end_time), n_steps=int(n_steps), chunk_steps=int(chunk), dtype=dtype, ctx_arrays=ctx_arrays,
         degenerate=int(np.asarray(ops.degenerate).sum()), neighbor_capacity=K, kernel_build=kb,
     )
 
@@ -423,7 +430,7 @@ def make_context(problem: Problem, params, dt=None) -> StepContext:
         wall_point=jnp.asarray(wall["point"], d),
         wall_normal=jnp.asarray(normal, d), wall_alpha=jnp.asarray(wall["alpha"], d),
         wall_damping=jnp.asarray(wall["damping"], d),
-        end_time=jnp.asarray(problem.n_steps * problem.dt, d),
+        end_time=jnp.asarray(problem.end_time, d),
         x_initial=jnp.asarray(problem.particles.X, d), kernel_params=kernel_params(problem, params),
         **tool_fields(problem.scene, d),
     )
@@ -544,14 +551,15 @@ ENERGY_CHECK_START = 20
 
 
 def energy_error(history: dict, initial_energy: float, scale_before: float = 0.0):
-    """Relative energy-balance error per step: (E_kin + E_int + E_stab - E_0 - W_ext) / scale.
+    """Relative energy-balance error per step: (E^n - W^n - E_0) / scale, with E^n - W^n the
+    column ``energy_balance_J`` (leapfrog's conserved energy less the work done, at t^n:
+    ``integrate.leapfrog_balance``).
 
     scale: the largest of |E_0|, the total energy and |W_ext| reached so far (J), including
     ``scale_before`` from earlier steps (so a run can be checked chunk by chunk).
     Returns (errors [T], scale reached at the last step).
     """
-    e = history["kinetic_energy_J"] + history["internal_energy_J"] + history["stabilization_energy_J"]
-    bal = e - initial_energy - history["external_work_J"]
+    bal = history["energy_balance_J"] - initial_energy
     scale = energy_scale(history, initial_energy, scale_before)
     return bal / np.where(scale > 0, scale, 1.0), float(scale[-1]) if scale.size else scale_before
 
@@ -575,6 +583,48 @@ def _raise_state_error(state: State, problem: Problem):
         )
 
 
+def separated_particles(x, idx, mask, support):
+    """Particles that have moved out of reach of every neighbour of their kernel: [M] indices.
+
+    x: [N, 3] current positions (m); idx, mask: [N, K] the kernel's neighbour lists (the self
+    slot included); support: [N, 3] reference support half-widths (m). A particle is separated
+    when its nearest listed neighbour is farther than the widest reference half-width: in a
+    total-Lagrangian kernel without bond failure the material around a particle cannot open
+    that far (it would take a volume growth of DX^3 in every direction), so such a particle is a
+    spurious fragment. Host side (numpy)."""
+    n = x.shape[0]
+    other = mask & (idx != np.arange(n)[:, None])
+    d = np.linalg.norm(x[np.minimum(idx, n - 1)] - x[:, None, :], axis=-1)
+    nearest = np.min(np.where(other, d, np.inf), axis=1)
+    return np.flatnonzero(np.isfinite(nearest) & (nearest > support.max(axis=1)))
+
+
+SEPARATION_WARNING = "particles separated from their total-Lagrangian kernel"
+
+
+def _separation(problem: Problem, state: State, t_phys: float) -> dict | None:
+    """The particles of a fixed total-Lagrangian run that have left every kernel neighbour
+    (``separated_particles``) at this state: None, or {count, first particle, t (s), X, x (m),
+    speed (m/s)}."""
+    kb = problem.kernel_build
+    x = np.asarray(state.x, float)
+    far = separated_particles(x, np.asarray(kb.idx), np.asarray(kb.mask), np.asarray(kb.support, float))
+    if not far.size:
+        return None
+    p = int(far[0])
+    return {"count": int(far.size), "particle": p, "t": t_phys, "X": np.round(problem.particles.X[p], 6).tolist(),
+            "x": np.round(x[p], 6).tolist(), "speed": float(np.linalg.norm(np.asarray(state.v[p], float)))}
+
+
+def _separation_warning(sep: dict, most: int) -> str:
+    return (f"{SEPARATION_WARNING}: up to {most} particle(s) out of reach of every kernel neighbour "
+            f"(first by t = {sep['t']:.4g} s: particle {sep['particle']} from X = {sep['X']} m, then at {sep['x']} m, "
+            f"|v| = {sep['speed']:.4g} m/s). The material cannot open that far without bond failure: the "
+            f"particle has slid through its neighbours or flown off (a spurious mode), so local fields there "
+            f"are wrong and extreme-position outputs may be too (check spg.DX, typically 1.4-1.8, and the "
+            f"resolution)")
+
+
 class RunMonitor:
     """Host side of one run: checks each chunk (non-finite values, energy balance), keeps its
     records, and builds the history and summary at the end (``finish``).
@@ -589,6 +639,7 @@ class RunMonitor:
         self.e0 = 0.5 * float(np.sum(np.asarray(ctx.mass, float) * np.sum(v * v, axis=1)))
         self.tol = problem.scene["output"]["energy_tolerance"]
         self.records, self.checked, self.scale, self.loaded = [], 0, 0.0, 0
+        self.separation, self.separated_max = None, 0  # first separation seen (``_separation``), most at once
 
     def check(self, rec, state: State, keep: bool = True):
         """Check one chunk's records (kept in the history when ``keep``); raises SimulationError."""
@@ -598,6 +649,11 @@ class RunMonitor:
             moved = np.concatenate([[True], np.diff(rec["time_s"]) > 0])
             rec = {k: v[moved] for k, v in rec.items()}
         _raise_state_error(state, problem)
+        if keep and problem.model.kernel is None and problem.kernel_build is not None:  # fixed TL kernel
+            sep = _separation(problem, state, float(state.time) * time_scale(problem.scene))
+            if sep is not None:
+                self.separation = self.separation or sep
+                self.separated_max = max(self.separated_max, sep["count"])
         # only this chunk's rows, carrying the energy scale (no quadratic re-check)
         err, new_scale = energy_error(rec, self.e0, self.scale)
         loaded = self.loaded + np.cumsum(energy_scale(rec, self.e0, self.scale) > 0)
@@ -635,6 +691,9 @@ class RunMonitor:
             if "thrust_N" in hist and problem.scene["tool"]["filter_window"] > 0:
                 hist.update(filtered_tool_reactions(hist, problem.scene["tool"]["filter_window"]))
         summary = summarize(problem, hist, int(state.step), wall, compile_s, status, error_msg, checked_mask, state)
+        summary["separated_particles"] = self.separated_max
+        if self.separation is not None:
+            summary["warnings"].append(_separation_warning(self.separation, self.separated_max))
         return summary, hist
 
 
@@ -652,12 +711,12 @@ def _write_outputs(out: Path | None, summary: dict, hist: dict) -> None:
 def _max_chunks(problem: Problem) -> int:
     # adaptive runs: chunks until the end time; a step that collapses below 1/50 of the
     # initial one (extreme compression, inverted particles) stops the run
-    return problem.n_steps // problem.chunk_steps * (50 if problem.model.adaptive_dt else 1)
+    return math.ceil(problem.n_steps / problem.chunk_steps) * (50 if problem.model.adaptive_dt else 1)
 
 
 def _collapsed(problem: Problem, state: State) -> SimulationError:
     return SimulationError(
-        f"time step collapsed: t = {float(state.time):.4g} s of {problem.n_steps * problem.dt:.4g} s after "
+        f"time step collapsed: t = {float(state.time):.4g} s of {problem.end_time:.4g} s after "
         f"{int(state.step)} steps (the current configuration is compressed or inverted)"
     )
 
@@ -666,7 +725,7 @@ def _reached(problem: Problem, t: float) -> bool:
     """Whether the model clock t (s) has reached the end time n_steps x dt, up to the rounding of
     the run's precision (a float32 clock lands within a few ulps of a float64 end time)."""
     tol = max(1e-9, 8 * float(np.finfo(problem.dtype).eps))
-    return t >= problem.n_steps * problem.dt * (1 - tol)
+    return t >= problem.end_time * (1 - tol)
 
 
 def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = True, write_frames: bool = True) -> RunResult:
@@ -685,7 +744,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     t0 = time.perf_counter()
     compiled = run_chunk.lower(problem.model, ctx, state, n_steps=problem.chunk_steps).compile()
     compile_s = time.perf_counter() - t0
-    bar = io.Progress(problem.n_steps, problem.n_steps * problem.dt, disable=not progress)
+    bar = io.Progress(problem.n_steps, problem.end_time, disable=not progress)
     status, error_msg = "completed", None
     t_run = time.perf_counter()
     try:
@@ -723,7 +782,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
             frames.close()
     summary, hist = monitor.finish(state, time.perf_counter() - t_run, compile_s, status, error_msg)
     for w in summary["warnings"]:
-        warnings.warn(w, ScalingWarning, stacklevel=2)
+        warnings.warn(w, SeparationWarning if w.startswith(SEPARATION_WARNING) else ScalingWarning, stacklevel=2)
     _write_outputs(out, summary, hist)
     if status == "failed":
         raise SimulationError(error_msg)
@@ -933,8 +992,16 @@ def _mass_error(problem: Problem, state: State | None) -> float:
     return float(1.0 - mass[carried].sum() / mass.sum())
 
 
-class ScalingWarning(UserWarning):
+class RunWarning(UserWarning):
+    """A run completed, but part of its result is unreliable (the summary's ``warnings``)."""
+
+
+class ScalingWarning(RunWarning):
     """Time or mass scaling too aggressive for a quasi-static process."""
+
+
+class SeparationWarning(RunWarning):
+    """Particles of a total-Lagrangian run left every neighbour of their kernel (a spurious mode)."""
 
 
 # the kinetic-to-internal energy ratio is taken where the internal energy has reached this

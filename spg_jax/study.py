@@ -115,7 +115,7 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
     particles, kernel capacities and static settings: ``simulate.batchable``), else one by one.
     A batch whose kernel capacity overflows is rerun one by one (``run`` regrows capacities)."""
     from .io import write_summary
-    from .simulate import BatchUnavailable, ScalingWarning, SimulationError, batchable, run, run_batch, setup
+    from .simulate import BatchUnavailable, RunWarning, SimulationError, batchable, run, run_batch, setup
 
     if not varies:
         raise SceneError("a study needs at least one --vary FIELD=V1,V2,...")
@@ -143,8 +143,8 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
         for i, problem in enumerate(problems):
             t0 = time.perf_counter()
             try:
-                with warnings.catch_warnings():  # a scaling warning is in the run's summary and row
-                    warnings.simplefilter("ignore", ScalingWarning)
+                with warnings.catch_warnings():  # a run warning is in the run's summary and row
+                    warnings.simplefilter("ignore", RunWarning)
                     results.append(run(problem, run_dirs[i], progress=False, write_frames=False))
             except SimulationError as e:
                 results.append(e)

@@ -140,7 +140,7 @@ def _point_main(spec: dict) -> int:
     from .analysis import ANALYSES
     from .io import write_summary
     from .scene import SceneError
-    from .simulate import ScalingWarning, SimulationError, run, setup
+    from .simulate import RunWarning, SimulationError, run, setup
 
     out = Path(spec["out"])
     out.mkdir(parents=True, exist_ok=True)
@@ -150,14 +150,14 @@ def _point_main(spec: dict) -> int:
         problem = setup(spec["scene"], overrides=list(spec["overrides"]), preset=spec["preset"], precision=spec["precision"])
         result["setup_s"] = time.perf_counter() - t0
         with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", ScalingWarning)
+            warnings.simplefilter("always", RunWarning)
             res = run(problem, out, progress=False, write_frames=False)
         summary = dict(res.summary)
         kind = problem.scene["analysis"]
         if kind:
             summary.update(ANALYSES[kind](problem.scene, res.history))
         result.update(summary)
-        result["scaling_warnings"] = [str(w.message) for w in caught]
+        result["run_warnings"] = [str(w.message) for w in caught]
     except (SimulationError, SceneError) as e:
         result["error"] = f"{type(e).__name__}: {e}"
         summary_path = out / "summary.json"  # a stopped run still wrote its summary

@@ -24,7 +24,7 @@ def test_quick_preset_is_the_paper_process_sped_up():
     # the tip starts above the plate; the feed per revolution is kept by the time scaling
     assert t["origin"][2] > s["geometry"]["hi"][2]
     ts = s["time"]["time_scale"]
-    assert ts > 1 and p.n_steps * p.dt == pytest.approx(s["time"]["end_time"] / ts, rel=1e-12)
+    assert ts > 1 and p.end_time == pytest.approx(s["time"]["end_time"] / ts, rel=1e-12)
     # every lateral face is clamped, nothing else
     clamped = p.ctx_arrays["bc_mask"].all(axis=1)
     X, lo, hi = p.particles.X, np.array(s["geometry"]["lo"]), np.array(s["geometry"]["hi"])

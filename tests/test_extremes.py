@@ -29,6 +29,7 @@ import pytest
 from spg_jax.integrate import advance, init_state, run_chunk
 from spg_jax.scene import SceneError, load_scene
 from spg_jax.simulate import (RunMonitor, RunResult, ScalingWarning, SimulationError, check_tool_speed,
+                              separated_particles,
                               initial_state, make_context, material_params, run, setup, tool_sweep_per_step)
 from spg_fixtures import assembled_stiffness, lam_mu
 
@@ -184,42 +185,37 @@ def at_fraction_of_critical(fraction: float, n_steps: int = 2000, **over) -> dic
             "output": {**scene["output"], **over}}
 
 
-def test_time_step_just_below_the_critical_one_is_stopped_by_the_energy_check_but_bounded():
+def test_time_step_just_below_the_critical_one_runs_stably_with_the_energy_balanced():
     """dt = 0.99 x the exact critical step (the estimate's safety 0.9 removed), 2000 steps of the
     pulse. setup accepts the step (the power estimate is an upper estimate of the exact step: a
-    Rayleigh quotient approaches omega_max^2 from below). The motion stays bounded, but the run is
-    stopped by the energy check, whose message names the time step as the thing to reduce.
+    Rayleigh quotient approaches omega_max^2 from below) and the run completes: bounded, finite,
+    and energy-balanced.
 
-    Why: the recorded energy (kinetic from the half-step velocity, internal averaged over the
-    step) is not the energy central difference conserves; for a mode of frequency omega the
-    kinetic part is weighted by 1 / (1 - (omega dt / 2)^2) against it, 50 at omega dt = 1.98.
-    The pulse excites the top modes, so the balance error reaches 6.7 % at 0.99 x (5.2 % at
-    0.95 x, 4.1 % at 0.9 x, 1.4 % at the 0.58 x of the reference block; a smooth initial
-    velocity field instead of the pulse gave 11 % at 0.99 x). Shown with the check lifted: the
-    error is linear in the amplitude (a nonlinear instability would make it depend on the
-    amplitude by orders of magnitude; at 1/100 of it the error agrees within 1 %, the rest being
-    the geometric nonlinearity of the 1 m/s run, strain 2e-4, whose phase error near the limit
-    is amplified) and the kinetic energy does not grow over the 2000 steps.
+    The check balances leapfrog's conserved energy (kinetic 1/2 v^{n-1/2}.M v^{n+1/2}). The
+    half-step kinetic energy 1/2 |v^{n+1/2}|^2 that the history also records weights a mode of
+    frequency omega by 1 / (1 - (omega dt / 2)^2), 50 at omega dt = 1.98: balanced with it the
+    pulse, which excites the top modes, showed a 6.7 % "error" here and the run was stopped.
+    Tolerances: the block is linear up to its geometric nonlinearity, so the balance is exact up
+    to terms of relative size ~ strain: below 1e-4 at 1 m/s (strain 2e-4; measured 1.8e-5) and
+    below 1e-6 at 1/100 of the amplitude (measured 1.8e-7: linear in the amplitude, as such a
+    term must be; an instability would not scale so).
     """
     _, dt_exact = exact_critical_step()
     problem = setup(at_fraction_of_critical(0.99))
     assert problem.dt == pytest.approx(0.99 * dt_exact, rel=1e-9) and problem.n_steps == 2000
-    with pytest.raises(SimulationError, match=r"energy balance error \+\d.*exceeds output\.energy_tolerance = 0\.05.*"
-                                              r"reduce time\.dt / time\.safety") as e:
-        run(problem, progress=False, write_frames=False)
-    print(f"\n[extremes] dt 0.99 x critical: {e.value}")
     errors, ke = {}, {}
     for v in (1.0, 0.01):
-        scene = at_fraction_of_critical(0.99, energy_tolerance=1.0e3)  # the check lifted
+        scene = at_fraction_of_critical(0.99)
         scene["bc"] = [{**scene["bc"][0], "velocity": [v, "free", "free"]}]
-        h = run(setup(scene), progress=False, write_frames=False).history
-        errors[v] = np.abs(h["energy_error"][20:]).max()  # after ENERGY_CHECK_START
+        res = run(setup(scene), progress=False, write_frames=False)
+        h = res.history
+        errors[v] = res.summary["energy_error"]
         ke[v] = h["kinetic_energy_J"] / v**2
         for col in h.values():
             assert np.all(np.isfinite(col))
-    print(f"[extremes] dt 0.99 x critical, check lifted: max energy error {errors[1.0]:.3%} "
-          f"(at 1/100 amplitude {errors[0.01]:.3%})")
-    assert errors[0.01] == pytest.approx(errors[1.0], rel=0.01)
+    print(f"\n[extremes] dt 0.99 x critical: max energy error {errors[1.0]:.3e} "
+          f"(at 1/100 amplitude {errors[0.01]:.3e})")
+    assert errors[1.0] < 1e-4 and errors[0.01] < 1e-6
     # bounded: the kinetic energy of the last 500 steps stays below the largest of the first 1500
     assert ke[1.0][-500:].max() <= ke[1.0][:1500].max()
 
@@ -508,52 +504,115 @@ def test_drilling_extremes_run_stably(label, over):
 # ----------------------------------------------------------------------------- float32, 1e6 steps (slow)
 
 
-@pytest.mark.slow
-def test_million_steps_of_a_free_elastic_block_in_float32():
-    """4 x 4 x 4 particles (the smallest block with interior particles), free, float32, set
-    vibrating by a linear initial velocity field (stretch along x, contraction along y, 0.13 m/s
-    at the faces, no net momentum) for 1e6 steps of the automatic step (0.9 x the critical one).
-
-    The run's own energy check is lifted here: on this block it stops the run at step ~22 in
-    float64 and float32 alike (+20 %), a property of the recorded energy, not of the precision.
-    The recorded energy (kinetic from the half-step velocity, internal averaged over the step)
-    exceeds the energy central difference conserves by (omega dt)^2 / 2 x E_kin for a mode of
-    frequency omega; the fundamental mode of a block 3 spacings wide has omega dt ~ 0.7, so the
-    record oscillates by up to ~25 % of E_0 with the mode's kinetic energy (measured, float64 and
-    float32 identical to 3 digits over 40,000 steps: +12 % ... +26 %).
-
-    Drift: that oscillation has a constant mean over many periods (the fundamental period is
-    ~10 steps), so the change of the mean recorded energy between the first and the last 5 % of
-    the run (50,000 steps each) is the secular drift, which in exact arithmetic is zero (a linear
-    symplectic scheme). Round-off of relative size eps_32 = 1.2e-7 per step gives sqrt(1e6)
-    eps_32 = 1.2e-4 as a random walk and 1e6 eps_32 = 0.12 if every step erred the same way; the
-    assertion is the issue's 5 %, the measured value goes to docs/stability.md.
-    """
+def free_block_problem(precision: str, n_steps: int, window: int):
+    """4 x 4 x 4 particles (the smallest block with interior particles), free, at the automatic
+    step (0.9 x the critical one, unrounded) for n_steps in chunks of ``window``; and its
+    initial velocity field [N, 3] (m/s): linear, stretch along x and contraction along y,
+    0.13 m/s at the faces, no net momentum."""
     raw = copy.deepcopy(BLOCK)
     raw["geometry"] = {**raw["geometry"], "hi": [3 * H, 3 * H, 3 * H]}
-    problem = setup(load_scene(raw, overrides={"output.precision": "f32"}))
-    n_steps, window = 1_000_000, 50_000
-    dt = problem.scene["time"]["safety"] * problem.dt_critical  # the automatic step, unrounded
+    problem = setup(load_scene(raw, overrides={"output.precision": precision}))
+    dt = problem.scene["time"]["safety"] * problem.dt_critical
     problem = setup(load_scene(raw, overrides={
-        "output.precision": "f32", "time.dt": dt, "time.end_time": n_steps * dt, "output.chunk_steps": window,
-        "output.energy_tolerance": 1.0e6}))  # the check lifted (see the docstring)
-    assert problem.n == 64 and problem.n_steps == n_steps and problem.dtype == jnp.float32
+        "output.precision": precision, "time.dt": dt, "time.end_time": n_steps * dt, "output.chunk_steps": window}))
+    assert problem.n == 64 and problem.n_steps == n_steps
     X = problem.particles.X
     c = X.mean(0)
     v0 = 100.0 * np.stack([X[:, 0] - c[0], -(X[:, 1] - c[1]), 0.0 * X[:, 2]], axis=1)
-    v0 -= v0.mean(0)
+    return problem, v0 - v0.mean(0)
+
+
+def test_free_block_keeps_its_energy_under_the_check():
+    """The free 4 x 4 x 4 block vibrating in its fundamental mode (omega dt ~ 0.7), float64, 2000
+    steps with the energy check on. Balanced with the half-step kinetic energy it was stopped at
+    step ~22 (+19.6 %: the record swings by (omega dt)^2 / 2 x E_kin); balanced with leapfrog's
+    conserved energy the run completes. Tolerance 1e-4: the block is linear up to geometric
+    terms of the size of its strain (1.3e-4 at the faces' 0.13 m/s)."""
+    problem, v0 = free_block_problem("f64", 2000, 500)
+    res = monitored_run(problem, v0)
+    print(f"\n[extremes] free block, 2000 f64 steps: energy error {res.summary['energy_error']:.2e}")
+    assert res.summary["energy_error"] < 1e-4
+
+
+@pytest.mark.slow
+def test_million_steps_of_a_free_elastic_block_in_float32():
+    """The free block of ``free_block_problem`` in float32 for 1e6 steps, the energy check on.
+
+    Drift: in exact arithmetic leapfrog conserves the balanced energy of this linear block
+    (``energy_balance_J``; geometric nonlinearity aside, 1e-4 of E_0 at most), so its change
+    between the first and the last 5 % of the run (means over 50,000 steps each) is the secular
+    drift of round-off. Round-off of relative size eps_32 = 1.2e-7 per step gives sqrt(1e6)
+    eps_32 = 1.2e-4 as a random walk and 1e6 eps_32 = 0.12 if every step erred the same way; the
+    assertion is the issue's 5 %, the measured value goes to docs/stability.md.
+    """
+    n_steps, window = 1_000_000, 50_000
+    problem, v0 = free_block_problem("f32", n_steps, window)
+    assert problem.dtype == jnp.float32
     t0 = time.perf_counter()
-    res = monitored_run(problem, v0)  # still checks non-finite values every chunk
+    res = monitored_run(problem, v0)  # checks non-finite values and the energy every chunk
     wall = time.perf_counter() - t0
     state, hist = res.state, res.history
-    e = hist["kinetic_energy_J"] + hist["internal_energy_J"] + hist["stabilization_energy_J"]
+    e = hist["energy_balance_J"]
     e0 = 0.5 * float(np.sum(problem.base_mass * np.sum(v0 * v0, axis=1)))  # J, at rest stress-free
     drift = float((e[-window:].mean() - e[:window].mean()) / e0)
     swing = float(np.abs(e - e0).max() / e0)
     print(f"\n[extremes] float32 1e6 steps ({problem.n} particles, {wall:.1f} s): drift of the mean energy "
-          f"{drift:+.3e} of E_0; recorded energy within {swing:.3f} of E_0 (the measure's oscillation)")
+          f"{drift:+.3e} of E_0; balanced energy within {swing:.2e} of E_0")
     assert int(state.step) == n_steps
     for a in (state.x, state.v, state.sigma, state.F, state.q):
         assert np.all(np.isfinite(np.asarray(a)))
     assert np.all(np.isfinite(e)) and float(np.asarray(state.x).dtype.itemsize) == 4
     assert abs(drift) <= ENERGY_TOL
+
+
+def lattice_lists(n: int, h: float, a: float):
+    """A cubic n^3 lattice of spacing h (m) with brute-force box neighbour lists of half-width a
+    (m), the self slot included: (X [N, 3], idx [N, K], mask [N, K], support [N, 3])."""
+    g = np.arange(n) * h
+    X = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    inside = np.all(np.abs(X[:, None] - X[None]) < a, axis=-1)
+    K = int(inside.sum(1).max())
+    idx = np.full((len(X), K), len(X))
+    mask = np.zeros((len(X), K), bool)
+    for i, row in enumerate(inside):
+        js = np.flatnonzero(row)
+        idx[i, : js.size], mask[i, : js.size] = js, True
+    return X, idx, mask, np.full((len(X), 3), a)
+
+
+def test_separation_check_finds_a_particle_that_left_its_kernel():
+    """``separated_particles`` (the host check of fixed total-Lagrangian runs): a particle moved
+    from a corner of a 4^3 lattice until its nearest neighbour is 1.66 h away (support 1.6 h)
+    is found, as is one moved 2 supports away; nothing is flagged in the reference
+    configuration, under a uniform stretch of 1.5 along x (neighbours along y and z stay at h),
+    under 90 % axial compression with the matching lateral stretch, or for the corner moved until
+    its nearest neighbour is 1.37 h away."""
+    h, a = 1e-3, 1.6e-3
+    X, idx, mask, support = lattice_lists(4, h, a)
+    assert separated_particles(X, idx, mask, support).size == 0
+    assert separated_particles(X * [1.5, 1, 1], idx, mask, support).size == 0
+    assert separated_particles(X * [1 / 3.16, 3.16, 0.1], idx, mask, support).size == 0
+    corner = int(np.argmax(X.sum(1)))  # (3h, 3h, 3h): nearest neighbours at h, e.g. (2h, 3h, 3h)
+    # moved by s along (1, 1, 1): the nearest neighbour is at sqrt((h + s)^2 + 2 s^2)
+    for s, found in ((0.3 * h, False), (0.5 * h, True), (2 * a, True)):  # 1.37 h, 1.66 h, 5.5 h
+        x = X.copy()
+        x[corner] += s
+        assert (corner in separated_particles(x, idx, mask, support)) is found, s
+
+
+@pytest.mark.slow
+def test_taylor_bar_fragment_at_dx_1_8_is_reported():
+    """The coarse Taylor bar (quick preset, 1.067 mm) at DX = DY = DZ = 1.8 completes with a final
+    length 22 % above the reference, longer than any physical answer: after about 66 us a
+    particle leaves the bar's free top end at ~500 m/s and the length, a max - min of positions,
+    follows it, while the energy balance stays at 0.03 % (the particle carries ~0.4 % of the
+    impact energy). It used to pass silently; the separation check now reports it as a
+    SeparationWarning and in the summary."""
+    from spg_jax.simulate import SeparationWarning
+
+    problem = setup("taylor_bar", preset="quick",
+                    overrides={"spg.DX": 1.8, "spg.DY": 1.8, "spg.DZ": 1.8, "output.frames": 16})
+    with pytest.warns(SeparationWarning, match="separated from their total-Lagrangian kernel") as w:
+        res = run(problem, progress=False, write_frames=False)
+    assert res.summary["separated_particles"] >= 1
+    print(f"\n[extremes] Taylor bar DX 1.8: {w[0].message}")

@@ -375,7 +375,7 @@ def test_gradients_through_plasticity_and_wall_contact():
 
 
 def test_float32_clock_reaches_the_end_time():
-    """A float32 run's clock lands within a few ulps of the float64 end time n_steps x dt (an
+    """A float32 run's clock lands within a few ulps of the float64 end time (an
     adaptive Taylor bar in f32 used to stop with "time step collapsed" at t = 8e-05 of 8e-05 s);
     a float64 clock one step short of the end has not reached it."""
     from types import SimpleNamespace
@@ -384,10 +384,29 @@ def test_float32_clock_reaches_the_end_time():
 
     from spg_jax.simulate import _reached
 
-    f32 = SimpleNamespace(n_steps=648, dt=80e-6 / 648, dtype=np.float32)
+    f32 = SimpleNamespace(end_time=80e-6, dtype=np.float32)
     clock = float(np.float32(0.0) + np.sum(np.full(648, np.float32(80e-6 / 648)), dtype=np.float32))
     assert clock != 80e-6 and abs(clock / 80e-6 - 1) < 1e-5  # the float32 sum misses by round-off
     assert _reached(f32, clock)
-    f64 = SimpleNamespace(n_steps=648, dt=80e-6 / 648, dtype=np.float64)
+    f64 = SimpleNamespace(end_time=80e-6, dtype=np.float64)
     assert not _reached(f64, 80e-6 * (1 - 1 / 648))
     assert _reached(f64, 80e-6)
+
+
+def test_output_frames_do_not_change_an_adaptive_run():
+    """The output settings only cut a run into chunks. An adaptive run keeps the step it chose
+    whatever output.frames is (the set-up used to shorten it so that whole chunks landed on
+    the end time: 1.3 % on the Taylor bar at 0.8 mm between frames 2 and 8, which moved its
+    final length by 0.19 mm). The coarse Taylor bar to 15 us (its step shrinks to ~0.6 of the
+    initial one) gives the same state to the bit with 1 and 3 frames."""
+    import numpy as np
+
+    states = []
+    for frames in (1, 3):
+        problem = setup("taylor_bar", preset="quick", overrides={"output.frames": frames, "time.end_time": 15e-6})
+        res = run(problem, progress=False, write_frames=False)
+        states.append((problem.dt, int(res.state.step), np.asarray(res.state.x), float(res.state.time)))
+    (dt1, n1, x1, t1), (dt3, n3, x3, t3) = states
+    assert dt1 == dt3 and n1 == n3 and t1 == pytest.approx(15e-6, rel=1e-12)
+    assert res.summary["dt_min_s"] < 0.8 * dt3  # the step did adapt
+    np.testing.assert_array_equal(x1, x3)

@@ -255,7 +255,7 @@ def test_crack_grows_from_the_notch_root_to_the_back_face(scene_run):
     y = problem.particles.X[:, 1]
     root, back = 1.5e-3, y.max()  # m: notch depth, back face
     fronts = []
-    while float(state.time) < problem.n_steps * problem.dt * (1 - 1e-9):
+    while float(state.time) < problem.end_time * (1 - 1e-9):
         state, _ = run_chunk(problem.model, ctx, state, problem.chunk_steps)
         lost = np.asarray(state.kernel.n_broken) > 0
         if lost.any():

@@ -83,6 +83,7 @@ curves are NaN (the fit then stops as failed instead of using a truncated kernel
 from __future__ import annotations
 
 import dataclasses
+import math
 import warnings
 
 import jax
@@ -226,14 +227,14 @@ class SimulatorForward:
         self.names = tuple(p.name for p in self.parameters)
         self.curves = tuple(curves)
         self.abscissa = abscissa
-        self.n_steps = problem.n_steps
-        self.dt = problem.dt
         self.time_scale = time_scale(problem.scene)
         cfg = self.model.kernel
         self.unit_steps = cfg.smstep if cfg is not None and cfg.active else 1
-        if self.n_steps % self.unit_steps:
-            raise JobError(f"n_steps = {self.n_steps} is not a multiple of SMSTEP = {self.unit_steps}")
-        self.n_units = self.n_steps // self.unit_steps
+        # whole kernel intervals of equal steps that land on the end time
+        n_units = math.ceil(math.ceil(problem.end_time / problem.dt * (1 - 1e-12)) / self.unit_steps)
+        self.n_units = n_units
+        self.n_steps = n_units * self.unit_steps
+        self.dt = problem.end_time / self.n_steps
         self.segment_steps = segment_steps
         self.segment = (None if not segment_steps
                         else max(1, min(self.n_units, round(segment_steps / self.unit_steps))))
@@ -262,7 +263,7 @@ class SimulatorForward:
         cast = lambda v: jnp.asarray(v, d)
         mat = dataclasses.replace(self._base, **{n.split(".", 1)[1]: cast(theta[n]) for n in self.names
                                                  if n.startswith("material.")})
-        ctx = make_context(self.problem, mat)  # masses and stabilization stiffness follow mat
+        ctx = make_context(self.problem, mat, dt=self.dt)  # masses and stabilization stiffness follow mat
         tool = {f: cast(theta[n]) for n in self.names if n in CONTACT_FIELDS for f in CONTACT_FIELDS[n]}
         if tool:
             ctx = dataclasses.replace(ctx, tool_params=dataclasses.replace(ctx.tool_params, **tool))
