@@ -599,9 +599,6 @@ def separated_particles(x, idx, mask, support):
     return np.flatnonzero(np.isfinite(nearest) & (nearest > support.max(axis=1)))
 
 
-SEPARATION_WARNING = "particles separated from their total-Lagrangian kernel"
-
-
 def _separation(problem: Problem, state: State, t_phys: float) -> dict | None:
     """The particles of a fixed total-Lagrangian run that have left every kernel neighbour
     (``separated_particles``) at this state: None, or {count, first particle, t (s), X, x (m),
@@ -617,7 +614,7 @@ def _separation(problem: Problem, state: State, t_phys: float) -> dict | None:
 
 
 def _separation_warning(sep: dict, most: int) -> str:
-    return (f"{SEPARATION_WARNING}: up to {most} particle(s) out of reach of every kernel neighbour "
+    return (f"particles separated from their total-Lagrangian kernel: up to {most} particle(s) out of reach of every kernel neighbour "
             f"(first by t = {sep['t']:.4g} s: particle {sep['particle']} from X = {sep['X']} m, then at {sep['x']} m, "
             f"|v| = {sep['speed']:.4g} m/s). The material cannot open that far without bond failure: the "
             f"particle has slid through its neighbours or flown off (a spurious mode), so local fields there "
@@ -640,6 +637,7 @@ class RunMonitor:
         self.tol = problem.scene["output"]["energy_tolerance"]
         self.records, self.checked, self.scale, self.loaded = [], 0, 0.0, 0
         self.separation, self.separated_max = None, 0  # first separation seen (``_separation``), most at once
+        self.warnings = []  # (category, text) of the summary's warnings, set by ``finish``
 
     def check(self, rec, state: State, keep: bool = True):
         """Check one chunk's records (kept in the history when ``keep``); raises SimulationError."""
@@ -692,8 +690,10 @@ class RunMonitor:
                 hist.update(filtered_tool_reactions(hist, problem.scene["tool"]["filter_window"]))
         summary = summarize(problem, hist, int(state.step), wall, compile_s, status, error_msg, checked_mask, state)
         summary["separated_particles"] = self.separated_max
+        self.warnings = [(ScalingWarning, w) for w in summary["warnings"]]
         if self.separation is not None:
-            summary["warnings"].append(_separation_warning(self.separation, self.separated_max))
+            self.warnings.append((SeparationWarning, _separation_warning(self.separation, self.separated_max)))
+        summary["warnings"] = [w for _, w in self.warnings]
         return summary, hist
 
 
@@ -722,7 +722,7 @@ def _collapsed(problem: Problem, state: State) -> SimulationError:
 
 
 def _reached(problem: Problem, t: float) -> bool:
-    """Whether the model clock t (s) has reached the end time n_steps x dt, up to the rounding of
+    """Whether the model clock t (s) has reached ``problem.end_time``, up to the rounding of
     the run's precision (a float32 clock lands within a few ulps of a float64 end time)."""
     tol = max(1e-9, 8 * float(np.finfo(problem.dtype).eps))
     return t >= problem.end_time * (1 - tol)
@@ -781,8 +781,8 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
         if frames is not None:
             frames.close()
     summary, hist = monitor.finish(state, time.perf_counter() - t_run, compile_s, status, error_msg)
-    for w in summary["warnings"]:
-        warnings.warn(w, SeparationWarning if w.startswith(SEPARATION_WARNING) else ScalingWarning, stacklevel=2)
+    for category, text in monitor.warnings:
+        warnings.warn(text, category, stacklevel=2)
     _write_outputs(out, summary, hist)
     if status == "failed":
         raise SimulationError(error_msg)

@@ -149,15 +149,14 @@ def _point_main(spec: dict) -> int:
     try:
         problem = setup(spec["scene"], overrides=list(spec["overrides"]), preset=spec["preset"], precision=spec["precision"])
         result["setup_s"] = time.perf_counter() - t0
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", RunWarning)
+        with warnings.catch_warnings():  # run warnings are in the summary's "warnings"
+            warnings.simplefilter("ignore", RunWarning)
             res = run(problem, out, progress=False, write_frames=False)
         summary = dict(res.summary)
         kind = problem.scene["analysis"]
         if kind:
             summary.update(ANALYSES[kind](problem.scene, res.history))
         result.update(summary)
-        result["run_warnings"] = [str(w.message) for w in caught]
     except (SimulationError, SceneError) as e:
         result["error"] = f"{type(e).__name__}: {e}"
         summary_path = out / "summary.json"  # a stopped run still wrote its summary

@@ -231,9 +231,8 @@ class SimulatorForward:
         cfg = self.model.kernel
         self.unit_steps = cfg.smstep if cfg is not None and cfg.active else 1
         # whole kernel intervals of equal steps that land on the end time
-        n_units = math.ceil(math.ceil(problem.end_time / problem.dt * (1 - 1e-12)) / self.unit_steps)
-        self.n_units = n_units
-        self.n_steps = n_units * self.unit_steps
+        self.n_units = math.ceil(math.ceil(problem.end_time / problem.dt * (1 - 1e-12)) / self.unit_steps)
+        self.n_steps = self.n_units * self.unit_steps
         self.dt = problem.end_time / self.n_steps
         self.segment_steps = segment_steps
         self.segment = (None if not segment_steps
