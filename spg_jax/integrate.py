@@ -32,7 +32,7 @@ import jax.numpy as jnp
 
 from .contact.tool import ContactParams, ToolMotion, tool_contact
 from .contact.wall import wall_force
-from .kernel import KernelConfig, KernelParams, KernelState, update as kernel_update
+from .kernel import KernelConfig, KernelParams, KernelState, bonds_changed, update as kernel_update
 from .timestep import gerschgorin_rows, power_iteration
 from .linalg3 import adjugate3, det3, inv3, sym3_eigvals
 from .materials.elastic import elastic_update
@@ -474,7 +474,7 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
 
         # a rebuilt kernel (new positions, neighbours) is always re-estimated; a total-
         # Lagrangian kernel only changes where bonds broke
-        changed = jnp.any(ks.n_broken != s.kernel.n_broken) | model.kernel.rebases
+        changed = bonds_changed(model.kernel, s.kernel, ks) | model.kernel.rebases
         ks = jax.lax.cond(changed, estimate, lambda k: k, ks)
         ks = dataclasses.replace(ks, step_factor=jax.lax.stop_gradient(ks.step_factor),
                                  mode=jax.lax.stop_gradient(ks.mode))

@@ -32,7 +32,16 @@ distance at the update that created the pair for pairs found later (Eulerian flo
 particles together that were never neighbours). Quantities (IDAM): 1 effective plastic strain,
 3 maximum shear strain (eps_1 - eps_3) / 2 of the objectively integrated strain tensor.
 The rule is checked at every kernel update (every SMSTEP steps), right before the rebuild, so a
-bond dies at most SMSTEP steps after it qualifies. Broken partners are kept per particle in a
+bond dies at most SMSTEP steps after it qualifies.
+
+**Graded failure** (``spg.failure_band`` = b > 0, spg-jax's option; LS-DYNA's rule is the sharp
+one above): each bond carries a weight w in [0, 1] that multiplies its kernel window in P and D.
+At a check, a stretched bond's weight becomes min(w, 1 - s(t)), s(t) = t^2 (3 - 2 t) (C1
+smoothstep), t = (q - FS (1 - b/2)) / (FS b) clipped to [0, 1], q the pair mean: the bond fades
+over the band FS (1 -/+ b/2) centred on FS and is broken (listed, never reconnected) when w
+reaches 0. Weights never grow while the pair stays in the neighbour list (with a re-searching
+kernel, a pair that left the support and comes back is a new pair, as in the sharp rule). The response is then continuous in the material parameters, and
+the failure quantity is differentiated (the sharp rule stops its gradient: a step has none). Broken partners are kept per particle in a
 sorted list ``broken [N, B]`` (sentinel N) that every later search is filtered through, so no
 search, update or contact can reconnect a broken pair. Masked slots are removed from the kernel
 weights *before* the RK correction (in P and D, hence in A and G): the functions keep partition
@@ -69,7 +78,8 @@ class KernelConfig:
     smstep: steps between updates (and bond checks); ispline: kernel function; shape: search
     support shape; idam: 0 = no bond failure, 1 or 3 (``FAILURE_QUANTITIES``);
     capacity K, transpose_capacity KT, broken_capacity B: array widths; cell_capacity and
-    grid_dims: the search grid (origin and cell size are runtime values in ``KernelParams``).
+    grid_dims: the search grid (origin and cell size are runtime values in ``KernelParams``);
+    graded: graded failure (``spg.failure_band`` > 0), bonds fade with weights.
     """
 
     scheme: int
@@ -82,6 +92,7 @@ class KernelConfig:
     broken_capacity: int
     cell_capacity: int
     grid_dims: tuple
+    graded: bool = False
 
     @property
     def researches(self) -> bool:
@@ -99,20 +110,21 @@ class KernelConfig:
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["fs", "stretch", "grid_origin", "cell_size", "support0", "spacing0", "volume0", "m_interior", "bonds0",
+    data_fields=["fs", "fs_band", "stretch", "grid_origin", "cell_size", "support0", "spacing0", "volume0", "m_interior", "bonds0",
                  "safety"],
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
 class KernelParams:
     """Runtime constants of the updates. fs: failure value (unit of the quantity, - for strains);
-    stretch: critical relative stretch (-, >= 1); grid_origin [3] (m), cell_size (m);
+    fs_band: relative width of the graded-failure band (-, used when ``KernelConfig.graded``); stretch: critical relative stretch (-, >= 1); grid_origin [3] (m), cell_size (m);
     support0 [N, 3] initial half-widths (m); spacing0 [N, 3] (m); volume0 [N] (m^3);
     m_interior [3] (-, see ``smoothing.interior_second_moment``); bonds0 [N] initial number of
     bonds per particle (the self slot excluded), for the damage fraction; safety: the time-step
     safety factor (-)."""
 
     fs: jax.Array
+    fs_band: jax.Array
     stretch: jax.Array
     grid_origin: jax.Array
     cell_size: jax.Array
@@ -126,7 +138,7 @@ class KernelParams:
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["ops", "idx", "valid", "alive", "rest", "broken", "n_broken", "kappa", "scale", "step_factor",
+    data_fields=["ops", "idx", "valid", "alive", "bond", "rest", "broken", "n_broken", "kappa", "scale", "step_factor",
                  "mode", "overflow"],
     meta_fields=[],
 )
@@ -134,7 +146,8 @@ class KernelParams:
 class KernelState:
     """Evolving kernel. ops: SPGOperators of the current kernel (in X^); idx [N, K] int32
     neighbour indices, ascending over the ``valid`` (search) slots; alive [N, K] valid and not
-    broken; rest [N, K] rest lengths (m); broken [N, B] int32 sorted broken partners (sentinel N);
+    broken; bond [N, K] bond weights (-, 1 intact, 0 on dead slots; below 1 only in graded
+    failure); rest [N, K] rest lengths (m); broken [N, B] int32 sorted broken partners (sentinel N);
     n_broken [N] int32; kappa [N]: stabilization stiffness of the interval (N/m, frozen at the
     update); scale [N]: the material's latest stabilization scale (``integrate.material_update``);
     step_factor: time-step factor of the current kernel (<= 1, ``integrate.update_kernel``);
@@ -145,6 +158,7 @@ class KernelState:
     idx: jax.Array
     valid: jax.Array
     alive: jax.Array
+    bond: jax.Array
     rest: jax.Array
     broken: jax.Array
     n_broken: jax.Array
@@ -163,10 +177,14 @@ def supports(cfg: KernelConfig, kp: KernelParams, volume):
     return kp.support0, kp.spacing0
 
 
-def _operators(cfg, kp, X, volume, idx, alive, slot, slot_mask, lost):
+def _operators(cfg, kp, X, volume, idx, alive, bond, slot, slot_mask, n_broken):
     a, spacing = supports(cfg, kp, volume)
+    lost = n_broken > 0
+    if cfg.graded:  # a particle with a fading bond is as lopsided as one that lost it
+        lost = lost | jnp.any(alive & (bond < 1), axis=1)
     return build_operators(X[:, None, :] - X[idx], a, volume, spacing, idx, alive, slot, slot_mask,
-                           ispline=cfg.ispline, m_interior=kp.m_interior, guard=lost if cfg.idam else None)
+                           ispline=cfg.ispline, m_interior=kp.m_interior, guard=lost if cfg.idam else None,
+                           bond=bond if cfg.graded else None)
 
 
 def _is_broken(broken, idx):
@@ -181,7 +199,7 @@ def initial_kernel(cfg: KernelConfig, ops: SPGOperators, X, idx, valid, shear_mo
     of ``simulate.kernel_build`` (already at the capacities of ``cfg``); shear_modulus (Pa)."""
     n = idx.shape[0]
     return KernelState(
-        ops=ops, idx=idx, valid=valid, alive=valid, rest=_safe_norm(X[:, None, :] - X[idx]),
+        ops=ops, idx=idx, valid=valid, alive=valid, bond=valid.astype(ops.volume.dtype), rest=_safe_norm(X[:, None, :] - X[idx]),
         broken=jnp.full((n, cfg.broken_capacity), n, jnp.int32), n_broken=jnp.zeros(n, jnp.int32),
         kappa=ops.kappa_geo * shear_modulus, scale=jnp.ones(n, ops.volume.dtype),
         step_factor=jnp.ones((), ops.volume.dtype), mode=_seed(n, ops.volume.dtype), overflow=jnp.zeros((), jnp.int32),
@@ -203,8 +221,19 @@ def failure_quantity(idam: int, history: dict):
     raise ValueError(f"IDAM = {idam} is not supported; allowed: {sorted(FAILURE_QUANTITIES)}")
 
 
+def fading_weight(kp: KernelParams, pair_q):
+    """Graded failure: the weight 1 - s(t) [...] a stretched bond may keep at pair mean pair_q
+    (s the C1 smoothstep over the band FS (1 -/+ b/2), b = ``kp.fs_band``; FS = 0 breaks every
+    stretched bond)."""
+    width = kp.fs * kp.fs_band
+    ok = width > 0
+    t = jnp.clip((pair_q - (kp.fs - 0.5 * width)) / jnp.where(ok, width, 1.0), 0.0, 1.0)
+    return jnp.where(ok, 1.0 - t * t * (3.0 - 2.0 * t), 0.0)
+
+
 def break_bonds(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, quantity) -> KernelState:
-    """Apply the failure rule to every alive bond at positions x [N, 3] (m); latch the result."""
+    """Apply the failure rule to every alive bond at positions x [N, 3] (m); latch the result
+    (sharp rule, or the weights of graded failure)."""
     n, k = ks.idx.shape
     self_slot = ks.idx == jnp.arange(n, dtype=ks.idx.dtype)[:, None]
     pair_q = 0.5 * (quantity[:, None] + quantity[ks.idx])
@@ -215,13 +244,20 @@ def break_bonds(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, quantit
     # pair that only moved rigidly, whose length changes by round-off alone, stays bonded)
     tol = 1.0 + 16.0 * jnp.finfo(dist2.dtype).eps
     stretched = dist2 > (kp.stretch * kp.stretch * tol) * rest2
-    newly = ks.alive & ~self_slot & (pair_q >= kp.fs) & stretched
+    candidate = ks.alive & ~self_slot & stretched
+    if cfg.graded:
+        bond = jnp.where(candidate, jnp.minimum(ks.bond, fading_weight(kp, pair_q)), ks.bond)
+        newly = candidate & (bond <= 0)
+    else:
+        newly = candidate & (pair_q >= kp.fs)
+        bond = ks.bond
+    bond = jnp.where(newly, 0.0, bond)
     new_ids = jnp.where(newly, ks.idx, n).astype(jnp.int32)
     merged = jnp.sort(jnp.concatenate([ks.broken, new_ids], axis=1), axis=1)
     n_broken = jnp.sum(merged < n, axis=1, dtype=jnp.int32)
     overflow = jnp.where(jnp.any(n_broken > cfg.broken_capacity), BROKEN_OVERFLOW, 0)
     return dataclasses.replace(
-        ks, alive=ks.alive & ~newly, broken=merged[:, : cfg.broken_capacity],
+        ks, alive=ks.alive & ~newly, bond=bond, broken=merged[:, : cfg.broken_capacity],
         n_broken=jnp.minimum(n_broken, cfg.broken_capacity), overflow=ks.overflow | overflow,
     )
 
@@ -233,19 +269,21 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
     deformation gradient relative to X^; history: material history (failure quantity).
     Returns (KernelState, new X^ [N, 3], new F [N, 3, 3]).
     """
-    n_broken_before = ks.n_broken
+    before = ks
     if cfg.idam:
-        ks = break_bonds(cfg, kp, ks, x, jax.lax.stop_gradient(failure_quantity(cfg.idam, history)))
+        quantity = failure_quantity(cfg.idam, history)
+        ks = break_bonds(cfg, kp, ks, x, quantity if cfg.graded else jax.lax.stop_gradient(quantity))
     ops = ks.ops
     if not cfg.rebases:  # total Lagrangian with failure: same X^ and lists, new mask, F = G x
         def rebuild(_):
-            new_ops = _operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask, ks.n_broken > 0)
+            new_ops = _operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ks.bond, ops.T.slot, ops.T.mask,
+                                 ks.n_broken)
             # an inactive particle has a zero D row: keep F = I there (no force, finite F^-1)
             F_new = jnp.where(new_ops.weight[:, None, None] > 0, smoothed_gradient(new_ops, x), jnp.eye(3, dtype=F.dtype))
             return new_ops, F_new
 
         # the operators only change where a bond broke: unchanged lists keep them (and F) as they are
-        broke = jnp.any(ks.n_broken != n_broken_before)
+        broke = bonds_changed(cfg, before, ks)
         new_ops, F_new = jax.lax.cond(broke, rebuild, lambda _: (ops, F), None)
         return dataclasses.replace(ks, ops=new_ops), x_ref, F_new
     # an inverted particle (det F <= 0) keeps its volume: V^ det F < 0 would give NaN supports
@@ -266,15 +304,24 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
         inherited = (jnp.take_along_axis(old_key, pos, axis=1) == nl.idx) & nl.mask
         rest = jnp.where(inherited, jnp.take_along_axis(ks.rest, pos, axis=1),
                          _safe_norm(X[:, None, :] - X[nl.idx]))
+        bond = jnp.where(alive, jnp.where(inherited, jnp.take_along_axis(ks.bond, pos, axis=1), 1.0), 0.0)
         tr = transpose(NeighborList(nl.idx, alive, nl.count, nl.overflow), n, cfg.transpose_capacity)
         flags = jnp.where(nl.overflow, NEIGHBOR_OVERFLOW, 0) | jnp.where(tr.overflow, TRANSPOSE_OVERFLOW, 0)
-        new_ops = _operators(cfg, kp, X, volume, nl.idx, alive, tr.slot, tr.mask, ks.n_broken > 0)
-        ks = dataclasses.replace(ks, ops=new_ops, idx=nl.idx, valid=nl.mask, alive=alive, rest=rest,
+        new_ops = _operators(cfg, kp, X, volume, nl.idx, alive, bond, tr.slot, tr.mask, ks.n_broken)
+        ks = dataclasses.replace(ks, ops=new_ops, idx=nl.idx, valid=nl.mask, alive=alive, bond=bond, rest=rest,
                                  overflow=ks.overflow | flags)
     else:  # pseudo-Lagrangian: the initial neighbour set, functions at the current positions
-        new_ops = _operators(cfg, kp, X, volume, ks.idx, ks.alive, ops.T.slot, ops.T.mask, ks.n_broken > 0)
+        new_ops = _operators(cfg, kp, X, volume, ks.idx, ks.alive, ks.bond, ops.T.slot, ops.T.mask, ks.n_broken)
         ks = dataclasses.replace(ks, ops=new_ops)
     return ks, X, jnp.broadcast_to(jnp.eye(3, dtype=F.dtype), F.shape)
+
+
+def bonds_changed(cfg: KernelConfig, before: KernelState, after: KernelState):
+    """Whether a check changed any bond: a new break, or (graded failure) a weight."""
+    changed = jnp.any(after.n_broken != before.n_broken)
+    if cfg.graded:
+        changed = changed | jnp.any(after.bond != before.bond)
+    return changed
 
 
 def _safe_norm(d):
@@ -285,8 +332,10 @@ def _safe_norm(d):
 
 
 def damage(kp: KernelParams, ks: KernelState):
-    """Per-particle damage [N]: fraction of the initial bonds that are broken (0..1)."""
-    return ks.n_broken / jnp.maximum(kp.bonds0, 1)
+    """Per-particle damage [N]: broken bonds, plus 1 - w of the fading ones (graded failure), over
+    the initial bonds (0..1)."""
+    fading = jnp.sum(jnp.where(ks.alive, 1.0 - ks.bond, 0.0), axis=1)
+    return (ks.n_broken + fading) / jnp.maximum(kp.bonds0, 1)
 
 
 def pad_kernel(ks: KernelState, old: KernelConfig, new: KernelConfig) -> KernelState:
@@ -307,6 +356,6 @@ def pad_kernel(ks: KernelState, old: KernelConfig, new: KernelConfig) -> KernelS
         T=dataclasses.replace(ops.T, slot=pad2(slot, 0, dkt), mask=pad2(ops.T.mask, False, dkt)),
     )
     return dataclasses.replace(
-        ks, ops=ops, idx=idx, valid=pad2(ks.valid, False, dk), alive=pad2(ks.alive, False, dk),
+        ks, ops=ops, idx=idx, valid=pad2(ks.valid, False, dk), alive=pad2(ks.alive, False, dk), bond=pad2(ks.bond, 0, dk),
         rest=pad2(ks.rest, 0, dk), broken=pad2(ks.broken, n, db), overflow=jnp.zeros((), jnp.int32),
     )

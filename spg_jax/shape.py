@@ -78,14 +78,15 @@ class SlotTranspose:
         return jnp.sum(jnp.where(m, flat, 0.0), axis=1)
 
 
-def rk_shape_at(d, a, valid, ispline: int, degenerate):
+def rk_shape_at(d, a, valid, ispline: int, degenerate, bond=None):
     """RK shape functions of the K neighbours of one evaluation point y.
 
     d: [K, 3] offsets y - x_J (m); a: [K, 3] neighbour half-widths (m); valid: [K] bool;
-    degenerate: bool scalar, use the Shepard fallback. Returns Phi [K] (zero on invalid slots).
+    degenerate: bool scalar, use the Shepard fallback; bond: [K] or None, weights (-) that
+    multiply the window (graded bond failure). Returns Phi [K] (zero on invalid slots).
     """
     dtype = d.dtype
-    w = jnp.where(valid, window(d, a, ispline), 0.0).astype(dtype)
+    w = _weights(d, a, valid, ispline, bond).astype(dtype)
     wsum = jnp.sum(w)
     H = _basis(d, a, valid)
     M = jnp.einsum("k,ki,kj->ij", w, H, H) / wsum
@@ -95,6 +96,12 @@ def rk_shape_at(d, a, valid, ispline: int, degenerate):
     phi_rk = (H @ b) * w / wsum
     phi_shepard = w / wsum
     return jnp.where(degenerate, phi_shepard, phi_rk)
+
+
+def _weights(d, a, valid, ispline, bond):
+    """Kernel weights [..., K]: the window on valid slots, times the bond weights if any."""
+    w = window(d, a, ispline)
+    return jnp.where(valid, w if bond is None else w * bond, 0.0)
 
 
 def _basis(d, a, valid):
@@ -134,14 +141,14 @@ def ldl4_solve(L, D, rhs):
     return jnp.stack(x)
 
 
-def moment_rcond(d, a, valid, ispline: int):
+def moment_rcond(d, a, valid, ispline: int, bond=None):
     """Conditioning of the normalized moment matrix: min/max ratio of its LDL^T pivots.
 
     For a symmetric positive matrix lambda_min <= min pivot and max pivot <= lambda_max, so the
     ratio bounds lambda_min/lambda_max from above; it is exactly 0 when the neighbours are
     coplanar or fewer than four, and O(0.01-0.1) for interior and boundary particles.
     """
-    w = jnp.where(valid, window(d, a, ispline), 0.0)
+    w = _weights(d, a, valid, ispline, bond)
     H = _basis(d, a, valid)
     M = jnp.einsum("k,ki,kj->ij", w, H, H) / jnp.sum(w)
     _, D = ldl4(M)
@@ -156,37 +163,37 @@ GRADIENT_MAX = 2.5
 
 
 @partial(jax.jit, static_argnames=("ispline",))
-def shape_functions(d, a, mask, ispline: int, rcond_min: float = RCOND_MIN, guard=None):
+def shape_functions(d, a, mask, ispline: int, rcond_min: float = RCOND_MIN, guard=None, bond=None):
     """Shape functions and gradients at M evaluation points for their K gathered neighbours.
 
     d: [M, K, 3] offsets y_m - x_J (m); a: [M, K, 3] half-widths of the neighbours (m);
     mask: [M, K] valid slots; guard: [M] bool or None, points that also fall back to Shepard
-    when max_J |dPhi_J| exceeds GRADIENT_MAX / a (bond failure). Returns (phi [M, K],
+    when max_J |dPhi_J| exceeds GRADIENT_MAX / a (bond failure); bond: [M, K] or None, bond
+    weights (graded failure, ``rk_shape_at``). Returns (phi [M, K],
     dphi [M, K, 3] = dPhi_J/dy (1/m), degenerate [M] bool, rcond [M]).
     """
-    rcond = jax.lax.stop_gradient(jax.vmap(partial(moment_rcond, ispline=ispline))(d, a, mask))
+    rcond = jax.lax.stop_gradient(jax.vmap(lambda dp, ap, vp, bp: moment_rcond(dp, ap, vp, ispline, bp))(d, a, mask, bond))
     degenerate = ~(rcond >= rcond_min)  # NaN rcond counts as degenerate
-    phi, dphi = _evaluate(d, a, mask, ispline, degenerate)
+    phi, dphi = _evaluate(d, a, mask, ispline, degenerate, bond)
     if guard is None:
         return phi, dphi, degenerate, rcond
     n_valid = jnp.maximum(jnp.sum(mask, axis=1), 1)
     a_mean = jnp.sum(jnp.where(mask[..., None], a, 0.0), axis=(1, 2)) / (3.0 * n_valid)
     steep = jax.lax.stop_gradient(jnp.max(jnp.abs(jnp.where(mask[..., None], dphi, 0.0)), axis=(1, 2)) * a_mean)
     steep = guard & ~degenerate & (steep > GRADIENT_MAX)
-    phi_s, dphi_s = _evaluate(d, a, mask, ispline, jnp.ones_like(degenerate))
+    phi_s, dphi_s = _evaluate(d, a, mask, ispline, jnp.ones_like(degenerate), bond)
     phi = jnp.where(steep[:, None], phi_s, phi)
     dphi = jnp.where(steep[:, None, None], dphi_s, dphi)
     return phi, dphi, degenerate | steep, rcond
 
 
-def _evaluate(d, a, mask, ispline, degenerate):
-
+def _evaluate(d, a, mask, ispline, degenerate, bond=None):
     """(phi, dphi) at every point: RK, or Shepard where ``degenerate``."""
 
-    def point(dp, ap, vp, dg):
-        f = lambda z: rk_shape_at(z, ap, vp, ispline, dg)
+    def point(dp, ap, vp, dg, bp):
+        f = lambda z: rk_shape_at(z, ap, vp, ispline, dg, bp)
         phi = f(dp)
         dphi = jax.jacfwd(lambda y: f(dp + y[None, :]))(jnp.zeros(3, dp.dtype))
         return phi, dphi
 
-    return jax.vmap(point)(d, a, mask, degenerate)
+    return jax.vmap(point)(d, a, mask, degenerate, bond)

@@ -105,16 +105,18 @@ def apply_DT(ops: SPGOperators, T):
     return ops.T.sum(jnp.sum(ops.D.vals[:, :, None, :] * T[:, None, :, :], axis=-1))
 
 
-def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: int, m_interior, guard=None):
+def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: int, m_interior, guard=None,
+                    bond=None):
     """All kernel operators at the reference positions X^ of the particles.
 
     d: [N, K, 3] offsets X^_N - X^_J of the gathered neighbours (m; the caller applies any
     periodic image); a: [N, 3] support half-widths (m); volume: [N] (m^3); spacing: [N, 3]
     nodal spacing (m); idx, mask: [N, K] gather lists; slot, slot_mask: [N, KT] their transpose;
     m_interior: [3] dimensionless interior per-axis second moment of Psi for unit spacing;
-    guard: [N] bool or None, particles that lost bonds (``shape.GRADIENT_MAX`` fallback).
+    guard: [N] bool or None, particles that lost bonds (``shape.GRADIENT_MAX`` fallback);
+    bond: [N, K] or None, bond weights of graded failure (``kernel``).
     """
-    phi, dphi, degenerate, _ = shape_functions(d, a[idx], mask, ispline, guard=guard)
+    phi, dphi, degenerate, _ = shape_functions(d, a[idx], mask, ispline, guard=guard, bond=bond)
     phi = jnp.where(mask, phi, 0.0)
     dphi = jnp.where(mask[..., None], dphi, 0.0)
     if guard is not None:

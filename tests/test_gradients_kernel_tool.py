@@ -67,3 +67,35 @@ def test_gradient_of_torque_with_respect_to_friction_matches_finite_differences(
     fd = (torque(mu + h) - torque(mu - h)) / (2 * h)
     assert float(fd) > 0  # more friction, more resisting torque
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
+
+
+def test_gradient_through_graded_bond_failure_matches_finite_differences():
+    """d(kinetic energy of a block pulled apart)/d(yield A) with graded bond failure (FS 0.02,
+    band 1: the bonds fade while eps_p crosses 0.01-0.03), total-Lagrangian kernel, two checks
+    with fading bonds inside the scan. The failure quantity is differentiated, so A also acts
+    through the bond weights; the check asserts that it does (weights strictly inside (0, 1)).
+    Forward mode (jvp), whose primal output also gives the finite differences: one compile."""
+    from test_kernel import block
+    geometry = {"shape": "box", "lo": [0.0, 0.0, 0.0], "hi": [3 * H, 3 * H, 3 * H], "spacing": H}
+    problem = fixed_steps(setup(block(geometry=geometry, spg={"total_lagrangian": True, "SMSTEP": 5, "FS": 0.02,
+                                                              "failure_band": 1.0})))
+    base = material_params(problem.scene, problem.dtype)
+    X = jnp.asarray(problem.particles.X)
+    v0 = (X - X.mean(0)) @ jnp.diag(jnp.array([4.0e4, -2.0e4, -2.0e4]))  # 1/s, isochoric stretch
+
+    @jax.jit
+    def tangent(A):
+        def run(A):
+            params = dataclasses.replace(base, A=A)
+            s, _ = run_chunk(problem.model, make_context(problem, params), initial_state(problem, params, v0), 10)
+            return jnp.sum(problem.base_mass[:, None] * s.v**2), s.kernel.bond
+        return jax.jvp(run, (A,), (jnp.ones_like(A),), has_aux=True)
+
+    A0 = jnp.asarray(2.0e8)
+    value, g, bond = tangent(A0)
+    w = np.asarray(bond)[np.asarray(problem.kernel_build.mask)]
+    assert np.any((w > 0) & (w < 1))  # failure is in play
+    h = 1e-4 * A0  # central difference: truncation O(h^2) ~ 1e-8 relative, round-off ~1e-12/1e-4
+    fd = (tangent(A0 + h)[0] - tangent(A0 - h)[0]) / (2 * h)
+    assert abs(float(fd)) > 0
+    np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)

@@ -163,3 +163,71 @@ def test_many_broken_bonds_and_fallback_particles_stay_finite():
     dmg = np.asarray(damage(kp, res.state.kernel))
     assert 0.0 <= dmg.min() and dmg.max() <= 1.0
     assert int((res.state.kernel.ops.weight == 0).sum()) > 0  # some particles became inactive
+
+
+# ---------------------------------------------------------------- graded failure (spg.failure_band)
+
+def test_fading_weight_is_a_c1_ramp_over_the_band():
+    """The weight a stretched bond may keep: 1 below FS (1 - b/2), 0 above FS (1 + b/2), 1/2 at FS
+    (the band is centred on the sharp rule's threshold), monotone, with a continuous slope (C1
+    smoothstep: slope 0 at both ends, -1.5 / (FS b) in the middle)."""
+    from spg_jax.kernel import fading_weight
+    import jax
+    fs, b = 0.02, 0.5
+
+    class KP:  # only the two fields fading_weight reads
+        pass
+    kp = KP()
+    kp.fs, kp.fs_band = jnp.asarray(fs), jnp.asarray(b)
+    q = jnp.linspace(0.0, 0.04, 401)
+    w = np.asarray(fading_weight(kp, q))
+    assert np.all(w[np.asarray(q) <= fs * (1 - b / 2)] == 1.0) and np.all(w[np.asarray(q) >= fs * (1 + b / 2)] == 0.0)
+    assert np.all(np.diff(w) <= 0)
+    assert float(fading_weight(kp, jnp.asarray(fs))) == pytest.approx(0.5, abs=1e-15)
+    slope = jax.vmap(jax.grad(lambda x: fading_weight(kp, x)))
+    edges = jnp.asarray([fs * (1 - b / 2), fs * (1 + b / 2), fs])
+    np.testing.assert_allclose(np.asarray(slope(edges)), [0.0, 0.0, -1.5 / (fs * b)], rtol=1e-12, atol=1e-12)
+    kp.fs = jnp.asarray(0.0)  # FS = 0: every stretched bond breaks, as in the sharp rule
+    assert float(fading_weight(kp, jnp.asarray(0.0))) == 0.0
+
+
+def test_a_narrow_failure_band_reproduces_the_sharp_rule():
+    """b = 1e-9: a pair mean falls inside the band FS (1 -/+ 5e-10) only by accident, so the graded
+    rule must break the same bonds at the same checks as the sharp one and give the same motion
+    (float64 round-off: the weights multiply the windows by exactly 1)."""
+    problem, params, v0, state, rec = free_run()
+    graded = setup(block(spg={**BLOCK["spg"], "failure_band": 1e-9}))
+    assert graded.model.kernel.graded
+    s2, rec2 = simulate(graded, params, v0, n_steps=60)
+    np.testing.assert_array_equal(np.asarray(rec2["broken_bonds"]), np.asarray(rec["broken_bonds"]))
+    np.testing.assert_allclose(np.asarray(s2.x), np.asarray(state.x), rtol=0, atol=1e-12 * L)
+
+
+def test_graded_failure_fades_bonds_irreversibly_and_conserves_mass_and_momentum():
+    """The free block of ``free_run`` with a wide band (b = 1): bonds first fade (weights strictly
+    between 0 and 1, damage counted fractionally), weights never grow between checks, some bonds
+    break completely, and mass and linear momentum are conserved as with the sharp rule."""
+    problem, params, v0, _, _ = free_run()
+    graded = setup(block(spg={**BLOCK["spg"], "failure_band": 1.0}))
+    ctx = make_context(graded, params)
+    s = initial_state(graded, params, v0)
+    bond_prev = {}
+    seen_fading = False
+    from spg_jax.integrate import run_chunk
+    for _ in range(12):  # 12 intervals of SMSTEP 5 steps, a check at the end of each
+        s, rec = run_chunk(graded.model, ctx, s, 5)
+        ks = s.kernel
+        # weights are inherited through each re-search: compare them per (row, partner) pair that
+        # stayed in the list (a pair that left the support and comes back is a new pair)
+        now = {(r, int(j)): float(w) for r, row in enumerate(np.asarray(ks.idx))
+               for j, w, a in zip(row, np.asarray(ks.bond)[r], np.asarray(ks.alive)[r]) if a}
+        assert all(w <= bond_prev[k] for k, w in now.items() if k in bond_prev)
+        bond_prev = now
+        seen_fading |= any(0.0 < w < 1.0 for w in now.values())
+    assert seen_fading and int(np.sum(np.asarray(ks.n_broken))) > 0
+    dmg = np.asarray(damage(ctx.kernel_params, ks))
+    assert np.all((dmg >= 0) & (dmg <= 1)) and np.any((dmg > 0) & (ks.n_broken == 0))
+    m = np.asarray(ctx.mass)
+    assert m.sum() == pytest.approx(graded.base_mass.sum(), rel=1e-15)
+    p0, p1 = ((m[:, None] * np.asarray(v)).sum(0) for v in (v0, s.v))
+    assert np.abs(p1 - p0).max() < 1e-12 * np.sum(m * np.linalg.norm(np.asarray(s.v), axis=1))
