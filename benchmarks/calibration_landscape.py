@@ -9,7 +9,9 @@ it prints the means of thrust (N) and torque (N m) over the fitted travel window
 then the forward-mode derivative at ratio 1 and 1.02, and the secant slopes from ratio 1, all per
 1 % of A. Where secants over 0.5–4 % scatter around the AD slope by more than the signal of the
 tolerance a fit is asked for, the forward (not the optimizer) limits the recovery.
-``--set spg.FS=100.0`` switches bond failure off for comparison.
+The data set's job uses graded bond failure (``spg.failure_band = 0.5``); ``--set
+spg.failure_band=0.0`` gives LS-DYNA's sharp rule and ``--set spg.FS=100.0`` no failure, for
+comparison.
 """
 from __future__ import annotations
 

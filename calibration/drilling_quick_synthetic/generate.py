@@ -32,8 +32,9 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 SCENE, PRESET = "drilling", "quick"
 # the quick preset's full plunge is 3.6 s (6 mm); this data set stops at 1.2 s = 2.0 mm of travel
-# (feed 100 mm/min), past the tip's piercing of the 1.5 mm plate (see README.md)
-OVERRIDES = {"time.end_time": 1.2, "time.dt": 8.0e-7}
+# (feed 100 mm/min), past the tip's piercing of the 1.5 mm plate (see README.md); graded bond
+# failure over FS 0.4 x (1 -/+ 0.25), so that the curves are continuous in A (README.md)
+OVERRIDES = {"time.end_time": 1.2, "time.dt": 8.0e-7, "spg.failure_band": 0.5}
 TRUE = {"material.A": 205.0e6, "tool.COF": 0.2}          # aisi304_m2 yield, the paper's COF
 START = {"material.A": 266.5e6, "tool.COF": 0.14}       # +30 %, -30 %
 BOUNDS = {"material.A": (1.0e8, 5.0e8), "tool.COF": (0.05, 0.6)}
@@ -71,6 +72,7 @@ def job_text(overrides: dict, range_m: tuple) -> str:
         "[optimizer]",
         'method = "lbfgs"',
         "max_iter = 30",
+        "ftol = 1e-6        # relative loss change that ends the fit (the default 1e-10 chases round-off)",
         "",
         "[loss]",
         'metric = "mse"',
