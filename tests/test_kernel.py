@@ -145,6 +145,9 @@ def test_failure_settings_are_validated():
         block(spg={"STRETCH": 0.9})
     with pytest.raises(SceneError, match="needs a plastic material"):
         setup(block(material={"model": "elastic"}))
+    for band in (-0.1, 2.0):  # the band's lower edge FS (1 - b/2) must stay above 0
+        with pytest.raises(SceneError, match="failure_band"):
+            block(spg={"failure_band": band})
 
 
 def test_many_broken_bonds_and_fallback_particles_stay_finite():
