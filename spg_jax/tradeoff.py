@@ -248,8 +248,13 @@ def convergence_orders(rows: list[dict], key: str) -> list[dict]:
 
 
 def recommend(rows: list[dict]) -> dict:
-    """Recommended settings per ``RULES`` from the measured rows."""
+    """Recommended settings per ``RULES`` from the measured rows. Where no point meets a limit
+    and the plan has a completed reference run, the reference settings are recommended: they are
+    the only ones known to be that close to the reference (an error picked below the limit by
+    cancellation, e.g. a smaller support offsetting a coarse spacing, is no recommendation).
+    Without a reference, the final answer falls back to the most accurate point."""
     done = [r for r in rows if r["status"] == "completed" and np.isfinite(r["error"]) and r["knob"] != "reference"]
+    ref = next((r for r in rows if r["knob"] == "reference" and r["status"] == "completed"), None)
     rec = {}
     for label, limit in RULES:
         ok = [r for r in done if r["error"] <= limit]
@@ -257,6 +262,9 @@ def recommend(rows: list[dict]) -> dict:
             pick = min(ok, key=lambda r: r["wall_s"])
             rec[label] = {"point": pick["name"], "setting": pick["value"], "error": pick["error"],
                           "wall_s": pick["wall_s"], "rule": f"cheapest with error <= {limit:.0%}"}
+        elif ref is not None:
+            rec[label] = {"point": ref["name"], "setting": ref["value"], "error": None, "wall_s": ref["wall_s"],
+                          "rule": f"no cheaper point reaches {limit:.0%}: the reference settings (their own error unmeasured)"}
         elif label == "final answer" and done:
             pick = min(done, key=lambda r: r["error"])
             rec[label] = {"point": pick["name"], "setting": pick["value"], "error": pick["error"],
@@ -391,8 +399,9 @@ def write_report(plan: Plan, rows: list[dict], rec: dict, orders: dict, folder: 
     lines += ["", "Recommended settings (rules in `spg_jax/tradeoff.py`):", ""]
     for label, _ in RULES:
         r = rec.get(label)
-        lines.append(f"- **{label}**: " + (f"`{r['point']}` ({r['setting']}): error {r['error']:.2%}, "
-                                            f"{r['wall_s']:.1f} s ({r['rule']})" if r else "no measured point qualifies"))
+        error = "" if r is None or r["error"] is None else f"error {r['error']:.2%}, "
+        lines.append(f"- **{label}**: " + (f"`{r['point']}` ({r['setting']}): {error}{r['wall_s']:.1f} s ({r['rule']})"
+                                            if r else "no measured point qualifies"))
     md = folder / "tradeoff.md"
     md.write_text("\n".join(lines) + "\n")
     return [folder / "tradeoff.csv", md, plot_pareto(plan, rows, front, folder / "pareto.png")]

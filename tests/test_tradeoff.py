@@ -16,12 +16,18 @@ def _row(name, wall, error, knob="DX", status="completed", h=1.0):
 
 def test_recommendations_follow_the_rules():
     rows = [_row("a", 1.0, 0.20), _row("b", 2.0, 0.08), _row("c", 5.0, 0.02), _row("d", 9.0, 0.025),
-            _row("e", 0.5, 0.001, status="failed"), _row("ref", 0.1, 0.0, knob="reference")]
+            _row("e", 0.5, 0.001, status="failed")]
     rec = tradeoff.recommend(rows)
     assert rec["fast look"]["point"] == "b"       # cheapest at <= 10 %
     assert rec["design study"]["point"] == "c"    # cheapest at <= 3 % (d is slower)
     assert rec["final answer"]["point"] == "c"    # nothing reaches 1 %: the most accurate completed one
     assert "most accurate" in rec["final answer"]["rule"]
+    # with a reference run (a scene without an analytic answer), a limit no point meets
+    # recommends the reference settings, not the point that happens to be closest
+    rows.append(_row("ref", 99.0, 0.0, knob="reference"))
+    rec = tradeoff.recommend(rows)
+    assert rec["design study"]["point"] == "c"
+    assert rec["final answer"]["point"] == "ref" and "reference settings" in rec["final answer"]["rule"]
     # d is beaten by c; neither the failed run nor the reference is on the front
     assert tradeoff.pareto(rows) == {"a", "b", "c"}
 
