@@ -72,7 +72,7 @@ def job_text(overrides: dict, range_m: tuple) -> str:
         "[optimizer]",
         'method = "lbfgs"',
         "max_iter = 30",
-        "ftol = 1e-6        # relative loss change that ends the fit (the default 1e-10 chases round-off)",
+        "ftol = 1e-4        # relative loss change that ends the fit (the default 1e-10 chases the forward's small jumps)",
         "",
         "[loss]",
         'metric = "mse"',
