@@ -176,12 +176,9 @@ def test_fading_weight_is_a_c1_ramp_over_the_band():
     smoothstep: slope 0 at both ends, -1.5 / (FS b) in the middle)."""
     from spg_jax.kernel import fading_weight
     import jax
+    from types import SimpleNamespace
     fs, b = 0.02, 0.5
-
-    class KP:  # only the two fields fading_weight reads
-        pass
-    kp = KP()
-    kp.fs, kp.fs_band = jnp.asarray(fs), jnp.asarray(b)
+    kp = SimpleNamespace(fs=jnp.asarray(fs), fs_band=jnp.asarray(b))  # the two fields fading_weight reads
     q = jnp.linspace(0.0, 0.04, 401)
     w = np.asarray(fading_weight(kp, q))
     assert np.all(w[np.asarray(q) <= fs * (1 - b / 2)] == 1.0) and np.all(w[np.asarray(q) >= fs * (1 + b / 2)] == 0.0)
