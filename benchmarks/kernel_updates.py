@@ -244,9 +244,10 @@ def rebuild_cost(dims=(32, 16, 16), steps=30, repeat=10):
                                                       cfg.transpose_capacity))
     out["transpose"] = best_ms(lambda *a: tr_f(*a).slot, nl.idx, nl.mask, nl.count, repeat=repeat)
     tr = tr_f(nl.idx, nl.mask, nl.count)
-    ops_f = jax.jit(lambda x, vol, idx, alive, slot, sm, lost: K._operators(cfg, kp, x, vol, idx, alive, slot, sm, lost))
+    ops_f = jax.jit(lambda x, vol, idx, alive, slot, sm, n_broken:
+                    K._operators(cfg, kp, x, vol, idx, alive, alive.astype(x.dtype), slot, sm, n_broken))
     out["shape_functions"] = best_ms(lambda *a: ops_f(*a).D.vals, s.x, ks.ops.volume, nl.idx, nl.mask, tr.slot,
-                                     tr.mask, ks.n_broken > 0, repeat=repeat)
+                                     tr.mask, ks.n_broken, repeat=repeat)
     # one plain step: a single jitted call, and per step inside a scan (no update), with the
     # kernel-update model's operators (K with headroom) ...
     step = make_step(model)
