@@ -40,9 +40,11 @@ At a check, a stretched bond's weight becomes min(w, 1 - s(t)), s(t) = t^2 (3 - 
 smoothstep), t = (q - FS (1 - b/2)) / (FS b) clipped to [0, 1], q the pair mean: the bond fades
 over the band FS (1 -/+ b/2) centred on FS and is broken (listed, never reconnected) when w
 reaches 0. Weights never grow while the pair stays in the neighbour list (with a re-searching
-kernel, a pair that left the support and comes back is a new pair, as in the sharp rule). The response is then continuous in the material parameters, and
-the failure quantity is differentiated (the sharp rule stops its gradient: a step has none). Broken partners are kept per particle in a
-sorted list ``broken [N, B]`` (sentinel N) that every later search is filtered through, so no
+kernel, a pair that left the support and comes back is a new pair, as in the sharp rule). The
+response is then continuous in the material parameters, and the failure quantity is
+differentiated (the sharp rule stops its gradient: a step has none).
+
+Broken partners are kept per particle in a sorted list ``broken [N, B]`` (sentinel N) that every later search is filtered through, so no
 search, update or contact can reconnect a broken pair. Masked slots are removed from the kernel
 weights *before* the RK correction (in P and D, hence in A and G): the functions keep partition
 of unity and linear reproduction with the remaining neighbours. A particle left with fewer than
@@ -110,14 +112,15 @@ class KernelConfig:
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["fs", "fs_band", "stretch", "grid_origin", "cell_size", "support0", "spacing0", "volume0", "m_interior", "bonds0",
-                 "safety"],
+    data_fields=["fs", "fs_band", "stretch", "grid_origin", "cell_size", "support0", "spacing0", "volume0",
+                 "m_interior", "bonds0", "safety"],
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
 class KernelParams:
     """Runtime constants of the updates. fs: failure value (unit of the quantity, - for strains);
-    fs_band: relative width of the graded-failure band (-, used when ``KernelConfig.graded``); stretch: critical relative stretch (-, >= 1); grid_origin [3] (m), cell_size (m);
+    fs_band: relative width of the graded-failure band (-, used when ``KernelConfig.graded``);
+    stretch: critical relative stretch (-, >= 1); grid_origin [3] (m), cell_size (m);
     support0 [N, 3] initial half-widths (m); spacing0 [N, 3] (m); volume0 [N] (m^3);
     m_interior [3] (-, see ``smoothing.interior_second_moment``); bonds0 [N] initial number of
     bonds per particle (the self slot excluded), for the damage fraction; safety: the time-step
@@ -199,7 +202,8 @@ def initial_kernel(cfg: KernelConfig, ops: SPGOperators, X, idx, valid, shear_mo
     of ``simulate.kernel_build`` (already at the capacities of ``cfg``); shear_modulus (Pa)."""
     n = idx.shape[0]
     return KernelState(
-        ops=ops, idx=idx, valid=valid, alive=valid, bond=valid.astype(ops.volume.dtype), rest=_safe_norm(X[:, None, :] - X[idx]),
+        ops=ops, idx=idx, valid=valid, alive=valid, bond=valid.astype(ops.volume.dtype),
+        rest=_safe_norm(X[:, None, :] - X[idx]),
         broken=jnp.full((n, cfg.broken_capacity), n, jnp.int32), n_broken=jnp.zeros(n, jnp.int32),
         kappa=ops.kappa_geo * shear_modulus, scale=jnp.ones(n, ops.volume.dtype),
         step_factor=jnp.ones((), ops.volume.dtype), mode=_seed(n, ops.volume.dtype), overflow=jnp.zeros((), jnp.int32),

@@ -328,7 +328,8 @@ def kernel_config(scene: dict):
         return None
     smstep = spg["SMSTEP"] or DEFAULT_SMSTEP[spg["KERNEL"]]
     return KernelConfig(scheme=scheme, smstep=smstep, ispline=spg["ISPLINE"], shape=support_shape(spg["ISPLINE"]),
-                        idam=idam, graded=bool(idam) and spg["failure_band"] > 0, capacity=0, transpose_capacity=0, broken_capacity=0, cell_capacity=0, grid_dims=())
+                        idam=idam, graded=bool(idam) and spg["failure_band"] > 0, capacity=0, transpose_capacity=0,
+                        broken_capacity=0, cell_capacity=0, grid_dims=())
 
 
 def setup(scene: dict | str, overrides=None, preset=None, precision: str | None = None,
@@ -475,7 +476,8 @@ def kernel_params(problem: Problem, params):
     d, kb, spg, ps = problem.dtype, problem.kernel_build, problem.scene["spg"], problem.particles
 
     return KernelParams(
-        fs=jnp.asarray(spg["FS"], d), fs_band=jnp.asarray(spg["failure_band"], d), stretch=jnp.asarray(spg["STRETCH"], d),
+        fs=jnp.asarray(spg["FS"], d), fs_band=jnp.asarray(spg["failure_band"], d),
+        stretch=jnp.asarray(spg["STRETCH"], d),
         grid_origin=jnp.asarray(kb.grid.origin, d), cell_size=jnp.asarray(kb.grid.cell_size, d),
         support0=jnp.asarray(kb.support, d), spacing0=jnp.asarray(ps.spacing, d),
         volume0=jnp.asarray(ps.volume, d), m_interior=jnp.asarray(kb.m_interior, d),
