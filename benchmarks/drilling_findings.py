@@ -23,40 +23,40 @@ from spg_jax.io import device_description, plot_history, read_history_csv
 from spg_jax.simulate import ScalingWarning, SimulationError, run, setup
 
 
-def box(half_width: float) -> list[str]:
-    """Overrides for a plate of the given half-width (m), clamped on its lateral faces."""
+def plate(half_width: float) -> dict:
+    """Overrides for a square plate of the given half-width (m) clamped on its lateral faces (the
+    scene's geometry before it became the whole disk)."""
     L = half_width
-    sets = [f"geometry.lo=[{-L!r},{-L!r},-1.5e-3]", f"geometry.hi=[{L!r},{L!r},0.0]"]
-    for i, (axis, v) in enumerate((("x", -L), ("x", L), ("y", -L), ("y", L))):
-        sets.append(f'bc.{i}.set={{plane={{axis="{axis}",value={v!r}}}}}')
-    return sets
+    clamps = [{"name": f"clamp_{axis}_{side}", "set": {"plane": {"axis": axis, "value": v}}, "fixed": ["x", "y", "z"]}
+              for axis in ("x", "y") for side, v in (("lo", -L), ("hi", L))]
+    return {"geometry.shape": "box", "geometry.lo": [-L, -L, -1.5e-3], "geometry.hi": [L, L, 0.0], "bc": clamps}
 
 
-def disk(radius: float) -> list[str]:
-    """Overrides for the whole disk (radius in m) clamped at its perimeter, as in the test."""
-    rim = f'{{cylinder={{axis="z",center=[0.0,0.0],r_min={radius - 0.05e-3!r},r_max=1.0}}}}'
-    return ['geometry.shape="cylinder"', f"geometry.radius={radius!r}", "geometry.length=1.5e-3",
-            'geometry.axis="z"', "geometry.base=[0.0,0.0,-1.5e-3]"] + [f"bc.{i}.set={rim}" for i in range(4)]
-
-
-# name -> (overrides, group, label). The quick preset: 0.5 mm, SMSTEP 30, time_scale 1600,
-# mass_scaling_dt 1.2e-6 s, m2, COF 0.2 (DC = 0: mu = tool.FS), FS 0.4, DX 1.6, 12 x 12 mm.
+# name -> (overrides, group, label). The quick preset: the whole 18 mm disk clamped at its rim,
+# 0.5 mm, SMSTEP 30, time_scale 1600, mass_scaling_dt 1.2e-6 s, m2, COF 0.2 (DC = 0: mu =
+# tool.FS), FS 0.4, DX 1.6.
 VARIANTS = {
-    "base": ([], "all", "quick preset (m2, COF 0.2)"),
-    "m1": (["material.library=\"aisi304_m1\""], "material/COF", "m1 (E 207.8 GPa, yield 280 MPa)"),
-    "cof015": (["tool.FS=0.15", "tool.FD=0.15"], "material/COF", "COF 0.15"),
-    "cof030": (["tool.FS=0.3", "tool.FD=0.3"], "material/COF", "COF 0.30"),
-    "fs07": (["spg.FS=0.7"], "FS", "FS 0.7"),
-    "smstep15": (["spg.SMSTEP=15"], "SMSTEP", "SMSTEP 15"),
-    "dx18": (["spg.DX=1.8", "spg.DY=1.8", "spg.DZ=1.8"], "DX", "DX 1.8"),
-    "plate15": (box(7.5e-3), "boundary", "plate 15 x 15 mm"),
-    "plate9": (box(4.5e-3), "boundary", "plate 9 x 9 mm"),
-    "disk18": (disk(9.0e-3), "boundary", "whole 18 mm disk, perimeter clamped"),
-    "ts800": (["time.time_scale=800.0"], "time scaling", "time_scale 800"),
-    "ts3200": (["time.time_scale=3200.0"], "time scaling", "time_scale 3200"),
-    "ms06": (["time.mass_scaling_dt=0.6e-6"], "mass scaling", "mass_scaling_dt 0.6 us"),
-    "ms24": (["time.mass_scaling_dt=2.4e-6"], "mass scaling", "mass_scaling_dt 2.4 us"),
-    "smstep5": (["spg.SMSTEP=5"], "SMSTEP", "SMSTEP 5"),
+    "base": ({}, "all", "quick preset (m2, COF 0.2)"),
+    "m1": ({"material.library": "aisi304_m1"}, "material/COF", "m1 (E 207.8 GPa, yield 280 MPa)"),
+    "cof015": ({"tool.FS": 0.15, "tool.FD": 0.15}, "material/COF", "COF 0.15"),
+    "cof030": ({"tool.FS": 0.3, "tool.FD": 0.3}, "material/COF", "COF 0.30"),
+    "fs07": ({"spg.FS": 0.7}, "FS", "FS 0.7"),
+    "smstep5": ({"spg.SMSTEP": 5}, "SMSTEP", "SMSTEP 5"),
+    "smstep15": ({"spg.SMSTEP": 15}, "SMSTEP", "SMSTEP 15"),
+    "dx18": ({"spg.DX": 1.8, "spg.DY": 1.8, "spg.DZ": 1.8}, "DX", "DX 1.8"),
+    "plate12": (plate(6.0e-3), "boundary", "plate 12 x 12 mm, lateral faces clamped"),
+    "plate15": (plate(7.5e-3), "boundary", "plate 15 x 15 mm, lateral faces clamped"),
+    "graded45": ({"geometry.fine_radius": 4.5e-3}, "boundary", "whole disk, spacing graded beyond r = 4.5 mm"),
+    "graded60": ({"geometry.fine_radius": 6.0e-3}, "boundary", "whole disk, spacing graded beyond r = 6 mm"),
+    # the FS and DX findings again at 0.4 mm (the quick scaling, so the same number of steps; 8,005
+    # particles), against their own base: does the change shrink with the spacing?
+    "base_h04": ({"geometry.spacing": 0.4e-3}, "0.4 mm", "0.4 mm spacing (base)"),
+    "fs07_h04": ({"geometry.spacing": 0.4e-3, "spg.FS": 0.7}, "0.4 mm", "0.4 mm, FS 0.7"),
+    "dx18_h04": ({"geometry.spacing": 0.4e-3, "spg.DX": 1.8, "spg.DY": 1.8, "spg.DZ": 1.8}, "0.4 mm", "0.4 mm, DX 1.8"),
+    "ts800": ({"time.time_scale": 800.0}, "time scaling", "time_scale 800"),
+    "ts3200": ({"time.time_scale": 3200.0}, "time scaling", "time_scale 3200"),
+    "ms06": ({"time.mass_scaling_dt": 0.6e-6}, "mass scaling", "mass_scaling_dt 0.6 us"),
+    "ms24": ({"time.mass_scaling_dt": 2.4e-6}, "mass scaling", "mass_scaling_dt 2.4 us"),
 }
 OUTPUTS = (("thrust_filtered_N", "thrust [N]"), ("torque_filtered_Nm", "torque [N m]"))
 
@@ -105,27 +105,29 @@ def report(root: Path, path: Path, summaries: dict) -> None:
     lines = [
         "# Friction drilling: the paper's findings, scaling and boundary effects (quick preset)",
         "",
-        f"Machine: {device_description()}; float64; `drilling --preset quick` (0.5 mm spacing, 2,500 particles, "
-        "Eulerian kernel, SMSTEP 30, time_scale 1600, mass_scaling_dt 1.2 us, 6 mm of travel) with the overrides "
+        f"Machine: {device_description()}; float64; `drilling --preset quick` (the whole 18 mm disk clamped at its "
+        "rim, 0.5 mm spacing, 4,580 particles, Eulerian kernel, SMSTEP 30, time_scale 1600, mass_scaling_dt 1.2 us, "
+        "6 mm of travel) with the overrides "
         "listed. Peaks and means are of the filtered curves (0.1 mm travel moving average). Produced by "
         "`python benchmarks/drilling_findings.py`.",
         "",
-        "| variant | peak thrust (N) | vs base | mean thrust (N) | peak torque (N m) | vs base | max eps_p | KE/IE max | energy error | steps | run s |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| variant | particles | peak thrust (N) | vs base | mean thrust (N) | peak torque (N m) | vs base | mean torque (N m) | max eps_p | KE/IE max | energy error | steps | run s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, s in list(summaries.items()):
         if s is not None and "peak_thrust_filtered_N" not in s and (root / name / "history.csv").is_file():
             s = summaries[name] = partial(root / name, s)  # a run that stopped: its curves up to there
         if s is None or "peak_thrust_filtered_N" not in s:
-            lines.append(f"| {VARIANTS[name][2]} | failed: {s.get('error') if s else 'no result'} |||||||||")
+            lines.append(f"| {VARIANTS[name][2]} | failed: {s.get('error') if s else 'no result'} |||||||||||")
             continue
         if s.get("status") == "failed":
             failures.append(f"- {VARIANTS[name][2]}: stopped at {s['final_travel_mm']:.2f} mm of travel: {s['error']}")
         dt = f"{change(s, base, 'peak_thrust_filtered_N'):+.1%}" if base and name != "base" else ""
         dq = f"{change(s, base, 'peak_torque_filtered_Nm'):+.1%}" if base and name != "base" else ""
         lines.append(
-            f"| {VARIANTS[name][2]} | {s['peak_thrust_filtered_N']:.0f} | {dt} | {s['mean_thrust_filtered_N']:.0f} | "
-            f"{s['peak_torque_filtered_Nm']:.3f} | {dq} | {s['max_eps_p']:.2f} | {s['kinetic_to_internal_max']:.1e} | "
+            f"| {VARIANTS[name][2]} | {s['n_particles']} | {s['peak_thrust_filtered_N']:.0f} | {dt} | "
+            f"{s['mean_thrust_filtered_N']:.0f} | {s['peak_torque_filtered_Nm']:.3f} | {dq} | {s['mean_torque_filtered_Nm']:.3f} | "
+            f"{s['max_eps_p']:.2f} | {s['kinetic_to_internal_max']:.1e} | "
             f"{s['energy_error']:.3f} | {s['n_steps']} | {s['wall_s']:.0f} |")
     if failures:
         lines += ["", "Runs that stopped (their peaks are over the travel they reached):", ""] + failures
@@ -139,13 +141,21 @@ def report(root: Path, path: Path, summaries: dict) -> None:
     if base and "cof015" in got and "cof030" in got:
         t = [got["cof015"]["peak_torque_filtered_Nm"], base["peak_torque_filtered_Nm"], got["cof030"]["peak_torque_filtered_Nm"]]
         lines.append(f"- Torque grows with COF (0.15, 0.20, 0.30: {t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f} N m): {ok(t[0] < t[1] < t[2])}")
-    for name in ("fs07", "smstep5", "smstep15", "dx18"):
-        if base and name in got:
-            a, b = change(got[name], base, "peak_thrust_filtered_N"), change(got[name], base, "peak_torque_filtered_Nm")
-            lines.append(f"- {VARIANTS[name][2]} vs base: peak thrust {a:+.1%}, peak torque {b:+.1%}; both within 10 %: {ok(max(abs(a), abs(b)) < 0.1)}")
-    for name in ("fs07", "smstep5", "smstep15", "dx18"):
+    pairs = [(n, "base") for n in ("fs07", "smstep5", "smstep15", "dx18")] + [("fs07_h04", "base_h04"), ("dx18_h04", "base_h04")]
+    for name, ref in pairs:
+        if ref in got and name in got:
+            a, b = (change(got[name], got[ref], k) for k in ("peak_thrust_filtered_N", "peak_torque_filtered_Nm"))
+            lines.append(f"- {VARIANTS[name][2]} vs {VARIANTS[ref][2]}: peak thrust {a:+.1%}, peak torque {b:+.1%}; "
+                         f"both within 10 %: {ok(max(abs(a), abs(b)) < 0.1)}")
+    for name in ("fs07", "smstep5", "smstep15", "dx18", "fs07_h04", "dx18_h04"):
         if name in summaries and name not in got and summaries[name] is not None:
             lines.append(f"- {VARIANTS[name][2]}: not compared (the run stopped, see above)")
+    for name in ("plate12", "plate15", "graded45", "graded60"):
+        if base and name in got:
+            a, b = change(got[name], base, "peak_thrust_filtered_N"), change(got[name], base, "peak_torque_filtered_Nm")
+            lines.append(f"- Outer boundary, {VARIANTS[name][2]} ({got[name]['n_particles']} particles, "
+                         f"{got[name]['wall_s']:.0f} s) vs the whole disk ({base['n_particles']}, {base['wall_s']:.0f} s): "
+                         f"peak thrust {a:+.1%}, peak torque {b:+.1%}; both within 3 %: {ok(max(abs(a), abs(b)) < 0.03)}")
     if "ts3200" in got and "ms24" in got:
         a, b = got["ts3200"], got["ms24"]
         worst = max(abs(a[k] / b[k] - 1) for k in ("peak_thrust_filtered_N", "peak_torque_filtered_Nm", "energy_error"))

@@ -173,9 +173,11 @@ _CORE_LIMITS = (0.7, 0.85)  # clamp of that half-width / R after rounding k
 _CORE_ROUNDING = 0.85      # blend of the square (0) and the squircle disk map (1)
 
 
-def _disk_section(radius: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """O-grid of the disk of ``radius``: points [S, 2] (m), CCW quads [Q, 4]."""
-    m = max(1, int(round(_RIM_CELL_FACTOR * np.pi * radius / (2 * spacing))))
+def _disk_section(radius: float, spacing: float, axis_node: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """O-grid of the disk of ``radius``: points [S, 2] (m), CCW quads [Q, 4]. ``axis_node``: round
+    the block's m x m cells to an even m, so that a node lies on the centre."""
+    m_exact = _RIM_CELL_FACTOR * np.pi * radius / (2 * spacing)
+    m = max(2, 2 * int(round(m_exact / 2))) if axis_node else max(1, int(round(m_exact)))
     rim_edge = np.pi * radius / (2 * m)
     k = max(1, int(round((1 - _CORE_FRACTION) * radius / rim_edge)))
     a = np.clip(radius - k * rim_edge, _CORE_LIMITS[0] * radius, _CORE_LIMITS[1] * radius)
@@ -212,8 +214,31 @@ def _disk_section(radius: float, spacing: float) -> tuple[np.ndarray, np.ndarray
     return np.concatenate([core, ring]), np.concatenate([core_quads, ring_quads])
 
 
-def cylinder_mesh(radius, length, spacing, axis: str = "z", base=(0.0, 0.0, 0.0)):
-    """Hexahedral O-grid mesh of a solid cylinder.
+def _graded_rings(section, quads, fine_radius: float, radius: float):
+    """Extend an O-grid section of ``fine_radius`` by rings out to ``radius``.
+
+    The rings keep the 4m rim nodes of the fine section, so the circumferential
+    edge grows in proportion to r; the ring radii grow geometrically with the
+    same ratio (1 + pi/(2m)), rounded to a whole number of rings, so the cells
+    stay about square. Returns the extended points [S', 2] (m) and quads.
+    """
+    r = np.hypot(section[:, 0], section[:, 1])
+    rim = np.flatnonzero(r > fine_radius * (1 - 1e-12))
+    rim = rim[np.argsort(np.arctan2(section[rim, 1], section[rim, 0]) % (2 * np.pi))]
+    n_rim = rim.size
+    n_rings = max(1, int(np.ceil(np.log(radius / fine_radius) / np.log1p(2 * np.pi / n_rim))))
+    radii = fine_radius * (radius / fine_radius) ** (np.arange(1, n_rings + 1) / n_rings)
+    unit = section[rim] / fine_radius
+    rings = (radii[:, None, None] * unit[None]).reshape(-1, 2)
+    ids = np.concatenate([rim[None], section.shape[0] + np.arange(n_rings * n_rim).reshape(n_rings, n_rim)])
+    nxt = np.roll(np.arange(n_rim), -1)
+    ring_quads = np.stack([ids[:-1], ids[1:], ids[1:][:, nxt], ids[:-1][:, nxt]], axis=-1).reshape(-1, 4)
+    return np.concatenate([section, rings]), np.concatenate([quads, ring_quads])
+
+
+def cylinder_mesh(radius, length, spacing, axis: str = "z", base=(0.0, 0.0, 0.0), fine_radius=None,
+                  axis_node: bool = False):
+    """Hexahedral O-grid mesh of a solid cylinder, optionally graded outwards.
 
     Args:
         radius, length, spacing: positive (m); max(1, round(length / spacing))
@@ -221,6 +246,15 @@ def cylinder_mesh(radius, length, spacing, axis: str = "z", base=(0.0, 0.0, 0.0)
         axis: "x", "y" or "z", the cylinder axis.
         base: 3-vector (m), centre of the bottom face; the top is at
             base + length * e_axis.
+        fine_radius: None (uniform section) or a radius in (0, radius) (m):
+            the section has about ``spacing`` inside it, and between it and
+            ``radius`` rings of the same rim nodes whose in-plane spacing grows
+            in proportion to r (by radius / fine_radius at the rim). The axial
+            spacing stays ``length / n``.
+        axis_node: put a line of nodes on the axis (the central block gets an even
+            number of cells, the nearest to the uniform rule's; rim edges change by
+            up to ~1/m). A tool entering the cylinder on its axis then touches a
+            particle at once instead of slipping between the four nearest ones.
 
     Returns:
         points [P, 3] (m) and ``{"hexahedron": [E, 8]}`` (VTK ordering). The
@@ -233,7 +267,13 @@ def cylinder_mesh(radius, length, spacing, axis: str = "z", base=(0.0, 0.0, 0.0)
     base = _vec3("base", base, "cylinder_mesh")
     if axis not in _AXES:
         raise ValueError(f"cylinder_mesh: axis must be 'x', 'y' or 'z', got {axis!r}")
-    section, quads = _disk_section(radius, spacing)
+    if fine_radius is None:
+        section, quads = _disk_section(radius, spacing, axis_node)
+    else:
+        fine_radius = _positive("fine_radius", fine_radius, "cylinder_mesh")
+        if fine_radius >= radius:
+            raise ValueError(f"cylinder_mesh: fine_radius = {fine_radius!r} must be below radius = {radius!r}")
+        section, quads = _graded_rings(*_disk_section(fine_radius, spacing, axis_node), fine_radius, radius)
     nz = max(1, int(round(length / spacing)))
     w = np.linspace(0.0, length, nz + 1)
     # Right-handed frame (e1, e2, e_axis): section coordinates on e1, e2.

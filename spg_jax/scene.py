@@ -83,6 +83,8 @@ GEOMETRY = {
     "length": Field(1.0e-2, "m", "cylinder: length along its axis", float, positive),
     "axis": Field("z", "-", "cylinder: axis direction", str, _choice("x", "y", "z")),
     "base": Field([0.0, 0.0, 0.0], "m", "cylinder: centre of its first end face", list, _vec3),
+    "axis_node": Field(False, "-", "cylinder: a line of particles on the axis (the O-grid's central block gets an even cell count), e.g. for a tool entering on the axis", bool),
+    "fine_radius": Field(0.0, "m", "cylinder: 0 = uniform section; else the section has the spacing inside this radius and rings whose in-plane spacing grows in proportion to r out to the radius (the axial spacing is kept)", float, non_negative),
     "path": Field("", "-", "mesh: a solid mesh meshio reads (hexahedra/tetrahedra); relative to the scene file", str),
     "scale": Field(1.0, "-", "mesh: factor applied to the mesh coordinates (e.g. 1e-3 for a mesh in mm)", float, positive),
     "jitter": Field(0.0, "-", "random perturbation of interior particles, fraction of the spacing", float, _range(0.0, 0.45)),
@@ -293,6 +295,9 @@ def validate(raw: dict) -> dict:
     g = out["geometry"]
     if g["shape"] == "box" and any(h <= l for l, h in zip(g["lo"], g["hi"])):
         raise SceneError(f"geometry.hi = {g['hi']} must exceed geometry.lo = {g['lo']} in every component")
+    if g["shape"] == "cylinder" and g["fine_radius"] >= g["radius"]:
+        raise SceneError(f"geometry.fine_radius = {g['fine_radius']} m must be below geometry.radius = {g['radius']} m "
+                         "(0 = a uniform section)")
     if g["shape"] == "mesh" and not g["path"]:
         raise SceneError("geometry.path is empty: shape = 'mesh' needs a mesh file")
     presets = raw.get("preset", {})

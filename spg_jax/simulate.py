@@ -105,7 +105,8 @@ def build_particles(scene: dict):
         if g["shape"] == "box":
             pts, cells = particles_mod.box_mesh(g["lo"], g["hi"], g["spacing"])
         elif g["shape"] == "cylinder":
-            pts, cells = particles_mod.cylinder_mesh(g["radius"], g["length"], g["spacing"], g["axis"], g["base"])
+            pts, cells = particles_mod.cylinder_mesh(g["radius"], g["length"], g["spacing"], g["axis"], g["base"],
+                                                     fine_radius=g["fine_radius"] or None, axis_node=g["axis_node"])
         else:
             pts, cells = particles_mod.read_mesh(g["path"])
             pts = pts * g["scale"]

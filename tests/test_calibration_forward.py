@@ -72,7 +72,9 @@ def theta(values):
 # ----------------------------------------------------------------------------- scenes
 
 # Short drilling run: the quick preset with the settings the test relies on pinned (the preset
-# is being tuned). The scene's plate is a box lattice with a particle on the tool axis; the
+# is being tuned), on the 12 x 12 mm plate clamped on its lateral faces that the scene had before
+# it became the whole disk (the data set's geometry, calibration/drilling_quick_synthetic). The
+# plate is a box lattice with a particle on the tool axis; the
 # test moves the axis half a spacing off it in x and y, between four top particles at r =
 # 0.354 mm (so friction makes torque), and starts the 90° tip cone 0.32 mm below the top face:
 # clear of them by 0.034 mm of travel. The run stops at 0.3 mm: 210 steps of 1.07 us (model
@@ -81,6 +83,9 @@ DRILL_FEED = 1.6667e-3  # m/s, the scene's tool.feed
 DRILL_OVERRIDES = {
     "geometry.spacing": 0.5e-3, "time.time_scale": 800.0, "time.mass_scaling_dt": 1.2e-6, "spg.SMSTEP": 30,
     "spg.capacity_headroom": 1.25, "tool.origin": [2.5e-4, 2.5e-4, -3.2e-4], "time.end_time": 0.3e-3 / DRILL_FEED,
+    "geometry.shape": "box", "geometry.lo": [-6.0e-3, -6.0e-3, -1.5e-3], "geometry.hi": [6.0e-3, 6.0e-3, 0.0],
+    "bc": [{"name": f"clamp_{a}_{side}", "set": {"plane": {"axis": a, "value": v}}, "fixed": ["x", "y", "z"]}
+           for a in ("x", "y") for side, v in (("lo", -6.0e-3), ("hi", 6.0e-3))],
 }
 
 # The clamped plate of test_tool_step with the tool axis between four particles (lever arm

@@ -20,16 +20,20 @@ def test_quick_preset_is_the_paper_process_sped_up():
     assert t["rpm"] == 3000.0 and t["feed"] == pytest.approx(FEED, rel=1e-4) and t["FS"] == t["FD"] == 0.2
     assert s["spg"]["KERNEL"] == 1 and s["spg"]["FS"] == 0.4 and s["spg"]["DX"] == 1.6
     assert s["material"]["E"] == 193e9 and s["material"]["A"] == 205e6
-    assert (s["geometry"]["hi"][2] - s["geometry"]["lo"][2]) == pytest.approx(1.5e-3)
+    # the test's plate: the whole disk, 18 mm across and 1.5 mm thick, top face at z = 0
+    g = s["geometry"]
+    assert g["shape"] == "cylinder" and g["radius"] == 9.0e-3 and g["length"] == 1.5e-3
+    assert g["base"][2] + g["length"] == 0.0 and g["fine_radius"] == 0.0
     # the tip starts above the plate; the feed per revolution is kept by the time scaling
-    assert t["origin"][2] > s["geometry"]["hi"][2]
+    assert t["origin"][2] > 0.0 and t["origin"][:2] == g["base"][:2]
     ts = s["time"]["time_scale"]
     assert ts > 1 and p.end_time == pytest.approx(s["time"]["end_time"] / ts, rel=1e-12)
-    # every lateral face is clamped, nothing else
+    # the perimeter is clamped through the thickness, nothing else: every particle on the rim
+    # circle, and the rim is the outermost ring of the O-grid (the next ring is a spacing inside)
     clamped = p.ctx_arrays["bc_mask"].all(axis=1)
-    X, lo, hi = p.particles.X, np.array(s["geometry"]["lo"]), np.array(s["geometry"]["hi"])
-    lateral = np.any(np.isclose(X[:, :2], lo[:2]) | np.isclose(X[:, :2], hi[:2]), axis=1)
-    np.testing.assert_array_equal(clamped, lateral)
+    r = np.hypot(p.particles.X[:, 0], p.particles.X[:, 1])
+    np.testing.assert_array_equal(clamped, np.isclose(r, 9.0e-3, rtol=1e-12, atol=0.0))
+    assert clamped.sum() > 0 and r[~clamped].max() < 9.0e-3 - 0.5 * s["geometry"]["spacing"]
 
 
 @lru_cache(maxsize=None)

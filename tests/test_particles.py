@@ -161,6 +161,46 @@ def test_cylinder_spacing_is_nearly_uniform(ratio):
     assert 0.6 * h < in_plane.min() and in_plane.max() < 1.45 * h
 
 
+@pytest.mark.parametrize("ratio", [2.5, 7.3, 18.0])  # m = 4, 10, 25 by the uniform rule
+def test_cylinder_axis_node_puts_a_particle_line_on_the_axis(ratio):
+    h, length = 0.01, 0.02
+    pts, cells = cylinder_mesh(ratio * h, length, h, axis_node=True)
+    ps = particles_from_mesh(pts, cells)
+    r = np.hypot(ps.X[:, 0], ps.X[:, 1])
+    assert np.sum(r < 1e-12 * h) == 3  # one per layer, on the axis exactly
+    # still the nearly uniform spacing of the O-grid (the bounds of the uniform test)
+    in_plane = ps.spacing[:, :2].max(axis=1)
+    assert in_plane.max() / in_plane.min() < 1.5
+    assert 0.6 * h < in_plane.min() and in_plane.max() < 1.45 * h
+    # an even block needs no change where the uniform rule already gives one (ratio 2.5: m = 4)
+    if ratio == 2.5:
+        np.testing.assert_array_equal(pts, cylinder_mesh(ratio * h, length, h)[0])
+
+
+def test_graded_cylinder_keeps_the_fine_core_and_grows_the_spacing_with_radius():
+    h, fine, radius, length = 0.01, 0.05, 0.1, 0.03
+    pts, cells = cylinder_mesh(radius, length, h, fine_radius=fine)
+    ps = particles_from_mesh(pts, cells)  # also checks every volume is positive
+    rim = rim_nodes(pts, cells["hexahedron"])
+    n_sides = np.sum(pts[rim, 2] == 0.0)
+    np.testing.assert_allclose(np.hypot(pts[rim, 0], pts[rim, 1]), radius, rtol=1e-14)
+    # Section = the regular n-gon through the rim nodes, exactly (the rings are its similar copies).
+    polygon = 0.5 * n_sides * radius**2 * np.sin(2 * np.pi / n_sides)
+    assert ps.volume.sum() == pytest.approx(polygon * length, rel=1e-12)
+    # The core is the uniform O-grid of the fine radius, node for node.
+    core, _ = cylinder_mesh(fine, length, h)
+    layer = lambda p: p[p[:, 2] == 0.0]
+    np.testing.assert_array_equal(layer(pts)[: len(layer(core))], layer(core))
+    # In-plane spacing: about h inside the fine radius, growing to about h * radius / fine at
+    # the rim (bounds: the uniform O-grid's factor 1.5 spread); axial spacing unchanged.
+    r = np.hypot(ps.X[:, 0], ps.X[:, 1])
+    in_plane = ps.spacing[:, :2].max(axis=1)
+    assert 0.6 * h < in_plane[r < 0.9 * fine].min() and in_plane[r < 0.9 * fine].max() < 1.45 * h
+    assert 0.6 * h * radius / fine < in_plane[rim].min() and in_plane[rim].max() < 1.45 * h * radius / fine
+    np.testing.assert_allclose(ps.spacing[:, 2], length / 3, rtol=1e-12)
+    assert ps.n < particles_from_mesh(*cylinder_mesh(radius, length, h)).n * 0.75
+
+
 # ------------------------------------------------------------------ files
 
 def test_tet_mesh_round_trip_through_vtu(tmp_path):
@@ -211,6 +251,8 @@ def test_mesh_generator_errors():
         cylinder_mesh(0, 1.0, 0.1)
     with pytest.raises(ValueError, match=r"cylinder_mesh: axis must be .* got 'w'"):
         cylinder_mesh(1.0, 1.0, 0.1, axis="w")
+    with pytest.raises(ValueError, match=r"cylinder_mesh: fine_radius = 1.0 must be below radius = 1.0"):
+        cylinder_mesh(1.0, 1.0, 0.1, fine_radius=1.0)
 
 
 def test_read_mesh_errors(tmp_path):

@@ -170,6 +170,12 @@ def test_box_hi_must_exceed_lo(hi):
     assert str(hi) in str(e.value)
 
 
+def test_cylinder_fine_radius_must_be_inside_the_radius():
+    with pytest.raises(SceneError, match=r"geometry\.fine_radius = 0\.002 m must be below geometry\.radius = 0\.002 m"):
+        load_scene(scene(geometry={"shape": "cylinder", "radius": 2e-3, "fine_radius": 2e-3}))
+    load_scene(scene(geometry={"shape": "cylinder", "radius": 2e-3, "fine_radius": 1e-3}))
+
+
 def test_time_step_above_critical_is_refused_and_a_smaller_one_is_used(tiny_problem):
     crit = tiny_problem.dt_critical
     assert 0 < tiny_problem.dt <= 0.9 * crit * (1 + 1e-12)  # automatic: safety x critical
