@@ -109,7 +109,8 @@ def report(root: Path, path: Path, summaries: dict) -> None:
         "rim, 0.5 mm spacing, 4,580 particles, Eulerian kernel, SMSTEP 30, time_scale 1600, mass_scaling_dt 1.2 us, "
         "6 mm of travel) with the overrides "
         "listed. Peaks and means are of the filtered curves (0.1 mm travel moving average). Produced by "
-        "`python benchmarks/drilling_findings.py`.",
+        "`python benchmarks/drilling_findings.py`. `run s` is the wall time of the time loop; the runs "
+        "shared the two cores with other jobs at times (load 1-3), so times compare only roughly.",
         "",
         "| variant | particles | peak thrust (N) | vs base | mean thrust (N) | peak torque (N m) | vs base | mean torque (N m) | max eps_p | KE/IE max | energy error | steps | run s |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",

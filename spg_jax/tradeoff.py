@@ -110,7 +110,7 @@ BAR_WAVE = Plan(
 _DRILL_REF = ("geometry.spacing=0.4e-3", "time.time_scale=800.0", "time.mass_scaling_dt=0.6e-6", "spg.SMSTEP=15")
 DRILLING = Plan(
     scene="drilling", preset="quick", base=(),
-    description="friction drilling, quick preset (0.5 mm, 2,500 particles, time_scale 1600, mass_scaling_dt "
+    description="friction drilling, quick preset (the 18 mm disk, 0.5 mm, 4,580 particles, time_scale 1600, mass_scaling_dt "
                 "1.2 us, SMSTEP 30, DX 1.6), errors against the reference run",
     reference=Point("reference", "reference", "0.4 mm, time_scale 800, mass dt 0.6 us, SMSTEP 15", _DRILL_REF),
     points=(
