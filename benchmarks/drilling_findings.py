@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import time
 import warnings
 from pathlib import Path
@@ -48,6 +49,13 @@ VARIANTS = {
     "plate15": (plate(7.5e-3), "boundary", "plate 15 x 15 mm, lateral faces clamped"),
     "graded45": ({"geometry.fine_radius": 4.5e-3}, "boundary", "whole disk, spacing graded beyond r = 4.5 mm"),
     "graded60": ({"geometry.fine_radius": 6.0e-3}, "boundary", "whole disk, spacing graded beyond r = 6 mm"),
+    # the paper's own FS comparison (its Fig. 6) ran with m1 and COF 0.3; at the preset's time.safety
+    # 0.9 the FS 0.4 run went unstable at 5.4 mm of travel (a cluster of particles squeezed between
+    # the forming cone and the bushing, the energy check stopped it): both at safety 0.8
+    "m1_cof030": ({"material.library": "aisi304_m1", "tool.FS": 0.3, "tool.FD": 0.3, "time.safety": 0.8},
+                  "FS (m1, COF 0.3)", "m1, COF 0.30, safety 0.8 (FS 0.4)"),
+    "m1_cof030_fs07": ({"material.library": "aisi304_m1", "tool.FS": 0.3, "tool.FD": 0.3, "time.safety": 0.8,
+                        "spg.FS": 0.7}, "FS (m1, COF 0.3)", "m1, COF 0.30, safety 0.8, FS 0.7"),
     # the FS and DX findings again at 0.4 mm (the quick scaling, so the same number of steps; 8,005
     # particles), against their own base: does the change shrink with the spacing?
     "base_h04": ({"geometry.spacing": 0.4e-3}, "0.4 mm", "0.4 mm spacing (base)"),
@@ -142,13 +150,13 @@ def report(root: Path, path: Path, summaries: dict) -> None:
     if base and "cof015" in got and "cof030" in got:
         t = [got["cof015"]["peak_torque_filtered_Nm"], base["peak_torque_filtered_Nm"], got["cof030"]["peak_torque_filtered_Nm"]]
         lines.append(f"- Torque grows with COF (0.15, 0.20, 0.30: {t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f} N m): {ok(t[0] < t[1] < t[2])}")
-    pairs = [(n, "base") for n in ("fs07", "smstep5", "smstep15", "dx18")] + [("fs07_h04", "base_h04"), ("dx18_h04", "base_h04")]
+    pairs = [(n, "base") for n in ("fs07", "smstep5", "smstep15", "dx18")] + [("m1_cof030_fs07", "m1_cof030"), ("fs07_h04", "base_h04"), ("dx18_h04", "base_h04")]
     for name, ref in pairs:
         if ref in got and name in got:
             a, b = (change(got[name], got[ref], k) for k in ("peak_thrust_filtered_N", "peak_torque_filtered_Nm"))
             lines.append(f"- {VARIANTS[name][2]} vs {VARIANTS[ref][2]}: peak thrust {a:+.1%}, peak torque {b:+.1%}; "
                          f"both within 10 %: {ok(max(abs(a), abs(b)) < 0.1)}")
-    for name in ("fs07", "smstep5", "smstep15", "dx18", "fs07_h04", "dx18_h04"):
+    for name in ("fs07", "smstep5", "smstep15", "dx18", "m1_cof030_fs07", "fs07_h04", "dx18_h04"):
         if name in summaries and name not in got and summaries[name] is not None:
             lines.append(f"- {VARIANTS[name][2]}: not compared (the run stopped, see above)")
     for name in ("plate12", "plate15", "graded45", "graded60"):
@@ -178,7 +186,7 @@ def report(root: Path, path: Path, summaries: dict) -> None:
         grid = np.linspace(0.0, min(h["tool_travel_m"][-1] for h in hists.values()) * 1e3, 300)
         for col, ylabel in OUTPUTS:
             series = {k: np.interp(grid, h["tool_travel_m"] * 1e3, h[col]) for k, h in hists.items()}
-            slug = group.replace("/", "_").replace(" ", "_")
+            slug = re.sub(r"[^A-Za-z0-9.]+", "_", group).strip("_")
             plot_history(path.parent / "figures" / f"drilling_{slug}_{col.split('_')[0]}.png", grid, series,
                          xlabel="tool travel [mm]", ylabel=ylabel, title=f"drilling, quick preset: {group}")
 
