@@ -21,16 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from spg_jax.io import device_description, plot_history, read_history_csv
+from spg_jax.scenes import square_plate
 from spg_jax.simulate import ScalingWarning, SimulationError, run, setup
-
-
-def plate(half_width: float) -> dict:
-    """Overrides for a square plate of the given half-width (m) clamped on its lateral faces (the
-    scene's geometry before it became the whole disk)."""
-    L = half_width
-    clamps = [{"name": f"clamp_{axis}_{side}", "set": {"plane": {"axis": axis, "value": v}}, "fixed": ["x", "y", "z"]}
-              for axis in ("x", "y") for side, v in (("lo", -L), ("hi", L))]
-    return {"geometry.shape": "box", "geometry.lo": [-L, -L, -1.5e-3], "geometry.hi": [L, L, 0.0], "bc": clamps}
 
 
 # name -> (overrides, group, label). The quick preset: the whole 18 mm disk clamped at its rim,
@@ -45,8 +37,8 @@ VARIANTS = {
     "smstep5": ({"spg.SMSTEP": 5}, "SMSTEP", "SMSTEP 5"),
     "smstep15": ({"spg.SMSTEP": 15}, "SMSTEP", "SMSTEP 15"),
     "dx18": ({"spg.DX": 1.8, "spg.DY": 1.8, "spg.DZ": 1.8}, "DX", "DX 1.8"),
-    "plate12": (plate(6.0e-3), "boundary", "plate 12 x 12 mm, lateral faces clamped"),
-    "plate15": (plate(7.5e-3), "boundary", "plate 15 x 15 mm, lateral faces clamped"),
+    "plate12": (square_plate(6.0e-3), "boundary", "plate 12 x 12 mm, lateral faces clamped"),
+    "plate15": (square_plate(7.5e-3), "boundary", "plate 15 x 15 mm, lateral faces clamped"),
     "graded45": ({"geometry.fine_radius": 4.5e-3}, "boundary", "whole disk, spacing graded beyond r = 4.5 mm"),
     "graded60": ({"geometry.fine_radius": 6.0e-3}, "boundary", "whole disk, spacing graded beyond r = 6 mm"),
     # the paper's own FS comparison (its Fig. 6) ran with m1 and COF 0.3; at the preset's time.safety

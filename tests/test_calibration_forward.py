@@ -40,6 +40,7 @@ from spg_jax.calibration import optimize
 from spg_jax.calibration.forward import SimulatorForward, fittable_fields, make_scene_forward
 from spg_jax.calibration.job import ParameterSpec
 from spg_jax.scene import load_scene
+from spg_jax.scenes import square_plate
 
 REPO = Path(__file__).resolve().parents[1]
 DATASET = Path(os.environ.get("SPG_CALIB_DATASET", REPO / "calibration" / "drilling_quick_synthetic"))
@@ -83,9 +84,7 @@ DRILL_FEED = 1.6667e-3  # m/s, the scene's tool.feed
 DRILL_OVERRIDES = {
     "geometry.spacing": 0.5e-3, "time.time_scale": 800.0, "time.mass_scaling_dt": 1.2e-6, "spg.SMSTEP": 30,
     "spg.capacity_headroom": 1.25, "tool.origin": [2.5e-4, 2.5e-4, -3.2e-4], "time.end_time": 0.3e-3 / DRILL_FEED,
-    "geometry.shape": "box", "geometry.lo": [-6.0e-3, -6.0e-3, -1.5e-3], "geometry.hi": [6.0e-3, 6.0e-3, 0.0],
-    "bc": [{"name": f"clamp_{a}_{side}", "set": {"plane": {"axis": a, "value": v}}, "fixed": ["x", "y", "z"]}
-           for a in ("x", "y") for side, v in (("lo", -6.0e-3), ("hi", 6.0e-3))],
+    **square_plate(6.0e-3),
 }
 
 # The clamped plate of test_tool_step with the tool axis between four particles (lever arm

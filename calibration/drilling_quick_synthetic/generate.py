@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from spg_jax.scenes import square_plate
+
 HERE = Path(__file__).resolve().parent
 SCENE, PRESET = "drilling", "quick"
 # the quick preset's full plunge is 3.6 s (6 mm); this data set stops at 1.2 s = 2.0 mm of travel
@@ -37,12 +39,7 @@ SCENE, PRESET = "drilling", "quick"
 # 12 x 12 mm plate clamped on its lateral faces (2,500 particles) that the scene had before it became
 # the whole 18 mm disk (4,580): 1.8 x cheaper per fit evaluation, and the targets stay those the
 # recovery was measured on
-PLATE = {
-    "geometry.shape": "box", "geometry.lo": [-6.0e-3, -6.0e-3, -1.5e-3], "geometry.hi": [6.0e-3, 6.0e-3, 0.0],
-    "bc": [{"name": f"clamp_{a}_{side}", "set": {"plane": {"axis": a, "value": v}}, "fixed": ["x", "y", "z"]}
-           for a in ("x", "y") for side, v in (("lo", -6.0e-3), ("hi", 6.0e-3))],
-}
-OVERRIDES = {"time.end_time": 1.2, "time.dt": 8.0e-7, "spg.failure_band": 0.5, **PLATE}
+OVERRIDES = {"time.end_time": 1.2, "time.dt": 8.0e-7, "spg.failure_band": 0.5, **square_plate(6.0e-3)}
 TRUE = {"material.A": 205.0e6, "tool.COF": 0.2}          # aisi304_m2 yield, the paper's COF
 START = {"material.A": 266.5e6, "tool.COF": 0.14}       # +30 %, -30 %
 BOUNDS = {"material.A": (1.0e8, 5.0e8), "tool.COF": (0.05, 0.6)}
