@@ -7,7 +7,7 @@ One step (LS-DYNA ordering, velocities at half steps):
     x^{n+1}  = x^n + dt v^{n+½}
     dF       = G (dt v^{n+½}),  F_mid = F^n + dF/2,  dL = dF F_mid^-1
     sigma^{n+1} = material(hughes_winget(sigma^n, skew dL), sym dL)       (objective update)
-    q^{n+1}  = q^n + kappa (du - A du)                                   (rate form of kappa (d - A d))
+    q^{n+1}  = R q_c + (q^n - q_c) + kappa (du - A du)      (rate form of q_c + kappa (d - A d), kernel.py)
 
 P^ = det(F) sigma F^-T is the first Piola–Kirchhoff stress relative to the kernel reference X^,
 so the force equals sum_N V_N sigma_N grad_x Psi_J(x_N) and conserves linear and angular
@@ -37,7 +37,7 @@ from .timestep import gerschgorin_rows, power_iteration
 from .linalg3 import adjugate3, det3, inv3, sym3_eigvals
 from .materials.elastic import elastic_update
 from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update
-from .materials.objective import hughes_winget
+from .materials.objective import hughes_winget, rotation_matrix
 from .smoothing import SPGOperators, apply_DT, apply_PT
 
 # error codes carried in State.error
@@ -394,14 +394,21 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
     kernel = s.kernel
     if kernel is None:
         kappa = ctx.kappa if stab_scale is None else ctx.kappa * stab_scale
-    elif model.kernel.rebases:  # frozen over the interval (kernel.py): q = kappa (d - A d)
+    elif model.kernel.rebases:  # frozen over the interval (kernel.py): q = q_c + kappa (d - A d)
         kappa = kernel.kappa
         if stab_scale is not None:
             kernel = dataclasses.replace(kernel, scale=stab_scale)
     else:
         kappa = ops.kappa_geo * ctx.material.shear_modulus
         kappa = kappa if stab_scale is None else kappa * stab_scale
-    q_new = s.q + kappa[:, None] * r_inc
+    if kernel is not None and model.kernel.rebases:
+        # the carried part turns with the particle (Hughes–Winget, as the stress); the interval's
+        # own part kappa (d - A d) is accumulated unrotated, so it stays parallel to d - A d
+        q_c = jnp.einsum("nab,nb->na", rotation_matrix(d_omega), kernel.q_carried)
+        q_new = q_c + (s.q - kernel.q_carried) + kappa[:, None] * r_inc
+        kernel = dataclasses.replace(kernel, q_carried=q_c)
+    else:
+        q_new = s.q + kappa[:, None] * r_inc
     # energies (float64 accumulators)
     v_node = 0.5 * (s.v + v_new)
     vol_mid = ops.quadrature_volume * det3(F_mid)
@@ -449,11 +456,14 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
     """
     ks, x_ref, F = kernel_update(model.kernel, ctx.kernel_params, s.kernel, s.x, s.x_ref, s.F, s.history)
     mu, lam = ctx.material.shear_modulus, ctx.material.lame_lambda
+    q = jnp.where(ks.ops.weight[:, None] > 0, s.q, 0.0)  # no stabilization at inactive particles
     if model.kernel.rebases:
-        q = jnp.zeros_like(s.q)
-        ks = dataclasses.replace(ks, kappa=ks.ops.kappa_geo * mu * ks.scale)
-    else:
-        q = jnp.where(ks.ops.weight[:, None] > 0, s.q, 0.0)  # no stabilization at inactive particles
+        # the force is carried into the next interval with its stored energy |q|^2 / (2 kappa)
+        kappa = ks.ops.kappa_geo * mu * ks.scale
+        ok = (s.kernel.kappa > 0) & (kappa > 0)
+        ratio = jnp.sqrt(jnp.where(ok, kappa, 1.0) / jnp.where(ok, s.kernel.kappa, 1.0))
+        q = jnp.where(ok[:, None], ratio[:, None] * q, 0.0)
+        ks = dataclasses.replace(ks, kappa=kappa, q_carried=q)
     if model.kernel.idam or model.kernel.rebases:
         def estimate(ks):
             # start: the previous mode plus a random vector weighted by the Gerschgorin row

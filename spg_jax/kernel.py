@@ -17,13 +17,19 @@ reallocates (``grow``) and repeats the chunk. Nothing is ever dropped silently.
   drifted out of the support get zero weight.
 
 Between updates the kinematics is Lagrangian from X^ (``integrate``). Stress, history and the
-mass stay with the particles: an update only changes operators. The stabilization acts on the
-displacement since the last update ("displacement smoothing every SMSTEP steps"): with a
-rebased kernel, q = kappa (d - A d) with kappa frozen over the interval (the material's current
-incremental shear stiffness at the update) and q = 0 after an update. q stays parallel to
-d - A d, so the stabilization torque sum (d - A d) x q vanishes and angular momentum is
-conserved exactly; the stored energy 1/2 kappa |d - A d|^2 of an interval is dissipated at the
-update (it stays in the stabilization work of the energy balance).
+mass stay with the particles: an update only changes operators. The stabilization force is
+q = q_c + kappa (d - A d), d the displacement since the last update and kappa frozen over the
+interval (the material's current incremental shear stiffness at the update); q_c is the force
+carried over from earlier intervals, turned with the particle's incremental rotation like the
+stress. At an update the whole q becomes the next q_c, rescaled by sqrt(kappa_new / kappa_old)
+so that its stored energy |q|^2 / (2 kappa) carries over unchanged. Two alternatives failed:
+resetting q to zero at each update shifts the equilibrium of the stiffest lattice modes abruptly
+while they oscillate near omega dt = 2, and central difference amplifies them (a free elastic
+block gained 14 times its energy in 200 steps at SMSTEP 5); carrying q unscaled lets a force
+built with the elastic kappa push a particle that has since yielded (kappa ~ H / (3 G + H) of
+the elastic one) over a path that long, and drilling at SMSTEP 5 blew up. Within an interval the
+torque of q is -sum (d - A d) x q_c: angular momentum is exact while nothing is carried and
+otherwise changes by that torque only (``tests/test_kernel.py``).
 
 **Bond failure** (the paper's Eq. 14): a bond K-J (slot k of row K) breaks when the pair mean of
 the failure quantity reaches FS and the relative stretch |x_K - x_J| / r_KJ exceeds STRETCH
@@ -142,7 +148,7 @@ class KernelParams:
 @partial(
     jax.tree_util.register_dataclass,
     data_fields=["ops", "idx", "valid", "alive", "bond", "rest", "broken", "n_broken", "kappa", "scale", "step_factor",
-                 "mode", "overflow"],
+                 "mode", "q_carried", "overflow"],
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
@@ -155,7 +161,8 @@ class KernelState:
     update); scale [N]: the material's latest stabilization scale (``integrate.material_update``);
     step_factor: time-step factor of the current kernel (<= 1, ``integrate.update_kernel``);
     mode [N, 3]: the latest estimate of the stiffest mode (power-iteration warm start);
-    overflow: int32 bit set (NEIGHBOR_, TRANSPOSE_, BROKEN_OVERFLOW)."""
+    q_carried [N, 3]: the stabilization force carried over from earlier intervals (N), rotated
+    with the particle (``integrate``); overflow: int32 bit set (NEIGHBOR_, TRANSPOSE_, BROKEN_OVERFLOW)."""
 
     ops: SPGOperators
     idx: jax.Array
@@ -169,6 +176,7 @@ class KernelState:
     scale: jax.Array
     step_factor: jax.Array
     mode: jax.Array
+    q_carried: jax.Array
     overflow: jax.Array
 
 
@@ -206,7 +214,8 @@ def initial_kernel(cfg: KernelConfig, ops: SPGOperators, X, idx, valid, shear_mo
         rest=_safe_norm(X[:, None, :] - X[idx]),
         broken=jnp.full((n, cfg.broken_capacity), n, jnp.int32), n_broken=jnp.zeros(n, jnp.int32),
         kappa=ops.kappa_geo * shear_modulus, scale=jnp.ones(n, ops.volume.dtype),
-        step_factor=jnp.ones((), ops.volume.dtype), mode=_seed(n, ops.volume.dtype), overflow=jnp.zeros((), jnp.int32),
+        step_factor=jnp.ones((), ops.volume.dtype), mode=_seed(n, ops.volume.dtype),
+        q_carried=jnp.zeros((n, 3), ops.volume.dtype), overflow=jnp.zeros((), jnp.int32),
     )
 
 

@@ -6,7 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spg_jax.integrate import update_kernel
+import jax
+
+from spg_jax.integrate import make_step, update_kernel
 from spg_jax.kernel import damage
 from spg_jax.scene import SceneError, load_scene
 from spg_fixtures import with_sections
@@ -63,11 +65,53 @@ def test_free_run_with_failure_conserves_mass_and_momenta():
     # round-off: forces sum to zero per step to ~1e-16 of their size, over 60 steps
     scale = np.sum(m * np.linalg.norm(np.asarray(state.v), axis=1))
     assert np.abs(p1 - p0).max() < 1e-12 * scale
-    # angular momentum of central difference, sum m x^n x v^(n+1/2) = sum m x^(n+1) x v^(n+1/2)
-    L0 = np.sum(m[:, None] * np.cross(problem.particles.X, np.asarray(v0)), 0)
-    L1 = np.sum(m[:, None] * np.cross(np.asarray(state.x), np.asarray(state.v)), 0)
+
+
+def test_angular_momentum_changes_only_by_the_carried_stabilization_torque():
+    """The free run of ``free_run`` (KERNEL 0, SMSTEP 5, bonds breaking), step by step.
+
+    Central difference changes sum m x^n x v^(n+1/2) (= sum m x^(n+1) x v^(n+1/2)) by exactly
+    dt_v sum x^n x f^n. The stress force is torque-free; the stabilization force -(q - A^T q) has
+    the torque -sum (x - A x) x q, and with q = q_c + kappa (d - A d) only the part q_c carried
+    over from earlier intervals can contribute (x - A x = d - A d for linearly complete rows).
+    So angular momentum is exact through the first interval (no carried force) and afterwards
+    changes by that torque alone. Round-off bound as for the linear momentum: 1e-11 of
+    sum m r |v| over 60 steps.
+    """
+    problem, params, v0, _, _ = free_run()
+    model = problem.model
+    ctx = make_context(problem, params)
+    m = np.asarray(ctx.mass)
+    step = jax.jit(make_step(model))
+    update = jax.jit(update_kernel, static_argnums=0)
+    s = initial_state(problem, params, v0)
+
+    def angular(s, v):
+        return np.sum(m[:, None] * np.cross(np.asarray(s.x), np.asarray(v)), 0)
+
     r = np.linalg.norm(problem.particles.X - problem.particles.X.mean(0), axis=1)
-    assert np.abs(L1 - L0).max() < 1e-11 * np.sum(m * r * np.linalg.norm(np.asarray(state.v), axis=1))
+    scale = np.sum(m * r * np.linalg.norm(np.asarray(v0), axis=1))
+    L_prev, v_prev, expected, carried = None, np.asarray(v0), 0.0, 0.0
+    smstep = model.kernel.smstep
+    for n in range(60):
+        ops = s.kernel.ops
+        x, q = np.asarray(s.x), np.asarray(s.q)
+        residual = x - np.asarray(ops.P.apply(ops.P.apply(s.x)))  # x - A x
+        torque = -np.sum(np.cross(residual, q), 0)
+        new, _ = step(ctx, s)
+        dt_v = 0.5 * (float(new.time - s.time) + (float(s.dt_prev) if n else float(new.time - s.time)))
+        L_n = angular(s, new.v)  # sum m x^n x v^(n+1/2)
+        if L_prev is not None:
+            assert np.abs(L_n - L_prev - dt_v * torque).max() < 1e-11 * scale
+        if n < smstep:  # nothing carried yet: the torque vanishes (q parallel to x - A x)
+            assert np.abs(torque).max() * dt_v < 1e-14 * scale
+        else:
+            carried = max(carried, np.abs(torque).max() * dt_v / scale)
+        L_prev, s = L_n, new
+        if (n + 1) % smstep == 0:
+            s = update(model, ctx, s)
+    assert carried > 0  # the carried force does act (bonds broke, the block deforms)
+    print(f"\n[kernel] carried stabilization torque: up to {carried:.2e} of sum m r |v| per step")
 
 
 def test_reproduction_holds_for_particles_that_lost_bonds():
@@ -231,3 +275,57 @@ def test_graded_failure_fades_bonds_irreversibly_and_conserves_mass_and_momentum
     assert m.sum() == pytest.approx(graded.base_mass.sum(), rel=1e-15)
     p0, p1 = ((m[:, None] * np.asarray(v)).sum(0) for v in (v0, s.v))
     assert np.abs(p1 - p0).max() < 1e-12 * np.sum(m * np.linalg.norm(np.asarray(s.v), axis=1))
+
+
+ROUGH = [("elastic", 0, 200, 2.0), ("elastic", 1, 200, 2.0), ("elastic", 2, 200, 2.0),
+         ("johnson_cook", 1, 400, 20.0)]
+
+
+@pytest.mark.parametrize("material, kernel, n_steps, rms", ROUGH)
+def test_kernel_updates_do_not_create_energy_in_a_rough_block(material, kernel, n_steps, rms):
+    """A free 6^3 block with a random velocity field (rms m/s, on top of a stretch of 10 rms /
+    mm), so that the stiffest lattice modes, which only the stabilization restrains, are excited;
+    a kernel update every 5 steps, near the stability limit (safety 0.9). Elastic, and Johnson–
+    Cook (A = 200 MPa) at a rms speed that makes it yield.
+
+    The stabilization force is carried across each update with its stored energy (``kernel``).
+    Two variants this rules out, measured on these runs: resetting q to zero at each update
+    (the elastic block gained 14 times its initial energy in 200 steps, the plastic one 5 times
+    in 400); carrying q without rescaling it to the new kappa (the plastic block: the
+    stabilization supplied 139 times the initial energy, the balance broke by 72 times).
+
+    Checks: (1) the energy balance stays within the energy check's default tolerance, 5 % (here
+    0.9 % elastic, 2.7 % plastic; without any update, SMSTEP 200, the elastic block keeps
+    0.06 %: the rest is the jump of the operators at each update, which central difference does
+    not conserve); (2) the stabilization work equals the energy stored in the final forces,
+    sum |q|^2 / (2 kappa): trapezoidal work on a linear spring is exact and the rescaling keeps
+    the stored energy across updates. What remains is the turning of the carried part during an
+    interval (it is rotated with the particle, the interval's own part is not): a relative
+    mismatch of the order of the angle turned per interval, at most 20 m/s / 1 mm x 5 steps x
+    0.12 us = 0.012 rad in the plastic run, hence the bound 1e-2 (measured 1.7e-3 plastic,
+    6e-5 elastic; with the rotation switched off both agreed to 1e-14).
+    """
+    mat = {"model": "elastic", "density": 7800.0, "E": 2.0e11, "nu": 0.3}
+    if material == "johnson_cook":
+        mat = {**mat, "model": "johnson_cook", "A": 2.0e8, "B": 5.0e8, "n": 0.5, "C": 0.0}
+    raw = {"name": "rough_block", "geometry": {"shape": "box", "lo": [0.0] * 3, "hi": [5 * H] * 3, "spacing": H},
+           "material": mat, "spg": {"KERNEL": kernel, "SMSTEP": 5}, "time": {"end_time": 1.0e-3},
+           "output": {"frames": 0}}
+    problem = setup(load_scene(raw))
+    params = material_params(problem.scene, problem.dtype)
+    X = problem.particles.X
+    c = X.mean(0)
+    v0 = rms * np.random.default_rng(0).standard_normal(X.shape)
+    v0 += 10.0 * rms / H * 1e-3 * np.stack([X[:, 0] - c[0], -(X[:, 1] - c[1]), 0.0 * X[:, 2]], axis=1)
+    v0 -= v0.mean(0)
+    state, rec = simulate(problem, params, jnp.asarray(v0), n_steps=n_steps)
+    balance = np.asarray(rec["energy_balance_J"])
+    e0 = float(rec["kinetic_energy_J"][0])
+    drift = np.abs(balance - balance[0]).max() / e0
+    kappa, q = np.asarray(state.kernel.kappa), np.asarray(state.q)
+    stored = np.sum(np.where(kappa > 0, np.sum(q * q, 1) / (2 * np.where(kappa > 0, kappa, 1.0)), 0.0))
+    e_stab = float(state.e_stab)
+    print(f"\n[kernel] {material} KERNEL {kernel}: energy balance within {drift:.2e} of the initial energy over "
+          f"{n_steps} steps; stabilization work {e_stab / e0:.4e} of it, stored energy off by {(e_stab - stored) / e_stab:.2e}")
+    assert np.all(np.isfinite(balance)) and drift < 0.05
+    assert abs(e_stab - stored) < 1e-2 * e_stab
