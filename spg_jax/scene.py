@@ -74,6 +74,18 @@ def _vec3_or_free(v):
 positive = _range(0.0, lo_open=True)
 non_negative = _range(0.0)
 
+
+def _support_size(v):
+    """spg.DX, DY, DZ: must exceed one nodal spacing. At 1.0 every window ends exactly at the
+    nearest lattice neighbours, where it is zero: no particle has a neighbour and the moment
+    matrix of the reproducing kernel is singular everywhere."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 1.0:
+        return ("outside the allowed range (1.0, inf): a support of one nodal spacing ends exactly at the nearest neighbours, where "
+                "the kernel is zero, so no particle has a neighbour and the reproducing-kernel moment matrix "
+                "is singular; use a value > 1.0 (LS-DYNA recommends 1.4-1.8)")
+    return None
+
+
 GEOMETRY = {
     "shape": Field("box", "-", "box | cylinder | mesh", str, _choice("box", "cylinder", "mesh")),
     "lo": Field([0.0, 0.0, 0.0], "m", "box: lower corner", list, _vec3),
@@ -111,9 +123,9 @@ MATERIAL = {
 }
 
 SPG = {
-    "DX": Field(1.6, "-", "normalized support size along x (support / nodal spacing); LS-DYNA forbids < 1.0, and setup refuses 1.0 (the kernel vanishes at the nearest neighbours) and supports that leave most particles without a linear basis", float, _range(1.0)),
-    "DY": Field(1.6, "-", "normalized support size along y", float, _range(1.0)),
-    "DZ": Field(1.6, "-", "normalized support size along z", float, _range(1.0)),
+    "DX": Field(1.6, "-", "normalized support size along x (support / nodal spacing), > 1.0; setup also refuses supports that leave most particles without a linear basis", float, _support_size),
+    "DY": Field(1.6, "-", "normalized support size along y, > 1.0", float, _support_size),
+    "DZ": Field(1.6, "-", "normalized support size along z, > 1.0", float, _support_size),
     "ISPLINE": Field(0, "-", "0 cubic spline cubical support, 1 quadratic spline cubical, 2 cubic spline spherical", int, _choice(0, 1, 2)),
     "KERNEL": Field(0, "-", "kernel update scheme: 0 updated Lagrangian (new search in the current positions, fixed supports), 1 Eulerian (as 0, supports follow the nodal volume), 2 pseudo-Lagrangian (initial neighbours, functions re-evaluated at the current positions)", int, _choice(0, 1, 2)),
     "SMSTEP": Field(0, "-", "steps between kernel updates and bond-failure checks; 0 = LS-DYNA default (15 for KERNEL 0, 5 for 1, 30 for 2)", int, _range(0)),

@@ -149,22 +149,6 @@ def _round8(v: float) -> int:
     return max(8, int(math.ceil(v / 8.0)) * 8)
 
 
-def check_support_size(spg: dict) -> None:
-    """Refuse a support of one nodal spacing or less (spg.DX, DY, DZ <= 1), SceneError.
-
-    The scene schema admits DX = 1.0 (LS-DYNA's bound), but every window vanishes at the edge
-    of its support: with a = 1.0 h the nearest lattice neighbours get zero weight, no particle
-    has a neighbour, and the moment matrix of the reproducing kernel is singular everywhere
-    (``interior_second_moment`` failed with a bare numpy LinAlgError).
-    """
-    for key in ("DX", "DY", "DZ"):
-        if spg[key] <= 1.0:
-            raise SceneError(
-                f"spg.{key} = {spg[key]:g}: a support of one nodal spacing ends exactly at the nearest "
-                f"neighbours, where the kernel is zero, so no particle has a neighbour and the "
-                f"reproducing-kernel moment matrix is singular; use spg.{key} > 1.0 (LS-DYNA recommends 1.4-1.8)")
-
-
 # The Shepard fallback is meant for isolated particles (free corners, particles that lost their
 # bonds); an initial kernel that leaves most particles without a linear basis has no consistent
 # strain anywhere (a block at DX = 1.05 carried 2.5 % of the stress of DX = 1.6 under the same
@@ -230,7 +214,6 @@ def kernel_build(X, spacing, volume, spg: dict, dtype, headroom: float = 1.0, gr
     runs whose kernel is rebuilt in the loop (1 = the exact width). grid: a GridSpec to search
     on (default: one around X with room for motion when headroom > 1).
     """
-    check_support_size(spg)
     dil = np.array([spg["DX"], spg["DY"], spg["DZ"]])
     a = spacing * dil[None, :]
     shape = support_shape(spg["ISPLINE"])

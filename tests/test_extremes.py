@@ -120,14 +120,15 @@ def reference_block():
 
 
 def test_support_of_one_spacing_is_refused():
-    """DX = 1.0 (the schema's lower bound, as in LS-DYNA): the window is zero at the edge of its
-    support, so the nearest neighbours get no weight and every moment matrix is singular. Before
-    this check the setup died in numpy with a bare 'Singular matrix'."""
-    scene = block(**{"spg.DX": 1.0, "spg.DY": 1.0, "spg.DZ": 1.0})  # the scene itself is valid
-    with pytest.raises(SceneError, match=r"spg\.DX = 1: a support of one nodal spacing .* singular; use spg\.DX > 1\.0"):
-        setup(scene)
-    with pytest.raises(SceneError, match=r"spg\.DZ = 1"):  # one axis is enough
-        setup(block(**{"spg.DZ": 1.0}))
+    """DX = 1.0 (LS-DYNA's bound): the window is zero at the edge of its support, so the nearest
+    neighbours get no weight and every moment matrix is singular. The scene is refused when it
+    is loaded (before any check the setup died in numpy with a bare 'Singular matrix')."""
+    with pytest.raises(SceneError, match=r"spg\.DX = 1\.0 is outside the allowed range \(1\.0, inf\): a support of one nodal spacing .* singular"):
+        block(**{"spg.DX": 1.0, "spg.DY": 1.0, "spg.DZ": 1.0})
+    with pytest.raises(SceneError, match=r"spg\.DZ = 1\.0 is outside the allowed range"):  # one axis is enough
+        block(**{"spg.DZ": 1.0})
+    with pytest.raises(SceneError, match=r"spg\.DX = 0\.9 is outside the allowed range"):
+        block(**{"spg.DX": 0.9})
 
 
 def test_support_barely_above_one_spacing_is_refused():

@@ -91,7 +91,7 @@ def test_angular_momentum_changes_only_by_the_carried_stabilization_torque():
 
     r = np.linalg.norm(problem.particles.X - problem.particles.X.mean(0), axis=1)
     scale = np.sum(m * r * np.linalg.norm(np.asarray(v0), axis=1))
-    L_prev, v_prev, expected, carried = None, np.asarray(v0), 0.0, 0.0
+    L_prev, carried = None, 0.0
     smstep = model.kernel.smstep
     for n in range(60):
         ops = s.kernel.ops

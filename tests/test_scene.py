@@ -105,9 +105,9 @@ def test_a_section_that_is_not_a_table():
     ("material", "nu", 0.5, r"\(-1\.0, 0\.5\)"),
     ("material", "nu", -1.0, r"\(-1\.0, 0\.5\)"),
     ("material", "nu", 0.7, r"\(-1\.0, 0\.5\)"),
-    ("spg", "DX", 0.9, r"\[1\.0, inf\)"),
-    ("spg", "DY", 0.9, r"\[1\.0, inf\)"),
-    ("spg", "DZ", 0.9, r"\[1\.0, inf\)"),
+    ("spg", "DX", 0.9, r"\(1\.0, inf\)"),
+    ("spg", "DY", 0.9, r"\(1\.0, inf\)"),
+    ("spg", "DZ", 0.9, r"\(1\.0, inf\)"),
     ("time", "end_time", 0.0, r"\(0\.0, inf\)"),
     ("time", "dt", -1.0e-7, r"\[0\.0, inf\)"),
     ("time", "safety", 1.5, r"\(0\.0, 1\.0\]"),
@@ -124,7 +124,7 @@ def test_nan_is_rejected():
 
 
 @pytest.mark.parametrize("section, key, value", [
-    ("material", "nu", 0.499), ("material", "nu", -0.99), ("spg", "DX", 1.0), ("time", "safety", 1.0),
+    ("material", "nu", 0.499), ("material", "nu", -0.99), ("spg", "DX", 1.01), ("time", "safety", 1.0),
     ("material", "E", 7), ("time", "dt", 0.0),
 ])
 def test_values_just_inside_the_range_are_accepted(section, key, value):
