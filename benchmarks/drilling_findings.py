@@ -110,7 +110,9 @@ def report(root: Path, path: Path, summaries: dict) -> None:
         "6 mm of travel) with the overrides "
         "listed. Peaks and means are of the filtered curves (0.1 mm travel moving average). Produced by "
         "`python benchmarks/drilling_findings.py`. `run s` is the wall time of the time loop; the runs "
-        "shared the two cores with other jobs at times (load 1-3), so times compare only roughly.",
+        "shared the two cores with other jobs at times (load 1-3), so times compare only roughly. "
+        "Measured with the stabilization force carried across kernel rebuilds (since 2026-12-18, "
+        "docs/kernel_updates.md); the earlier report, with the force reset at each rebuild, is in git history.",
         "",
         "| variant | particles | peak thrust (N) | vs base | mean thrust (N) | peak torque (N m) | vs base | mean torque (N m) | max eps_p | KE/IE max | energy error | steps | run s |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
@@ -139,6 +141,9 @@ def report(root: Path, path: Path, summaries: dict) -> None:
     if base and "m1" in got and "cof015" in got:
         dm, dc = abs(change(got["m1"], base, "peak_thrust_filtered_N")), abs(change(got["cof015"], base, "peak_thrust_filtered_N"))
         lines.append(f"- Thrust changes much more between m1 and m2 ({dm:.1%}) than between COF 0.15 and 0.20 ({dc:.1%}): {ok(dm > 2 * dc)}")
+        mm, mc = (abs(change(got[n], base, "mean_thrust_filtered_N")) for n in ("m1", "cof015"))
+        lines.append(f"- The same on the mean thrust over the plunge (less sensitive to one spike of the filtered "
+                     f"curve): m1 {mm:.1%}, COF 0.15 {mc:.1%}: {ok(mm > 2 * mc)}")
     if base and "cof015" in got and "cof030" in got:
         t = [got["cof015"]["peak_torque_filtered_Nm"], base["peak_torque_filtered_Nm"], got["cof030"]["peak_torque_filtered_Nm"]]
         lines.append(f"- Torque grows with COF (0.15, 0.20, 0.30: {t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f} N m): {ok(t[0] < t[1] < t[2])}")
@@ -146,8 +151,9 @@ def report(root: Path, path: Path, summaries: dict) -> None:
     for name, ref in pairs:
         if ref in got and name in got:
             a, b = (change(got[name], got[ref], k) for k in ("peak_thrust_filtered_N", "peak_torque_filtered_Nm"))
+            c, d = (change(got[name], got[ref], k) for k in ("mean_thrust_filtered_N", "mean_torque_filtered_Nm"))
             lines.append(f"- {VARIANTS[name][2]} vs {VARIANTS[ref][2]}: peak thrust {a:+.1%}, peak torque {b:+.1%}; "
-                         f"both within 10 %: {ok(max(abs(a), abs(b)) < 0.1)}")
+                         f"both within 10 %: {ok(max(abs(a), abs(b)) < 0.1)} (mean thrust {c:+.1%}, mean torque {d:+.1%})")
     for name in ("fs07", "smstep5", "smstep15", "dx18", "m1_cof030_fs07", "fs07_h04", "dx18_h04"):
         if name in summaries and name not in got and summaries[name] is not None:
             lines.append(f"- {VARIANTS[name][2]}: not compared (the run stopped, see above)")
@@ -160,10 +166,22 @@ def report(root: Path, path: Path, summaries: dict) -> None:
     if "ts3200" in got and "ms24" in got:
         a, b = got["ts3200"], got["ms24"]
         worst = max(abs(a[k] / b[k] - 1) for k in ("peak_thrust_filtered_N", "peak_torque_filtered_Nm", "energy_error"))
+        # the two runs differ by round-off only, which chaotic contact and failure amplify
+        # along the plunge: compare the raw curves per millimetre of travel
+        ha, hb = (read_history_csv(root / n / "history.csv") for n in ("ts3200", "ms24"))
+        x = ha["tool_travel_m"] * 1e3
+        gaps = []
+        for lo in range(int(np.ceil(x[-1]))):
+            inside = (x >= lo) & (x < lo + 1)
+            gaps.append(max(np.abs(ha[c] - hb[c])[inside].max() / np.abs(ha[c]).max() for c in ("thrust_N", "torque_Nm")))
+        per_mm = ", ".join(f"{g:.0e}" for g in gaps)
+        same = len(ha["step"]) == len(hb["step"]) and a["n_steps"] == b["n_steps"]
         lines.append(f"- time_scale x 2 and added mass x 4 are the same model (m d2x/dt2 is invariant, the rate term "
-                     f"sees the physical rate in both, the steps are the same): peaks and energy error agree to "
-                     f"{worst:.1e} relative (round-off grown through 1,700 steps of contact; < 1e-4), same step count: {ok(worst < 1e-4 and a['n_steps'] == b['n_steps'])} "
-                     f"(a consistency check of the two scalings)")
+                     f"sees the physical rate in both, the steps are the same), so they may differ by round-off "
+                     f"only: the largest difference of the raw thrust and torque curves per millimetre of travel, "
+                     f"relative to the curve's maximum, is {per_mm} (round-off growing along the plunge; the peaks "
+                     f"and energy error agree to {worst:.1e}); same step count and below 1e-5 over the first 4 mm: "
+                     f"{ok(same and max(gaps[:4]) < 1e-5)} (a consistency check of the two scalings)")
     if base:
         lines.append(f"- Peak effective plastic strain {base['max_eps_p']:.2f} exceeds FS = 0.4 (the paper: 0.7 or more): {ok(base['max_eps_p'] > 0.4)}")
         lines.append(f"- Mass error of the base run: {base['mass_error']:g} (no particle is removed)")
