@@ -192,7 +192,7 @@ def test_run_a_scene_file_in_f32_into_the_default_folder(tmp_path, monkeypatch, 
 @pytest.mark.parametrize("item, message", [
     ("material.E", "--set 'material.E': expected key=value, e.g. material.E=2.0e11"),
     ("material.nu=0.5", "material.nu = 0.5 is outside the allowed range (-1.0, 0.5)"),
-    ("spg.DX=0.9", "spg.DX = 0.9 is outside the allowed range [1.0, inf)"),
+    ("spg.DX=0.9", "spg.DX = 0.9 is outside the allowed range (1.0, inf)"),
     ("bc.9.fixed=['x']", "--set bc.9.fixed: bc.9 is not an existing list item"),
     ("material.youngs=1e11", "unknown key material.youngs; allowed keys: ["),
 ])
