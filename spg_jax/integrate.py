@@ -392,22 +392,18 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
     if "strain" in s.history:  # objectively integrated total strain (bond failure IDAM 3)
         history = {**history, "strain": hughes_winget(s.history["strain"], d_omega) + d_eps}
     kernel = s.kernel
-    if kernel is None:
-        kappa = ctx.kappa if stab_scale is None else ctx.kappa * stab_scale
-    elif model.kernel.rebases:  # frozen over the interval (kernel.py): q = q_c + kappa (d - A d)
-        kappa = kernel.kappa
+    if kernel is not None and model.kernel.rebases:
+        # q = q_c + kappa (d - A d), kappa frozen over the interval (kernel.py). The carried part
+        # turns with the particle (Hughes–Winget, as the stress); the interval's own part is
+        # accumulated unrotated, so it stays parallel to d - A d
         if stab_scale is not None:
             kernel = dataclasses.replace(kernel, scale=stab_scale)
-    else:
-        kappa = ops.kappa_geo * ctx.material.shear_modulus
-        kappa = kappa if stab_scale is None else kappa * stab_scale
-    if kernel is not None and model.kernel.rebases:
-        # the carried part turns with the particle (Hughes–Winget, as the stress); the interval's
-        # own part kappa (d - A d) is accumulated unrotated, so it stays parallel to d - A d
         q_c = jnp.einsum("nab,nb->na", rotation_matrix(d_omega), kernel.q_carried)
-        q_new = q_c + (s.q - kernel.q_carried) + kappa[:, None] * r_inc
+        q_new = q_c + (s.q - kernel.q_carried) + kernel.kappa[:, None] * r_inc
         kernel = dataclasses.replace(kernel, q_carried=q_c)
     else:
+        kappa = ctx.kappa if kernel is None else ops.kappa_geo * ctx.material.shear_modulus
+        kappa = kappa if stab_scale is None else kappa * stab_scale
         q_new = s.q + kappa[:, None] * r_inc
     # energies (float64 accumulators)
     v_node = 0.5 * (s.v + v_new)
