@@ -75,15 +75,17 @@ positive = _range(0.0, lo_open=True)
 non_negative = _range(0.0)
 
 
+_above_one = _range(1.0, lo_open=True)
+
+
 def _support_size(v):
     """spg.DX, DY, DZ: must exceed one nodal spacing. At 1.0 every window ends exactly at the
     nearest lattice neighbours, where it is zero: no particle has a neighbour and the moment
     matrix of the reproducing kernel is singular everywhere."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 1.0:
-        return ("outside the allowed range (1.0, inf): a support of one nodal spacing ends exactly at the nearest neighbours, where "
-                "the kernel is zero, so no particle has a neighbour and the reproducing-kernel moment matrix "
-                "is singular; use a value > 1.0 (LS-DYNA recommends 1.4-1.8)")
-    return None
+    msg = _above_one(v)
+    return msg and (msg + ": a support of one nodal spacing ends exactly at the nearest neighbours, where the "
+                    "kernel is zero, so no particle has a neighbour and the reproducing-kernel moment matrix is "
+                    "singular; use a value > 1.0 (LS-DYNA recommends 1.4-1.8)")
 
 
 GEOMETRY = {
