@@ -35,6 +35,21 @@ def quadratic_spline(r):
     return jnp.where(r <= 1.0 / 3.0, inner, jnp.where(r < 1.0, outer, 0.0))
 
 
+def cubic_spline_slope_over_r(r):
+    """(d/dr cubic_spline)(r) / r for r >= 0: finite (-8) at r = 0, so the gradient
+    z * slope_over_r(|z|) is smooth through z = 0 (its autodiff derivative there is w''(0))."""
+    r = jnp.abs(r)
+    outer = -4.0 * (1.0 - r) ** 2 / jnp.where(r > 0.5, r, 1.0)
+    return jnp.where(r <= 0.5, -8.0 + 12.0 * r, jnp.where(r < 1.0, outer, 0.0))
+
+
+def quadratic_spline_slope_over_r(r):
+    """(d/dr quadratic_spline)(r) / r for r >= 0 (-4.5 at r = 0)."""
+    r = jnp.abs(r)
+    outer = -2.25 * (1.0 - r) / jnp.where(r > 1.0 / 3.0, r, 1.0)
+    return jnp.where(r <= 1.0 / 3.0, -4.5, jnp.where(r < 1.0, outer, 0.0))
+
+
 def _safe_norm(z):
     """Euclidean norm over the last axis with a finite gradient at zero (double-where)."""
     s = jnp.sum(z * z, axis=-1)
@@ -56,6 +71,29 @@ def window(d, a, ispline: int):
         return w[..., 0] * w[..., 1] * w[..., 2]
     if ispline == 2:
         return cubic_spline(_safe_norm(z))
+    raise ValueError(f"ISPLINE = {ispline!r} is not supported; allowed: {ISPLINE_CHOICES}")
+
+
+def window_and_gradient(d, a, ispline: int):
+    """``window`` and its gradient with respect to the evaluation point y (d = y - x_J).
+
+    Returns (w [...], dw/dy [..., 3] in 1/m). Analytic, written as z * slope(|z|)/|z| so that it
+    is smooth through z = 0 and its own derivative there is the spline's curvature (forward
+    tangents of ``window`` give 0 there for the spherical support, whose norm is guarded), and
+    several times cheaper than three forward-mode tangents of ``window``.
+    """
+    z = d / a
+    if ispline in CUBICAL_SPLINES:
+        spline, over_r = (cubic_spline, cubic_spline_slope_over_r) if ispline == 0 else \
+            (quadratic_spline, quadratic_spline_slope_over_r)
+        w = spline(z)  # [..., 3] per-axis factors
+        dw = over_r(z) * z / a  # d w_c / d y_c
+        w0, w1, w2 = w[..., 0], w[..., 1], w[..., 2]
+        grad = jnp.stack([dw[..., 0] * w1 * w2, w0 * dw[..., 1] * w2, w0 * w1 * dw[..., 2]], axis=-1)
+        return w0 * w1 * w2, grad
+    if ispline in SPHERICAL_SPLINES:
+        r = _safe_norm(z)
+        return cubic_spline(r), cubic_spline_slope_over_r(r)[..., None] * z / a
     raise ValueError(f"ISPLINE = {ispline!r} is not supported; allowed: {ISPLINE_CHOICES}")
 
 

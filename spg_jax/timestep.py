@@ -22,21 +22,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from .shape import Ell
-from .smoothing import (
-    SPGOperators, apply_DT, apply_PT, smooth, smooth_T, smoothed_gradient, smoothed_gradient_T,
-)
+from .smoothing import SPGOperators, apply_DT, apply_PT
 
 POWER_ITERATIONS = 60
 
 
 def stiffness_product(ops: SPGOperators, lam, mu, kappa, u):
     """K u for the linear-elastic stabilized SPG system at the reference state, [N, 3] (N)."""
-    H = smoothed_gradient(ops, u)
+    pu = ops.P.apply(u)  # shared by G u = D (P u) and A u = P (P u)
+    H = ops.D.apply(pu)
     eps = 0.5 * (H + jnp.swapaxes(H, -1, -2))
     tr = jnp.trace(eps, axis1=-2, axis2=-1)
     sig = lam * tr[:, None, None] * jnp.eye(3, dtype=u.dtype) + 2.0 * mu * eps
-    r = kappa[:, None] * (u - smooth(ops, u))
-    return smoothed_gradient_T(ops, ops.quadrature_volume[:, None, None] * sig) + r - smooth_T(ops, r)
+    r = kappa[:, None] * (u - ops.P.apply(pu))
+    # G^T (V sig) - A^T r = P^T (D^T (V sig) - P^T r): one outer P^T pass for both
+    return apply_PT(ops, apply_DT(ops, ops.quadrature_volume[:, None, None] * sig) - apply_PT(ops, r)) + r
 
 
 def power_iteration(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, y0, n_iter: int):

@@ -33,24 +33,62 @@ def test_rk_exactness_on_jittered_particles(ispline):
     np.testing.assert_allclose(np.einsum("njc,ja->nac", G, X), np.broadcast_to(np.eye(3), (N, 3, 3)), atol=RK_TOL)
 
 
-def test_rk_gradient_matches_finite_differences():
-    """dPhi from autodiff equals central differences of Phi in the evaluation point."""
+@pytest.mark.parametrize("ispline", [0, 1, 2])
+def test_rk_gradient_matches_finite_differences(ispline):
+    """The analytic dPhi (and its own derivative, which gradients through kernel rebuilds use)
+    equals central differences in the evaluation point: RK rows, Shepard rows (neighbours
+    removed until the moment matrix is singular), guarded rows and graded bond weights."""
+    import jax
+
     from spg_jax.shape import shape_functions
 
-    X, ps, ops = block(n=6, jitter_fraction=0.2)
+    X, ps, ops = block(n=6, jitter_fraction=0.2, ispline=ispline)
+    n = X.shape[0]
     idx = np.asarray(ops.P.cols)
     mask = np.asarray(ops.P.vals) != 0
-    a = 1.6 * ps.spacing
+    mask[:4, 3:] = False  # three neighbours left: Shepard
+    mask[4:12, ::2] = False  # lopsided rows: RK or the guard's Shepard fallback
+    a = jnp.asarray((1.6 * ps.spacing)[idx])
     d = X[:, None, :] - X[idx]
-    _, dphi, _, _ = shape_functions(jnp.asarray(d), jnp.asarray(a[idx]), jnp.asarray(mask), 0)
+    bond = jnp.asarray(np.random.default_rng(3).uniform(0.5, 1.0, mask.shape))
+    f = jax.jit(lambda d: shape_functions(d, a, jnp.asarray(mask), ispline, guard=jnp.arange(n) < 12, bond=bond))
+    _, dphi, degenerate, _ = f(jnp.asarray(d))
+    assert 4 <= int(np.sum(degenerate)) < 12  # both kinds of rows are checked
     h = 1e-6
     for c in range(3):
         e = np.zeros(3)
         e[c] = h
-        fp = shape_functions(jnp.asarray(d + e), jnp.asarray(a[idx]), jnp.asarray(mask), 0)[0]
-        fm = shape_functions(jnp.asarray(d - e), jnp.asarray(a[idx]), jnp.asarray(mask), 0)[0]
+        fp, dp = f(jnp.asarray(d + e))[:2]
+        fm, dm = f(jnp.asarray(d - e))[:2]
         # central-difference truncation O(h^2 |Phi'''|) ~ 1e-12, round-off ~1e-16/h = 1e-10
         np.testing.assert_allclose(np.asarray(dphi)[..., c], (fp - fm) / (2 * h), atol=1e-8)
+    # second derivative along a random direction of all offsets, the window's curvature at
+    # d = 0 (the particle's own slot) included: truncation O(h^2) ~ 1e-11 and round-off
+    # 1e-16 |dPhi| / h ~ 1e-10 against O(1-10) values. The spline curvature jumps at |z| = 1/2
+    # (cubic) and 1/3 (quadratic, only C1): an offset within h of a kink would differ by O(1);
+    # none of these jittered offsets is, so 1e-6 of the largest value is a tight bound.
+    t = jnp.asarray(np.random.default_rng(4).standard_normal(d.shape))
+    g = lambda d: f(d)[1]
+    jvp = jax.jvp(g, (jnp.asarray(d),), (t,))[1]
+    fd = (g(jnp.asarray(d) + h * t) - g(jnp.asarray(d) - h * t)) / (2 * h)
+    np.testing.assert_allclose(np.asarray(jvp), np.asarray(fd), atol=1e-6 * float(jnp.max(jnp.abs(jvp))))
+
+
+def test_window_gradient_matches_autodiff():
+    """kernels.window_and_gradient equals forward-mode autodiff of kernels.window for every
+    ISPLINE, inside and outside the support."""
+    import jax
+
+    from spg_jax.kernels import window, window_and_gradient
+
+    d = jnp.asarray(np.random.default_rng(5).uniform(-2.0, 2.0, (500, 3)))
+    a = jnp.asarray([1.6, 1.5, 1.7])
+    for ispline in (0, 1, 2):
+        w, dw = window_and_gradient(d, a, ispline)
+        ref = jax.vmap(jax.jacfwd(lambda y: window(y, a, ispline)))(d)
+        # round-off of a few O(1) products
+        np.testing.assert_allclose(np.asarray(w), np.asarray(window(d, a, ispline)), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(np.asarray(dw), np.asarray(ref), rtol=0, atol=1e-14)
 
 
 def test_interior_second_moment_matches_reference_check():
