@@ -54,10 +54,10 @@ class Ell:
         if self.vals.ndim == 2:
             v = self.vals.reshape(self.vals.shape + (1,) * (g.ndim - 2))
             return jnp.sum(v * g, axis=1)
-        # broadcast-multiply-reduce, not einsum: XLA:CPU lowers the batched [K, 3] x [K, ...]
-        # contraction to a slow tiny-matrix dot; this form fuses with the gather (2x faster)
-        v = self.vals.reshape(self.vals.shape[:2] + (1,) * (g.ndim - 2) + self.vals.shape[2:])
-        return jnp.sum(v * g[..., None], axis=1)
+        # einsum, not broadcast-multiply-reduce over the K axis: at K = 48 (kernel updates'
+        # headroom) a step inside lax.scan took 10.8-11.4 ms against 15.0-17.4 ms (8,192
+        # particles, f64, XLA:CPU); the same at the exact K = 27
+        return jnp.einsum("rk...,rkc->r...c", g, self.vals)
 
 
 
