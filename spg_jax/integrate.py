@@ -38,7 +38,7 @@ from .linalg3 import adjugate3, det3, inv3, sym3_eigvals
 from .materials.elastic import elastic_update
 from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update
 from .materials.objective import hughes_winget, rotation_matrix
-from .smoothing import SPGOperators, apply_DT, apply_PT
+from .smoothing import SPGOperators, resisting_force
 
 # error codes carried in State.error
 OK, NONFINITE_VELOCITY, NONFINITE_STRESS = 0, 1, 2
@@ -231,8 +231,7 @@ def internal_force(ops: SPGOperators, F, sigma, q):
     Returns the force *resisting* deformation: G^T(V^ P^) + (q - A^T q).
     """
     piola = jnp.einsum("nab,ncb->nac", sigma, adjugate3(F))  # J sigma F^-T = sigma adj(F)^T
-    # G^T(V P) + q - A^T q = P^T (D^T (V P) - P^T q) + q: the outer P^T pass is shared
-    return apply_PT(ops, apply_DT(ops, ops.quadrature_volume[:, None, None] * piola) - apply_PT(ops, q)) + q
+    return resisting_force(ops, piola, q)
 
 
 def prescribed_velocity(ctx: StepContext, t):

@@ -99,6 +99,16 @@ def smoothed_gradient_T(ops: SPGOperators, T):
     return apply_PT(ops, apply_DT(ops, T))
 
 
+def resisting_force(ops: SPGOperators, stress, q):
+    """Internal + stabilization force resisting the deformation, [N, 3] (N):
+    G^T (V stress) + q - A^T q = P^T (D^T (V stress) - P^T q) + q (one shared outer P^T pass).
+
+    stress: [N, 3, 3] first Piola-Kirchhoff stress on the kernel reference (Pa); q: [N, 3] the
+    stabilization force (N); V the quadrature volumes.
+    """
+    return apply_PT(ops, apply_DT(ops, ops.quadrature_volume[:, None, None] * stress) - apply_PT(ops, q)) + q
+
+
 def apply_DT(ops: SPGOperators, T):
     """D^T T for T [N, 3, 3]: (D^T T)_I,a = sum over slots (N, k) of I of sum_c D[N,k,c] T_N,ac."""
     # multiply-reduce rather than einsum: fuses on XLA:CPU (the batched tiny dot is 2x slower)
@@ -179,5 +189,6 @@ __all__ = [
     "smoothed_gradient_T",
     "apply_DT",
     "apply_PT",
+    "resisting_force",
     "window",
 ]

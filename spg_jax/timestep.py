@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .shape import Ell
-from .smoothing import SPGOperators, apply_DT, apply_PT
+from .smoothing import SPGOperators, apply_DT, apply_PT, resisting_force
 
 POWER_ITERATIONS = 60
 
@@ -35,8 +35,7 @@ def stiffness_product(ops: SPGOperators, lam, mu, kappa, u):
     tr = jnp.trace(eps, axis1=-2, axis2=-1)
     sig = lam * tr[:, None, None] * jnp.eye(3, dtype=u.dtype) + 2.0 * mu * eps
     r = kappa[:, None] * (u - ops.P.apply(pu))
-    # G^T (V sig) - A^T r = P^T (D^T (V sig) - P^T r): one outer P^T pass for both
-    return apply_PT(ops, apply_DT(ops, ops.quadrature_volume[:, None, None] * sig) - apply_PT(ops, r)) + r
+    return resisting_force(ops, sig, r)  # the small-strain stress is its own Piola stress at F = I
 
 
 def power_iteration(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, y0, n_iter: int):
