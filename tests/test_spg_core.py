@@ -58,8 +58,8 @@ def test_rk_gradient_matches_finite_differences(ispline):
     for c in range(3):
         e = np.zeros(3)
         e[c] = h
-        fp, dp = f(jnp.asarray(d + e))[:2]
-        fm, dm = f(jnp.asarray(d - e))[:2]
+        fp = f(jnp.asarray(d + e))[0]
+        fm = f(jnp.asarray(d - e))[0]
         # central-difference truncation O(h^2 |Phi'''|) ~ 1e-12, round-off ~1e-16/h = 1e-10
         np.testing.assert_allclose(np.asarray(dphi)[..., c], (fp - fm) / (2 * h), atol=1e-8)
     # second derivative along a random direction of all offsets, the window's curvature at
