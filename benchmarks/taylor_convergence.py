@@ -1,13 +1,15 @@
 """Taylor-bar convergence table: final length and impact-face radius against validation.md §2.
 
     python benchmarks/taylor_convergence.py [--spacings 1.067e-3 0.8e-3 0.6e-3] [--precision f64]
-                                            [--perturb 0.01]
+                                            [--perturb 0.01] [--stabilization tangent]
 
 Each row is one `taylor_bar` run (the scene as shipped, with geometry.spacing overridden).
 Prints a markdown table with wall and compile times, machine and precision. ``--perturb F``
 adds, per spacing, a run at time.safety x (1 - F): the change of the final length and radius
 under a perturbation that does not change the discretization's order (a step F shorter) shows
-how sensitive the answer at that resolution is to small perturbations.
+how sensitive the answer at that resolution is to small perturbations. ``--stabilization``
+overrides spg.plastic_stabilization (the scene's: shared_yield). "separated" counts the particles
+that left the reach of all their kernel neighbours (slid through them: a spurious mode).
 """
 from __future__ import annotations
 
@@ -24,15 +26,20 @@ def main():
     ap.add_argument("--spacings", type=float, nargs="+", default=[1.067e-3, 0.8e-3, 0.6e-3])
     ap.add_argument("--precision", default="f64")
     ap.add_argument("--perturb", type=float, default=0.0, help="also run at time.safety x (1 - F)")
+    ap.add_argument("--stabilization", choices=["tangent", "shared_yield"], default=None,
+                    help="spg.plastic_stabilization (default: the scene's)")
     args = ap.parse_args()
-    print(f"device: {device_description()}, precision {args.precision}")
+    print(f"device: {device_description()}, precision {args.precision}, "
+          f"plastic_stabilization {args.stabilization or load_scene('taylor_bar')['spg']['plastic_stabilization']}")
     print(f"acceptance: radius {TAYLOR_BAND['final_radius_mm']} mm, length {TAYLOR_BAND['final_length_mm']} mm\n")
     print("| spacing mm | safety | particles | steps | final length mm | final radius mm | max eps_p | energy error "
-          "| wall s | compile s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| separated | wall s | compile s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for h in args.spacings:
         for f in ([0.0, args.perturb] if args.perturb else [0.0]):
             over = {"geometry.spacing": h, "output.frames": 8}
+            if args.stabilization:
+                over["spg.plastic_stabilization"] = args.stabilization
             if f:
                 over["time.safety"] = load_scene("taylor_bar", over)["time"]["safety"] * (1 - f)
             problem = setup("taylor_bar", overrides=over, precision=args.precision)
@@ -41,7 +48,8 @@ def main():
             s = res.summary
             print(f"| {h * 1e3:.3g} | {problem.scene['time']['safety']:.4g} | {s['n_particles']} | {s['n_steps']} | "
                   f"{m['final_length_mm']:.3f} | {m['final_radius_mm']:.3f} | {m['max_eps_p']:.2f} | "
-                  f"{s['energy_error']:.2%} | {s['wall_s']:.1f} | {s['compile_s']:.1f} |", flush=True)
+                  f"{s['energy_error']:.2%} | {s['separated_particles']} | {s['wall_s']:.1f} | {s['compile_s']:.1f} |",
+                  flush=True)
 
 if __name__ == "__main__":
     main()

@@ -62,7 +62,10 @@ class Model:
     "mean" | "max" | "min" | "sum" over the probe's set;
     kernel: ``kernel.KernelConfig`` when the kernel is updated or bonds can fail (None: the
     initial kernel for the whole run, ``StepContext.ops``);
-    tool: whether a rigid moving tool (``contact.tool``: penalty + Coulomb friction) is present.
+    tool: whether a rigid moving tool (``contact.tool``: penalty + Coulomb friction) is present;
+    plastic_stabilization: how the stabilization behaves in Johnson–Cook plastic flow
+    (``material_update``): "tangent" (stiffness scaled by H / (3G + H)) or "shared_yield"
+    (elastic stiffness, its shear stress shares the particle's yield surface).
     """
 
     material: str = "elastic"
@@ -74,6 +77,7 @@ class Model:
     probes: tuple = ()
     kernel: KernelConfig | None = None
     tool: bool = False
+    plastic_stabilization: str = "tangent"
 
 
 @partial(
@@ -240,35 +244,59 @@ def prescribed_velocity(ctx: StepContext, t):
     return jnp.where(t < ctx.bc_stop_s, ctx.bc_velocity * ramp, 0.0)
 
 
-def material_update(model: Model, params, sigma, history, d_eps, d_omega, dt, rate_scale):
+def material_update(model: Model, params, sigma, history, d_eps, d_omega, dt, rate_scale, stab_shear_sq=None):
     """Objective stress update: rotate by Hughes–Winget, then the constitutive law.
 
-    Returns (sigma_new [N, 3, 3], history, stabilization scale [N] or None). The scale is the
-    ratio of the particle's incremental shear stiffness to the elastic G: 1 while elastic,
-    H / (3 G + H) in plastic flow (the J2 tangent along the flow direction, H = d sigma_y /
-    d eps_p). The stabilization matches the second-order term of the cell energy of the
-    *incremental* response, so it must soften with the material: with the elastic G it would
-    stiffen plastic flow (the Taylor bar's face then spreads to 6.0 mm instead of ~7.2 mm).
+    stab_shear_sq: [N] (Pa^2), with ``plastic_stabilization = "shared_yield"``: the square of
+    the trial stabilization shear stress (``stabilization_shear_sq``), which shares the yield
+    surface (``jc_update``'s ``shared_shear_sq``).
+
+    Returns (sigma_new [N, 3, 3], history, stabilization factor [N] or None). The factor
+    depends on ``model.plastic_stabilization``:
+
+    * "tangent": the stiffness scale, the ratio of the particle's incremental shear stiffness to
+      the elastic G: 1 while elastic, H / (3 G + H) in plastic flow (the J2 tangent along the
+      flow direction, H = d sigma_y / d eps_p). The stabilization matches the second-order term
+      of the cell energy of the *incremental* response; with the elastic G and no yield limit
+      it would stiffen plastic flow (the Taylor bar's face then spreads to 6.0 mm instead of
+      ~7.2 mm). But it leaves almost nothing (7.7e-4 G for the Taylor copper) against a particle
+      sliding past its neighbours in plastic flow.
+    * "shared_yield": the return factor of the trial stabilization force (1 while elastic).
+      The stabilization keeps the elastic G; its equivalent shear stress is a sixth deviatoric
+      component of the particle's stress, orthogonal to s, and the radial return scales both.
+      In steady plastic flow its share of the yield stress follows its share of the strain rate.
     """
     sigma_rot = hughes_winget(sigma, d_omega)
     if model.material == "elastic":
         return elastic_update(params, sigma_rot, d_eps), history, None
     if model.material == "johnson_cook":
         T = history.get("T", jnp.full(sigma.shape[:1], params.T_room, sigma.dtype))
-        sigma_new, eps_p, T_new, d_eps_p = jc_update(
-            params, model.jc_options, sigma_rot, history["eps_p"], T, d_eps, dt, rate_scale
+        sigma_new, eps_p, T_new, d_eps_p, *factor = jc_update(
+            params, model.jc_options, sigma_rot, history["eps_p"], T, d_eps, dt, rate_scale, stab_shear_sq
         )
+        new = {"eps_p": eps_p}
+        if "T" in history:
+            new["T"] = T_new
+        if model.plastic_stabilization == "shared_yield":
+            return sigma_new, new, factor[0]
         rate = equivalent_strain_rate(d_eps, dt, rate_scale)
         _, H = jax.jvp(
             lambda e: flow_stress(params, e, rate, T, model.jc_options.eps_p_floor), (eps_p,), (jnp.ones_like(eps_p),)
         )
         G = params.shear_modulus
-        scale = jnp.where(d_eps_p > 0, H / (3.0 * G + H), 1.0)
-        new = {"eps_p": eps_p}
-        if "T" in history:
-            new["T"] = T_new
-        return sigma_new, new, scale
+        return sigma_new, new, jnp.where(d_eps_p > 0, H / (3.0 * G + H), 1.0)
     raise ValueError(f"unknown material model {model.material!r}")
+
+
+def stabilization_shear_sq(ops, q):
+    """Square of the stabilization's equivalent shear stress tau^2 = |q|^2 / (V kappa_geo) [N] (Pa^2).
+
+    From equal energies: 1/2 kappa |r|^2 = tau^2 V / (2 G) with kappa = G kappa_geo and
+    q = kappa r. Zero where kappa_geo = 0 (no stabilization). ops: SPGOperators; q: [N, 3] (N).
+    """
+    c2 = ops.volume * ops.kappa_geo
+    ok = c2 > 0
+    return jnp.where(ok, jnp.sum(q * q, axis=-1) / jnp.where(ok, c2, 1.0), 0.0)
 
 
 def voigt_stress(sigma):
@@ -385,25 +413,35 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
     dL = jnp.einsum("nab,nbc->nac", dF, inv3(F_mid))
     d_eps = 0.5 * (dL + jnp.swapaxes(dL, -1, -2))
     d_omega = 0.5 * (dL - jnp.swapaxes(dL, -1, -2))
-    sigma_new, history, stab_scale = material_update(
-        model, ctx.material, s.sigma, s.history, d_eps, d_omega, dt, ctx.rate_scale
-    )
-    if "strain" in s.history:  # objectively integrated total strain (bond failure IDAM 3)
-        history = {**history, "strain": hughes_winget(s.history["strain"], d_omega) + d_eps}
     kernel = s.kernel
-    if kernel is not None and model.kernel.rebases:
+    rebased = kernel is not None and model.kernel.rebases
+    shared = model.material == "johnson_cook" and model.plastic_stabilization == "shared_yield"
+    if rebased:
         # q = q_c + kappa (d - A d), kappa frozen over the interval (kernel.py). The carried part
         # turns with the particle (Hughes–Winget, as the stress); the interval's own part is
         # accumulated unrotated, so it stays parallel to d - A d
-        if stab_scale is not None:
-            kernel = dataclasses.replace(kernel, scale=stab_scale)
         q_c = jnp.einsum("nab,nb->na", rotation_matrix(d_omega), kernel.q_carried)
-        q_new = q_c + (s.q - kernel.q_carried) + kernel.kappa[:, None] * r_inc
-        kernel = dataclasses.replace(kernel, q_carried=q_c)
+        q_trial = q_c + (s.q - kernel.q_carried) + kernel.kappa[:, None] * r_inc
     else:
         kappa = ctx.kappa if kernel is None else ops.kappa_geo * ctx.material.shear_modulus
-        kappa = kappa if stab_scale is None else kappa * stab_scale
-        q_new = s.q + kappa[:, None] * r_inc
+        q_trial = s.q + kappa[:, None] * r_inc  # elastic predictor ("shared_yield"; else below)
+    tau_sq = stabilization_shear_sq(ops, q_trial) if shared else None
+    sigma_new, history, stab_factor = material_update(
+        model, ctx.material, s.sigma, s.history, d_eps, d_omega, dt, ctx.rate_scale, tau_sq
+    )
+    if "strain" in s.history:  # objectively integrated total strain (bond failure IDAM 3)
+        history = {**history, "strain": hughes_winget(s.history["strain"], d_omega) + d_eps}
+    if shared:  # the return scales the whole force, the carried part with it
+        q_new = stab_factor[:, None] * q_trial
+        if rebased:
+            kernel = dataclasses.replace(kernel, q_carried=stab_factor[:, None] * q_c)
+    elif rebased:
+        q_new = q_trial
+        if stab_factor is not None:  # the tangent scale sets kappa at the next rebuild
+            kernel = dataclasses.replace(kernel, scale=stab_factor)
+        kernel = dataclasses.replace(kernel, q_carried=q_c)
+    else:
+        q_new = q_trial if stab_factor is None else s.q + (stab_factor * kappa)[:, None] * r_inc
     # energies (float64 accumulators)
     v_node = 0.5 * (s.v + v_new)
     vol_mid = ops.quadrature_volume * det3(F_mid)

@@ -136,6 +136,7 @@ SPG = {
     "FS": Field(1.0e11, "-", "critical value of the IDAM quantity for bond failure (pair mean); >= 1e10 = no failure (LS-DYNA default 1e11)", float, non_negative),
     "failure_band": Field(0.0, "-", "graded bond failure (spg-jax option): a stretched bond's weight in the kernel falls smoothly from 1 at FS (1 - b/2) to 0 at FS (1 + b/2), b this value, so forces are continuous in the parameters and gradients see failure (for calibration); 0 = LS-DYNA's sharp rule, a bond dies when the pair mean reaches FS", float, _range(0.0, 2.0, hi_open=True)),
     "STRETCH": Field(1.0, "-", "critical relative stretch |x_K - x_J| / rest length of a bond, >= 1 (bonds fail only in tension)", float, _range(1.0)),
+    "plastic_stabilization": Field("tangent", "-", "the stabilization in Johnson-Cook plastic flow: tangent = stiffness scaled by the J2 tangent H / (3G + H) (soft: particles can slide past their neighbours in large plastic flow); shared_yield = elastic stiffness, its equivalent shear stress |q| / sqrt(V kappa_geo) shares the particle's yield surface and is returned with the stress (docs/benchmarks.md, Taylor bar)", str, _choice("tangent", "shared_yield")),
     "capacity_headroom": Field(1.5, "-", "neighbour-array capacity over the initial widest row when the kernel is rebuilt in the loop (overflow regrows it)", float, _range(1.0)),
 }
 

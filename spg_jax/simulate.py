@@ -387,6 +387,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["enabled"],
         adaptive_dt=adaptive,
         probes=probes, kernel=kernel_cfg, tool=scene["tool"]["enabled"],
+        plastic_stabilization=scene["spg"]["plastic_stabilization"],
     )
     ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}
     return Problem(

@@ -272,6 +272,11 @@ def test_taylor_bar_coarse_trend_and_mass():
     assert m["max_eps_p"] > 1.0
     assert res.summary["energy_error"] < 0.02
     assert res.summary["mass_kg"] == pytest.approx(8930.0 * problem.particles.volume.sum(), rel=1e-12)
+    # the shared-yield stabilization keeps every particle within reach of its kernel neighbours
+    # (with the tangent-scaled one 2 particles slid through their neighbours at this spacing,
+    # docs/benchmarks.md)
+    assert problem.scene["spg"]["plastic_stabilization"] == "shared_yield"
+    assert res.summary["separated_particles"] == 0
     # adaptive step: it shrank with the compression and the run ends exactly at 80 us
     assert res.summary["end_time_s"] == pytest.approx(80e-6, rel=1e-9)
     assert res.summary["dt_min_s"] < 0.8 * res.summary["dt_s"]
@@ -312,6 +317,37 @@ def test_stabilization_scale_follows_the_material_tangent():
     np.testing.assert_allclose(np.asarray(scale), [1.0, 100e6 / (3 * G + 100e6)], rtol=1e-10)
     _, _, none = material_update(Model(), p, jnp.zeros((2, 3, 3)), {}, d_eps, 0 * d_eps, 1e-8, 1.0)
     assert none is None
+
+
+def test_shared_yield_stabilization_returns_the_force_with_the_stress():
+    """plastic_stabilization = "shared_yield": the stabilization shear tau = |q| / sqrt(V kappa_geo)
+    (equal energies 1/2 kappa |r|^2 = tau^2 V / 2G) enters the particle's return mapping. A
+    particle in plastic shear flow with a small trial tau returns it in the stress's proportion;
+    an elastic one keeps factor 1; without a stabilization (kappa_geo = 0) tau is 0."""
+    from spg_jax.integrate import material_update, stabilization_shear_sq
+    from spg_jax.materials import JohnsonCookOptions
+    from spg_jax.materials.library import load_material, make_params
+    from spg_jax.smoothing import SPGOperators
+
+    p = make_params(load_material("copper_taylor_bilinear"), jnp.float64)
+    model = Model(material="johnson_cook", jc_options=JohnsonCookOptions(), plastic_stabilization="shared_yield")
+    ops = SPGOperators(P=None, D=None, T=None, volume=jnp.asarray([2.0, 2.0, 2.0]), kappa_geo=jnp.asarray([0.5, 0.5, 0.0]),
+                       degenerate=None, weight=None)
+    q = jnp.asarray([[3.0, 0.0, 4.0], [0.0, 1.0, 0.0], [5.0, 0.0, 0.0]])
+    np.testing.assert_allclose(np.asarray(stabilization_shear_sq(ops, q)), [25.0, 1.0, 0.0], rtol=1e-15)
+    shear = jnp.zeros((2, 3, 3)).at[:, 0, 1].set(1.0).at[:, 1, 0].set(1.0)
+    d_eps = jnp.stack([1e-5 * shear[0], 1e-2 * shear[1]])  # elastic, plastic
+    tau_sq = jnp.full(2, (1e6) ** 2)  # 1 MPa, far below the 231 MPa shear yield stress
+    sigma, new, factor = material_update(model, p, jnp.zeros((2, 3, 3)), {"eps_p": jnp.zeros(2)}, d_eps,
+                                         0 * d_eps, 1e-8, 1.0, tau_sq)
+    factor = np.asarray(factor)
+    assert factor[0] == 1.0 and float(new["eps_p"][0]) == 0.0
+    # plastic: both scaled by the same factor, the shear stress to sigma_y(eps_p) / sqrt(3)
+    s01 = float(sigma[1, 0, 1])
+    G = float(p.shear_modulus)
+    np.testing.assert_allclose(s01, factor[1] * 2 * G * 1e-2, rtol=1e-12)
+    q_eq = np.sqrt(3 * s01**2 + 3 * factor[1] ** 2 * 1e12)
+    np.testing.assert_allclose(q_eq, 400e6 + 100e6 * float(new["eps_p"][1]), rtol=1e-10)
 
 
 @pytest.mark.slow

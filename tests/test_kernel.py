@@ -278,7 +278,7 @@ def test_graded_failure_fades_bonds_irreversibly_and_conserves_mass_and_momentum
 
 
 ROUGH = [("elastic", 0, 200, 2.0), ("elastic", 1, 200, 2.0), ("elastic", 2, 200, 2.0),
-         ("johnson_cook", 1, 400, 20.0)]
+         ("johnson_cook", 1, 400, 20.0), ("johnson_cook_shared_yield", 1, 400, 20.0)]
 
 
 @pytest.mark.parametrize("material, kernel, n_steps, rms", ROUGH)
@@ -304,12 +304,17 @@ def test_kernel_updates_do_not_create_energy_in_a_rough_block(material, kernel, 
     mismatch of the order of the angle turned per interval, at most 20 m/s / 1 mm x 5 steps x
     0.12 us = 0.012 rad in the plastic run, hence the bound 1e-2 (measured 1.7e-3 plastic,
     6e-5 elastic; with the rotation switched off both agreed to 1e-14).
+
+    With ``plastic_stabilization = "shared_yield"`` the stabilization force is returned with the
+    stress, so part of its work is dissipated: (2) becomes stored <= work (within the same 1e-2).
     """
     mat = {"model": "elastic", "density": 7800.0, "E": 2.0e11, "nu": 0.3}
-    if material == "johnson_cook":
+    shared = material == "johnson_cook_shared_yield"
+    if material.startswith("johnson_cook"):
         mat = {**mat, "model": "johnson_cook", "A": 2.0e8, "B": 5.0e8, "n": 0.5, "C": 0.0}
+    spg = {"KERNEL": kernel, "SMSTEP": 5, "plastic_stabilization": "shared_yield" if shared else "tangent"}
     raw = {"name": "rough_block", "geometry": {"shape": "box", "lo": [0.0] * 3, "hi": [5 * H] * 3, "spacing": H},
-           "material": mat, "spg": {"KERNEL": kernel, "SMSTEP": 5}, "time": {"end_time": 1.0e-3},
+           "material": mat, "spg": spg, "time": {"end_time": 1.0e-3},
            "output": {"frames": 0}}
     problem = setup(load_scene(raw))
     params = material_params(problem.scene, problem.dtype)
@@ -328,4 +333,7 @@ def test_kernel_updates_do_not_create_energy_in_a_rough_block(material, kernel, 
     print(f"\n[kernel] {material} KERNEL {kernel}: energy balance within {drift:.2e} of the initial energy over "
           f"{n_steps} steps; stabilization work {e_stab / e0:.4e} of it, stored energy off by {(e_stab - stored) / e_stab:.2e}")
     assert np.all(np.isfinite(balance)) and drift < 0.05
-    assert abs(e_stab - stored) < 1e-2 * e_stab
+    if shared:
+        assert stored - e_stab < 1e-2 * e_stab
+    else:
+        assert abs(e_stab - stored) < 1e-2 * e_stab

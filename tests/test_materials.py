@@ -228,6 +228,83 @@ def test_newton_returns_to_yield_surface(name):
     np.testing.assert_allclose(-np.trace(s, axis1=1, axis2=2) / 3, p_expected, rtol=1e-12, atol=1e-3)
 
 
+jc_shared = jax.jit(M.jc_update, static_argnums=1)
+
+
+@pytest.mark.parametrize("name", ["aisi304_m2", "ofhc_copper"])
+def test_shared_shear_is_returned_with_the_stress(name):
+    """The shared shear of ``jc_update`` (the stabilization's share of the yield surface,
+    ``plastic_stabilization = "shared_yield"``) is a further deviatoric component orthogonal to s.
+
+    (1) tau = 0 gives the plain update bit for bit; (2) with tau the returned equivalent stress
+    sqrt(3/2 |s|^2 + 3 tau^2) lies on the yield surface to 1e-8 (Newton, as
+    ``test_newton_returns_to_yield_surface``) and s and tau are scaled by the same returned
+    factor (the deviator keeps its trial value times it to rounding); (3) elastic points keep
+    factor 1; (4) the shared shear makes the point yield earlier: more plastic flow than without.
+    """
+    prm = params(name)
+    sigma, eps_p, T, d_eps, dt = random_states(prm, 128, seed=2)
+    # the last 16 points start unstressed with a tiny increment: elastic (tau below is at most
+    # 0.5 sigma_y, an equivalent stress of at most 0.87 sigma_y)
+    sigma, d_eps = sigma.at[-16:].set(0.0), d_eps.at[-16:].multiply(1e-6)
+    plain = jc(prm, NEWTON, sigma, eps_p, T, d_eps, dt)
+    zero = jc_shared(prm, NEWTON, sigma, eps_p, T, d_eps, dt, 1.0, jnp.zeros_like(eps_p))
+    for a, b in zip(plain, zero[:4]):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    sy0 = np.asarray(fs(prm, eps_p, rate_of(d_eps, dt), T))
+    tau_tr_sq = f64((np.random.default_rng(3).uniform(0.0, 0.5, 128) * sy0) ** 2)
+    s, ep, _, dg, factor = jc_shared(prm, NEWTON, sigma, eps_p, T, d_eps, dt, 1.0, tau_tr_sq)
+    dg, factor = np.asarray(dg), np.asarray(factor)
+    plastic = dg > 0
+    assert 64 < plastic.sum() <= 112 and np.all(dg >= np.asarray(plain[3]))
+    assert np.all(factor[~plastic] == 1.0) and np.all((factor[plastic] > 0) & (factor[plastic] < 1))
+    s_dev = deviator_np(np.asarray(s))
+    q_new = np.sqrt(1.5 * np.sum(s_dev**2, axis=(1, 2)) + 3.0 * factor**2 * np.asarray(tau_tr_sq))
+    sy = np.asarray(fs(prm, ep, rate_of(d_eps, dt), T))
+    assert rel(q_new[plastic], sy[plastic]) < 1e-8
+    s_tr = np.asarray(trial_deviator(prm, sigma, d_eps))
+    np.testing.assert_allclose(s_dev, factor[:, None, None] * s_tr, rtol=0, atol=1e-9 * np.abs(s_tr).max())
+
+
+def test_shared_shear_alone_yields_in_shear_with_linear_hardening():
+    """No stress, no strain increment, a trial shear tau_tr above the shear yield stress A / sqrt(3):
+    with linear hardening the return is closed-form, d_eps_p = (sqrt(3) tau_tr - A) / (3 G + B)
+    and sqrt(3) tau = A + B d_eps_p (exact up to rounding: the Newton iteration solves a linear
+    equation); heating adds beta tau sqrt(3) d_eps_p / (rho cp). The return factor, d eps_p and
+    T_new are differentiable and match central differences in A and tau_tr^2, at tau_tr = 0
+    (elastic, gradients exactly zero) too."""
+    prm = params("copper_taylor_bilinear")
+    A, B, G = float(prm.A), float(prm.B), float(prm.shear_modulus)
+    zero = (f64(np.zeros((3, 3))), f64(0.0), f64(T_ROOM), f64(np.zeros((3, 3))), f64(1e-7), 1.0)
+    tau_tr = 2.0 * A / np.sqrt(3.0)
+    s, ep, T_new, dg, factor = jc_shared(prm, HEATING, *zero, f64(tau_tr**2))
+    dg_exact = (np.sqrt(3.0) * tau_tr - A) / (3.0 * G + B)
+    np.testing.assert_allclose(float(dg), dg_exact, rtol=1e-12)
+    np.testing.assert_allclose(np.sqrt(3.0) * tau_tr * float(factor), A + B * dg_exact, rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(s), 0.0)
+    heat = float(prm.taylor_quinney) * (A + B * dg_exact) * dg_exact / (float(prm.density) * float(prm.cp))
+    np.testing.assert_allclose(float(T_new) - T_ROOM, heat, rtol=1e-10)
+
+    def outputs(a, tau_sq):
+        out = M.jc_update(dataclasses.replace(prm, A=a), HEATING, *zero, tau_sq)
+        return jnp.stack([out[4], out[3], out[2]])
+
+    jac = jax.jit(jax.jacfwd(outputs, argnums=(0, 1)))
+    for t2 in (tau_tr**2, 0.0):
+        d_a, d_t = (np.asarray(j) for j in jac(f64(A), f64(t2)))
+        assert np.all(np.isfinite(d_a)) and np.all(np.isfinite(d_t))
+        if t2 == 0.0:  # elastic: nothing depends on A or tau there
+            np.testing.assert_array_equal(d_a, 0.0)
+            np.testing.assert_array_equal(d_t, 0.0)
+            continue
+        for x0, ad, f in ((A, d_a, lambda h: outputs(f64(A + h), f64(t2))),
+                          (t2, d_t, lambda h: outputs(f64(A), f64(t2 + h)))):
+            h = 1e-6 * x0
+            fd = (np.asarray(f(h)) - np.asarray(f(-h))) / (2 * h)
+            # smooth (plastic on both sides): FD truncation ~1e-12, round-off ~1e-10 relative
+            np.testing.assert_allclose(x0 * ad, x0 * fd, rtol=1e-6, atol=1e-9 * np.abs(np.asarray(outputs(f64(A), f64(t2)))).max())
+
+
 def test_rate_scale_gives_the_physical_rate():
     d, prm = M.load_material("aisi304_m2"), params("aisi304_m2")
     sigma, eps_p, T, d_eps, dt = random_states(prm, 128, seed=11)

@@ -212,7 +212,7 @@ def _plastic_multiplier(params, options, q_tr, eps_p, factor):
     return newton_step(params, q_tr, eps_p, factor, dg)
 
 
-def jc_update(params, options, sigma, eps_p, T, d_eps, dt, rate_scale=1.0):
+def jc_update(params, options, sigma, eps_p, T, d_eps, dt, rate_scale=1.0, shared_shear_sq=None):
     """One Johnson–Cook radial-return stress update.
 
     Args:
@@ -227,17 +227,25 @@ def jc_update(params, options, sigma, eps_p, T, d_eps, dt, rate_scale=1.0):
       dt: time step, s (scalar or [...]).
       rate_scale: time speed-up factor of the caller; the rate term sees
         ``equivalent_strain_rate(d_eps, dt, rate_scale)``.
+      shared_shear_sq: None, or the square tau_tr^2 [...] (Pa^2) of the elastic trial value of a
+        further shear stress that shares the yield surface with sigma (the stabilization's
+        equivalent shear stress, ``integrate.advance``): it counts as a deviatoric component
+        orthogonal to s, so the equivalent stress is sqrt(3/2 |s_tr|^2 + 3 tau_tr^2) and the
+        radial return scales s and tau by the same factor.
 
     Returns:
       (sigma_new [..., 3, 3] Pa, eps_p_new [...], T_new [...] K, d_eps_p [...]) where d_eps_p
       is the equivalent plastic strain increment (0 for elastic points). With heating,
       ``T_new = T + taylor_quinney * q_new * d_eps_p / (density * cp)``, q_new the von Mises
       stress of sigma_new (= sigma_y(eps_p_new) at Newton convergence; the plastic work per
-      volume is q_new * d_eps_p in both return mappings).
+      volume is q_new * d_eps_p in both return mappings). With ``shared_shear_sq`` a fifth
+      output, the return factor [...] (1 where elastic) that maps tau_tr to the returned tau,
+      and q_new, d_eps_p and the heating include the shared shear.
     """
     g = params.shear_modulus
     s_tr = deviator(elastic_update(params, sigma, d_eps))
-    q_tr = _guarded_sqrt(1.5 * jnp.sum(s_tr * s_tr, axis=(-2, -1)))
+    q_tr_sq = 1.5 * jnp.sum(s_tr * s_tr, axis=(-2, -1))
+    q_tr = _guarded_sqrt(q_tr_sq if shared_shear_sq is None else q_tr_sq + 3.0 * shared_shear_sq)
     factor = (rate_factor(params, equivalent_strain_rate(d_eps, dt, rate_scale))
               * thermal_factor(params, T))
     power = _hardening_power(eps_p, params.n, options.eps_p_floor)[0]
@@ -254,4 +262,6 @@ def jc_update(params, options, sigma, eps_p, T, d_eps, dt, rate_scale=1.0):
         T_new = T + params.taylor_quinney * scale * q_tr * d_gamma / (params.density * params.cp)
     else:
         T_new = T
+    if shared_shear_sq is not None:
+        return sigma_new, eps_p + d_gamma, T_new, d_gamma, scale
     return sigma_new, eps_p + d_gamma, T_new, d_gamma
