@@ -380,16 +380,19 @@ def test_heating_is_a_scene_switch():
     assert np.all((T > 293.15 + 1e-9) == (eps > 0))
 
 
-def test_gradients_through_plasticity_and_wall_contact():
+@pytest.mark.parametrize("stabilization", ["tangent", "shared_yield"])
+def test_gradients_through_plasticity_and_wall_contact(stabilization):
     """d(output)/dA and d(output)/d(impact speed) of a short Johnson–Cook impact on the wall.
 
-    Covers the radial return, the tangent-scaled stabilization and the penalty wall inside the
-    scan. The output is piecewise smooth (elastic/plastic switches); a relative FD step of 1e-6
-    stays inside one smooth piece, and 1e-4 relative bounds its truncation and round-off.
+    Covers the radial return, the plastic stabilization (tangent-scaled, or returned with the
+    stress) and the penalty wall inside the scan. The output is piecewise smooth (elastic/plastic
+    switches); a relative FD step of 1e-6 stays inside one smooth piece, and 1e-4 relative
+    bounds its truncation and round-off.
     """
     scene = block_scene(**{
         "material.model": "johnson_cook", "material.library": "copper_taylor_bilinear",
         "wall.enabled": True, "wall.point": [0.0, 0.0, 0.0], "wall.normal": [0.0, 0.0, 1.0],
+        "spg.plastic_stabilization": stabilization,
     })
     problem = setup(scene)
     base = material_params(problem.scene, jnp.float64)
