@@ -39,8 +39,10 @@ def problem_for(n_target, precision, variant="elastic"):
         "initial": {"velocity": [0.0, 0.0, 0.0]},
         "output": {"precision": precision, "frames": 1},
     }
-    if variant == "johnson_cook":
+    if variant in ("johnson_cook", "jc_shared_yield"):
         scene["material"] = {"model": "johnson_cook", "library": "aisi304_m2"}
+    if variant == "jc_shared_yield":
+        scene["spg"]["plastic_stabilization"] = "shared_yield"
     if variant == "wall":
         scene["wall"] = {"enabled": True, "point": [0.0, 0.0, -1e-4], "normal": [0.0, 0.0, 1.0]}
     if variant == "prescribed":
@@ -102,7 +104,8 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="+", default=[8192, 32768])
     ap.add_argument("--precisions", nargs="+", default=["f32", "f64"])
     ap.add_argument("--variants", nargs="+", default=["elastic"],
-                    help="elastic | prescribed | wall | johnson_cook: the step compiles only these components")
+                    help="elastic | prescribed | wall | johnson_cook | jc_shared_yield (Johnson-Cook with "
+                         "spg.plastic_stabilization = shared_yield): the step compiles only these components")
     args = ap.parse_args()
     print(f"device: {device_description()}, jax {jax.__version__}")
     print(f"{'variant':>12} {'N':>7} {'K':>4} {'prec':>4} {'setup s':>8} {'compile s':>9} {'Mpart-steps/s':>13} {'us/part-step':>12} {'bare gather M/s':>15} {'peak RSS MB':>11}")
