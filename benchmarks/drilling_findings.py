@@ -111,8 +111,9 @@ def report(root: Path, path: Path, summaries: dict) -> None:
         "listed. Peaks and means are of the filtered curves (0.1 mm travel moving average). Produced by "
         "`python benchmarks/drilling_findings.py`. `run s` is the wall time of the time loop; the runs "
         "shared the two cores with other jobs at times (load 1-3), so times compare only roughly. "
-        "Measured with the stabilization force carried across kernel rebuilds (since 2026-12-18, "
-        "docs/kernel_updates.md); the earlier report, with the force reset at each rebuild, is in git history.",
+        "Measured with the scene's `spg.plastic_stabilization = \"shared_yield\"` (since 2026-12-18, "
+        "docs/benchmarks.md) and the stabilization force carried across kernel rebuilds; the earlier "
+        "reports (tangent-scaled stabilization; before that, the force reset at each rebuild) are in git history.",
         "",
         "| variant | particles | peak thrust (N) | vs base | mean thrust (N) | peak torque (N m) | vs base | mean torque (N m) | max eps_p | KE/IE max | energy error | steps | run s |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",

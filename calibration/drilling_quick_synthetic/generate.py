@@ -39,7 +39,10 @@ SCENE, PRESET = "drilling", "quick"
 # 12 x 12 mm plate clamped on its lateral faces (2,500 particles) that the scene had before it became
 # the whole 18 mm disk (4,580): 1.8 x cheaper per fit evaluation, and the targets stay those the
 # recovery was measured on
-OVERRIDES = {"time.end_time": 1.2, "time.dt": 8.0e-7, "spg.failure_band": 0.5, **square_plate(6.0e-3)}
+# the targets were generated with the tangent-scaled plastic stabilization (the drilling scene's
+# until 2026-12-18; it now uses shared_yield): pinned so the recovery runs on the same forward model
+OVERRIDES = {"time.end_time": 1.2, "time.dt": 8.0e-7, "spg.failure_band": 0.5, "spg.plastic_stabilization": "tangent",
+             **square_plate(6.0e-3)}
 TRUE = {"material.A": 205.0e6, "tool.COF": 0.2}          # aisi304_m2 yield, the paper's COF
 START = {"material.A": 266.5e6, "tool.COF": 0.14}       # +30 %, -30 %
 BOUNDS = {"material.A": (1.0e8, 5.0e8), "tool.COF": (0.05, 0.6)}
