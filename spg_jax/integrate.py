@@ -424,7 +424,7 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
         q_trial = q_c + (s.q - kernel.q_carried) + kernel.kappa[:, None] * r_inc
     else:
         kappa = ctx.kappa if kernel is None else ops.kappa_geo * ctx.material.shear_modulus
-        q_trial = s.q + kappa[:, None] * r_inc  # elastic predictor ("shared_yield"; else below)
+        q_trial = s.q + kappa[:, None] * r_inc  # the elastic predictor; "tangent" scales it below
     tau_sq = stabilization_shear_sq(ops, q_trial) if shared else None
     sigma_new, history, stab_factor = material_update(
         model, ctx.material, s.sigma, s.history, d_eps, d_omega, dt, ctx.rate_scale, tau_sq

@@ -608,8 +608,8 @@ def test_taylor_bar_fragment_at_dx_1_8_is_reported():
     particle leaves the bar's free top end at ~500 m/s and the length, a max - min of positions,
     follows it, while the energy balance stays at 0.03 % (the particle carries ~0.4 % of the
     impact energy). It used to pass silently; the separation check now reports it as a
-    SeparationWarning and in the summary. With the tangent-scaled stabilization (the scene's
-    shared_yield one keeps this bar together, docs/benchmarks.md)."""
+    SeparationWarning and in the summary. It runs with the tangent-scaled stabilization: the
+    scene's shared-yield one keeps this bar together (docs/benchmarks.md)."""
     from spg_jax.simulate import SeparationWarning
 
     problem = setup("taylor_bar", preset="quick",
