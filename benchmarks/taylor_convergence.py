@@ -2,13 +2,15 @@
 
     python benchmarks/taylor_convergence.py [--spacings 1.067e-3 0.8e-3 0.6e-3] [--precision f64]
                                             [--perturb 0.01] [--stabilization tangent]
+                                            [--wall penalty]
 
 Each row is one `taylor_bar` run (the scene as shipped, with geometry.spacing overridden).
 Prints a markdown table with wall and compile times, machine and precision. ``--perturb F``
 adds, per spacing, a run at time.safety x (1 - F): the change of the final length and radius
 under a perturbation that does not change the discretization's order (a step F shorter) shows
 how sensitive the answer at that resolution is to small perturbations. ``--stabilization``
-overrides spg.plastic_stabilization (the scene's: shared_yield). "separated" counts the particles
+overrides spg.plastic_stabilization (the scene's: shared_yield), ``--wall`` wall.method (the
+scene's: kinematic). "separated" counts the particles
 that left the reach of all their kernel neighbours (slid through them: a spurious mode).
 """
 from __future__ import annotations
@@ -28,9 +30,13 @@ def main():
     ap.add_argument("--perturb", type=float, default=0.0, help="also run at time.safety x (1 - F)")
     ap.add_argument("--stabilization", choices=["tangent", "shared_yield"], default=None,
                     help="spg.plastic_stabilization (default: the scene's)")
+    ap.add_argument("--wall", choices=["penalty", "kinematic"], default=None,
+                    help="wall.method (default: the scene's)")
     args = ap.parse_args()
+    scene = load_scene("taylor_bar")
     print(f"device: {device_description()}, precision {args.precision}, "
-          f"plastic_stabilization {args.stabilization or load_scene('taylor_bar')['spg']['plastic_stabilization']}")
+          f"plastic_stabilization {args.stabilization or scene['spg']['plastic_stabilization']}, "
+          f"wall {args.wall or scene['wall']['method']}")
     print(f"acceptance: radius {TAYLOR_BAND['final_radius_mm']} mm, length {TAYLOR_BAND['final_length_mm']} mm\n")
     print("| spacing mm | safety | particles | steps | final length mm | final radius mm | max eps_p | energy error "
           "| separated | wall s | compile s |")
@@ -40,6 +46,8 @@ def main():
             over = {"geometry.spacing": h, "output.frames": 8}
             if args.stabilization:
                 over["spg.plastic_stabilization"] = args.stabilization
+            if args.wall:
+                over["wall.method"] = args.wall
             if f:
                 over["time.safety"] = load_scene("taylor_bar", over)["time"]["safety"] * (1 - f)
             problem = setup("taylor_bar", overrides=over, precision=args.precision)

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from .contact.tool import ContactParams, ToolMotion, tool_contact
-from .contact.wall import wall_force
+from .contact.wall import wall_force, wall_projection
 from .kernel import KernelConfig, KernelParams, KernelState, bonds_changed, update as kernel_update
 from .timestep import gerschgorin_rows, power_iteration
 from .linalg3 import adjugate3, det3, inv3, sym3_eigvals
@@ -54,7 +54,8 @@ class Model:
     material: "elastic" | "johnson_cook"; jc_options: JohnsonCookOptions for JC;
     prescribed_motion: whether any particle has prescribed velocity components;
     external_force: whether a constant external force field is applied;
-    wall: whether a rigid planar wall (frictionless penalty, ``contact.wall``) is present;
+    wall: "" (none), "penalty" or "kinematic": the rigid planar wall's method (frictionless,
+    ``contact.wall``);
     adaptive_dt: shrink the step with the compression of the current configuration
     (``adaptive_step``) and stop exactly at ``StepContext.end_time``;
     probes: tuple of (name, quantity, component, reduce) recorded every step; component an int
@@ -72,7 +73,7 @@ class Model:
     jc_options: JohnsonCookOptions | None = None
     prescribed_motion: bool = False
     external_force: bool = False
-    wall: bool = False
+    wall: str = ""
     adaptive_dt: bool = False
     probes: tuple = ()
     kernel: KernelConfig | None = None
@@ -335,7 +336,7 @@ def make_step(model: Model):
         force = -internal_force(operators(ctx, s), s.F, s.sigma, s.q)
         if model.external_force:
             force = force + ctx.f_ext
-        if model.wall:
+        if model.wall == "penalty":
             f_wall = wall_force(s.x, s.v, ctx.mass, ctx.dt, ctx.wall_point, ctx.wall_normal, ctx.wall_alpha, ctx.wall_damping)
             force = force + f_wall
         if model.tool:  # at t^n, with the velocity v^{n-1/2} for the damping and the slip
@@ -343,6 +344,8 @@ def make_step(model: Model):
             contact = tool_contact(s.x, s.v, ctx.mass, dt_stable, ctx.tool_geometry, pose, ctx.tool_params)
             force = force + contact.force
         v_free = s.v + dt_v * force / ctx.mass[:, None]
+        if model.wall == "kinematic":  # before prescribed velocities, which override it
+            v_free, f_wall = wall_projection(s.x, v_free, ctx.mass, dt, dt_v, ctx.wall_point, ctx.wall_normal)
         if model.prescribed_motion:
             v_new = jnp.where(ctx.bc_mask, prescribed_velocity(ctx, s.time + 0.5 * dt), v_free)
             reaction = ctx.mass[:, None] * (v_new - v_free) / dt_v

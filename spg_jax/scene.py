@@ -173,9 +173,10 @@ PROBE = {
 }
 
 WALL = {
-    "enabled": Field(False, "-", "rigid planar wall (frictionless penalty contact)", bool),
+    "enabled": Field(False, "-", "rigid planar wall, frictionless (method: penalty or kinematic)", bool),
     "point": Field([0.0, 0.0, 0.0], "m", "a point on the wall", list, _vec3),
     "normal": Field([0.0, 0.0, 1.0], "-", "wall normal, pointing into the half-space of the body (normalized on use)", list, _vec3),
+    "method": Field("penalty", "-", "penalty (spring k = alpha m / dt^2 with damping) | kinematic (velocity constraint, like LS-DYNA *RIGIDWALL_PLANAR: a particle is stopped on the wall, no penetration; alpha and damping unused)", str, _choice("penalty", "kinematic")),
     "alpha": Field(0.1, "-", "penalty stiffness k = alpha m / dt^2; stable while (2 safety)^2 + alpha < 4", float, _range(0.0, 1.0, True)),
     "damping": Field(1.0, "-", "contact damping, fraction of critical (like LS-DYNA VDC/100); stops particles bouncing off the penalty spring", float, _range(0.0, 1.0)),
 }
@@ -197,6 +198,7 @@ TOOL = {
     "axis": Field([0.0, 0.0, 1.0], "-", "spindle axis from the tip into the tool body; the feed moves the tool along -axis", list, _vec3),
     "rpm": Field(3000.0, "1/min", "spindle speed, right-handed about the axis", float),
     "feed": Field(100.0e-3 / 60.0, "m/s", "plunge speed along -axis (100 mm/min = 1.667e-3 m/s)", float),
+    "method": Field("penalty", "-", "penalty (spring k = alpha m / dt^2 with damping) | kinematic (velocity constraint, like LS-DYNA *RIGIDWALL_PLANAR: a particle is stopped on the wall, no penetration; alpha and damping unused)", str, _choice("penalty", "kinematic")),
     "alpha": Field(0.1, "-", "penalty stiffness k = alpha m / dt^2 (explicit-stable while < 4)", float, _range(0.0, 4.0, True, True)),
     "damping": Field(0.0, "-", "normal contact damping on approach, fraction of critical (LS-DYNA VDC/100)", float, _range(0.0, 1.0)),
     "FS": Field(0.2, "-", "static friction coefficient", float, non_negative),
@@ -302,7 +304,7 @@ def validate(raw: dict) -> dict:
     if w["enabled"]:
         if sum(c * c for c in w["normal"]) == 0.0:
             raise SceneError(f"wall.normal = {w['normal']} is the zero vector")
-        if (2 * out["time"]["safety"]) ** 2 + w["alpha"] >= 4.0:
+        if w["method"] == "penalty" and (2 * out["time"]["safety"]) ** 2 + w["alpha"] >= 4.0:
             raise SceneError(
                 f"wall.alpha = {w['alpha']} with time.safety = {out['time']['safety']} is unstable: "
                 f"need (2 safety)^2 + alpha < 4"

@@ -384,7 +384,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         check_tool_speed(scene, dt, float(ps.spacing.min()), tool_ctx)
     model = Model(
         material=scene["material"]["model"], jc_options=jc_options(scene),
-        prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["enabled"],
+        prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["method"] if scene["wall"]["enabled"] else "",
         adaptive_dt=adaptive,
         probes=probes, kernel=kernel_cfg, tool=scene["tool"]["enabled"],
         plastic_stabilization=scene["spg"]["plastic_stabilization"],

@@ -129,6 +129,40 @@ def test_free_flight_conserves_momentum():
     assert float(jnp.abs(s.sigma).max()) > 0  # the run did deform the block
 
 
+def test_kinematic_wall_stops_the_face_and_balances_momentum():
+    """Oblique impact of an elastic block on the kinematic wall (``wall.method = "kinematic"``).
+
+    Conservation laws, to round-off (1e-12 of the momentum scale): the wall is frictionless, so
+    the tangential momentum is that of the start; the normal momentum changes by exactly the
+    impulse the wall reports (sum of wall_force_N x dt). No particle ends a step behind the wall
+    (1e-12 of the block size), the wall never pulls (force >= 0), and the impact creates no
+    energy (kinetic + internal never exceeds the initial kinetic energy).
+    """
+    problem = setup(block_scene(**{"wall.enabled": True, "wall.method": "kinematic"}))
+    assert problem.model.wall == "kinematic"
+    params = material_params(problem.scene, jnp.float64)
+    ctx = make_context(problem, params)
+    step = jax.jit(make_step(problem.model))
+    v0 = jnp.zeros((problem.n, 3)).at[:, 0].set(3.0).at[:, 2].set(-50.0)
+    s = init_state(problem.model, jnp.asarray(problem.particles.X), v0, params)
+    m = np.asarray(ctx.mass)[:, None]
+    p0 = (m * np.asarray(s.v)).sum(0)
+    ke0 = 0.5 * float((m * np.asarray(s.v) ** 2).sum())
+    impulse, z_min, f_min, energy_max = 0.0, np.inf, np.inf, 0.0
+    for _ in range(60):
+        s, rec = step(ctx, s)
+        impulse += float(rec["wall_force_N"]) * problem.dt
+        z_min, f_min = min(z_min, float(s.x[:, 2].min())), min(f_min, float(rec["wall_force_N"]))
+        energy_max = max(energy_max, float(rec["kinetic_energy_J"] + rec["internal_energy_J"]))
+    p = (m * np.asarray(s.v)).sum(0)
+    scale = float((m * np.abs(np.asarray(v0))).sum())
+    assert impulse > 0.1 * scale  # the block did hit the wall
+    assert abs(p[0] - p0[0]) < 1e-12 * scale and abs(p[1] - p0[1]) < 1e-12 * scale
+    assert abs((p[2] - p0[2]) - impulse) < 1e-12 * scale
+    assert z_min > -1e-12 * 0.005 and f_min >= 0.0
+    assert energy_max <= ke0 * (1 + 1e-12)
+
+
 def test_rigid_rotation_is_objective():
     """Prescribed rigid rotation by 120 degrees: zero stress stays zero, a pre-stress co-rotates."""
     problem = setup(block_scene())
@@ -235,7 +269,7 @@ def test_step_compiles_only_declared_components():
 
     n_free, prims_free = eqns(Model())
     n_bc, _ = eqns(Model(prescribed_motion=True))
-    n_wall, _ = eqns(Model(wall=True))
+    n_wall, _ = eqns(Model(wall="penalty"))
     assert n_bc > n_free and n_wall > n_free
     # Johnson-Cook's rate term (log) and Newton loop (a fixed-count scan) are not in the
     # elastic step ...
@@ -380,19 +414,20 @@ def test_heating_is_a_scene_switch():
     assert np.all((T > 293.15 + 1e-9) == (eps > 0))
 
 
-@pytest.mark.parametrize("stabilization", ["tangent", "shared_yield"])
-def test_gradients_through_plasticity_and_wall_contact(stabilization):
+@pytest.mark.parametrize("stabilization, wall", [("tangent", "penalty"), ("shared_yield", "penalty"),
+                                                ("shared_yield", "kinematic")])
+def test_gradients_through_plasticity_and_wall_contact(stabilization, wall):
     """d(output)/dA and d(output)/d(impact speed) of a short Johnson–Cook impact on the wall.
 
     Covers the radial return, the plastic stabilization (tangent-scaled, or returned with the
-    stress) and the penalty wall inside the scan. The output is piecewise smooth (elastic/plastic
+    stress) and the wall (penalty, or the kinematic constraint) inside the scan. The output is piecewise smooth (elastic/plastic
     switches); a relative FD step of 1e-6 stays inside one smooth piece, and 1e-4 relative
     bounds its truncation and round-off.
     """
     scene = block_scene(**{
         "material.model": "johnson_cook", "material.library": "copper_taylor_bilinear",
         "wall.enabled": True, "wall.point": [0.0, 0.0, 0.0], "wall.normal": [0.0, 0.0, 1.0],
-        "spg.plastic_stabilization": stabilization,
+        "spg.plastic_stabilization": stabilization, "wall.method": wall,
     })
     problem = setup(scene)
     base = material_params(problem.scene, jnp.float64)

@@ -461,3 +461,14 @@ def test_tetrahedral_mesh_file_scene_runs(tmp_path):
     v = np.asarray(result.state.v)
     clamped = np.abs(problem.particles.X[:, 0]) < 1e-12
     assert clamped.sum() == 16 and np.all(v[clamped] == 0.0) and np.all(np.isfinite(v))
+
+
+def test_wall_penalty_stability_rule_and_kinematic_method():
+    """The penalty wall's (2 safety)^2 + alpha < 4 rule is enforced; the kinematic wall has no
+    stiffness, so alpha does not apply to it; an unknown method is refused with the choices."""
+    wall = {"enabled": True, "alpha": 0.9}
+    with pytest.raises(SceneError, match=r"wall\.alpha = 0\.9 with time\.safety = 0\.9 is unstable"):
+        load_scene(scene(wall=wall))
+    assert load_scene(scene(wall={**wall, "method": "kinematic"}))["wall"]["method"] == "kinematic"
+    with pytest.raises(SceneError, match=r"wall\.method = 'rigid' is not one of the allowed values \['penalty', 'kinematic'\]"):
+        load_scene(scene(wall={"enabled": True, "method": "rigid"}))

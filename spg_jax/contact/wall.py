@@ -1,4 +1,18 @@
-"""Rigid planar wall: frictionless penalty contact, stable for explicit integration by construction.
+"""Rigid planar wall, frictionless: penalty contact (stable for explicit integration by
+construction) or a kinematic constraint.
+
+Two methods (``wall.method``):
+
+* ``"penalty"`` (default): a spring on the penetration, below.
+* ``"kinematic"``: the constraint of LS-DYNA's ``*RIGIDWALL_PLANAR`` and of the FE Taylor-bar
+  references. A particle whose free update would end the step behind the wall gets the normal
+  velocity that puts it exactly on the wall; its tangential velocity is kept (frictionless) and
+  it is never pulled towards the wall. The particle's normal momentum into the wall is removed
+  (a perfectly inelastic impact of its lumped mass), and the constraint's impulse is reported as
+  the wall force; its work (the kinetic energy the impacts remove) enters the energy balance as
+  external work. A velocity projection has no stiffness, so it does not touch the stable step.
+
+Penalty:
 
 A particle at x with gap g = (x - p) . n < 0 (p a point on the wall, n its unit normal pointing
 into the free half-space) receives f = k (-g) n with the mass-proportional stiffness
@@ -35,3 +49,18 @@ def wall_force(x, v, mass, dt, point, normal, alpha, damping):
     c = 2.0 * damping * jnp.sqrt(k * mass)
     f = jnp.where(inside, jnp.maximum(k * -gap - c * (v @ normal), 0.0), 0.0)
     return f[:, None] * normal
+
+
+def wall_projection(x, v_free, mass, dt, dt_v, point, normal):
+    """Kinematic rigid wall: the constrained velocity and the constraint force.
+
+    x: [N, 3] positions at t^n (m); v_free: [N, 3] velocities v^{n+1/2} of the unconstrained
+    update (m/s); mass: [N] (kg); dt: the position step t^{n+1} - t^n (s); dt_v: the velocity
+    step (s); point: [3] (m); normal: [3] unit normal into the body's half-space.
+    Returns (v [N, 3] m/s, force [N, 3] N): a particle with predicted gap
+    g = (x + dt v_free - p) . n < 0 gets dv = -g / dt along n, so x^{n+1} is on the wall; the
+    force m dv / dt_v is what the wall applied during the step (never adhesive: dv >= 0).
+    """
+    gap_next = (x + dt * v_free - point) @ normal
+    push = jnp.where(gap_next < 0.0, -gap_next / dt, 0.0)
+    return v_free + push[:, None] * normal, (mass * push / dt_v)[:, None] * normal
