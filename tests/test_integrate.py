@@ -420,9 +420,9 @@ def test_gradients_through_plasticity_and_wall_contact(stabilization, wall):
     """d(output)/dA and d(output)/d(impact speed) of a short Johnson–Cook impact on the wall.
 
     Covers the radial return, the plastic stabilization (tangent-scaled, or returned with the
-    stress) and the wall (penalty, or the kinematic constraint) inside the scan. The output is piecewise smooth (elastic/plastic
-    switches); a relative FD step of 1e-6 stays inside one smooth piece, and 1e-4 relative
-    bounds its truncation and round-off.
+    stress) and the wall (penalty, or the kinematic constraint) inside the scan. The output is
+    piecewise smooth (elastic/plastic and contact switches); a relative FD step of 1e-6 stays
+    inside one smooth piece, and 1e-4 relative bounds its truncation and round-off.
     """
     scene = block_scene(**{
         "material.model": "johnson_cook", "material.library": "copper_taylor_bilinear",
