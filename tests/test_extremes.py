@@ -603,13 +603,14 @@ def test_separation_check_finds_a_particle_that_left_its_kernel():
 
 @pytest.mark.slow
 def test_taylor_bar_fragment_at_dx_1_8_is_reported():
-    """The coarse Taylor bar (quick preset, 1.067 mm) at DX = DY = DZ = 1.8 completes with a final
-    length 22 % above the reference, longer than any physical answer: after about 66 us a
-    particle leaves the bar's free top end at ~500 m/s and the length, a max - min of positions,
-    follows it, while the energy balance stays at 0.03 % (the particle carries ~0.4 % of the
-    impact energy). It used to pass silently; the separation check now reports it as a
-    SeparationWarning and in the summary. It runs with the tangent-scaled stabilization: the
-    scene's shared-yield one keeps this bar together (docs/benchmarks.md)."""
+    """The coarse Taylor bar (quick preset, 1.067 mm) at DX = DY = DZ = 1.8 with the tangent-scaled
+    stabilization loses particles through their neighbours. With the unilateral wall one left
+    the bar's free top end at ~500 m/s after about 66 us, the length (a max - min of positions)
+    followed it to 22 % above the reference and the energy balance stayed at 0.03 %, so the run
+    passed silently; with the scene's roller on the face up to 809 particles are out of reach
+    of their kernel neighbours from about 25 us. The separation check reports either as a
+    SeparationWarning and in the summary. The scene's shared-yield stabilization keeps this bar
+    together (docs/benchmarks.md)."""
     from spg_jax.simulate import SeparationWarning
 
     problem = setup("taylor_bar", preset="quick",

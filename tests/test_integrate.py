@@ -290,7 +290,8 @@ def test_step_compiles_only_declared_components():
 
 
 def test_taylor_bar_coarse_trend_and_mass():
-    """Coarse Taylor bar (quick preset): the bar shortens, the face mushrooms, mass is exact.
+    """Coarse Taylor bar (quick preset): the bar shortens, the face mushrooms, mass is exact,
+    the face stays on the wall and the face's reactions balance the momentum.
 
     The coarse run is far from converged (3 particles per radius); the acceptance band of
     validation.md is checked by the benchmark at finer spacing. Here: the trend, plastic flow,
@@ -330,6 +331,21 @@ def test_taylor_bar_coarse_trend_and_mass():
     shock = 8930.0 * np.sqrt((lam + 2 * mu) / 8930.0) * 227.0
     assert 3.2 < m["radius_at_12us_mm"] < m["final_radius_mm"]
     assert 0.0 < m["impact_end_peak_pressure_at_12us_GPa"] * 1e9 < shock
+    # the roller on the impact face (the FE references' wall): the face stays on the plane, and
+    # the wall's push plus the roller's pull is the impulse that took the bar's momentum
+    on_face = np.abs(problem.particles.X[:, 2]) < 1e-9
+    assert np.max(np.abs(np.asarray(res.state.x)[on_face, 2])) < 1e-12
+    assert np.min(res.history["roller_force_N"]) < 0.0  # it held the face where the wall would let go
+    # (the forces act over the velocity interval dt_v = (dt^{n-1/2} + dt^{n+1/2}) / 2, the first
+    # step's is dt; internal forces sum to zero, so the balance is exact to rounding)
+    dt = np.diff(np.concatenate([[0.0], t]))
+    active = dt > 0  # records after the end time are steps that did nothing
+    dt = dt[active]
+    dt_v = np.concatenate([dt[:1], 0.5 * (dt[1:] + dt[:-1])])
+    impulse = np.sum((res.history["wall_force_N"] + res.history["roller_force_N"])[active] * dt_v)
+    mass = problem.base_mass + problem.added_mass
+    momentum_lost = float(np.sum(mass) * 227.0 + np.sum(mass * np.asarray(res.state.v)[:, 2]))
+    assert impulse == pytest.approx(momentum_lost, rel=1e-9)
 
 
 def test_min_singular_value_closed_form():
