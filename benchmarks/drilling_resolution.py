@@ -10,7 +10,13 @@ DX 1.6), FS 0.7 and DX 1.8. Runs are kept in ``--out`` (shared with ``drilling_f
 0.5 mm runs are its ``base``, ``fs07`` and ``dx18``) and a finished run is not run again, so the
 script can be stopped and resumed.
 
+At 0.2 mm the base run meets a one-off contact event at 3.7 mm of travel that lifts the energy
+balance error to 5.1 % (docs/drilling.md, "Against the spacing"), past the scene's stop at
+``output.energy_tolerance`` = 0.05: ``--energy-tolerance 0.9`` lets such runs finish (a stored
+run that stopped is then run again); the report records the error of every base run.
+
     python benchmarks/drilling_resolution.py [--spacings 0.5e-3 0.4e-3 0.3e-3 0.2e-3] [--kinds base fs07 dx18]
+        [--energy-tolerance 0.9]
 """
 from __future__ import annotations
 
@@ -43,12 +49,15 @@ def run_name(kind: str, spacing: float) -> str:
     return f"{kind}_{tag}s" if tag == "h04" else f"{kind}_{tag}"
 
 
-def register(kind: str, spacing: float) -> str:
-    """Add the run to ``drilling_findings.VARIANTS`` (so its ``run_variant`` runs it); its name."""
+def register(kind: str, spacing: float, energy_tolerance: float | None = None) -> str:
+    """Add the run to ``drilling_findings.VARIANTS`` (so its ``run_variant`` runs it); its name.
+    The energy tolerance only decides whether a run stops, so it does not enter the name."""
     name = run_name(kind, spacing)
     extra, label = KINDS[kind]
     overrides = {} if np.isclose(spacing, QUICK_SPACING) else {
         "geometry.spacing": spacing, "time.mass_scaling_dt": QUICK_DT * spacing / QUICK_SPACING}
+    if energy_tolerance is not None:
+        overrides["output.energy_tolerance"] = energy_tolerance
     findings.VARIANTS.setdefault(name, ({**overrides, **extra}, f"{spacing * 1e3:.1f} mm", f"{spacing * 1e3:.1f} mm, {label}"))
     return name
 
@@ -126,14 +135,19 @@ def main():
     ap.add_argument("--out", default="runs/drilling_findings")
     ap.add_argument("--report", default="docs/drilling_resolution.md")
     ap.add_argument("--report-only", action="store_true", help="write the report from the runs already in --out")
+    ap.add_argument("--energy-tolerance", type=float, default=None,
+                    help="output.energy_tolerance of the runs (default: the scene's 0.05); stopped runs are run again")
     args = ap.parse_args()
     root = Path(args.out)
     spacings = sorted(args.spacings, reverse=True)
     results = {}
     for h in spacings:
         for kind in ["base"] + [k for k in args.kinds if k != "base"]:
-            name = register(kind, h)
+            name = register(kind, h, args.energy_tolerance)
             done = root / name / "summary.json"
+            if args.energy_tolerance is not None and done.is_file() and not args.report_only \
+                    and json.loads(done.read_text()).get("status") == "failed":
+                done.unlink()  # stopped at a lower tolerance: run it again
             if args.report_only:
                 if done.is_file():
                     results[(kind, h)] = json.loads(done.read_text())
