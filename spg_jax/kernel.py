@@ -346,7 +346,8 @@ def _safe_norm(d):
 
 def damage(kp: KernelParams, ks: KernelState):
     """Per-particle damage [N]: broken bonds, plus 1 - w of the fading ones (graded failure), over
-    the initial bonds (0..1)."""
+    the initial bonds: 0..1 with a total-Lagrangian kernel; a rebuilt (Eulerian) kernel brings
+    new neighbours whose bonds can break too, so there it can exceed 1 (1.3 seen in drilling)."""
     fading = jnp.sum(jnp.where(ks.alive, 1.0 - ks.bond, 0.0), axis=1)
     return (ks.n_broken + fading) / jnp.maximum(kp.bonds0, 1)
 
