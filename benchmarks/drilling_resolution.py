@@ -4,8 +4,9 @@ report.
 
 Every run is ``drilling --preset quick`` (the whole 18 mm disk, m2, COF 0.2, SMSTEP 30, time_scale
 1600) at spacing h with the mass-scaling step scaled with it, ``mass_scaling_dt`` = 1.2 us x h /
-0.5 mm: the critical step scales with h, so the added-mass factor, hence the inertia, is the quick
-preset's at every spacing, and only the discretization changes. At each spacing: the base (FS 0.4,
+0.5 mm: the critical step scales with h, so the mass-scaling factor, hence the inertia, stays
+close to the quick preset's (103 at 0.3 mm, 110 at 0.2 mm; each run's ``mass_scale`` is in its
+summary), and mostly the discretization changes. At each spacing: the base (FS 0.4,
 DX 1.6), FS 0.7 and DX 1.8. Runs are kept in ``--out`` (shared with ``drilling_findings.py``: the
 0.5 mm runs are its ``base``, ``fs07`` and ``dx18``) and a finished run is not run again, so the
 script can be stopped and resumed.
@@ -69,8 +70,8 @@ def report(root: Path, path: Path, spacings, results: dict) -> None:
         "",
         f"Machine: {device_description()}; float64. Every run is `drilling --preset quick` (the whole 18 mm disk "
         "clamped at its rim, m2, COF 0.2, Eulerian kernel, SMSTEP 30, time_scale 1600, 6 mm of travel) at the "
-        "spacing of the row, with `time.mass_scaling_dt` = 1.2 us x spacing / 0.5 mm (the same added-mass "
-        "factor at every spacing: only the discretization changes). Peaks and means are of the filtered "
+        "spacing of the row, with `time.mass_scaling_dt` = 1.2 us x spacing / 0.5 mm (nearly the same "
+        "mass-scaling factor at every spacing: mostly the discretization changes). Peaks and means are of the filtered "
         "curves (0.1 mm travel moving average). Produced by `python benchmarks/drilling_resolution.py`. "
         "`run s` is the wall time of the base run's time loop.",
         "",
