@@ -478,6 +478,13 @@ def operators(ctx: StepContext, s: State):
 # power iterations (warm-started) on the rebuilt kernel after new bond failures, and the margin
 # on their omega^2 estimate (a Rayleigh quotient approaches omega_max^2 from below)
 KERNEL_POWER_ITERATIONS, KERNEL_OMEGA_MARGIN = 10, 1.1
+# largest rise of the step factor per re-estimate. The Rayleigh quotient is a lower bound of
+# omega_max^2, so a stiffer estimate is certain and is followed at once, while a softer one may be
+# an iterate that has not yet found the new stiffest mode (it moved with the rebuilt neighbours):
+# it is believed by at most 5 % per rebuild, while the warm-started iteration goes on converging.
+# Without the cap the step of the 0.2 mm drilling run jumped 0.213 -> 0.274 us at one rebuild and
+# four particles at the bushing lip went unstable within 10 steps (docs/drilling.md).
+KERNEL_STEP_GROWTH = 1.05
 
 
 def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
@@ -488,7 +495,8 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
     compressed configuration is stiffer (the critical step fell to 0.72 of the initial one at
     35 % compression), and particles that lost neighbours get lopsided shape functions (0.5 of
     the initial step after 9 % of the bonds of a small block broke). The next steps use
-    min(1, safety 2 / omega / dt) of the base step.
+    min(1, safety 2 / omega / dt) of the base step, but at most ``KERNEL_STEP_GROWTH`` times the
+    previous factor: a fall of the step is followed at once, a rise slowly.
     """
     ks, x_ref, F = kernel_update(model.kernel, ctx.kernel_params, s.kernel, s.x, s.x_ref, s.F, s.history)
     mu, lam = ctx.material.shear_modulus, ctx.material.lame_lambda
@@ -515,7 +523,8 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
             dt_max = ctx.kernel_params.safety * 2.0 * jax.lax.rsqrt(KERNEL_OMEGA_MARGIN * jnp.where(good, w2, 1.0))
             # a failed estimate (NaN/inf from an inverted particle) keeps the previous factor:
             # only a kernel with no bonds left (not stiff) may go back to the full step
-            factor = jnp.where(good, jnp.minimum(1.0, dt_max / ctx.dt), jnp.where(stiff, ks.step_factor, 1.0))
+            estimate = jnp.minimum(1.0, jnp.minimum(dt_max / ctx.dt, KERNEL_STEP_GROWTH * ks.step_factor))
+            factor = jnp.where(good, estimate, jnp.where(stiff, ks.step_factor, 1.0))
             return dataclasses.replace(ks, mode=jnp.where(good, mode, ks.mode), step_factor=factor)
 
         # a rebuilt kernel (new positions, neighbours) is always re-estimated; a total-

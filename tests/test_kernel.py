@@ -1,5 +1,6 @@
 """Kernel updates (KERNEL, SMSTEP) and bond failure (FS, STRETCH, IDAM): conservation,
 irreversibility, tension-only failure, reproduction after failure, SMSTEP independence, robustness."""
+import dataclasses
 from functools import lru_cache
 
 import jax.numpy as jnp
@@ -337,3 +338,36 @@ def test_kernel_updates_do_not_create_energy_in_a_rough_block(material, kernel, 
         assert stored - e_stab < 1e-2 * e_stab
     else:
         assert abs(e_stab - stored) < 1e-2 * e_stab
+
+
+def test_the_rebuilt_step_falls_at_once_and_rises_by_at_most_the_growth_cap():
+    """The step factor re-estimated at a rebuild (``integrate.update_kernel``) on the undeformed
+    5^3 block (Eulerian kernel, nothing breaks).
+
+    The power iteration's Rayleigh quotient is a lower bound of omega_max^2, so a *smaller* factor
+    than the previous one is certain and taken at once, a larger one may be an unconverged iterate
+    and is taken by at most KERNEL_STEP_GROWTH per rebuild. From a previous factor 1 the factor
+    falls straight to the estimate: safety 2 / sqrt(1.1 omega^2) / dt = 1 / sqrt(1.1) = 0.953 of
+    the initial step (which is safety 2 / omega of the same kernel), to 1 % (10 warm-started
+    iterations against the 60 of the initial estimate: a few per mille here). From 0.5 (as after
+    a stiff kernel) it grows by exactly x 1.05 per rebuild until it reaches that estimate.
+    """
+    from spg_jax.integrate import KERNEL_OMEGA_MARGIN, KERNEL_STEP_GROWTH
+    problem = setup(block(spg={"KERNEL": 1, "FS": 0.0}))
+    params = material_params(problem.scene, problem.dtype)
+    ctx = make_context(problem, params)
+    update = jax.jit(update_kernel, static_argnums=0)
+    s = initial_state(problem, params, jnp.zeros((problem.n, 3)))
+    target = KERNEL_OMEGA_MARGIN ** -0.5
+    fell = float(update(problem.model, ctx, s).kernel.step_factor)
+    assert fell == pytest.approx(target, rel=0.01)
+    s = dataclasses.replace(s, kernel=dataclasses.replace(s.kernel, step_factor=jnp.asarray(0.5)))
+    factors = []
+    for _ in range(16):
+        s = update(problem.model, ctx, s)
+        factors.append(float(s.kernel.step_factor))
+    grown = 0.5 * KERNEL_STEP_GROWTH ** np.arange(1, 17)
+    rising = grown < fell - 0.01
+    assert rising[:10].all()  # 0.5 x 1.05^10 = 0.81: ten capped rebuilds before the estimate
+    assert np.allclose(np.array(factors)[rising], grown[rising], rtol=1e-12)
+    assert factors[-1] == pytest.approx(fell, rel=0.01)  # 0.5 x 1.05^16 = 1.09: the cap is reached
