@@ -209,7 +209,7 @@ TOOL = {
 }
 
 OUTPUT = {
-    "frames": Field(10, "-", "number of ParaView frames after the initial one (0 = initial and final only)", int, _range(0)),
+    "frames": Field(10, "-", "number of ParaView frames after the initial one, at equal intervals of physical time, each written at the first chunk boundary at or past its time (0 = initial and final only; a chunk_steps longer than an interval writes fewer)", int, _range(0)),
     "chunk_steps": Field(0, "-", "steps per jitted chunk between host checks (0 = automatic)", int, _range(0)),
     "energy_tolerance": Field(0.05, "-", "stop when |energy balance error| exceeds this fraction of the energy scale", float, positive),
     "precision": Field("f64", "-", "f32 | f64", str, _choice("f32", "f64")),

@@ -731,6 +731,8 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     ts = time_scale(problem.scene)
     if frames is not None:
         frames.write(0.0, np.asarray(state.x, float), frame_fields(problem, state))
+    frame_interval = problem.end_time / max(1, problem.scene["output"]["frames"])  # model time (s)
+    next_frame = frame_interval
     t0 = time.perf_counter()
     compiled = run_chunk.lower(problem.model, ctx, state, n_steps=problem.chunk_steps).compile()
     compile_s = time.perf_counter() - t0
@@ -757,9 +759,12 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
                 regrown += 1
             monitor.check(rec, state)
             bar.update(min(int(state.step), problem.n_steps), float(state.time))
-            if frames is not None and float(state.time) * ts > frames.frames[-1][0]:  # physical time
-                frames.write(float(state.time) * ts, np.asarray(state.x, float), frame_fields(problem, state))
-            if _reached(problem, float(state.time)):
+            t = float(state.time)
+            if _reached(problem, t) or t >= next_frame * (1 - 1e-9):
+                if frames is not None:
+                    frames.write(t * ts, np.asarray(state.x, float), frame_fields(problem, state))
+                next_frame = (math.floor(t / frame_interval * (1 + 1e-9)) + 1) * frame_interval
+            if _reached(problem, t):
                 break
         else:
             if problem.model.adaptive_dt:

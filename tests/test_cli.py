@@ -150,6 +150,21 @@ def test_run_writes_paraview_frames(bar_run, summary):
     np.testing.assert_allclose(last.points, first.points + last.point_data["displacement_m"], atol=1e-15)
 
 
+def test_short_chunks_write_the_requested_frames(tmp_path):
+    """output.chunk_steps = 1 (a host check every step) still writes output.frames frames after
+    the initial one, at the first step at or past each of the equal intervals of END_TIME (so
+    within one step dt_s of k END_TIME / FRAMES), the last at END_TIME."""
+    out = tmp_path / "bar_wave"
+    assert main(["run", "bar_wave", "--out", str(out), "--quiet", "--set", f"time.end_time={END_TIME}",
+                 "--set", f"output.frames={FRAMES}", "--set", "output.chunk_steps=1"]) == 0
+    dt = json.loads((out / "summary.json").read_text())["dt_s"]
+    times = [float(d.get("timestep")) for d in ET.parse(out / "particles.pvd").getroot().findall("./Collection/DataSet")]
+    targets = np.linspace(0.0, END_TIME, FRAMES + 1)
+    assert len(times) == FRAMES + 1
+    assert np.all(np.array(times) >= targets * (1 - 1e-9)) and np.all(np.array(times) - targets <= dt * (1 + 1e-9))
+    assert times[-1] == pytest.approx(END_TIME, rel=1e-12)
+
+
 TINY_TOML = """\
 description = "a 4 x 4 x 4 particle cube, clamped at x = 0, moving in z"
 [geometry]
