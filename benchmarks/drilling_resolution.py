@@ -11,10 +11,12 @@ DX 1.6), FS 0.7 and DX 1.8. Runs are kept in ``--out`` (shared with ``drilling_f
 0.5 mm runs are its ``base``, ``fs07`` and ``dx18``) and a finished run is not run again, so the
 script can be stopped and resumed.
 
-At 0.2 mm the base run meets a one-off contact event at 3.7 mm of travel that lifts the energy
-balance error to 5.1 % (docs/drilling.md, "Against the spacing"), past the scene's stop at
-``output.energy_tolerance`` = 0.05: ``--energy-tolerance 0.9`` lets such runs finish (a stored
-run that stopped is then run again); the report records the error of every base run.
+Before the rise of the rebuild's step factor was capped (``integrate.KERNEL_STEP_GROWTH``), the
+0.2 mm base run met a contact event at 3.7 mm of travel that lifted the energy balance error to
+5.1 % (docs/drilling.md, "Against the spacing"), past the scene's stop at
+``output.energy_tolerance`` = 0.05; with the cap every run of the study finishes at the default.
+``--energy-tolerance`` raises the stop for such runs (a stored run that stopped is then run
+again); the report records the largest error of every base run.
 
     python benchmarks/drilling_resolution.py [--spacings 0.5e-3 0.4e-3 0.3e-3 0.2e-3] [--kinds base fs07 dx18]
         [--energy-tolerance 0.9]
