@@ -483,7 +483,8 @@ KERNEL_POWER_ITERATIONS, KERNEL_OMEGA_MARGIN = 10, 1.1
 # an iterate that has not yet found the new stiffest mode (it moved with the rebuilt neighbours):
 # it is believed by at most 5 % per rebuild, while the warm-started iteration goes on converging.
 # Without the cap the step of the 0.2 mm drilling run jumped 0.213 -> 0.274 us at one rebuild and
-# four particles at the bushing lip went unstable within 10 steps (docs/drilling.md).
+# four particles at the bushing lip went unstable within 10 steps. The cap slows a wrong rise, it
+# does not bound the step: the quick preset still shows a milder transient (docs/drilling.md).
 KERNEL_STEP_GROWTH = 1.05
 
 
