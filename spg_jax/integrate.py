@@ -524,8 +524,8 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
             dt_max = ctx.kernel_params.safety * 2.0 * jax.lax.rsqrt(KERNEL_OMEGA_MARGIN * jnp.where(good, w2, 1.0))
             # a failed estimate (NaN/inf from an inverted particle) keeps the previous factor:
             # only a kernel with no bonds left (not stiff) may go back to the full step
-            estimate = jnp.minimum(1.0, jnp.minimum(dt_max / ctx.dt, KERNEL_STEP_GROWTH * ks.step_factor))
-            factor = jnp.where(good, estimate, jnp.where(stiff, ks.step_factor, 1.0))
+            capped = jnp.minimum(1.0, jnp.minimum(dt_max / ctx.dt, KERNEL_STEP_GROWTH * ks.step_factor))
+            factor = jnp.where(good, capped, jnp.where(stiff, ks.step_factor, 1.0))
             return dataclasses.replace(ks, mode=jnp.where(good, mode, ks.mode), step_factor=factor)
 
         # a rebuilt kernel (new positions, neighbours) is always re-estimated; a total-
