@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from .contact.tool import ContactParams, ToolMotion, tool_contact
 from .contact.wall import wall_force, wall_projection
 from .kernel import KernelConfig, KernelParams, KernelState, bonds_changed, update as kernel_update
-from .timestep import gerschgorin_rows, power_iteration
+from .timestep import gerschgorin_rows, lanczos_max
 from .linalg3 import adjugate3, det3, inv3, sym3_eigvals
 from .materials.elastic import elastic_update
 from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update
@@ -221,9 +221,8 @@ def capped_step(ctx: StepContext, s: State, dt_stable):
 
 def stable_step(ctx: StepContext, s: State):
     """The adaptive step before its cap at the end time (s): ctx.dt x min(1, sigma_min(F)) x the
-    kernel's step factor. Penalty contacts take their stiffness alpha m / dt^2 from it, so the
-    short last step that lands on the end time does not stiffen them (a smaller step than the
-    one the stiffness was sized for is always stable)."""
+    kernel's step factor, never above ctx.dt (penalty contacts size their stiffness
+    alpha m / ctx.dt^2 for it)."""
     dt = ctx.dt * jnp.minimum(1.0, min_singular_value(s.F))
     if s.kernel is not None:
         dt = dt * s.kernel.step_factor
@@ -326,11 +325,7 @@ def make_step(model: Model):
     """Build the pure step function ``step(ctx, state) -> (state, record)`` for this model."""
 
     def step(ctx: StepContext, s: State):
-        if model.adaptive_dt:  # the stable step, once: the contact stiffness uses it uncapped
-            dt_stable = stable_step(ctx, s)
-            dt = capped_step(ctx, s, dt_stable)
-        else:
-            dt_stable = dt = ctx.dt
+        dt = capped_step(ctx, s, stable_step(ctx, s)) if model.adaptive_dt else ctx.dt
         # velocity interval (dt^{n-1/2} + dt^{n+1/2}) / 2; the first step uses dt (v0 = v^{-1/2})
         dt_v = jnp.where(s.dt_prev >= 0, 0.5 * (s.dt_prev + dt), dt) if model.adaptive_dt else dt
         force = -internal_force(operators(ctx, s), s.F, s.sigma, s.q)
@@ -341,7 +336,10 @@ def make_step(model: Model):
             force = force + f_wall
         if model.tool:  # at t^n, with the velocity v^{n-1/2} for the damping and the slip
             pose = ctx.tool_motion.pose(s.time)
-            contact = tool_contact(s.x, s.v, ctx.mass, dt_stable, ctx.tool_geometry, pose, ctx.tool_params)
+            # stiffness alpha m / ctx.dt^2 like the wall's: the base step is the largest the run
+            # takes, so the penalty stays stable, and it is fixed in time, so a sudden fall of
+            # the adaptive step (a rebuild after bond failures) does not scale the contact force
+            contact = tool_contact(s.x, s.v, ctx.mass, ctx.dt, ctx.tool_geometry, pose, ctx.tool_params)
             force = force + contact.force
         v_free = s.v + dt_v * force / ctx.mass[:, None]
         if model.wall == "kinematic":  # before prescribed velocities, which override it
@@ -475,16 +473,20 @@ def operators(ctx: StepContext, s: State):
     return ctx.ops if s.kernel is None else s.kernel.ops
 
 
-# power iterations (warm-started) on the rebuilt kernel after new bond failures, and the margin
-# on their omega^2 estimate (a Rayleigh quotient approaches omega_max^2 from below)
-KERNEL_POWER_ITERATIONS, KERNEL_OMEGA_MARGIN = 10, 1.1
-# largest rise of the step factor per re-estimate. The Rayleigh quotient is a lower bound of
-# omega_max^2, so a stiffer estimate is certain and is followed at once, while a softer one may be
-# an iterate that has not yet found the new stiffest mode (it moved with the rebuilt neighbours):
-# it is believed by at most 5 % per rebuild, while the warm-started iteration goes on converging.
-# Without the cap the step of the 0.2 mm drilling run jumped 0.213 -> 0.274 us at one rebuild and
-# four particles at the bushing lip went unstable within 10 steps. The cap slows a wrong rise, it
-# does not bound the step: the quick preset still shows a milder transient (docs/drilling.md).
+# Lanczos steps (warm-started) on the rebuilt kernel after new bond failures, and the margin on
+# their omega^2 estimate (the largest Ritz value approaches omega_max^2 from below). Ten power
+# iterations were not enough: in the quick preset a particle left with 11 of its 32 bonds carried
+# a local mode at omega^2 = 7.69e12 1/s^2 that 10 power iterations from the warm start missed
+# (4.17e12, 20 found it), so the step rose to 1.16 of its stable value and the particle
+# oscillated for 30 steps; 8 Lanczos steps from the same start find it to 5 digits, from any start.
+KERNEL_LANCZOS_STEPS, KERNEL_OMEGA_MARGIN = 10, 1.1
+# largest rise of the step factor per re-estimate. The Ritz value is a lower bound of
+# omega_max^2, so a stiffer estimate is certain and is followed at once, while a softer one may
+# not yet have found the new stiffest mode (it moved with the rebuilt neighbours): it is
+# believed by at most 5 % per rebuild, while the warm start goes on converging.
+# Without the cap (and with power iteration) the step of the 0.2 mm drilling run jumped
+# 0.213 -> 0.274 us at one rebuild and four particles at the bushing lip went unstable within
+# 10 steps.
 KERNEL_STEP_GROWTH = 1.05
 
 
@@ -492,7 +494,7 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
     """Kernel update / bond check at the end of an interval (``kernel.update``).
 
     After every rebuild of a rebased kernel, and after new bond failures, the critical step is
-    re-estimated by warm-started power iteration on the new kernel: a kernel rebuilt in a
+    re-estimated by warm-started Lanczos steps on the new kernel: a kernel rebuilt in a
     compressed configuration is stiffer (the critical step fell to 0.72 of the initial one at
     35 % compression), and particles that lost neighbours get lopsided shape functions (0.5 of
     the initial step after 9 % of the bonds of a small block broke). The next steps use
@@ -518,8 +520,8 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
             stiff = jnp.max(rows) > 0  # else nothing is bonded any more: any step is stable
             local = ks.mode * jnp.sqrt(rows / jnp.where(stiff, jnp.max(rows), 1.0))
             y0 = ks.mode / _norm(ks.mode) + local / _norm(local)
-            w2, mode = power_iteration(ks.ops, ctx.mass, lam, mu, kappa, ctx.bc_mask, jnp.where(stiff, y0, ks.mode),
-                                       KERNEL_POWER_ITERATIONS)
+            w2, mode = lanczos_max(ks.ops, ctx.mass, lam, mu, kappa, ctx.bc_mask, jnp.where(stiff, y0, ks.mode),
+                                   KERNEL_LANCZOS_STEPS)
             good = stiff & (w2 > 0) & jnp.isfinite(w2)
             dt_max = ctx.kernel_params.safety * 2.0 * jax.lax.rsqrt(KERNEL_OMEGA_MARGIN * jnp.where(good, w2, 1.0))
             # a failed estimate (NaN/inf from an inverted particle) keeps the previous factor:

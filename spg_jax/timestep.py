@@ -12,6 +12,10 @@ K = G^T (V C) G + (I - A)^T kappa (I - A)). Two estimates:
 * ``gerschgorin``: a rigorous upper bound of every row's absolute sum, evaluated with the
   absolute values of the sparse operators (|G| <= |D||P|, |A| <= |P||P|). Conservative
   (typically 30 % below the exact limit); also the per-particle estimate used by mass scaling.
+
+After a kernel rebuild the step is re-estimated with a few warm-started Lanczos steps
+(``lanczos_max``), which find a mode local to a few particles that power iteration would need
+tens of iterations for.
 """
 from __future__ import annotations
 
@@ -55,6 +59,51 @@ def power_iteration(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, y0, n_i
     y = jnp.where(free, y0, 0.0)
     y = jax.lax.fori_loop(0, n_iter, body, y / jnp.linalg.norm(y))
     return jnp.sum(y * apply(y)), y
+
+
+def lanczos_max(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, y0, n_steps: int):
+    """(omega^2 estimate (1/s^2), unit Ritz vector [N, 3]) after n_steps Lanczos steps on
+    M^-1/2 K M^-1/2 from y0 [N, 3]; fixed_mask [N, 3]: constrained dofs.
+
+    The estimate is the largest Ritz value, the maximum of the Rayleigh quotient over the Krylov
+    space span{y0, A y0, ..., A^(n_steps-1) y0} (which holds every power iterate up to
+    n_steps - 1), so it is a lower bound of omega_max^2; it converges like a Chebyshev
+    polynomial in the spectral gap, not like a power of the eigenvalue ratio, and finds a mode
+    local to a few particles in a few steps where power iteration needs tens. Full
+    reorthogonalization against the stored [n_steps, N, 3] basis keeps the basis orthogonal in
+    floating point; a Krylov space that closes early (an invariant subspace) leaves zero vectors
+    behind, whose zero Ritz values never win the maximum.
+    """
+    inv_sqrt_m = 1.0 / jnp.sqrt(mass)[:, None]
+    free = ~fixed_mask
+
+    def apply(y):
+        return jnp.where(free, inv_sqrt_m * stiffness_product(ops, lam, mu, kappa, jnp.where(free, y, 0.0) * inv_sqrt_m), 0.0)
+
+    def unit(z):
+        n = jnp.sqrt(jnp.sum(z * z))
+        tiny = jnp.finfo(z.dtype).tiny
+        return jnp.where(n > tiny, z / jnp.where(n > tiny, n, 1.0), 0.0), n
+
+    def body(j, carry):
+        basis, alpha, beta, q = carry
+        basis = basis.at[j].set(q)
+        z = apply(q)
+        a = jnp.sum(q * z)
+        for _ in range(2):  # classical Gram-Schmidt twice against every stored vector ("twice is enough")
+            z = z - jnp.einsum("k,knd->nd", jnp.einsum("knd,nd->k", basis, z), basis)
+        q_next, b = unit(z)
+        return basis, alpha.at[j].set(a), beta.at[j].set(b), q_next
+
+    q0, _ = unit(jnp.where(free, y0, 0.0))
+    zeros = jnp.zeros(n_steps, q0.dtype)
+    basis, alpha, beta, _ = jax.lax.fori_loop(
+        0, n_steps, body, (jnp.zeros((n_steps,) + q0.shape, q0.dtype), zeros, zeros, q0))
+    # T = tridiag(beta, alpha, beta): the projection of the operator on the orthonormal basis
+    T = jnp.diag(alpha) + jnp.diag(beta[:-1], 1) + jnp.diag(beta[:-1], -1)
+    values, vectors = jnp.linalg.eigh(T)
+    ritz, _ = unit(jnp.einsum("k,knd->nd", vectors[:, -1], basis))
+    return values[-1], ritz
 
 
 @jax.jit

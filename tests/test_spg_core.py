@@ -139,6 +139,50 @@ def test_matrix_free_stiffness_equals_assembled():
     np.testing.assert_allclose(np.asarray(Ku).reshape(-1), K @ u.reshape(-1), rtol=1e-10, atol=1e-12 * np.abs(K).max())
 
 
+def test_lanczos_finds_a_local_stiff_mode_that_power_iteration_misses():
+    """The rebuild's critical-step estimate (timestep.lanczos_max) against dense eigenvalues.
+
+    The drilling case: the estimate starts warm from the previous top mode, then one particle
+    stiffens locally (here its mass drops to 1/5; in drilling a particle lost most of its
+    bonds) and carries a new top mode that the old one barely touches. The largest Ritz value
+    must stay a lower bound of the exact omega_max^2 (to round-off) and after 10 steps be within
+    1 % of it (the step is then within 0.5 % of the stable one, inside the 1.1 margin on
+    omega^2). 10 power iterations from the same start are shown to stop short (0.55 of it), so
+    the test fails for a Lanczos that degenerated into a power iteration. Constrained dofs are
+    left out of the operator, as in the dense eigenvalues of the free submatrix.
+    """
+    from spg_jax.timestep import lanczos_max, power_iteration
+
+    X, ps, ops = block(n=6, jitter_fraction=0.2)
+    lam, mu = lam_mu(2.0, 0.25)
+    K = assembled_stiffness(ops, lam, mu, ps.volume)
+    fixed = np.zeros(X.shape, bool)
+    fixed[:36] = True  # the z = 0 face
+    free = ~fixed.reshape(-1)
+
+    def top_mode(mass):
+        m3 = np.repeat(mass, 3)
+        w, V = np.linalg.eigh((K / np.sqrt(np.outer(m3, m3)))[np.ix_(free, free)])
+        mode = np.zeros(X.size)
+        mode[free] = V[:, -1]
+        return w[-1], mode.reshape(X.shape)
+
+    _, warm = top_mode(np.ones(X.shape[0]))
+    mass = np.ones(X.shape[0])
+    mass[100] /= 5.0
+    exact, local = top_mode(mass)
+    assert np.argmax(np.sum(local**2, axis=1)) == 100  # the new top mode sits on that particle
+    args = (ops, jnp.asarray(mass), lam, mu, ops.kappa_geo * mu, jnp.asarray(fixed), jnp.asarray(warm), 10)
+    ritz, vector = lanczos_max(*args)
+    power, _ = power_iteration(*args)
+    assert float(ritz) <= exact * (1 + 1e-10)
+    assert float(ritz) > 0.99 * exact
+    assert float(power) < 0.9 * exact
+    vector = np.asarray(vector)
+    assert np.abs(vector[fixed]).max() == 0.0 and abs(np.linalg.norm(vector) - 1.0) < 1e-12
+    assert abs(np.sum(vector * local)) > 0.99  # the Ritz vector is the local mode (the next warm start)
+
+
 def test_transposes_are_exact():
     X, ps, ops = block(n=6, jitter_fraction=0.2)
     rng = np.random.default_rng(2)

@@ -57,6 +57,33 @@ def test_frictionless_tool_of_revolution_makes_no_torque():
     assert dry.history["friction_work_J"][-1] == 0.0
 
 
+def test_a_fall_of_the_adaptive_step_leaves_the_contact_force_unchanged():
+    """The penalty force is a function of the penetration (k = alpha m / dt_base^2 with the
+    run's fixed base step), not of the adaptive step: compressing one particle far from the tool
+    to sigma_min(F) = 0.5 halves the next step, and the recorded thrust of that step must not
+    move (bit for bit: same positions, velocities and pose). A stiffness that followed the step
+    would quadruple it."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from spg_jax.integrate import make_step, stable_step
+    from spg_jax.simulate import make_context, material_params
+
+    problem, res = pressed(0.0)
+    ctx = make_context(problem, material_params(problem.scene, problem.dtype))
+    # the last state with F reset to I (the contact force only sees positions and velocities)
+    s = dataclasses.replace(res.state, F=jnp.broadcast_to(jnp.eye(3), res.state.F.shape))
+    far = int(np.argmin(np.asarray(s.x)[:, 2]))  # on the clamped base, 1 mm below the tip
+    squeezed = dataclasses.replace(s, F=s.F.at[far].set(0.5 * jnp.eye(3)))
+    assert float(stable_step(ctx, squeezed)) == pytest.approx(0.5 * float(stable_step(ctx, s)), rel=1e-12)
+    step = jax.jit(make_step(problem.model))
+    thrust = float(step(ctx, s)[1]["thrust_N"])
+    assert thrust > 0  # the tool is pressed in
+    assert float(step(ctx, squeezed)[1]["thrust_N"]) == thrust
+
+
 def test_tool_fields_are_validated():
     with pytest.raises(SceneError, match="tool.axis"):
         load_scene(plate(axis=[0.0, 0.0, 0.0]))

@@ -20,7 +20,11 @@ k = alpha m / dt^2 and approaching relative normal speed w = max(0, -(v_rel . n)
     s = sqrt(|v_t|^2 + v_eps^2),  mu = FD + (FS - FD) exp(-DC s),  f_t = -mu f_n v_t / s
 
 sqrt(k / m) dt = sqrt(alpha) < 2 keeps the normal penalty explicit-stable (alpha = 0.1 as the
-planar wall). Friction equals mu f_n once |v_t| >> v_eps; below v_eps it acts as a viscous damper
+planar wall). In the SPG step dt is the run's base step (``time.dt``, else safety x the critical
+or the mass-scaling step; the adaptive step never exceeds it), so k is fixed in time: a
+stiffness that followed the adaptive step jumped with it (a rebuild after bond failures that cut
+the step by 20 % raised the thrust by 57 % in one step, until the penetration relaxed).
+Friction equals mu f_n once |v_t| >> v_eps; below v_eps it acts as a viscous damper
 of coefficient mu f_n / v_eps, whose explicit update on a lone particle is stable only while
 mu f_n dt / (m v_eps) < 2. Beyond that, a particle that the tool drags up to its own speed (and
 nothing else holds) chatters around stick within |v_t| <~ mu f_n dt / m; sliding contact
@@ -224,7 +228,9 @@ def friction_coefficient(params: ContactParams, slip):
 def tool_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams) -> ContactResult:
     """Penalty contact with friction between N particles and a rigid moving tool.
 
-    x: [N, 3] positions (m); v: [N, 3] velocities (m/s); mass: [N] (kg); dt: time step (s);
+    x: [N, 3] positions (m); v: [N, 3] velocities (m/s); mass: [N] (kg); dt: the step the
+    penalty stiffness alpha m / dt^2 is sized for (s; the SPG step passes its base step, the
+    largest it takes, so that the stiffness does not jump with the adaptive step);
     geom: a tool geometry with ``signed_distance(p_local) -> (gap, normal, unresolved)``
     (``FrictionDrill``, ``TriangleSurface``); pose: the tool frame at this time
     (``ToolMotion.pose``); params: ``ContactParams``.
