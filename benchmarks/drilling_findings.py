@@ -112,8 +112,11 @@ def report(root: Path, path: Path, summaries: dict) -> None:
         "`python benchmarks/drilling_findings.py`. `run s` is the wall time of the time loop; the runs "
         "shared the two cores with other jobs at times (load 1-3), so times compare only roughly. "
         "Measured with the scene's `spg.plastic_stabilization = \"shared_yield\"` (since 2026-12-18, "
-        "docs/benchmarks.md) and the stabilization force carried across kernel rebuilds; the earlier "
-        "reports (tangent-scaled stabilization; before that, the force reset at each rebuild) are in git history.",
+        "docs/benchmarks.md), the stabilization force carried across kernel rebuilds, the rebuild's critical step "
+        "re-estimated by Lanczos steps and the tool's penalty stiffness sized for the base step (both since "
+        "2026-12-22, docs/drilling.md \"Against the spacing\"); the earlier reports (power-iteration re-estimate "
+        "and a stiffness that followed the adaptive step; before 2026-12-18 the tangent-scaled stabilization) are "
+        "in git history.",
         "",
         "| variant | particles | peak thrust (N) | vs base | mean thrust (N) | peak torque (N m) | vs base | mean torque (N m) | max eps_p | KE/IE max | energy error | steps | run s |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
