@@ -199,7 +199,7 @@ TOOL = {
     "axis": Field([0.0, 0.0, 1.0], "-", "spindle axis from the tip into the tool body; the feed moves the tool along -axis", list, _vec3),
     "rpm": Field(3000.0, "1/min", "spindle speed, right-handed about the axis", float),
     "feed": Field(100.0e-3 / 60.0, "m/s", "plunge speed along -axis (100 mm/min = 1.667e-3 m/s)", float),
-    "alpha": Field(0.1, "-", "penalty stiffness k = alpha m / dt^2 (explicit-stable while < 4)", float, _range(0.0, 4.0, True, True)),
+    "alpha": Field(0.1, "-", "penalty stiffness k = alpha m / dt^2 with dt the run's base step (fixed in time; explicit-stable while < 4)", float, _range(0.0, 4.0, True, True)),
     "damping": Field(0.0, "-", "normal contact damping on approach, fraction of critical (LS-DYNA VDC/100)", float, _range(0.0, 1.0)),
     "FS": Field(0.2, "-", "static friction coefficient", float, non_negative),
     "FD": Field(0.2, "-", "dynamic friction coefficient, mu = FD + (FS - FD) exp(-DC |v_t|)", float, non_negative),

@@ -42,15 +42,24 @@ def stiffness_product(ops: SPGOperators, lam, mu, kappa, u):
     return resisting_force(ops, sig, r)  # the small-strain stress is its own Piola stress at F = I
 
 
-def power_iteration(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, y0, n_iter: int):
-    """(omega^2 estimate (1/s^2), unit vector [N, 3]) after n_iter power iterations on M^-1 K
-    (mass-normalized) from y0 [N, 3]; fixed_mask [N, 3]: constrained dofs. The estimate is a
-    Rayleigh quotient, so it approaches omega_max^2 from below."""
+def mass_normalized_stiffness(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask):
+    """y [N, 3] -> M^-1/2 K M^-1/2 y restricted to the free dofs (fixed_mask [N, 3]: constrained
+    dofs, zero in and out): the symmetric operator whose top eigenvalue is omega_max^2."""
     inv_sqrt_m = 1.0 / jnp.sqrt(mass)[:, None]
     free = ~fixed_mask
 
     def apply(y):
         return jnp.where(free, inv_sqrt_m * stiffness_product(ops, lam, mu, kappa, jnp.where(free, y, 0.0) * inv_sqrt_m), 0.0)
+
+    return apply
+
+
+def power_iteration(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, y0, n_iter: int):
+    """(omega^2 estimate (1/s^2), unit vector [N, 3]) after n_iter power iterations on M^-1 K
+    (mass-normalized) from y0 [N, 3]; fixed_mask [N, 3]: constrained dofs. The estimate is a
+    Rayleigh quotient, so it approaches omega_max^2 from below."""
+    apply = mass_normalized_stiffness(ops, mass, lam, mu, kappa, fixed_mask)
+    free = ~fixed_mask
 
     def body(_, y):
         z = apply(y)
@@ -74,11 +83,8 @@ def lanczos_max(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, y0, n_steps
     floating point; a Krylov space that closes early (an invariant subspace) leaves zero vectors
     behind, whose zero Ritz values never win the maximum.
     """
-    inv_sqrt_m = 1.0 / jnp.sqrt(mass)[:, None]
+    apply = mass_normalized_stiffness(ops, mass, lam, mu, kappa, fixed_mask)
     free = ~fixed_mask
-
-    def apply(y):
-        return jnp.where(free, inv_sqrt_m * stiffness_product(ops, lam, mu, kappa, jnp.where(free, y, 0.0) * inv_sqrt_m), 0.0)
 
     def unit(z):
         n = jnp.sqrt(jnp.sum(z * z))
