@@ -65,6 +65,29 @@ def register(kind: str, spacing: float, energy_tolerance: float | None = None) -
     return name
 
 
+def dx_trend(spacings, results: dict) -> list[str]:
+    """Markdown lines: DX 1.8's changes of the peaks against the spacing h, fitted by
+    c0 + c1 h (least squares). DX enters only the discretization (support radius a = DX h), so
+    its effect must vanish as h -> 0 and c0 estimates what is left at h = 0; a change that is
+    mostly c1 h is a discretization error of first order in the support radius. Empty with
+    fewer than three spacings."""
+    have = [h for h in spacings if ("base", h) in results and ("dx18", h) in results]
+    if len(have) < 3:
+        return []
+    h = np.array(have)
+    lines = ["", f"DX 1.8's change against the spacing, least-squares fit c0 + c1 h over {len(h)} spacings "
+             "(DX enters only the discretization, through the support radius DX h, so its effect must vanish "
+             "as h -> 0; c0 is the fit's value there):", ""]
+    for key, label in MEASURES[:2]:
+        change = np.array([results[("dx18", x)][key] / results[("base", x)][key] - 1.0 for x in have])
+        (c1, c0), residual = np.polyfit(h * 1e3, change, 1, full=True)[:2]
+        rms = float(np.sqrt(residual[0] / len(h))) if residual.size else 0.0
+        lines.append(f"- {label}: c0 = {c0:+.1%}, c1 = {c1:+.1%} per mm of spacing, RMS residual {rms:.1%} "
+                     f"(changes {', '.join(f'{c:+.1%}' for c in change)} at "
+                     f"{', '.join(f'{x * 1e3:.1f}' for x in have)} mm)")
+    return lines
+
+
 def report(root: Path, path: Path, spacings, results: dict) -> None:
     ok = lambda b: "yes" if b else "**no**"
     lines = [
@@ -100,7 +123,7 @@ def report(root: Path, path: Path, spacings, results: dict) -> None:
             f"| {h * 1e3:.1f} | {base['n_particles']} | {base['n_steps']} | {base['wall_s']:.0f} | "
             f"{base['kinetic_to_internal_max']:.3f} | {base['energy_error']:.3f} | {base['peak_thrust_filtered_N']:.0f} | "
             f"{base['peak_torque_filtered_Nm']:.3f} | " + " | ".join(cells) + " |")
-    lines += ["", "## Findings", ""] + verdicts
+    lines += ["", "## Findings", ""] + verdicts + dx_trend(spacings, results)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
 
