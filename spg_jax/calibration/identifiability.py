@@ -1,23 +1,13 @@
-"""Identifiability of fitted parameters from the sensitivity of the curves.
+"""Identifiability of fitted parameters and standard errors that allow for correlated residuals.
 
-At the fit, J [M, P] is the Jacobian of the concatenated normalized residual curves
-(``loss.residuals``: sum of squares = the mse loss) with respect to the *bound-scaled*
-parameters z = (θ - lower) / (upper - lower) — dimensionless, one unit = the whole bound range,
-and unlike the optimizer's sigmoid coordinates not flattened near the bounds. The residuals are
-the mse ones whatever metric the fit used. Linearized least squares gives
-
-* sensitivity_j = ||J[:, j]||: change of the normalized curves (RMS-weighted) when parameter j
-  sweeps its bound range; flagged "insensitive" when below ``INSENSITIVE_RTOL`` of the largest;
-* covariance in z: σ² (JᵀJ)⁻¹ with the residual variance σ² = Σ r² / (M - P); standard errors
-  in physical units = sqrt(diag) × (upper - lower). (JᵀJ)⁻¹ is taken through its eigenvalues,
-  floored at ``EIGEN_FLOOR`` × the largest, so an exactly unidentifiable direction (e.g. two
-  parameters that enter only as a product) shows up as a huge variance along that direction;
-* correlation = (JᵀJ)⁻¹ scaled to unit diagonal (independent of σ², so defined even for an
-  exact fit); pairs with |corr| > ``CORRELATION_LIMIT`` (0.95) are flagged.
-
-The standard errors assume independent residuals; a filter (and the resampling of a finer
-measurement) correlates neighbouring residuals, so read them as optimistic, order-of-magnitude
-figures. Correlations and sensitivities do not depend on that assumption.
+J [M, P]: Jacobian of the concatenated normalized residuals r [M] (``loss.residuals``, the mse
+ones whatever the fit's metric) w.r.t. the bound fractions z = (θ - lower) / (upper - lower);
+sensitivity_j = ||J[:, j]||, correlation = (JᵀJ)⁻¹ scaled to unit diagonal. A term's residuals
+sample a resampled, filtered curve, so neighbours are correlated and σ² (JᵀJ)⁻¹ is far too small.
+The standard error assumes instead that each term b (curve) has stationary residual noise whose
+autocovariance γ_b(j) vanishes beyond K_b lags, and that terms are independent:
+Cov(z) = (JᵀJ)⁻¹ (Σ_b J_bᵀ Γ_b J_b) (JᵀJ)⁻¹, SE = sqrt(diag Cov) × (upper - lower), Γ_b Toeplitz
+in γ_b, γ_b unbiased from the lag products of r (the fit's projection accounted for exactly).
 """
 from __future__ import annotations
 
@@ -29,22 +19,138 @@ import numpy as np
 
 from .gradients import jacobian
 
-__all__ = ["analyze", "report", "CORRELATION_LIMIT", "INSENSITIVE_RTOL", "EIGEN_FLOOR"]
+__all__ = ["analyze", "report", "CORRELATION_LIMIT", "INSENSITIVE_RTOL", "EIGEN_FLOOR", "WINDOW_FACTOR"]
 
 CORRELATION_LIMIT = 0.95
 INSENSITIVE_RTOL = 1e-3
 EIGEN_FLOOR = 1e-14
+WINDOW_FACTOR = 2.0  # lag window K >= WINDOW_FACTOR × the residuals' integrated autocorrelation time
+
+# Details of the method (the module docstring gives the formula):
+#
+# * Flags: "insensitive" when sensitivity < INSENSITIVE_RTOL × the largest; pairs with
+#   |corr| > CORRELATION_LIMIT are "correlated_pairs". (JᵀJ)⁻¹ is taken through its eigenvalues
+#   floored at EIGEN_FLOOR × the largest, so an exactly unidentifiable direction (two parameters
+#   entering only as a product) shows a huge variance: σ² τ̄ / floor along it, τ̄ = M / M_eff.
+# * Why not Newey-West: its Bartlett-weighted products of residuals are biased low twice over when
+#   the correlation length is not small against the term (the kernel down-weights the lags that
+#   matter, and least-squares residuals lack the low frequencies the fit absorbed). For a line fit
+#   to 200 points of white noise through an 11-sample moving average, 2 SE covered the truth in
+#   81 % of trials with Andrews' bandwidth (best fixed bandwidth 83 %); this estimator: 93-94 %.
+# * The moments: c_b(k) = Σ_i r_i r_(i+k) within term b, k = 0..K_b; with r = (I - H) e,
+#   H = Q Qᵀ the projector on J's identifiable columns, E[c_b(k)] = Σ_(b', j) γ_b'(j)
+#   tr(S_k (I - H) T_(b', j) (I - H)) (S_k: lag-k shift in b, T_(b', j): lag ±j band in b'),
+#   a square linear system solved for γ (an unbiased quadratic estimator, as in
+#   variance-component estimation). The meat Qᵀ Γ Q is clipped to be positive semi-definite, and
+#   each standard error is at least the one of white noise of each term's variance γ_b(0): a
+#   low-pass filter does not make neighbours anti-correlated, so a smaller figure is estimation
+#   noise.
+# * Lag window per term: the smallest K with K >= WINDOW_FACTOR × τ(K), τ(K) = 1 + 2 Σ_(k<=K) ρ(k)
+#   of the raw residual autocorrelation ρ (Sokal's automatic window; 2 τ covers a filter's
+#   triangular autocorrelation, whose τ is its width, and leaves e^-4 of an exponential one), at
+#   least ``min_lags`` (``report``: the filter's autocorrelation reach), at most (n_b - 1) / 3.
+# * Effective number of independent points: M_eff = Σ_b n_b / τ_b,
+#   τ_b = Σ_(|j|<=K_b) γ_b(j) / γ_b(0) floored at 1.
+# * Limits: with few effective points the SE is itself uncertain and 2 SE cover less (line fits,
+#   measured: 0.93-0.95 at M_eff 20-90, 0.90-0.92 at M_eff 11-13, 0.83 at M_eff 10 for AR(1)
+#   noise of ρ = 0.95); a smooth misfit of the model reads as noise correlated over the term.
 
 
-def analyze(jac, res, names, lower, upper) -> dict:
+def _lag_window(r, floor: int, cap: int) -> int:
+    """Sokal's automatic window on the raw autocorrelation of one term's residuals r [n]."""
+    n = r.size
+    c0 = float(r @ r)
+    if cap < 1:
+        return 0
+    if not c0 > 0:
+        return int(min(max(floor, 0), cap))
+    lags = np.arange(1, cap + 1)
+    rho = np.array([r[: n - k] @ r[k:] for k in lags]) / c0
+    tau = 1.0 + 2.0 * np.cumsum(rho)
+    ok = lags >= WINDOW_FACTOR * tau
+    k = int(lags[np.argmax(ok)]) if ok.any() else cap
+    return int(min(max(k, floor), cap))
+
+
+def _range_sums(u_prefix, n, d, lo, hi):
+    """Σ H[c + d, c] over columns c in [lo, hi] (arrays), H = Q Qᵀ of one term; u_prefix[|d|]
+    holds the prefix sums of Q[c + |d|]·Q[c]."""
+    ad = np.abs(d)
+    lo = np.where(d < 0, lo + d, lo)  # for d < 0 index by the row c + d (the smaller index)
+    hi = np.where(d < 0, hi + d, hi)
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, n - 1 - ad)
+    out = u_prefix[ad, np.maximum(hi + 1, 0)] - u_prefix[ad, np.minimum(lo, n)]
+    return np.where(hi >= lo, out, 0.0)
+
+
+def _autocovariances(q, res, starts, sizes, lags):
+    """Unbiased γ_b(0..K_b) of every term (concatenated) and the matrices C_t = Qᵀ T_t Q."""
+    ks = [np.arange(k + 1) for k in lags]
+    unknown = sum(k + 1 for k in lags)
+    pq = q.shape[1]
+    cmat = np.empty((unknown, pq, pq))
+    amat = np.empty((unknown, pq, pq))
+    moments = np.empty(unknown)
+    o = 0
+    for s, n, kk in zip(starts, sizes, ks):
+        qb, rb = q[s:s + n], res[s:s + n]
+        for k in kk:
+            a = qb[: n - k].T @ qb[k:]
+            amat[o + k] = a
+            cmat[o + k] = a if k == 0 else a + a.T
+            moments[o + k] = rb[: n - k] @ rb[k:]
+        o += kk.size
+    system = np.einsum("sab,tba->st", amat, cmat)  # tr(S_k H T_(b', j) H), all pairs of terms
+    o = 0
+    for s, n, kk in zip(starts, sizes, ks):
+        qb = q[s:s + n]
+        kmax = int(kk[-1])
+        u = np.zeros((2 * kmax + 1, n + 1))
+        for d in range(min(2 * kmax + 1, n)):
+            u[d, 1:n - d + 1] = np.cumsum(np.einsum("ip,ip->i", qb[d:], qb[: n - d]))
+            u[d, n - d + 1:] = u[d, n - d]
+        k, j = np.meshgrid(kk, kk, indexing="ij")
+        pos = j > 0
+        # tr(S_k H T_j) + tr(S_k T_j H), written as sums along diagonals of H
+        t1a = _range_sums(u, n, k - j, j, np.minimum(n - 1 - k + j, n - 1))
+        t1b = np.where(pos, _range_sums(u, n, k + j, 0 * k, n - 1 - k - j), 0.0)
+        t2a = np.where(pos, t1b, t1a)
+        t2b = np.where(pos, _range_sums(u, n, k - j, np.maximum(0, j - k), n - 1 - k), 0.0)
+        block = np.where(k == j, n - k, 0).astype(float) - (t1a + t1b + t2a + t2b)
+        system[o:o + kk.size, o:o + kk.size] += block
+        o += kk.size
+    try:
+        gamma = np.linalg.solve(system, moments)
+    except np.linalg.LinAlgError:
+        gamma = np.linalg.lstsq(system, moments, rcond=None)[0]
+    return gamma, cmat
+
+
+def analyze(jac, res, names, lower, upper, blocks=None, min_lags=None) -> dict:
     """Identifiability report from J [M, P] (w.r.t. z) and residuals r [M] at the fit.
 
-    Returns a JSON-ready dict: sensitivity, standard_error (physical units), correlation
-    [P, P], residual_variance, condition_number (of J), flags {correlated_pairs, insensitive}.
+    blocks: the lengths of the independent terms (curves) r is made of, in order (default one
+    block of M); the residual autocorrelation is estimated and used within each only.
+    min_lags: per block, the least lag window (e.g. the filter's reach in samples; default 0).
+
+    Returns a JSON-ready dict: sensitivity, standard_error (physical units, allowing for the
+    residuals' serial correlation; the independent figure where the residuals have fewer degrees
+    of freedom than there are blocks), standard_error_independent (the σ² (JᵀJ)⁻¹ figure, which
+    assumes independent residuals), effective_points (M_eff), autocorrelation (per block: points,
+    lags K, correlation_time τ, effective_points), correlation [P, P], residual_variance σ²,
+    degrees_of_freedom M - P, condition_number (of J), flags {correlated_pairs, insensitive}.
     """
     jac = np.asarray(jac, float)
     res = np.asarray(res, float)
     m, p = jac.shape
+    sizes = [m] if blocks is None else [int(b) for b in blocks]
+    if sum(sizes) != m or any(b < 1 for b in sizes):
+        raise ValueError(f"analyze: blocks {sizes} must be positive lengths summing to the {m} residuals")
+    floors = [0] * len(sizes) if min_lags is None else [max(int(k), 0) for k in min_lags]
+    if len(floors) != len(sizes):
+        raise ValueError(f"analyze: min_lags {floors} must give one lag per block ({len(sizes)})")
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)
     span = np.asarray(upper, float) - np.asarray(lower, float)
     sens = np.linalg.norm(jac, axis=0)
     jtj = jac.T @ jac
@@ -56,7 +162,33 @@ def analyze(jac, res, names, lower, upper) -> dict:
     corr = inv / np.outer(d, d)
     dof = m - p
     s2 = float(res @ res / dof) if dof > 0 else float("nan")
-    se = np.sqrt(s2 * np.diag(inv)) * span
+    se_ind = np.sqrt(s2 * np.diag(inv)) * span
+
+    keep = w > floor
+    lags = [_lag_window(res[s:s + n], f, (n - 1) // 3) for s, n, f in zip(starts, sizes, floors)]
+    while sum(k + 1 for k in lags) > dof and max(lags) > 0:  # more unknowns than residuals carry
+        lags[int(np.argmax(lags))] -= 1
+    if dof > 0 and sum(k + 1 for k in lags) <= dof:
+        q = jac @ v[:, keep] / np.sqrt(w[keep])  # orthonormal basis of J's identifiable columns
+        gamma, cmat = _autocovariances(q, res, starts, sizes, lags)
+        taus, o = [], 0
+        for k in lags:
+            g = gamma[o:o + k + 1]
+            taus.append(max((g[0] + 2 * g[1:].sum()) / g[0], 1.0) if g[0] > 0 else 1.0)
+            o += k + 1
+        meat = np.einsum("t,tab->ab", gamma, cmat)
+        mw, mv = np.linalg.eigh(0.5 * (meat + meat.T))
+        meat = (mv * np.maximum(mw, 0.0)) @ mv.T
+        white = sum(max(gamma[o], 0.0) * cmat[o] for o in np.cumsum([0] + [k + 1 for k in lags[:-1]]))
+        tau_mean = m / sum(n / t for n, t in zip(sizes, taus))
+        vk, vf = v[:, keep] / np.sqrt(w[keep]), v[:, ~keep]
+        unident = (s2 * tau_mean / floor) * (vf @ vf.T)
+        cov = vk @ meat @ vk.T + unident
+        cov_white = vk @ white @ vk.T + unident
+        se = np.sqrt(np.maximum(np.diag(cov), np.diag(cov_white))) * span
+    else:  # fewer residual degrees of freedom than terms: only the independent figure is left
+        taus = [1.0 if dof > 0 else float("nan")] * len(sizes)
+        se = se_ind
     pairs = [[names[i], names[j], float(corr[i, j])]
              for i in range(p) for j in range(i + 1, p) if abs(corr[i, j]) > CORRELATION_LIMIT]
     smax = float(sens.max()) if sens.size else 0.0
@@ -65,12 +197,31 @@ def analyze(jac, res, names, lower, upper) -> dict:
         "scaled_space": "z = (value - lower) / (upper - lower)",
         "sensitivity": {n: float(s) for n, s in zip(names, sens)},
         "standard_error": {n: float(s) for n, s in zip(names, se)},
+        "standard_error_independent": {n: float(s) for n, s in zip(names, se_ind)},
+        "effective_points": float(sum(n / t for n, t in zip(sizes, taus))),
+        "autocorrelation": {
+            "points": sizes, "lags": lags, "correlation_time": [float(t) for t in taus],
+            "effective_points": [float(n / t) for n, t in zip(sizes, taus)],
+        },
         "correlation": corr.tolist(),
         "residual_variance": s2,
         "degrees_of_freedom": dof,
         "condition_number": float(np.sqrt(wmax / max(float(w.min()), floor))) if w.size else float("nan"),
         "flags": {"correlated_pairs": pairs, "insensitive": insensitive},
     }
+
+
+def filter_reach(term) -> int:
+    """Lags (samples of the term's grid) over which its filter correlates white noise: a moving
+    average of n samples n - 1, a Butterworth low-pass one period of its cutoff, none 0."""
+    f = term.filter
+    h = term.spacing
+    if f.kind == "moving_average" and f.window > 0:
+        n = max(1, round(f.window / h))
+        return n if n % 2 == 0 else n - 1  # the odd sample count of the filter, less one
+    if f.kind == "butterworth" and f.cutoff > 0:
+        return int(np.ceil(1.0 / (f.cutoff * h)))
+    return 0
 
 
 @partial(jax.jit, static_argnums=(0, 1))
@@ -82,11 +233,15 @@ def _jacobian_and_residuals(obj, mode: str, data, z):
 def report(objective, data, theta, mode: str = "forward") -> dict:
     """``analyze`` at physical parameters theta [P] of an ``optimize.Objective`` with its target
     data; J by ``gradients.jacobian`` in ``mode`` (forward: P tangents, the cheap choice while
-    P < M; reverse: M cotangents). Adds relative standard errors (SE / |θ|)."""
+    P < M; reverse: M cotangents). The blocks are the objective's terms (``points`` residuals
+    each, in order), their least lag windows the filters' reach. Adds relative standard errors
+    (SE / |θ|)."""
     space = objective.space
     z = jnp.asarray(space.fraction(theta))
     jac, res = _jacobian_and_residuals(objective, mode, data, z)
-    out = analyze(jac, res, space.names, space.lower, space.upper)
+    terms = objective.terms
+    out = analyze(jac, res, space.names, space.lower, space.upper,
+                  blocks=[t.points for t in terms], min_lags=[filter_reach(t) for t in terms])
     out["relative_standard_error"] = {
         n: (se / abs(t) if t != 0 else float("inf")) for (n, se), t in zip(out["standard_error"].items(), np.asarray(theta, float))
     }
