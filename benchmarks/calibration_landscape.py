@@ -3,7 +3,7 @@ calibration data set's forward against material.A near the generating value, wit
 
     python benchmarks/calibration_landscape.py [--set spg.FS=100.0] [--ratios 1 1.005 1.01 1.02 1.04]
 
-The forward is the one of ``calibration/drilling_quick_synthetic`` (quick drilling preset, 2 mm
+The forward is the one of ``calibration/drilling_quick`` (quick drilling preset, 2 mm
 of travel at time.dt 8e-7 s), tool.COF fixed at its generating 0.2. For each A = 205 MPa x ratio
 it prints the means of thrust (N) and torque (N m) over the fitted travel window (0.2–1.99 mm),
 then the forward-mode derivative at ratio 1 and 1.02, and the secant slopes from ratio 1, all per
@@ -27,9 +27,9 @@ jax.config.update("jax_enable_x64", True)
 
 from spg_jax.calibration import load_job  # noqa: E402
 from spg_jax.calibration.forward import make_scene_forward  # noqa: E402
-from spg_jax.io import device_description  # noqa: E402
+from spg_jax.output import device_description  # noqa: E402
 
-DATASET = Path(__file__).resolve().parents[1] / "calibration" / "drilling_quick_synthetic"
+DATASET = Path(__file__).resolve().parents[1] / "calibration" / "drilling_quick"
 A_TRUE, COF_TRUE = 205.0e6, 0.2        # Pa, - (the data set's generating values)
 WINDOW = (2e-4, 1.99e-3)               # m of tool travel, the job's target range
 

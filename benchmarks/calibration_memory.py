@@ -35,7 +35,7 @@ import numpy as np
 
 import spg_jax  # noqa: F401  (enables float64)
 from spg_jax.calibration.gradients import checkpointed_scan, default_segment, value_and_grad
-from spg_jax.io import device_description
+from spg_jax.output import device_description
 
 DT, SPEED, DAMPING, NONLINEAR = 0.5, 0.05, 0.01, 0.5  # chain units: m = k = 1, stable below dt = 1
 

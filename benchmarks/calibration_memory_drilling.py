@@ -2,7 +2,7 @@
 
 The forward model is the one ``spg-jax calibrate`` uses (``calibration.forward.make_scene_forward``)
 for the quick drilling preset at the fixed step of the synthetic data set (time.dt = 8e-7 s,
-calibration/drilling_quick_synthetic), fitting material.A and tool.COF; the loss is the mean
+calibration/drilling_quick), fitting material.A and tool.COF; the loss is the mean
 square of the thrust and torque curves over their start-value RMS (the shape of the job's MSE).
 For runs of increasing length (time.end_time, i.e. tool travel) it measures
 
@@ -33,7 +33,7 @@ import spg_jax  # noqa: F401  (float64)
 from spg_jax.calibration.forward import make_scene_forward
 from spg_jax.calibration.gradients import forward_value_and_grad, default_segment, value_and_grad
 from spg_jax.calibration.job import ParameterSpec
-from spg_jax.io import device_description
+from spg_jax.output import device_description
 
 PARAMS = (ParameterSpec("material.A", 2.05e8, 1.0e8, 5.0e8, "Pa"), ParameterSpec("tool.COF", 0.2, 0.05, 0.6, "-"))
 

@@ -20,9 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from spg_jax.io import device_description, plot_history, read_history_csv
+from spg_jax.output import device_description, plot_history, read_history_csv
 from spg_jax.scenes import square_plate
-from spg_jax.simulate import ScalingWarning, SimulationError, run, setup
+from spg_jax.summary import ScalingWarning
+from spg_jax.runner import SimulationError, run
+from spg_jax.problem import setup
 
 
 # name -> (overrides, group, label). The quick preset: the whole 18 mm disk clamped at its rim,
@@ -87,7 +89,7 @@ def run_variant(name: str, root: Path) -> dict | None:
 def partial(run_dir: Path, summary: dict) -> dict:
     """Summary of a run that stopped, with the drilling analysis of the history it wrote."""
     from spg_jax.analysis import drilling
-    from spg_jax.simulate import filtered_tool_reactions
+    from spg_jax.summary import filtered_tool_reactions
 
     h = read_history_csv(run_dir / "history.csv")
     if "thrust_filtered_N" not in h:

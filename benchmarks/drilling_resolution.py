@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 import drilling_findings as findings
-from spg_jax.io import device_description, plot_panels, read_history_csv
+from spg_jax.output import device_description, plot_panels, read_history_csv
 
 QUICK_SPACING, QUICK_DT = 0.5e-3, 1.2e-6  # m, s: the quick preset's
 KINDS = {

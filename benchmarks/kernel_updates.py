@@ -40,7 +40,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from spg_jax.integrate import make_step, run_chunk, update_kernel  # noqa: E402
-from spg_jax.io import device_description  # noqa: E402
+from spg_jax.output import device_description  # noqa: E402
 from spg_jax.simulate import initial_state, make_context, material_params, run, setup  # noqa: E402
 
 SIZE = 6.0e-3  # m, block edge
@@ -211,8 +211,8 @@ def best_ms(f, *args, repeat=10):
 def rebuild_cost(dims=(32, 16, 16), steps=30, repeat=10):
     """Milliseconds of one kernel rebuild at a dims lattice (1 mm spacing, JC steel, KERNEL 0)
     and of its parts, against one plain step. Returns a dict of (best, median) pairs."""
-    from spg_jax import kernel as K
-    from spg_jax.neighbors import NeighborList, _search, transpose
+    from spg_jax import kernel_update as K
+    from spg_jax.neighbors import NeighborList, cell_list_search, transpose
 
     h = 1.0e-3
     scene = {"name": "rebuild", "geometry": {"shape": "box", "lo": [0.0, 0.0, 0.0],
@@ -236,7 +236,7 @@ def rebuild_cost(dims=(32, 16, 16), steps=30, repeat=10):
     out["update_kernel"] = best_ms(lambda c, st: upd(model, c, st).kernel.ops.P.vals, ctx, s, repeat=repeat)
     # its parts, as kernel.update calls them
     a, _ = K.supports(cfg, kp, ks.ops.volume)
-    search = jax.jit(lambda x, a: _search(x, x, a, kp.grid_origin, kp.cell_size, dims=cfg.grid_dims,
+    search = jax.jit(lambda x, a: cell_list_search(x, x, a, kp.grid_origin, kp.cell_size, dims=cfg.grid_dims,
                                           capacity=cfg.capacity, cell_capacity=cfg.cell_capacity, shape=cfg.shape))
     nl = search(s.x, a)
     out["search"] = best_ms(lambda x, a: search(x, a).idx, s.x, a, repeat=repeat)
@@ -245,7 +245,7 @@ def rebuild_cost(dims=(32, 16, 16), steps=30, repeat=10):
     out["transpose"] = best_ms(lambda *a: tr_f(*a).slot, nl.idx, nl.mask, nl.count, repeat=repeat)
     tr = tr_f(nl.idx, nl.mask, nl.count)
     ops_f = jax.jit(lambda x, vol, idx, alive, slot, sm, n_broken:
-                    K._operators(cfg, kp, x, vol, idx, alive, alive.astype(x.dtype), slot, sm, n_broken))
+                    K.rebuilt_operators(cfg, kp, x, vol, idx, alive, alive.astype(x.dtype), slot, sm, n_broken))
     out["shape_functions"] = best_ms(lambda *a: ops_f(*a).D.vals, s.x, ks.ops.volume, nl.idx, nl.mask, tr.slot,
                                      tr.mask, ks.n_broken, repeat=repeat)
     # one plain step: a single jitted call, and per step inside a scan (no update), with the

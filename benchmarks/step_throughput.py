@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from spg_jax.integrate import run_chunk, init_state
-from spg_jax.io import device_description
-from spg_jax.simulate import make_context, material_params, setup
+from spg_jax.output import device_description
+from spg_jax.problem import make_context, material_params, setup
 
 
 def lattice_dims(n_target):

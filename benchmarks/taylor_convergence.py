@@ -25,9 +25,10 @@ import argparse
 import numpy as np
 
 from spg_jax.analysis import TAYLOR_BAND, TAYLOR_REFERENCE, taylor_bar
-from spg_jax.io import device_description
+from spg_jax.output import device_description
 from spg_jax.scene import load_scene
-from spg_jax.simulate import initial_velocity, run, setup
+from spg_jax.problem import initial_velocity, setup
+from spg_jax.runner import run
 
 
 def main():

@@ -123,7 +123,7 @@ def taylor_bar(scene: dict, history: dict) -> dict:
 
 def taylor_bar_plot(path, scene: dict, history: dict):
     """Length and impact-face radius against time with the reference points (PNG)."""
-    from .io import plot_panels
+    from .output import plot_panels
 
     t_us = history["time_s"] * 1e6
     ref_t = TAYLOR_REFERENCE["time_us"]

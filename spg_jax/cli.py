@@ -8,9 +8,10 @@ from pathlib import Path
 
 def _run(args) -> int:
     from .analysis import ANALYSES, PLOTS
-    from .io import write_summary
+    from .output import write_summary
     from .scene import SceneError
-    from .simulate import SimulationError, run, setup
+    from .runner import SimulationError, run
+    from .problem import setup
 
     try:
         problem = setup(args.scene, overrides=args.set, preset=args.preset, precision=args.precision)
@@ -47,7 +48,7 @@ def _run(args) -> int:
 def plot_history_png(path, problem, h):
     """history.png: thrust and torque (raw and filtered) against tool travel when the scene has
     a tool, else the energies and probes against time."""
-    from .io import plot_panels
+    from .output import plot_panels
 
     energy = {k: h[k] for k in ("kinetic_energy_J", "internal_energy_J", "stabilization_energy_J", "external_work_J")}
     panels = []

@@ -55,9 +55,9 @@ def ringing_period(scene: dict, gauge_length: float) -> float:
 
 def filtered_force(scene: dict, history: dict):
     """(time [T] s, raw force [T] N, filtered force [T] N): the pulling force and its centred
-    moving average over ``ringing_period`` (``signal.travel_average`` on the time axis, exact on a
+    moving average over ``ringing_period`` (``filters.travel_average`` on the time axis, exact on a
     non-uniform adaptive step; the window is cut at the ends of the run)."""
-    from .signal import travel_average
+    from .filters import travel_average
 
     f_probe, _ = _pull_axis_probes(scene)
     _, L0 = elongation(scene, history)

@@ -7,7 +7,7 @@ One step (LS-DYNA ordering, velocities at half steps):
     x^{n+1}  = x^n + dt v^{n+½}
     dF       = G (dt v^{n+½}),  F_mid = F^n + dF/2,  dL = dF F_mid^-1
     sigma^{n+1} = material(hughes_winget(sigma^n, skew dL), sym dL)       (objective update)
-    q^{n+1}  = R q_c + (q^n - q_c) + kappa (du - A du)      (rate form of q_c + kappa (d - A d), kernel.py)
+    q^{n+1}  = R q_c + (q^n - q_c) + kappa (du - A du)      (rate form of q_c + kappa (d - A d), kernel_update.py)
 
 P^ = det(F) sigma F^-T is the first Piola–Kirchhoff stress relative to the kernel reference X^,
 so the force equals sum_N V_N sigma_N grad_x Psi_J(x_N) and conserves linear and angular
@@ -32,17 +32,15 @@ import jax.numpy as jnp
 
 from .contact.tool import ContactParams, ToolMotion, tool_contact
 from .contact.wall import wall_force, wall_projection
-from .kernel import KernelConfig, KernelParams, KernelState, bonds_changed, update as kernel_update
+from .kernel_update import KernelConfig, KernelParams, KernelState, bonds_changed, update as kernel_update
 from .timestep import gerschgorin_rows, lanczos_max
 from .linalg3 import adjugate3, det3, inv3, sym3_eigvals
 from .materials.elastic import elastic_update
 from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update
 from .materials.objective import hughes_winget, rotation_matrix
 from .smoothing import SPGOperators, resisting_force
+from .status import CONTACT_UNRESOLVED, NONFINITE, NONFINITE_STRESS, NONFINITE_VELOCITY
 
-# error codes carried in State.error
-OK, NONFINITE_VELOCITY, NONFINITE_STRESS = 0, 1, 2
-ERROR_QUANTITY = {NONFINITE_VELOCITY: "velocity", NONFINITE_STRESS: "stress"}
 
 PROBE_QUANTITIES = ("velocity", "displacement", "position", "radial", "stress", "pressure", "reaction_force")
 
@@ -61,7 +59,7 @@ class Model:
     probes: tuple of (name, quantity, component, reduce) recorded every step; component an int
     in 0..2 (stress: 0..5 in Voigt order xx, yy, zz, xy, yz, zx; radial: the axis; pressure:
     unused); reduce "mean" | "max" | "min" | "sum" over the probe's set;
-    kernel: ``kernel.KernelConfig`` when the kernel is updated or bonds can fail (None: the
+    kernel: ``kernel_update.KernelConfig`` when the kernel is updated or bonds can fail (None: the
     initial kernel for the whole run, ``StepContext.ops``);
     tool: whether a rigid moving tool (``contact.tool``: penalty + Coulomb friction) is present;
     plastic_stabilization: how the stabilization behaves in Johnson–Cook plastic flow
@@ -104,7 +102,7 @@ class StepContext:
     wall_point: [3] m, wall_normal: [3] unit, wall_alpha: penalty factor, wall_damping: fraction
     of critical damping (``contact.wall``); end_time: s, where adaptive runs stop;
     x_initial: [N, 3] initial positions (m, for displacements); kernel_params:
-    ``kernel.KernelParams`` (None without kernel updates and failure); tool_geometry
+    ``kernel_update.KernelParams`` (None without kernel updates and failure); tool_geometry
     (``contact.FrictionDrill`` | ``contact.TriangleSurface``), tool_motion (``ToolMotion``),
     tool_params (``ContactParams``): the tool, None without one.
     """
@@ -137,7 +135,7 @@ class StepContext:
     jax.tree_util.register_dataclass,
     data_fields=[
         "x", "x_ref", "v", "F", "sigma", "q", "history", "time", "dt_prev", "step", "e_int",
-        "e_stab", "w_ext", "error", "error_step", "error_particle", "kernel",
+        "e_stab", "w_ext", "status", "error_step", "error_particle", "kernel",
     ],
     meta_fields=[],
 )
@@ -151,8 +149,9 @@ class State:
     material history ([N] arrays: "eps_p", "T" when carried); time (s); dt_prev: the last step
     dt^{n-1/2} (s, negative before the first step); step (int);
     e_int, e_stab, w_ext: internal, stabilization energy and external work (J);
-    error, error_step, error_particle: first failure code, its step and particle (0 = ok);
-    kernel: ``kernel.KernelState`` (current operators, bonds) or None (the kernel of the context).
+    status: int32 bits of ``status`` (0 = ok; set bits stay set); error_step, error_particle:
+    the step and particle of the first non-finite value (0 while there is none);
+    kernel: ``kernel_update.KernelState`` (current operators, bonds) or None (the kernel of the context).
     """
 
     x: jax.Array
@@ -168,7 +167,7 @@ class State:
     e_int: jax.Array
     e_stab: jax.Array
     w_ext: jax.Array
-    error: jax.Array
+    status: jax.Array
     error_step: jax.Array
     error_particle: jax.Array
     kernel: KernelState | None = None
@@ -192,7 +191,7 @@ def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64, ke
         x=x0, x_ref=x0, v=jnp.asarray(v0, dtype), F=jnp.broadcast_to(jnp.eye(3, dtype=dtype), (n, 3, 3)),
         sigma=jnp.zeros((n, 3, 3), dtype), q=jnp.zeros((n, 3), dtype), history=history,
         time=jnp.zeros((), dtype), dt_prev=-jnp.ones((), dtype), step=i0, e_int=e64, e_stab=e64, w_ext=e64,
-        error=i0, error_step=i0, error_particle=i0, kernel=kernel,
+        status=i0, error_step=i0, error_particle=i0, kernel=kernel,
     )
 
 
@@ -208,10 +207,17 @@ def adaptive_step(ctx: StepContext, s: State):
     In the total-Lagrangian kernel the current gradient is grad_X Psi F^-1, so the internal
     stiffness grows at most as ||F^-1||^2 = 1 / sigma_min^2 and the critical step shrinks at most
     by sigma_min. With a rebuilt kernel the step is also scaled by the kernel's
-    ``step_factor`` (local stiffening after bond loss, ``kernel.stiffening_step_factor``).
+    ``step_factor`` (local stiffening after bond loss, ``kernel_update.stiffening_step_factor``).
     The step is not differentiated (stop_gradient): gradients flow at fixed steps.
     """
     return capped_step(ctx, s, stable_step(ctx, s))
+
+
+def end_reached(t, end_time, dtype):
+    """Whether the model clock t (s) has reached end_time (s), up to the rounding of the run's
+    precision (a float32 clock lands within a few ulps of a float64 end time); host or traced."""
+    tol = max(1e-9, 8 * float(jnp.finfo(dtype).eps))
+    return t >= end_time * (1 - tol)
 
 
 def capped_step(ctx: StepContext, s: State, dt_stable):
@@ -356,6 +362,9 @@ def make_step(model: Model):
         if model.tool:
             applied = applied + contact.force
         new, _ = advance(model, ctx, s, v_new, applied, dt, dt_v)
+        if model.tool:  # a particle beyond the mesh tool's margin got no force: flagged, never silent
+            unresolved = jnp.where(contact.overflow, CONTACT_UNRESOLVED, 0).astype(jnp.int32)
+            new = dataclasses.replace(new, status=new.status | unresolved)
         if model.adaptive_dt:  # past the end time: the step does nothing
             active = dt > 0
             new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, s)
@@ -418,7 +427,7 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
     rebased = kernel is not None and model.kernel.rebases
     shared = model.material == "johnson_cook" and model.plastic_stabilization == "shared_yield"
     if rebased:
-        # q = q_c + kappa (d - A d), kappa frozen over the interval (kernel.py). The carried part
+        # q = q_c + kappa (d - A d), kappa frozen over the interval (kernel_update.py). The carried part
         # turns with the particle (Hughes–Winget, as the stress); the interval's own part is
         # accumulated unrotated, so it stays parallel to d - A d
         q_c = jnp.einsum("nab,nb->na", rotation_matrix(d_omega), kernel.q_carried)
@@ -452,15 +461,15 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
     # first non-finite value -> error code (kept once set)
     bad_v = ~jnp.all(jnp.isfinite(v_new), axis=-1)
     bad_s = ~jnp.all(jnp.isfinite(sigma_new), axis=(-1, -2))
-    code = jnp.where(jnp.any(bad_v), NONFINITE_VELOCITY, jnp.where(jnp.any(bad_s), NONFINITE_STRESS, OK))
+    code = jnp.where(jnp.any(bad_v), NONFINITE_VELOCITY, 0) | jnp.where(jnp.any(bad_s), NONFINITE_STRESS, 0)
     where_bad = jnp.argmax(jnp.where(jnp.any(bad_v), bad_v, bad_s))
-    first = (s.error == OK) & (code != OK)
+    first = ((s.status & NONFINITE) == 0) & (code != 0)
     new = State(
         x=s.x + du, x_ref=s.x_ref, v=v_new, F=s.F + dF, sigma=sigma_new, q=q_new, history=history,
         time=s.time + dt, dt_prev=jnp.asarray(dt, s.time.dtype), step=s.step + 1,
         e_int=s.e_int + de_int.astype(jnp.float64), e_stab=s.e_stab + de_stab.astype(jnp.float64),
         w_ext=s.w_ext + dw_ext,
-        error=jnp.where(first, code, s.error).astype(jnp.int32),
+        status=(s.status | code).astype(jnp.int32),
         error_step=jnp.where(first, s.step, s.error_step).astype(jnp.int32),
         error_particle=jnp.where(first, where_bad, s.error_particle).astype(jnp.int32),
         kernel=kernel,
@@ -491,7 +500,7 @@ KERNEL_STEP_GROWTH = 1.05
 
 
 def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
-    """Kernel update / bond check at the end of an interval (``kernel.update``).
+    """Kernel update / bond check at the end of an interval (``kernel_update.update``).
 
     After every rebuild of a rebased kernel, and after new bond failures, the critical step is
     re-estimated by warm-started Lanczos steps on the new kernel: a kernel rebuilt in a
@@ -501,7 +510,7 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
     min(1, safety 2 / omega / dt) of the base step, but at most ``KERNEL_STEP_GROWTH`` times the
     previous factor: a fall of the step is followed at once, a rise slowly.
     """
-    ks, x_ref, F = kernel_update(model.kernel, ctx.kernel_params, s.kernel, s.x, s.x_ref, s.F, s.history)
+    ks, x_ref, F, overflow = kernel_update(model.kernel, ctx.kernel_params, s.kernel, s.x, s.x_ref, s.F, s.history)
     mu, lam = ctx.material.shear_modulus, ctx.material.lame_lambda
     q = jnp.where(ks.ops.weight[:, None] > 0, s.q, 0.0)  # no stabilization at inactive particles
     if model.kernel.rebases:
@@ -536,7 +545,7 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
         ks = jax.lax.cond(changed, estimate, lambda k: k, ks)
         ks = dataclasses.replace(ks, step_factor=jax.lax.stop_gradient(ks.step_factor),
                                  mode=jax.lax.stop_gradient(ks.mode))
-    return dataclasses.replace(s, kernel=ks, x_ref=x_ref, F=F, q=q)
+    return dataclasses.replace(s, kernel=ks, x_ref=x_ref, F=F, q=q, status=s.status | overflow)
 
 
 def _norm(y):

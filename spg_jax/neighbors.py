@@ -201,8 +201,8 @@ def _rank_sort(keys):
 
 
 @partial(jax.jit, static_argnames=("dims", "capacity", "cell_capacity", "shape"))
-def _search(y, x, a, origin, cell_size, *, dims, capacity, cell_capacity, shape):
-    """Body of the searches made by ``make_search`` (origin [3] and cell_size in m)."""
+def cell_list_search(y, x, a, origin, cell_size, *, dims, capacity, cell_capacity, shape):
+    """One cell-list search of the centres y in the points x, the body of ``make_search`` (origin [3] and cell_size in m; traced, so the grid may move)."""
     dtype = jnp.result_type(y, x, a)
     y, x, a = (jnp.asarray(v, dtype) for v in (y, x, a))
     m_pts, n_pts = y.shape[0], x.shape[0]
@@ -295,7 +295,7 @@ def make_search(grid: GridSpec, capacity: int, cell_capacity: int, shape: str = 
     cell = np.float64(grid.cell_size)
 
     def search(y, x, a) -> NeighborList:
-        return _search(y, x, a, origin, cell, dims=grid.dims, capacity=int(capacity),
+        return cell_list_search(y, x, a, origin, cell, dims=grid.dims, capacity=int(capacity),
                        cell_capacity=int(cell_capacity), shape=shape)
 
     return search

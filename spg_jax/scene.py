@@ -419,7 +419,7 @@ def load_scene(scene: str | Path | dict, overrides: list[str] | dict | None = No
         if not isinstance(presets, dict) or preset not in presets:
             available = sorted(presets) if isinstance(presets, dict) else []
             raise SceneError(f"preset {preset!r} not defined by this scene; available: {available}")
-        for key, value in _flatten(presets[preset]):
+        for key, value in flatten_keys(presets[preset]):
             apply_override(raw, key, value)
     items = overrides.items() if isinstance(overrides, dict) else (parse_override(o) for o in (overrides or []))
     for key, value in items:
@@ -452,11 +452,11 @@ def load_scene(scene: str | Path | dict, overrides: list[str] | dict | None = No
     return out
 
 
-def _flatten(d: dict, prefix: str = ""):
+def flatten_keys(d: dict, prefix: str = ""):
     for k, v in d.items():
         key = f"{prefix}{k}"
         if isinstance(v, dict) and key.split(".")[0] in SECTIONS:
-            yield from _flatten(v, key + ".")
+            yield from flatten_keys(v, key + ".")
         else:
             yield key, v
 

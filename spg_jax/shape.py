@@ -27,7 +27,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from .kernels import window_and_gradient
+from .window import window_and_gradient
 
 # Shepard fallback below this reciprocal condition of the normalized moment matrix. Intact
 # lattices sit far above it (regular 0.034, DX = 1.2: 6e-3, 30 % jitter: 5e-3); after bond

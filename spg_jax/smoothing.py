@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .kernels import window
+from .window import window
 from .shape import Ell, SlotTranspose, shape_functions
 
 
@@ -124,7 +124,7 @@ def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: 
     nodal spacing (m); idx, mask: [N, K] gather lists; slot, slot_mask: [N, KT] their transpose;
     m_interior: [3] dimensionless interior per-axis second moment of Psi for unit spacing;
     guard: [N] bool or None, particles that lost bonds (``shape.GRADIENT_MAX`` fallback);
-    bond: [N, K] or None, bond weights of graded failure (``kernel``).
+    bond: [N, K] or None, bond weights of graded failure (``kernel_update``).
     """
     phi, dphi, degenerate, _ = shape_functions(d, a[idx], mask, ispline, guard=guard, bond=bond)
     phi = jnp.where(mask, phi, 0.0)

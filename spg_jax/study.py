@@ -2,9 +2,9 @@
 
 Every combination of the varied scene fields is set up; combinations that differ only in
 values (material, contact or failure parameters: same particles, capacities and static settings)
-run as one ``vmap``-ed batch (``simulate.run_batch``: one compile, all members advance together,
+run as one ``vmap``-ed batch (``runner.run_batch``: one compile, all members advance together,
 which amortizes the per-step overhead that dominates small scenes on a CPU), the others one after
-the other (``simulate.run``). A run that stops (``SimulationError``) is recorded with its message
+the other (``runner.run``). A run that stops (``SimulationError``) is recorded with its message
 and the study goes on. Outputs in the study folder:
 
 * ``study.csv``: one row per run: the varied values, status, wall and compile time (s), and the
@@ -112,10 +112,12 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
     (name, path or dict) with ``preset`` and ``overrides`` (--set items) applied first.
 
     batch: run the combinations as one ``vmap``-ed batch when they differ only in values (same
-    particles, kernel capacities and static settings: ``simulate.batchable``), else one by one.
+    particles, kernel capacities and static settings: ``runner.batchable``), else one by one.
     A batch whose kernel capacity overflows is rerun one by one (``run`` regrows capacities)."""
-    from .io import write_summary
-    from .simulate import BatchUnavailable, RunWarning, SimulationError, batchable, run, run_batch, setup
+    from .output import write_summary
+    from .runner import BatchUnavailable, SimulationError, batchable, run, run_batch
+    from .summary import RunWarning
+    from .problem import setup
 
     if not varies:
         raise SceneError("a study needs at least one --vary FIELD=V1,V2,...")
@@ -226,7 +228,7 @@ def write_table(path, rows) -> Path:
 
 def plot_study(study: Study) -> list[Path]:
     """One PNG per output with every completed run's curve overlaid."""
-    from .io import plot_history
+    from .output import plot_history
 
     paths = []
     scale, xlabel = (1e3, "tool travel [mm]") if study.abscissa == "tool_travel_m" else (1.0, "time [s]")

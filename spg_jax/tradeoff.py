@@ -138,9 +138,11 @@ PLANS = {p.scene: p for p in (TAYLOR, BAR_WAVE, DRILLING)}
 def _point_main(spec: dict) -> int:
     """Run one point and write ``result.json`` (run in a fresh process by ``run_point``)."""
     from .analysis import ANALYSES
-    from .io import write_summary
+    from .output import write_summary
     from .scene import SceneError
-    from .simulate import RunWarning, SimulationError, run, setup
+    from .summary import RunWarning
+    from .runner import SimulationError, run
+    from .problem import setup
 
     out = Path(spec["out"])
     out.mkdir(parents=True, exist_ok=True)
@@ -195,7 +197,7 @@ def run_point(plan: Plan, point: Point, out_root: Path, force: bool = False) -> 
 def _curve_error(out_root: Path, plan: Plan, name: str, column: str) -> float:
     """RMS of (point - reference) of a filtered drilling curve on the reference's travel grid,
     over the reference's peak (NaN if either history is missing)."""
-    from .io import read_history_csv
+    from .output import read_history_csv
 
     ref_path = out_root / plan.scene / plan.reference.name / "history.csv"
     pt_path = out_root / plan.scene / name / "history.csv"
@@ -359,7 +361,7 @@ def write_report(plan: Plan, rows: list[dict], rec: dict, orders: dict, folder: 
     """tradeoff.csv, tradeoff.md (tables, orders, recommendations) and pareto.png."""
     import csv
 
-    from .io import device_description
+    from .output import device_description
 
     folder.mkdir(parents=True, exist_ok=True)
     err_keys = sorted({k for r in rows for k in r["errors"]})

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spg_jax.particles import box_mesh, jitter, particles_from_mesh
-from spg_jax.simulate import kernel_operators, _build_operators_jit
+from spg_jax.problem import kernel_operators, _build_operators_jit
 from spg_jax.smoothing import interior_second_moment
 
 

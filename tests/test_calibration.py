@@ -17,7 +17,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spg_jax import simulate
 from spg_jax.calibration import (
     CalibrationError, JobError, calibrate, checkpointed_scan, choose_mode, load_job, make_objective, read_curve_csv,
     read_log,
@@ -364,14 +363,18 @@ def test_identifiability_flags_a_product_pair_and_a_dead_parameter(tmp_path):
 
 
 def test_standard_errors_of_a_linear_model():
-    """Least squares r = J z - y: SE = sqrt(σ² diag((JᵀJ)⁻¹)) x span, σ² = |r|² / (M - P)."""
+    """Least squares r = J z - y: the independent-residual SE = sqrt(σ² diag((JᵀJ)⁻¹)) x span,
+    σ² = |r|² / (M - P); for white residuals the correlation-aware SE is not materially below it
+    (its floor is the white-noise variance of the term, estimated with the fit's projection: 1 %)."""
     rng = np.random.default_rng(5)
     jac = rng.standard_normal((50, 2))
     res = rng.standard_normal(50) * 0.1
     rep = identifiability.analyze(jac, res, ("x", "y"), (0.0, 1.0), (2.0, 5.0))
     s2 = res @ res / 48
     cov = s2 * np.linalg.inv(jac.T @ jac)
-    np.testing.assert_allclose(list(rep["standard_error"].values()), np.sqrt(np.diag(cov)) * [2.0, 4.0], rtol=1e-10)
+    naive = np.sqrt(np.diag(cov)) * [2.0, 4.0]
+    np.testing.assert_allclose(list(rep["standard_error_independent"].values()), naive, rtol=1e-10)
+    assert np.all(np.array(list(rep["standard_error"].values())) >= 0.99 * naive)
     assert rep["correlation"][0][1] == pytest.approx(cov[0, 1] / np.sqrt(cov[0, 0] * cov[1, 1]), rel=1e-10)
     assert rep["flags"]["correlated_pairs"] == []
 
@@ -481,8 +484,7 @@ def test_cli_runs_a_job_file_with_a_forward_hook(folder, job_file, capsys):
     assert all(abs(fit["fitted"][k] / TRUE[k] - 1) < 0.02 for k in TRUE)
 
 
-def test_cli_without_a_simulator_forward_says_so(job_file, capsys, monkeypatch):
-    monkeypatch.delattr(simulate, "make_forward", raising=False)
+def test_cli_without_a_simulator_forward_says_so(job_file, capsys):
     assert calib_cli.main(_parse(["calibrate", str(job_file), "--quiet"])) == 2
     err = capsys.readouterr().err
-    assert "has no calibration forward model yet" in err and "spg_jax.simulate.make_forward(job)" in err
+    assert "has no calibration forward model yet" in err and "calibrate(job, forward, out_dir)" in err

@@ -2,11 +2,11 @@
 
 Default suite (float64, conftest):
 
-* issue 5: d(mean torque)/d(COF) and d(mean thrust)/d(yield A) of a short drilling run (the
+* d(mean torque)/d(COF) and d(mean thrust)/d(yield A) of a short drilling run (the
   quick preset, tip started just clear of the plate's particles, 0.3 mm of travel, 210 fixed
   steps in 7 Eulerian kernel intervals with bond checks) in forward mode, against central
   finite differences;
-* issue 6: the gradient of a calibration loss (thrust and torque, mse) with respect to A and
+* the gradient of a calibration loss (thrust and torque, mse) with respect to A and
   COF through ``calibrate``'s compiled gradient in forward and in reverse mode (checkpointed
   scan), against central differences, and the two modes against each other; on the tiny
   clamped plate of ``test_tool_step`` (243 particles, 390 steps: the reverse compile of the
@@ -14,10 +14,15 @@ Default suite (float64, conftest):
 * the time abscissa (physical time of a sped-up run), the refusal of unfittable fields and
   the job checks of ``make_forward``.
 
+Default suite, one forward model: the forward's records equal ``runner.run``'s history step
+for step (short drilling run: adaptive steps, kernel rebuilds, bond checks, contact), and a
+whole fit on the small plate recovers A and COF from 30 % off.
+
 Slow (``-m slow``): the drilling loss gradient in both modes, and the recovery of A and COF
-from 30 % off on the data set ``calibration/drilling_quick_synthetic`` (noise-free within 2 %,
-5 % noise within 5 %, <= 30 iterations). ``SPG_CALIB_DATASET=DIR`` runs the recovery on another
-folder written by that data set's ``generate.py`` (e.g. a shorter variant).
+from 30 % off on the data set ``calibration/drilling_quick`` (the built-in scene over the whole
+plunge; noise-free within 2 %, 5 % noise within 5 %, <= 30 iterations), whose targets are
+regenerated when stale. ``SPG_CALIB_DATASET=DIR`` runs the recovery on another folder with a
+``generate.py`` of the same form.
 
 Compiled functions are shared through module-scoped fixtures (one set-up and one compile per
 forward and mode).
@@ -43,7 +48,7 @@ from spg_jax.scene import load_scene
 from spg_jax.scenes import square_plate
 
 REPO = Path(__file__).resolve().parents[1]
-DATASET = Path(os.environ.get("SPG_CALIB_DATASET", REPO / "calibration" / "drilling_quick_synthetic"))
+DATASET = Path(os.environ.get("SPG_CALIB_DATASET", REPO / "calibration" / "drilling_quick"))
 
 TRUE = {"material.A": 205.0e6, "tool.COF": 0.2}
 START = {"material.A": 266.5e6, "tool.COF": 0.14}        # +30 %, -30 %
@@ -74,12 +79,13 @@ def theta(values):
 
 # Short drilling run: the quick preset with the settings the test relies on pinned (the preset
 # is being tuned), on the 12 x 12 mm plate clamped on its lateral faces that the scene had before
-# it became the whole disk (the data set's geometry, calibration/drilling_quick_synthetic). The
+# it became the whole disk (the data set's geometry, calibration/drilling_quick). The
 # plate is a box lattice with a particle on the tool axis; the
 # test moves the axis half a spacing off it in x and y, between four top particles at r =
 # 0.354 mm (so friction makes torque), and starts the 90° tip cone 0.32 mm below the top face:
 # clear of them by 0.034 mm of travel. The run stops at 0.3 mm: 210 steps of 1.07 us (model
-# time), 7 Eulerian kernel intervals with bond checks.
+# time at the base step, more as the adaptive step shrinks), Eulerian kernel intervals of 30
+# steps with bond checks.
 DRILL_FEED = 1.6667e-3  # m/s, the scene's tool.feed
 DRILL_OVERRIDES = {
     "geometry.spacing": 0.5e-3, "time.time_scale": 800.0, "time.mass_scaling_dt": 1.2e-6, "spg.SMSTEP": 30,
@@ -170,7 +176,7 @@ def plate_target(folder, plate):
     return c
 
 
-# ----------------------------------------------------------------------------- issue 5
+# ----------------------------------------------------------------------------- drilling gradients
 
 
 # slow (about 100 s: forward and reverse compiles of the drilling run); default-suite time. The torque/COF
@@ -179,8 +185,8 @@ def plate_target(folder, plate):
 def test_drilling_torque_and_thrust_gradients_match_finite_differences(drill):
     """d(mean torque)/d(COF) and d(mean thrust)/d(A) of the short drilling run, forward mode."""
     fwd, f = drill
-    assert fwd.n_steps == 210 and fwd.unit_steps == 30 and fwd.model.kernel.idam == 1
-    assert not fwd.model.adaptive_dt  # the forward runs at the set-up's fixed step
+    assert fwd.unit_steps == 30 and fwd.model.kernel.idam == 1
+    assert fwd.model.adaptive_dt  # the forward adapts its step as spg-jax run does (not differentiated)
 
     def means(curves):
         return jnp.stack([jnp.mean(curves["thrust"][1]), jnp.mean(curves["torque"][1])])
@@ -214,7 +220,7 @@ def test_drilling_torque_and_thrust_gradients_match_finite_differences(drill):
     np.testing.assert_allclose(dmu[0], float(fd_mu[0]), rtol=1e-3)
 
 
-# ----------------------------------------------------------------------------- issue 6
+# ----------------------------------------------------------------------------- loss gradients
 
 
 @pytest.fixture(scope="module")
@@ -260,7 +266,8 @@ def test_time_abscissa_is_physical_time(plate, plate_target):
     by_time = SimulatorForward(fwd.problem, fwd.parameters, "time", fwd.curves)
     c = jax.jit(by_time)(theta(TRUE))
     t, x = np.asarray(c["thrust"][0]), np.asarray(plate_target["thrust"][0])
-    np.testing.assert_allclose(t, np.arange(fwd.n_steps) * fwd.dt * PLATE_TS, rtol=1e-12, atol=1e-18)
+    assert not fwd.model.adaptive_dt  # a total-Lagrangian kernel without failure: fixed steps
+    np.testing.assert_allclose(t, np.arange(fwd.n_steps) * fwd.problem.dt * PLATE_TS, rtol=1e-12, atol=1e-18)
     np.testing.assert_allclose(x, PLATE_FEED * t, rtol=1e-12, atol=1e-18)
     np.testing.assert_array_equal(np.asarray(c["torque"][1]), np.asarray(plate_target["torque"][1]))
     assert t[-1] == pytest.approx(1.28e-4, rel=0.01)  # the scene's end_time is physical
@@ -316,8 +323,7 @@ def test_job_abscissa_and_curve_checks(folder):
         make_forward(load_job(unknown, folder=folder))
 
 
-def test_cli_hook_uses_the_simulator_forward_for_scene_files(folder, monkeypatch):
-    monkeypatch.delattr("spg_jax.simulate.make_forward", raising=False)
+def test_cli_uses_the_simulator_forward_for_scene_files(folder):
     job = load_job(dummy_job(folder, [{"name": "spg.DX", "start": 1.6, "lower": 1.2, "upper": 2.0}]), folder=folder)
     with pytest.raises(JobError, match="'spg.DX' cannot be fitted"):  # reached calibration.forward
         calib_cli.default_make_forward(job)
@@ -330,7 +336,7 @@ def test_cli_hook_uses_the_simulator_forward_for_scene_files(folder, monkeypatch
 
 @pytest.mark.slow
 def test_drilling_loss_gradient_forward_and_reverse_match_finite_differences(drill, tmp_path):
-    """Issue 6 on the short drilling run (kernel intervals under the checkpointed scan)."""
+    """The loss gradient on the short drilling run (kernel intervals under the checkpointed scan)."""
     fwd, f = drill
     c = f(theta(TRUE))
     x, thrust = (np.asarray(a) for a in c["thrust"])
@@ -358,32 +364,44 @@ def test_drilling_loss_gradient_forward_and_reverse_match_finite_differences(dri
     assert float(v_r) == pytest.approx(float(v_f), rel=1e-12)
 
 
-def _dataset_scene_unchanged():
-    """The data set's scene (preset + job overrides, validated) is the one it was generated on."""
-    raw = tomllib.loads((DATASET / "job.toml").read_text())
-    saved = json.loads((DATASET / "scene.json").read_text())
-    now = load_scene(raw["scene"], raw.get("overrides", {}), raw.get("preset") or None)
-    return saved == json.loads(json.dumps({k: v for k, v in now.items() if k != "preset"}))
+def _generator():
+    """The data set's generate.py as a module (it is a script, not part of the package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("drilling_quick_generate", DATASET / "generate.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 @pytest.fixture(scope="module")
-def dataset_forward():
-    if not _dataset_scene_unchanged():
-        pytest.skip(f"the scene of {DATASET} changed since its targets were generated: run its generate.py")
-    job = load_job(DATASET / "job.toml")
+def dataset_forward(tmp_path_factory):
+    """(job, forward) of the data set; its targets are regenerated (into a temporary folder, with
+    the data set's own generate.py) when the scene or the package's source changed since they
+    were written: a stale data set is never fitted and never skipped."""
+    gen = _generator()
+    folder = DATASET
+    saved = DATASET / "fingerprint.json"
+    if not saved.is_file() or json.loads(saved.read_text()) != gen.fingerprint(gen.OVERRIDES):
+        folder = tmp_path_factory.mktemp("drilling_quick")
+        t0 = time.perf_counter()
+        assert gen.main(["--out", str(folder)]) == 0
+        print(f"targets of {DATASET.name} regenerated in {folder} ({time.perf_counter() - t0:.0f} s): the scene or the "
+              f"source changed since they were written")
+    job = load_job(folder / "job.toml")
     t0 = time.perf_counter()
     fwd = make_forward(job)
     print(f"{fwd}: set-up and start check {time.perf_counter() - t0:.1f} s")
-    return job, fwd
+    return job, fwd, folder
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("target, tolerance", [("target.csv", 0.02), ("target_noise5.csv", 0.05)])
 def test_recovery_of_yield_and_friction_from_30_percent_off(dataset_forward, target, tolerance):
-    job, fwd = dataset_forward
-    raw = tomllib.loads((DATASET / "job.toml").read_text())
+    job, fwd, folder = dataset_forward
+    raw = tomllib.loads((folder / "job.toml").read_text())
     raw["target"][0]["file"] = target
-    job = load_job(raw, folder=DATASET)
+    job = load_job(raw, folder=folder)
     t0 = time.perf_counter()
     res = calibrate(job, fwd, progress=True, report_identifiability=False)
     errors = {n: res.params[n] / TRUE[n] - 1 for n in TRUE}
@@ -392,3 +410,52 @@ def test_recovery_of_yield_and_friction_from_30_percent_off(dataset_forward, tar
     assert all(abs(res.start[n] / TRUE[n] - 1) > 0.29 for n in TRUE)  # started 30 % off
     assert res.iterations <= 30
     assert all(abs(e) < tolerance for e in errors.values()), errors
+
+
+# ----------------------------------------------------------------------------- one forward model
+
+
+def test_forward_gives_the_run_history_step_for_step(drill):
+    """The forward drives the run's own chunk function: the short drilling run (adaptive steps,
+    Eulerian kernel rebuilds, bond checks, tool contact) through ``spg-jax run``'s runner and
+    through the calibration forward gives the same thrust and torque at the same travel, step
+    for step, to 1e-12 (float64; the two compile the same step in different scans, so they may
+    differ by round-off only)."""
+    from spg_jax.problem import setup
+    from spg_jax.runner import run
+
+    fwd, f = drill
+    assert fwd.model.adaptive_dt and fwd.model.kernel.idam == 1 and fwd.unit_steps == 30
+    problem = setup("drilling", {**DRILL_OVERRIDES, "material.A": TRUE["material.A"], "tool.FS": TRUE["tool.COF"],
+                                 "tool.FD": TRUE["tool.COF"]}, "quick")
+    hist = run(problem, progress=False, write_frames=False).history
+    state, rec = jax.jit(fwd.run)(theta(TRUE))
+    moved = np.asarray(fwd.genuine(rec))
+    n = int(moved.sum())
+    assert n == hist["step"].size and moved[:n].all() and not moved[n:].any()
+    for key in ("tool_travel_m", "thrust_N", "torque_Nm", "model_time_s" if "model_time_s" in hist else "time_s"):
+        ref = hist[key] if key != "model_time_s" else hist["model_time_s"]
+        got = np.asarray(rec["time_s" if key == "model_time_s" else key])[:n]
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max(), err_msg=key)
+    dt = np.diff(np.concatenate([[0.0], hist["model_time_s"]]))[:-1]
+    assert dt.max() / dt.min() > 1.01  # the steps did adapt
+    c = f(theta(TRUE))
+    x, y = (np.asarray(a) for a in c["thrust"])
+    assert np.all(np.diff(x) > 0) and np.all(np.isfinite(y))
+    np.testing.assert_array_equal(y[n:], y[n - 1])  # past the end the curve holds its last value
+
+
+def test_small_recovery_of_yield_and_friction_from_30_percent_off(folder, plate, plate_target):
+    """The whole fit in the default suite, on the small plate (243 particles, 390 steps): from
+    30 % off, L-BFGS with forward-mode gradients recovers A and COF of the noise-free targets
+    within 1 % in at most 30 iterations. A wrong gradient sends L-BFGS's line search astray
+    and a broken optimizer does not move: either fails this test. 1 %: the targets are the
+    forward's own curves, so the optimum is exact; the fit stops on its ftol (1e-10 relative
+    loss change) or gradient tolerance well inside it."""
+    fwd, _ = plate
+    job = load_job(plate_job(folder), folder=folder)
+    res = calibrate(job, fwd, progress=False, report_identifiability=False)
+    errors = {n: res.params[n] / TRUE[n] - 1 for n in TRUE}
+    assert all(abs(res.start[n] / TRUE[n] - 1) > 0.29 for n in TRUE)
+    assert res.iterations <= 30 and res.loss < 1e-3 * res.initial_loss
+    assert all(abs(e) < 0.01 for e in errors.values()), errors

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from spg_jax.cli import main
-from spg_jax.io import read_history_csv
+from spg_jax.output import read_history_csv
 from spg_jax.scene import describe
 
 END_TIME = 2.0e-6  # s: a few steps of bar_wave

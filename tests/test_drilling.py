@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from spg_jax.cli import main
-from spg_jax.io import read_history_csv
-from spg_jax.simulate import setup
+from spg_jax.output import read_history_csv
+from spg_jax.problem import setup
 
 FEED = 100e-3 / 60  # m/s, the scene's physical plunge speed
 
@@ -43,7 +43,7 @@ def cli_run(out, *extra):
     return json.loads((out / "summary.json").read_text()), read_history_csv(out / "history.csv")
 
 
-@pytest.mark.filterwarnings("ignore::spg_jax.simulate.ScalingWarning")  # the first-contact transient
+@pytest.mark.filterwarnings("ignore::spg_jax.summary.ScalingWarning")  # the first-contact transient
 def test_first_contact_outputs(tmp_path_factory):
     """0.35 mm of travel (the tip 0.25 mm into the plate): every output the issue names."""
     out = tmp_path_factory.mktemp("drill_short")

@@ -28,9 +28,11 @@ import pytest
 
 from spg_jax.integrate import advance, init_state, run_chunk
 from spg_jax.scene import SceneError, load_scene
-from spg_jax.simulate import (RunMonitor, RunResult, ScalingWarning, SimulationError, check_tool_speed,
-                              separated_particles,
-                              initial_state, make_context, material_params, run, setup, tool_sweep_per_step)
+from spg_jax.problem import (check_tool_speed, initial_state, make_context, material_params, setup,
+                             tool_sweep_per_step)
+from spg_jax.runner import RunMonitor, RunResult, SimulationError, run
+from spg_jax.status import CONTACT_UNRESOLVED
+from spg_jax.summary import ScalingWarning, separated_particles
 from spg_fixtures import assembled_stiffness, lam_mu
 
 H = 1.0e-3  # m, lattice spacing of the block
@@ -343,7 +345,7 @@ def test_ten_turns_of_rigid_rotation_make_no_stress():
     # after whole turns the body is back where it started and F is back to the identity
     assert float(jnp.abs(s0.x - X).max()) < 1e-9 * H
     assert float(jnp.abs(s0.F - jnp.eye(3)).max()) < 1e-9
-    assert int(s0.error) == 0 and int(s_pre.error) == 0
+    assert int(s0.status) == 0 and int(s_pre.status) == 0
 
 
 # ----------------------------------------------------------------------------- bond failure
@@ -445,7 +447,7 @@ def test_mesh_tool_counts_its_rim_speed(tmp_path):
     path = tmp_path / "drill.stl"
     meshio.write_points_cells(path, pts, [("triangle", tris)])
     scene = drill_block(feed=0.0, **{"tool.shape": "mesh", "tool.path": str(path), "tool.rpm": 1.0})
-    from spg_jax.simulate import tool_fields
+    from spg_jax.problem import tool_fields
 
     ctx = tool_fields(scene, jnp.float64)
     r_max = float(np.sqrt(pts[:, 0] ** 2 + pts[:, 1] ** 2).max())  # the collar, 5 mm
@@ -611,7 +613,7 @@ def test_taylor_bar_fragment_at_dx_1_8_is_reported():
     of their kernel neighbours from about 25 us. The separation check reports either as a
     SeparationWarning and in the summary. The scene's shared-yield stabilization keeps this bar
     together (docs/benchmarks.md)."""
-    from spg_jax.simulate import SeparationWarning
+    from spg_jax.summary import SeparationWarning
 
     problem = setup("taylor_bar", preset="quick",
                     overrides={"spg.DX": 1.8, "spg.DY": 1.8, "spg.DZ": 1.8, "output.frames": 16,
@@ -620,3 +622,33 @@ def test_taylor_bar_fragment_at_dx_1_8_is_reported():
         res = run(problem, progress=False, write_frames=False)
     assert res.summary["separated_particles"] >= 1
     print(f"\n[extremes] Taylor bar DX 1.8: {w[0].message}")
+
+
+def test_mesh_tool_deeper_than_its_margin_stops_with_the_cause(tmp_path):
+    """A mesh tool evaluates contact only within tool.margin of its surface: a particle deeper
+    inside gets no force. That is never silent: the status word's contact bit stops the run
+    after the chunk, naming the cause and the field to change (a parametric drill has no
+    margin, so the same plunge with it runs)."""
+    import meshio
+
+    from spg_jax.contact import FrictionDrill
+
+    pts, tris = FrictionDrill().surface_mesh(n_theta=32)
+    path = tmp_path / "drill.stl"
+    meshio.write_points_cells(path, pts, [("triangle", tris)])
+    # the tip starts 3 mm deep in the block, where the cone is wider than the lattice spacing
+    deep = {"tool.origin": [2.5 * H, 2.5 * H, 2.0 * H], "time.end_time": 2.0e-7}
+    scene = drill_block(feed=0.0, **{"tool.shape": "mesh", "tool.path": str(path), "tool.margin": 0.1 * H, **deep})
+    with pytest.raises(SimulationError, match=r"deeper into the mesh tool than tool\.margin.*raise tool\.margin"):
+        run(setup(scene), progress=False, write_frames=False)
+
+    def first_step_status(scene):
+        problem = setup(scene)
+        params = material_params(problem.scene, problem.dtype)
+        state = initial_state(problem, params, jnp.zeros((problem.n, 3)))
+        return int(run_chunk(problem.model, make_context(problem, params), state, 1)[0].status)
+
+    assert first_step_status(scene) & CONTACT_UNRESOLVED
+    # a margin deeper than the plunge resolves every particle: no bit
+    wide = drill_block(feed=0.0, **{"tool.shape": "mesh", "tool.path": str(path), "tool.margin": 4.0 * H, **deep})
+    assert first_step_status(wide) == 0

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from spg_jax.integrate import run_chunk
-from spg_jax.simulate import initial_state, make_context, material_params, setup
+from spg_jax.problem import initial_state, make_context, material_params, setup
 from test_tool_step import plate
 
 H = 1.0e-3
@@ -75,7 +75,7 @@ def test_gradient_through_graded_bond_failure_matches_finite_differences():
     with fading bonds inside the scan. The failure quantity is differentiated, so A also acts
     through the bond weights; the check asserts that it does (weights strictly inside (0, 1)).
     Forward mode (jvp), whose primal output also gives the finite differences: one compile."""
-    from test_kernel import block
+    from test_kernel_update import block
     geometry = {"shape": "box", "lo": [0.0, 0.0, 0.0], "hi": [3 * H, 3 * H, 3 * H], "spacing": H}
     problem = fixed_steps(setup(block(geometry=geometry, spg={"total_lagrangian": True, "SMSTEP": 5, "FS": 0.02,
                                                               "failure_band": 1.0})))

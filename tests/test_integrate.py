@@ -9,14 +9,15 @@ import pytest
 from spg_jax.analysis import bar_wave
 from spg_jax.integrate import Model, advance, init_state, make_step
 from spg_jax.scene import SceneError, load_scene
-from spg_jax.simulate import SimulationError, make_context, material_params, run, setup, simulate
+from spg_jax.runner import SimulationError, run, simulate
+from spg_jax.problem import make_context, material_params, setup
 from spg_fixtures import assembled_stiffness, lam_mu
 
 BLOCK = {
     "name": "block",
     "geometry": {"shape": "box", "lo": [0.0, 0.0, 0.0], "hi": [0.005, 0.005, 0.005], "spacing": 0.001},
     "material": {"model": "elastic", "density": 7800.0, "E": 2.0e11, "nu": 0.3},
-    "spg": {"total_lagrangian": True},  # kernel updates are tested in test_kernel.py
+    "spg": {"total_lagrangian": True},  # kernel updates are tested in test_kernel_update.py
     "time": {"end_time": 2.0e-6},
     "output": {"frames": 2},
 }
@@ -483,7 +484,7 @@ def test_float32_clock_reaches_the_end_time():
 
     import numpy as np
 
-    from spg_jax.simulate import _reached
+    from spg_jax.runner import _reached
 
     f32 = SimpleNamespace(end_time=80e-6, dtype=np.float32)
     clock = float(np.float32(0.0) + np.sum(np.full(648, np.float32(80e-6 / 648)), dtype=np.float32))

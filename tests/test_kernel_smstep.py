@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from spg_jax.integrate import make_step, update_kernel
-from spg_jax.simulate import initial_state, initial_velocity, make_context, material_params, run, setup
+from spg_jax.problem import initial_state, initial_velocity, make_context, material_params, setup
+from spg_jax.runner import run
 
 VELOCITY = 20.0  # m/s
 
@@ -152,7 +153,7 @@ def test_smstep_1_and_15_agree_at_small_strain():
     update = jax.jit(update_kernel, static_argnums=0).lower(model, ctx, state0).compile(compiler_options=FAST_COMPILE)
     (c1, s1), (c15, s15) = (drive(ctx, state0, m, step, update) for m in (1, 15))
     for s in (s1, s15):
-        assert int(s.error) == 0 and int(s.kernel.overflow) == 0
+        assert int(s.status) == 0
         assert np.all(np.isfinite(np.asarray(s.x)))
     assert float(s15.history["eps_p"].max()) > 0.05  # plastic, not just elastic
     rms, peak = differences(c1, c15)

@@ -17,7 +17,8 @@ from spg_jax.fracture import (SEPARATION_FRACTION, bond_graph, notched_tension_s
                               pieces)
 from spg_jax.particles import read_mesh
 from spg_jax.integrate import run_chunk
-from spg_jax.simulate import initial_state, initial_velocity, make_context, material_params, run, setup
+from spg_jax.problem import initial_state, initial_velocity, make_context, material_params, setup
+from spg_jax.runner import run
 
 
 @lru_cache(maxsize=None)

@@ -14,7 +14,8 @@ from spg_jax.particles import box_mesh
 from spg_jax.scene import (
     LISTS, SECTIONS, TOP, SceneError, apply_override, describe, load_scene, parse_override, validate,
 )
-from spg_jax.simulate import run, setup
+from spg_jax.runner import run
+from spg_jax.problem import setup
 from spg_fixtures import with_sections
 
 H = 1.0e-3  # m, lattice spacing of the tiny box
@@ -477,7 +478,7 @@ def test_wall_penalty_stability_rule_and_kinematic_method():
 def test_taylor_bar_particles_carry_the_cylinders_mass():
     """geometry.curved_volume (the Taylor scene's): the particles' volume is pi R^2 L, not the
     inscribed polygon's (2.5 % less at the quick preset's 16 rim nodes)."""
-    from spg_jax.simulate import build_particles
+    from spg_jax.problem import build_particles
 
     scene = load_scene("taylor_bar", preset="quick")
     assert scene["geometry"]["curved_volume"] is True

@@ -79,7 +79,7 @@ def test_window_gradient_matches_autodiff():
     ISPLINE, inside and outside the support."""
     import jax
 
-    from spg_jax.kernels import window, window_and_gradient
+    from spg_jax.window import window, window_and_gradient
 
     d = jnp.asarray(np.random.default_rng(5).uniform(-2.0, 2.0, (500, 3)))
     a = jnp.asarray([1.6, 1.5, 1.7])
@@ -235,7 +235,7 @@ def test_coplanar_neighbours_fall_back_to_shepard_and_stay_finite():
     """
     import jax.numpy as jnp
 
-    from spg_jax.simulate import kernel_operators
+    from spg_jax.problem import kernel_operators
 
     g = np.arange(5, dtype=float)
     X = np.stack(np.meshgrid(g, g, [0.0], indexing="ij"), -1).reshape(-1, 3)

@@ -59,7 +59,8 @@ def test_yield_study_thrust_grows_with_the_yield_stress(tmp_path):
 
 
 def test_shape_changing_variations_run_one_by_one():
-    from spg_jax.simulate import batchable, setup
+    from spg_jax.runner import batchable
+    from spg_jax.problem import setup
     problems = [setup(plate(), overrides=[f"geometry.spacing={h}"]) for h in (0.5e-3, 1.0e-3)]
     assert "particle count" in batchable(problems)
 

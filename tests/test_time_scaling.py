@@ -9,7 +9,9 @@ import pytest
 
 from spg_jax.integrate import make_step
 from spg_jax.scene import SceneError
-from spg_jax.simulate import ScalingWarning, _scaling_check, make_context, material_params, run, setup
+from spg_jax.summary import ScalingWarning, _scaling_check
+from spg_jax.problem import make_context, material_params, setup
+from spg_jax.runner import run
 from test_tool_step import plate
 
 FEED, RPM, END = 1.25, 7500.0, 4.0e-4  # physical process of the scaled plate (m/s, 1/min, s)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from spg_jax.scene import SceneError, load_scene
-from spg_jax.simulate import run, setup
+from spg_jax.runner import run
+from spg_jax.problem import setup
 
 H = 0.5e-3  # m, lattice spacing
 
@@ -69,7 +70,7 @@ def test_a_fall_of_the_adaptive_step_leaves_the_contact_force_unchanged():
     import jax.numpy as jnp
 
     from spg_jax.integrate import make_step, stable_step
-    from spg_jax.simulate import make_context, material_params
+    from spg_jax.problem import make_context, material_params
 
     problem, res = pressed(0.0)
     ctx = make_context(problem, material_params(problem.scene, problem.dtype))

@@ -7,10 +7,8 @@ TOML spec, see ``job``) so that the curves of ``forward`` match the targets:
   {scene field path: SI scalar} returning {curve name: (abscissa [T], values [T])} in SI units
   (e.g. thrust in N and torque in N m against tool travel in m or time in s). For spg-jax
   scenes ``forward.make_forward(job) -> forward`` provides it (thrust, torque and probes against
-  tool travel or physical time; the command line takes ``spg_jax.simulate.make_forward``
-  instead where the simulator defines one); for reverse-mode gradients a forward should scan
-  its steps with
-  ``checkpointed_scan(step, carry, n_steps, job.gradient.segment or None)``.
+  tool travel or physical time); for reverse-mode gradients a forward of your own should scan
+  its steps with ``checkpointed_scan(step, carry, n_steps, job.gradient.segment or None)``.
 * losses (``loss``), gradient modes and the checkpointed scan (``gradients``), the optimizer
   loop with its resumable log (``optimize``), the identifiability report (``identifiability``),
   the ``spg-jax calibrate`` subcommand (``cli``), the simulator's forward model (``forward``).

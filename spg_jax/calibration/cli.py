@@ -1,10 +1,8 @@
 """``spg-jax calibrate JOB.toml --out DIR``: argument parsing and the hook to the simulator.
 
 Wire into ``spg_jax/cli.py`` with ``calibration.cli.add_parser(sub)``; the subcommand calls
-``main(args)``. The forward model comes from ``make_forward(job) -> forward``; by default
-(``default_make_forward``) ``spg_jax.simulate.make_forward`` where the simulator defines one,
-else ``spg_jax.calibration.forward.make_forward`` (any spg-jax scene: built-in name or .toml
-file), with a clear message when the job's scene is neither. Exit codes: 0 fitted (converged or
+``main(args)``. The forward model is ``spg_jax.calibration.forward.make_forward(job)`` (any
+spg-jax scene: built-in name or .toml file), with a clear message when the job's scene is none. Exit codes: 0 fitted (converged or
 max_iter), 2 bad job or no forward model, 3 the fit failed (non-finite loss, unusable forward
 output or log).
 """
@@ -21,26 +19,20 @@ class ForwardNotAvailable(NotImplementedError):
 
 
 def default_make_forward(job):
-    """The forward model of ``job``: ``spg_jax.simulate.make_forward(job)`` where the simulator
-    defines one (a hook for scene-specific models), else ``calibration.forward.make_forward(job)``
-    for spg-jax scenes. ForwardNotAvailable when the job's scene is no spg-jax scene (neither a
-    built-in scene name nor a scene file); JobError for a job the forward cannot run."""
-    from .. import simulate
+    """The forward model of ``job``: ``calibration.forward.make_forward(job)``.
+    ForwardNotAvailable when the job's scene is no spg-jax scene (neither a built-in scene name
+    nor a scene file); JobError for a job the forward cannot run."""
     from ..scene import SceneError, load_raw
 
-    factory = getattr(simulate, "make_forward", None)
-    if factory is not None:
-        return factory(job)
     try:
         if not isinstance(job.scene, dict):  # a scene dict is an spg-jax scene already
             load_raw(job.scene)
     except SceneError as e:
         raise ForwardNotAvailable(
             f"scene {job.scene!r} has no calibration forward model yet: {e}. "
-            f"spg_jax.calibration.forward.make_forward(job) runs spg-jax scenes; for another model let the "
-            f"simulator provide spg_jax.simulate.make_forward(job) -> forward, with forward({{parameter: value}}) -> "
-            f"{{curve: (abscissa [T], values [T])}} a pure JAX function in SI units, or call "
-            f"spg_jax.calibration.calibrate(job, forward, out_dir) from Python with a forward of your own."
+            f"spg_jax.calibration.forward.make_forward(job) runs spg-jax scenes; for another model call "
+            f"spg_jax.calibration.calibrate(job, forward, out_dir) from Python with a forward of your own: "
+            f"forward({{parameter: value}}) -> {{curve: (abscissa [T], values [T])}}, a pure JAX function in SI units."
         ) from None
     from .forward import make_forward
 

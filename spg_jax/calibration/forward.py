@@ -18,27 +18,25 @@ set-up run, one value per time step:
   model runs sped up by time_scale; its clock is converted here). ``run``'s history.csv lists
   the same forces against t^{n+1} instead (one step, dt x time_scale of physical time, later).
 
-**Host set-up.** ``setup`` runs once, in ``make_forward``, with the fitted parameters at their
-start values (``tool.COF`` as FS = FD = start). Everything it fixes stays fixed in the forward:
-particles, the kernel capacities and search grid, the time step, the number of steps, the
-mass-scaling added mass. For the elastic wave-speed fields (``material.E``, ``material.nu``,
-``material.density``) the set-up instead takes the bound that makes the critical step smallest
-(E upper, density lower, nu the end with the larger P-wave modulus), so the fixed step is stable
-over the whole parameter box; the forward at θ then equals a run set up at the stiffest corner
-with θ swapped in (mass = θ_density x volume + the fixed added mass), not a fresh set-up at θ.
-The output settings (frames, chunk_steps) are ignored: the run is n_steps = SMSTEP x
-ceil(end_time / (time_scale dt_setup) / SMSTEP) steps of equal length (dt_setup: time.dt, or
-the automatic step).
+**The same run as ``spg-jax run``.** ``setup`` runs once, in ``make_forward``, with the fitted
+parameters at their start values (``tool.COF`` as FS = FD = start), and the forward drives the
+one chunk function ``integrate.run_chunk`` with the problem's own model: the adaptive step (under
+``stop_gradient``: the schedule is not differentiated, the physics along it is), the kernel
+rebuilds and the step re-estimates after them, exactly as ``runner.run``. Its records are the
+run's, step for step. What the set-up fixes stays fixed: particles, kernel capacities and
+search grid, the base step, the mass-scaling added mass. For the elastic wave-speed fields
+(``material.E``, ``material.nu``, ``material.density``) the set-up takes the bound that makes
+the critical step smallest (E upper, density lower, nu the end with the larger P-wave modulus),
+so the base step is stable over the whole parameter box. Output settings (frames, chunk_steps)
+do not matter: the chunks of the forward are single kernel intervals.
 
-**Fixed steps.** The step is not differentiated, so the forward runs at the fixed step of the
-set-up (``Model.adaptive_dt`` off, also where ``setup`` switches it on for kernel updates and
-bond failure). The adaptive step shrinks under strong compression and after bond loss; where a
-run needs that, the fixed step goes unstable: set a smaller ``time.dt`` in the job's overrides
-(a lower ``time.safety`` would add mass-scaling mass instead of shortening the step). E.g. the
-quick drilling preset at 1.19e-6 s blows up after 1.2 mm of travel, where its adaptive step
-falls to 0.72 of that; ``time.dt = 8e-7`` runs 2 mm (calibration/drilling_quick_synthetic).
-``make_forward`` runs the primal once at the start (``check=True``) and stops with a JobError
-naming the step and a smaller time.dt when it is not finite.
+**Steps past the end.** An adaptive run takes a number of steps that depends on the parameters;
+the forward scans a fixed number of units, ``UNIT_MARGIN`` more than the start run needed, and a
+unit that starts at the end time does nothing. Past the end the curves hold their last value
+and the abscissa goes on by the last step's increment (beyond every target window, which lies
+inside the run). An evaluation that needs more units, or larger kernel capacities, is NaN; the
+fit then asks ``SimulatorForward.recover`` for a forward that fits (capacities regrown by the
+one reallocation loop ``runner.regrow``, units doubled) and evaluates again.
 
 **Smoothness.** The curves are piecewise smooth in the parameters with small jumps: a
 particle's stabilization stiffness switches between its elastic value and the plastic tangent
@@ -65,20 +63,13 @@ not by gradients; a warning says so). Fields that change shapes or the host set-
 spacing, DX, SMSTEP, KERNEL, time, tool geometry and motion, ...) are refused with a JobError
 that names the field and lists what can be fitted.
 
-**Gradients.** The steps are scanned by ``gradients.checkpointed_scan``. With kernel updates the
-scan unit is one kernel interval (SMSTEP steps, then ``update_kernel``, as ``run_chunk``), under
-its own ``jax.checkpoint``; ``job.gradient.segment`` (in steps, 0 = sqrt rule) is rounded to
-whole intervals. Reverse mode then stores the carry at segment starts, recomputes one segment
-storing one carry per interval, then one interval storing its SMSTEP steps' residuals: memory
-~ (n_u / s + s) carries + SMSTEP step residuals for n_u intervals in segments of s (about
-2 sqrt(n_u)), at the cost of about two extra primal runs. Forward mode and plain evaluation pay
-nothing for the checkpoints.
-
-**Capacity overflow.** The kernel is rebuilt inside the scan with capacities fixed on the host;
-``run`` regrows them after an overflow, the forward cannot. ``make_forward`` (``check=True``)
-runs the start once and, as ``run`` does, enlarges the overflowing capacities (and the search
-grid) until nothing overflows (at most 4 times); should another θ overflow during a fit, its
-curves are NaN (the fit then stops as failed instead of using a truncated kernel).
+**Gradients.** The scan unit (one kernel interval of SMSTEP steps with kernel updates, else
+one step) runs under its own ``jax.checkpoint`` in ``gradients.checkpointed_scan``;
+``job.gradient.segment`` (in steps, 0 = sqrt rule) is rounded to whole units. Reverse mode then
+stores the carry at segment starts, recomputes one segment storing one carry per unit, then one
+unit storing its steps' residuals: memory ~ (n_u / s + s) carries + SMSTEP step residuals for
+n_u units in segments of s (about 2 sqrt(n_u)), at the cost of about two extra primal runs.
+Forward mode and plain evaluation pay nothing for the checkpoints.
 """
 from __future__ import annotations
 
@@ -89,9 +80,11 @@ import warnings
 import jax
 import jax.numpy as jnp
 
-from ..integrate import ERROR_QUANTITY, make_step, update_kernel
-from ..kernel import NO_FAILURE_FS
-from ..scene import SECTIONS, SceneError, _flatten
+from ..integrate import end_reached, run_chunk
+from ..kernel_update import NO_FAILURE_FS, pad_kernel
+from ..problem import MATERIAL_FIELDS, initial_state, initial_velocity, make_context, material_params, setup, time_scale
+from ..runner import SimulationError, check_status, regrow
+from ..scene import SECTIONS, SceneError, flatten_keys, load_scene
 from .gradients import checkpointed_scan
 from .job import PARAMETER_ALIASES, Job, JobError
 
@@ -108,7 +101,10 @@ assert COF_ALIAS in PARAMETER_ALIASES  # load_job accepts it (job.PARAMETER_ALIA
 # scene field -> KernelParams field (gradient zero almost everywhere: discrete bond failure)
 KERNEL_FIELDS = {"spg.FS": "fs", "spg.STRETCH": "stretch"}
 _RECORDS = {"thrust": "thrust_N", "torque": "torque_Nm"}  # curve -> record of integrate.make_step
-MAX_REGROW = 4
+# scan units beyond those the start run needed: other parameters may take smaller steps (an
+# evaluation that needs more is repeated with more, ``SimulatorForward.recover``)
+UNIT_MARGIN = 0.15
+MAX_LENGTHENING = 6  # doublings of the scan units before a run short of its end time counts as collapsed
 
 
 class ForwardCheckError(JobError):
@@ -117,8 +113,6 @@ class ForwardCheckError(JobError):
 
 def fittable_fields(scene: dict) -> list[str]:
     """Sorted parameter names the forward can fit for a validated scene dict."""
-    from ..simulate import MATERIAL_FIELDS
-
     out = [f"material.{k}" for k in MATERIAL_FIELDS[scene["material"]["model"]]]
     if scene["tool"]["enabled"]:
         out += list(CONTACT_FIELDS)
@@ -186,8 +180,6 @@ def _check_parameters(parameters, scene: dict) -> None:
 
 
 def _load(scene, overrides: dict, preset: str):
-    from ..scene import load_scene
-
     try:
         return load_scene(scene, overrides, preset or None)
     except SceneError as e:
@@ -195,8 +187,6 @@ def _load(scene, overrides: dict, preset: str):
 
 
 def _set_up(scene, overrides: dict, preset: str, parameters):
-    from ..simulate import setup
-
     ov = {**overrides, **_setup_values(parameters), "output.frames": 0, "output.chunk_steps": 0}
     try:
         return setup(scene, ov, preset or None)
@@ -209,20 +199,25 @@ class SimulatorForward:
     """A scene's forward model (``make_forward``, ``make_scene_forward``): call it with
     {parameter name: scalar} -> {curve: (abscissa [T], values [T])}, T = n_steps.
 
-    Attributes: problem (``simulate.Problem`` set up on the host; its kernel capacities regrown
-    if the start run overflowed them), model (its Model, fixed steps), parameters
-    (``ParameterSpec``s) and names, curves, abscissa ("travel" | "time"), n_steps, dt (model s),
-    time_scale, unit_steps (steps per scan unit: SMSTEP with kernel updates, else 1), n_units,
+    It drives the one chunk function ``integrate.run_chunk`` exactly as ``runner.run`` does
+    (same model: adaptive steps, kernel rebuilds and step re-estimates), one scan unit at a
+    time: one kernel interval (SMSTEP steps) with kernel updates, else one step, each under
+    ``jax.checkpoint`` in ``gradients.checkpointed_scan``. An adaptive run takes a number of
+    steps that depends on the parameters, so the forward scans a fixed number of units
+    (``n_units``, sized by ``check`` with a margin) and units past the end time do nothing
+    (``lax.cond``); their samples hold the last value (module docstring).
+
+    Attributes: problem (``problem.Problem``; its capacities regrown if the start run
+    overflowed them), model, parameters (``ParameterSpec``s) and names, curves, abscissa
+    ("travel" | "time"), time_scale, unit_steps, n_units, n_steps = n_units x unit_steps,
     segment (scan units per checkpointed segment; None = sqrt rule). Hashable by identity."""
 
     def __init__(self, problem, parameters, abscissa: str, curves: tuple, segment_steps: int = 0,
-                 initial_problem=None):
-        from ..simulate import initial_velocity, material_params, time_scale
-
+                 initial_problem=None, n_units: int | None = None):
         self.problem = problem
         # the initial kernel is built at the set-up's capacities and padded to regrown ones
         self._initial_problem = problem if initial_problem is None else initial_problem
-        self.model = dataclasses.replace(problem.model, adaptive_dt=False)
+        self.model = problem.model
         self.parameters = tuple(parameters)
         self.names = tuple(p.name for p in self.parameters)
         self.curves = tuple(curves)
@@ -230,10 +225,9 @@ class SimulatorForward:
         self.time_scale = time_scale(problem.scene)
         cfg = self.model.kernel
         self.unit_steps = cfg.smstep if cfg is not None and cfg.active else 1
-        # whole kernel intervals of equal steps that land on the end time
-        self.n_units = math.ceil(math.ceil(problem.end_time / problem.dt * (1 - 1e-12)) / self.unit_steps)
+        # a fixed-step run takes problem.n_steps steps; an adaptive one at least that many
+        self.n_units = n_units or math.ceil(problem.n_steps / self.unit_steps)
         self.n_steps = self.n_units * self.unit_steps
-        self.dt = problem.end_time / self.n_steps
         self.segment_steps = segment_steps
         self.segment = (None if not segment_steps
                         else max(1, min(self.n_units, round(segment_steps / self.unit_steps))))
@@ -241,28 +235,28 @@ class SimulatorForward:
         self._v0 = initial_velocity(problem)
 
     def __repr__(self):
-        return (f"SimulatorForward({self.problem.scene['name']!r}, {list(self.names)}, {self.n_steps} fixed steps "
-                f"of {self.dt:.4g} s, curves {list(self.curves)} against {self.abscissa})")
+        kind = "adaptive" if self.model.adaptive_dt else "fixed"
+        return (f"SimulatorForward({self.problem.scene['name']!r}, {list(self.names)}, {self.n_steps} {kind} steps "
+                f"from {self.problem.dt:.4g} s, curves {list(self.curves)} against {self.abscissa})")
 
     def start(self) -> dict:
         """{parameter: start value}."""
         return {p.name: p.start for p in self.parameters}
 
-    def regrown(self, problem) -> SimulatorForward:
-        """The same forward on ``problem`` (larger kernel capacities of the same set-up)."""
-        return SimulatorForward(problem, self.parameters, self.abscissa, self.curves, self.segment_steps,
-                                initial_problem=self._initial_problem)
+    def replaced(self, problem=None, n_units: int | None = None) -> SimulatorForward:
+        """The same forward on ``problem`` (larger capacities of the same set-up) or with
+        ``n_units`` scan units."""
+        return SimulatorForward(self.problem if problem is None else problem, self.parameters, self.abscissa,
+                                self.curves, self.segment_steps, initial_problem=self._initial_problem,
+                                n_units=n_units or self.n_units)
 
     def contexts(self, theta: dict):
         """(StepContext, initial State) at parameters theta {name: scalar} (traced)."""
-        from ..kernel import pad_kernel
-        from ..simulate import initial_state, make_context
-
         d = self.problem.dtype
         cast = lambda v: jnp.asarray(v, d)
         mat = dataclasses.replace(self._base, **{n.split(".", 1)[1]: cast(theta[n]) for n in self.names
                                                  if n.startswith("material.")})
-        ctx = make_context(self.problem, mat, dt=self.dt)  # masses and stabilization stiffness follow mat
+        ctx = make_context(self.problem, mat)  # masses and stabilization stiffness follow mat
         tool = {f: cast(theta[n]) for n in self.names if n in CONTACT_FIELDS for f in CONTACT_FIELDS[n]}
         if tool:
             ctx = dataclasses.replace(ctx, tool_params=dataclasses.replace(ctx.tool_params, **tool))
@@ -276,80 +270,100 @@ class SimulatorForward:
         return ctx, s0
 
     def run(self, theta: dict):
-        """(final State, {"t_n", "tool_travel_m" (with a tool), the record of each curve: [n_steps]})
-        at theta; t_n: model time (s) at which each step evaluates the contact; with kernel
-        updates also "kernel_overflow" (the overflow bits after each step's interval)."""
-        model = self.model
+        """(final State, records [n_steps] of ``integrate.make_step``) at theta: the records of
+        ``runner.run``'s history, before its conversion to physical time; steps past the end
+        time have a non-increasing ``time_s`` (``genuine``)."""
+        model, unit_steps = self.model, self.unit_steps
         ctx, s0 = self.contexts(theta)
-        step = make_step(model)
-        names = [_RECORDS.get(c, c) for c in self.curves] + (["tool_travel_m"] if model.tool else [])
 
-        def one(s):
-            t_n = s.time
-            s, rec = step(ctx, s)
-            return s, {"t_n": t_n.astype(jnp.float64), **{k: rec[k] for k in names}}
+        def advance(s):
+            return run_chunk(model, ctx, s, unit_steps)
 
-        if self.unit_steps > 1:  # a kernel interval, as run_chunk, under its own checkpoint
-            def interval(s):
-                s, rec = jax.lax.scan(lambda c, _: one(c), s, None, length=self.unit_steps)
-                s = update_kernel(model, ctx, s)
-                return s, (rec, s.kernel.overflow)
+        if model.adaptive_dt:
+            idle = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(advance, s0)[1])
 
-            state, (rec, overflow) = checkpointed_scan(jax.checkpoint(interval, prevent_cse=False), s0,
-                                                       self.n_units, self.segment)
-            rec = jax.tree_util.tree_map(lambda r: r.reshape((self.n_steps,)), rec)
-            rec["kernel_overflow"] = jnp.repeat(overflow, self.unit_steps)
-            return state, rec
-        return checkpointed_scan(one, s0, self.n_steps, self.segment)
+            def unit(s):  # past the end time a unit does nothing (its records are zeros)
+                done = end_reached(s.time, ctx.end_time, self.problem.dtype)
+                return jax.lax.cond(done, lambda c: (c, idle), advance, s)
+        else:
+            unit = advance
+        state, rec = checkpointed_scan(jax.checkpoint(unit, prevent_cse=False), s0, self.n_units, self.segment)
+        return state, jax.tree_util.tree_map(lambda r: r.reshape((self.n_steps,) + r.shape[2:]), rec)
 
     @staticmethod
-    def flags(state):
-        """(error code, kernel overflow bits) of a final state: both 0 when the run is usable."""
-        overflow = state.kernel.overflow if state.kernel is not None else jnp.zeros((), jnp.int32)
-        return state.error, overflow
+    def genuine(rec):
+        """[n_steps] bool: the steps that advanced the clock (the rest lie past the end time)."""
+        t = rec["time_s"]
+        return t > jnp.concatenate([jnp.zeros(1, t.dtype), t[:-1]])
+
+    def usable(self, state):
+        """[] bool: the run reached the end time with no status bit set."""
+        return (state.status == 0) & end_reached(state.time, self.problem.end_time, self.problem.dtype)
 
     def __call__(self, theta: dict) -> dict:
         state, rec = self.run(theta)
-        error, overflow = self.flags(state)
-        bad = (error != 0) | (overflow != 0)
-        x = rec["tool_travel_m"] if self.abscissa == "travel" else rec["t_n"] * self.time_scale
-        return {c: (x, jnp.where(bad, jnp.nan, rec[_RECORDS.get(c, c)])) for c in self.curves}
+        moved = self.genuine(rec)
+        last = jnp.maximum(jnp.sum(moved) - 1, 0)
+        t_n = jnp.concatenate([jnp.zeros(1, rec["time_s"].dtype), rec["time_s"][:-1]])  # the contact's t^n
+        x = rec["tool_travel_m"] if self.abscissa == "travel" else t_n * self.time_scale
+        # past the end: the abscissa goes on by the last step's increment, the values hold
+        i = jnp.arange(x.shape[0])
+        step = jax.lax.stop_gradient(x[last] - x[jnp.maximum(last - 1, 0)])
+        x = jnp.where(moved, x, jax.lax.stop_gradient(x[last]) + (i - last) * step)
+        bad = ~self.usable(state)
+        out = {}
+        for c in self.curves:
+            y = rec[_RECORDS.get(c, c)]
+            out[c] = (x, jnp.where(bad, jnp.nan, jnp.where(moved, y, y[last])))
+        return out
+
+    def _start_run(self):
+        """The start values' run on the host: (final State, steps that advanced the clock)."""
+        theta = {n: jnp.asarray(v, self.problem.dtype) for n, v in self.start().items()}
+        state, rec = jax.jit(self.run)(theta)
+        return state, int(jnp.sum(self.genuine(rec)))
 
     def check(self) -> SimulatorForward:
-        """Run the start once on the host: raises ForwardCheckError when it is not finite;
-        regrows overflowing kernel capacities as ``run`` does. Returns the usable forward."""
-        from ..simulate import _grow_kernel  # the reallocation rule of run()
+        """Run the start once on the host and return the usable forward: capacities regrown as
+        ``runner.run`` does (``runner.regrow``), scan units enough for the end time plus
+        ``UNIT_MARGIN``; raises ForwardCheckError when the start run stops (its named cause)."""
+        return self.recover(self.start(), strict=True) or self
 
-        fwd = self
-        for attempt in range(MAX_REGROW + 1):
-            theta = {n: jnp.asarray(v, fwd.problem.dtype) for n, v in fwd.start().items()}
+    def recover(self, theta: dict, strict: bool = False) -> SimulatorForward | None:
+        """After an unusable evaluation at theta: the forward with the capacities or scan units
+        that theta needs (None when nothing needed to change). Raises ForwardCheckError when the
+        run at theta stops for another cause (an instability, a tool passing through)."""
+        theta = {n: float(v) for n, v in theta.items()}
+        fwd = self.replaced()
 
-            def probe(t, fwd=fwd):
-                state, rec = fwd.run(t)
-                ovf = rec.get("kernel_overflow", jnp.zeros(fwd.n_steps, jnp.int32))
-                first = jnp.where(jnp.any(ovf != 0), jnp.argmax(ovf != 0), fwd.n_steps)
-                return state.error, state.error_step, state.kernel.overflow if state.kernel is not None else 0, \
-                    first, state.x, fwd.contexts(t)[1]
+        def attempt(problem, before):
+            nonlocal fwd
+            fwd = fwd.replaced(problem=problem)
+            for _ in range(MAX_LENGTHENING):
+                state, steps = fwd._run_at(theta)
+                if int(state.status) or end_reached(float(state.time), problem.end_time, problem.dtype):
+                    return state, steps
+                fwd = fwd.replaced(n_units=2 * fwd.n_units)  # short of the end time: more units
+            raise SimulationError(f"time step collapsed: t = {float(state.time):.4g} s of {problem.end_time:.4g} s "
+                                  f"after {steps} steps (the current configuration is compressed or inverted)")
 
-            error, error_step, overflow, first_overflow, x_end, s0 = jax.jit(probe)(theta)
-            error, error_step, overflow, first_overflow = (int(v) for v in (error, error_step, overflow,
-                                                                              first_overflow))
-            # an unstable run overflows the search grid too: an error before the first overflow
-            # (or in its interval) is the instability, an overflow first gets larger capacities
-            if error and error_step < first_overflow + fwd.unit_steps:
-                raise ForwardCheckError(
-                    f"the forward run of scene {fwd.problem.scene['name']!r} at the start values is not finite "
-                    f"(non-finite {ERROR_QUANTITY.get(error, error)} at step {error_step} of {fwd.n_steps} fixed "
-                    f"steps of {fwd.dt:.4g} s): the fixed step is unstable; set a smaller time.dt in the job's "
-                    f"overrides (e.g. {0.7 * fwd.dt:.3g} s, or the dt_min_s of an adaptive spg-jax run)")
-            if not overflow:
-                return fwd
-            if attempt == MAX_REGROW:
-                break
-            grown, _ = _grow_kernel(fwd.problem, overflow, s0, dataclasses.replace(s0, x=x_end))
-            fwd = fwd.regrown(grown)
-        raise ForwardCheckError(f"kernel capacities still overflow at the start values (flags {overflow}) after "
-                                f"{MAX_REGROW} reallocations: raise spg.capacity_headroom in the job's overrides")
+        s0 = fwd.contexts({n: jnp.asarray(v) for n, v in theta.items()})[1]
+        try:
+            problem, _, state, steps = regrow(fwd.problem, s0, attempt)
+            check_status(state, problem)
+        except SimulationError as e:
+            raise ForwardCheckError(f"the forward run of scene {self.problem.scene['name']!r} at "
+                                    f"{ {n: f'{v:.6g}' for n, v in theta.items()} } stops: {e}") from None
+        needed = math.ceil(steps / fwd.unit_steps)
+        units = fwd.n_units if not self.model.adaptive_dt else max(self.n_units if not strict else 0,
+                                                                    math.ceil(needed * (1 + UNIT_MARGIN)) + 1)
+        if problem is self.problem and units == self.n_units:
+            return None
+        return fwd.replaced(problem=problem, n_units=units)
+
+    def _run_at(self, theta: dict):
+        state, rec = jax.jit(self.run)({n: jnp.asarray(v, self.problem.dtype) for n, v in theta.items()})
+        return state, int(jnp.sum(self.genuine(rec)))
 
 
 def make_scene_forward(scene, parameters, curves, abscissa: str = "travel", preset: str = "",
@@ -358,7 +372,7 @@ def make_scene_forward(scene, parameters, curves, abscissa: str = "travel", pres
     name, start, lower, upper), ``curves`` (names of ``forward_curves``) against ``abscissa``
     ("travel" | "time"); ``segment_steps``: steps per checkpointed segment (0 = sqrt rule).
     ``check``: ``SimulatorForward.check`` the start. Raises JobError naming what is wrong."""
-    overrides = dict(_flatten(overrides or {}))
+    overrides = dict(flatten_keys(overrides or {}))
     parameters = tuple(parameters)
     sc = _load(scene, overrides, preset)
     _check_parameters(parameters, sc)

@@ -62,7 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..signal import check_increasing
+from ..filters import check_increasing
 
 __all__ = [
     "JobError", "Job", "ParameterSpec", "TargetSpec", "FilterSpec", "LossSpec", "OptimizerSpec", "GradientSpec",

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import signal
+from .. import filters
 from .job import FilterSpec, Job, JobError
 
 __all__ = ["CurveTerm", "TermData", "build_terms", "apply_filter", "process", "mse", "soft_dtw", "shape_divergence",
@@ -92,15 +92,15 @@ def apply_filter(spec: FilterSpec, y, spacing: float):
     if spec.kind == "none":
         return y
     if spec.kind == "moving_average":
-        return signal.moving_average(y, spec.window, spacing)
+        return filters.moving_average(y, spec.window, spacing)
     if spec.kind == "butterworth":
-        return signal.butterworth_lowpass(y, spec.cutoff, spacing)
+        return filters.butterworth_lowpass(y, spec.cutoff, spacing)
     raise ValueError(f"filter kind {spec.kind!r} is not one of ['none', 'moving_average', 'butterworth']")
 
 
 def process(term: CurveTerm, x, y):
     """Curve (x [T], y [T]) -> [G] on the term's grid: linear resampling, then its filter."""
-    return apply_filter(term.filter, signal.resample(x, y, jnp.asarray(term.grid)), term.spacing)
+    return apply_filter(term.filter, filters.resample(x, y, jnp.asarray(term.grid)), term.spacing)
 
 
 def mse(y, target, scale):

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..io import device_description, format_si, write_summary
+from ..output import device_description, format_si, write_summary
 from . import identifiability
 from .gradients import choose_mode, value_and_grad, with_mode
 from .job import Job, load_job, parse_unit
@@ -411,9 +411,19 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
     update_key = _update_key(spec)
 
     def evaluate(x, state):
+        nonlocal obj
         if spec.method == "lbfgs" and math.isfinite(float(optax.tree_utils.tree_get(state, "value"))):
             return _lbfgs_value_and_grad(state)
-        return _value_and_grad(obj, mode, data, x)
+        value, grad = _value_and_grad(obj, mode, data, x)
+        recover = getattr(obj.forward, "recover", None)  # a forward that can regrow its capacities
+        if not math.isfinite(float(value)) and recover is not None:
+            theta = space.physical(x)
+            fitted = recover({n: theta[i] for i, n in enumerate(space.names)})
+            if fitted is not None:
+                say(f"the run at {space.describe(theta)} needed more capacity: {fitted}; evaluated again")
+                obj = dataclasses.replace(obj, forward=fitted)
+                value, grad = _value_and_grad(obj, mode, data, x)
+        return value, grad
 
     def say(text):
         if progress:

@@ -1,8 +1,9 @@
 """Kernel updates (KERNEL, SMSTEP) and bond failure (IDAM, FS, STRETCH) as a masked adjacency.
 
 Everything here runs inside the jitted time loop with capacities fixed on the host; overflow of
-any capacity sets a bit of ``KernelState.overflow`` that the host checks after a chunk, and then
-reallocates (``grow``) and repeats the chunk. Nothing is ever dropped silently.
+any capacity sets a bit of the run's status word (``status``) that the host checks after a chunk,
+and then reallocates (``runner.grow_capacity``) and repeats the chunk. Nothing is ever dropped
+silently.
 
 **Kernel schemes** (the operators are rebuilt every SMSTEP steps, at the end of each interval):
 
@@ -29,7 +30,7 @@ block gained 14 times its energy in 200 steps at SMSTEP 5); carrying q unscaled 
 built with the elastic kappa push a particle that has since yielded (kappa ~ H / (3 G + H) of
 the elastic one) over a path that long, and drilling at SMSTEP 5 blew up. Within an interval the
 torque of q is -sum (d - A d) x q_c: angular momentum is exact while nothing is carried and
-otherwise changes by that torque only (``tests/test_kernel.py``).
+otherwise changes by that torque only (``tests/test_kernel_update.py``).
 
 **Bond failure** (the paper's Eq. 14): a bond K-J (slot k of row K) breaks when the pair mean of
 the failure quantity reaches FS and the relative stretch |x_K - x_J| / r_KJ exceeds STRETCH
@@ -66,16 +67,15 @@ import jax
 import jax.numpy as jnp
 
 from .linalg3 import det3, sym3_eigvals
-from .neighbors import _search, transpose, NeighborList
+from .neighbors import cell_list_search, transpose, NeighborList
 from .smoothing import SPGOperators, build_operators, smoothed_gradient
+from .status import BROKEN_OVERFLOW, NEIGHBOR_OVERFLOW, TRANSPOSE_OVERFLOW
 
 TOTAL_LAGRANGIAN, UPDATED_LAGRANGIAN, EULERIAN, PSEUDO_LAGRANGIAN = -1, 0, 1, 2
 DEFAULT_SMSTEP = {UPDATED_LAGRANGIAN: 15, EULERIAN: 5, PSEUDO_LAGRANGIAN: 30, TOTAL_LAGRANGIAN: 15}
 FAILURE_QUANTITIES = {1: "effective plastic strain", 3: "maximum shear strain"}
 NO_FAILURE_FS = 1e10  # FS at or above this means no failure (LS-DYNA's default FS is 1e11)
 
-# overflow bits of KernelState.overflow
-NEIGHBOR_OVERFLOW, TRANSPOSE_OVERFLOW, BROKEN_OVERFLOW = 1, 2, 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,7 +148,7 @@ class KernelParams:
 @partial(
     jax.tree_util.register_dataclass,
     data_fields=["ops", "idx", "valid", "alive", "bond", "rest", "broken", "n_broken", "kappa", "scale", "step_factor",
-                 "mode", "q_carried", "overflow"],
+                 "mode", "q_carried"],
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
@@ -162,7 +162,7 @@ class KernelState:
     step_factor: time-step factor of the current kernel (<= 1, ``integrate.update_kernel``);
     mode [N, 3]: the latest estimate of the stiffest mode (power-iteration warm start);
     q_carried [N, 3]: the stabilization force carried over from earlier intervals (N), rotated
-    with the particle (``integrate``); overflow: int32 bit set (NEIGHBOR_, TRANSPOSE_, BROKEN_OVERFLOW)."""
+    with the particle (``integrate``)."""
 
     ops: SPGOperators
     idx: jax.Array
@@ -177,7 +177,6 @@ class KernelState:
     step_factor: jax.Array
     mode: jax.Array
     q_carried: jax.Array
-    overflow: jax.Array
 
 
 def supports(cfg: KernelConfig, kp: KernelParams, volume):
@@ -188,7 +187,10 @@ def supports(cfg: KernelConfig, kp: KernelParams, volume):
     return kp.support0, kp.spacing0
 
 
-def _operators(cfg, kp, X, volume, idx, alive, bond, slot, slot_mask, n_broken):
+def rebuilt_operators(cfg, kp, X, volume, idx, alive, bond, slot, slot_mask, n_broken):
+    """SPG operators of a kernel rebuilt at reference positions X [N, 3] (m) with nodal volumes
+    [N] (m^3), lists idx / alive / bond [N, K], transpose slot / slot_mask [N, KT] and the broken
+    counts [N] (a particle that lost bonds is guarded as lopsided)."""
     a, spacing = supports(cfg, kp, volume)
     lost = n_broken > 0
     if cfg.graded:  # a particle with a fading bond is as lopsided as one that lost it
@@ -207,7 +209,7 @@ def _is_broken(broken, idx):
 
 def initial_kernel(cfg: KernelConfig, ops: SPGOperators, X, idx, valid, shear_modulus) -> KernelState:
     """Kernel state of the initial build at positions X [N, 3] (m): ops and the [N, K] lists
-    of ``simulate.kernel_build`` (already at the capacities of ``cfg``); shear_modulus (Pa)."""
+    of ``problem.kernel_build`` (already at the capacities of ``cfg``); shear_modulus (Pa)."""
     n = idx.shape[0]
     return KernelState(
         ops=ops, idx=idx, valid=valid, alive=valid, bond=valid.astype(ops.volume.dtype),
@@ -215,7 +217,7 @@ def initial_kernel(cfg: KernelConfig, ops: SPGOperators, X, idx, valid, shear_mo
         broken=jnp.full((n, cfg.broken_capacity), n, jnp.int32), n_broken=jnp.zeros(n, jnp.int32),
         kappa=ops.kappa_geo * shear_modulus, scale=jnp.ones(n, ops.volume.dtype),
         step_factor=jnp.ones((), ops.volume.dtype), mode=_seed(n, ops.volume.dtype),
-        q_carried=jnp.zeros((n, 3), ops.volume.dtype), overflow=jnp.zeros((), jnp.int32),
+        q_carried=jnp.zeros((n, 3), ops.volume.dtype),
     )
 
 
@@ -244,9 +246,10 @@ def fading_weight(kp: KernelParams, pair_q):
     return jnp.where(ok, 1.0 - t * t * (3.0 - 2.0 * t), 0.0)
 
 
-def break_bonds(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, quantity) -> KernelState:
+def break_bonds(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, quantity):
     """Apply the failure rule to every alive bond at positions x [N, 3] (m); latch the result
-    (sharp rule, or the weights of graded failure)."""
+    (sharp rule, or the weights of graded failure). Returns (KernelState, status bits:
+    ``status.BROKEN_OVERFLOW`` when a particle lost more bonds than the list holds)."""
     n, k = ks.idx.shape
     self_slot = ks.idx == jnp.arange(n, dtype=ks.idx.dtype)[:, None]
     pair_q = 0.5 * (quantity[:, None] + quantity[ks.idx])
@@ -271,8 +274,8 @@ def break_bonds(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, quantit
     overflow = jnp.where(jnp.any(n_broken > cfg.broken_capacity), BROKEN_OVERFLOW, 0)
     return dataclasses.replace(
         ks, alive=ks.alive & ~newly, bond=bond, broken=merged[:, : cfg.broken_capacity],
-        n_broken=jnp.minimum(n_broken, cfg.broken_capacity), overflow=ks.overflow | overflow,
-    )
+        n_broken=jnp.minimum(n_broken, cfg.broken_capacity),
+    ), overflow.astype(jnp.int32)
 
 
 def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, history):
@@ -280,16 +283,18 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
 
     x: [N, 3] current positions (m); x_ref: [N, 3] kernel reference X^ (m); F: [N, 3, 3]
     deformation gradient relative to X^; history: material history (failure quantity).
-    Returns (KernelState, new X^ [N, 3], new F [N, 3, 3]).
+    Returns (KernelState, new X^ [N, 3], new F [N, 3, 3], status bits of the capacities that
+    overflowed: ``status.NEIGHBOR_OVERFLOW``, ``TRANSPOSE_OVERFLOW``, ``BROKEN_OVERFLOW``).
     """
     before = ks
+    flags = jnp.zeros((), jnp.int32)
     if cfg.idam:
         quantity = failure_quantity(cfg.idam, history)
-        ks = break_bonds(cfg, kp, ks, x, quantity if cfg.graded else jax.lax.stop_gradient(quantity))
+        ks, flags = break_bonds(cfg, kp, ks, x, quantity if cfg.graded else jax.lax.stop_gradient(quantity))
     ops = ks.ops
     if not cfg.rebases:  # total Lagrangian with failure: same X^ and lists, new mask, F = G x
         def rebuild(_):
-            new_ops = _operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ks.bond, ops.T.slot, ops.T.mask,
+            new_ops = rebuilt_operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ks.bond, ops.T.slot, ops.T.mask,
                                  ks.n_broken)
             # an inactive particle has a zero D row: keep F = I there (no force, finite F^-1)
             F_new = jnp.where(new_ops.weight[:, None, None] > 0, smoothed_gradient(new_ops, x), jnp.eye(3, dtype=F.dtype))
@@ -298,7 +303,7 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
         # the operators only change where a bond broke: unchanged lists keep them (and F) as they are
         broke = bonds_changed(cfg, before, ks)
         new_ops, F_new = jax.lax.cond(broke, rebuild, lambda _: (ops, F), None)
-        return dataclasses.replace(ks, ops=new_ops), x_ref, F_new
+        return dataclasses.replace(ks, ops=new_ops), x_ref, F_new, flags
     # an inverted particle (det F <= 0) keeps its volume: V^ det F < 0 would give NaN supports
     # (V / V0)^(1/3) and a NaN stabilization factor V^(2/3) (0 x NaN at an inactive particle)
     J = det3(F)
@@ -306,7 +311,7 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
     X = x
     if cfg.researches:
         a, _ = supports(cfg, kp, volume)
-        nl = _search(jax.lax.stop_gradient(X), jax.lax.stop_gradient(X), jax.lax.stop_gradient(a),
+        nl = cell_list_search(jax.lax.stop_gradient(X), jax.lax.stop_gradient(X), jax.lax.stop_gradient(a),
                      kp.grid_origin, kp.cell_size, dims=cfg.grid_dims, capacity=cfg.capacity,
                      cell_capacity=cfg.cell_capacity, shape=cfg.shape)
         n = nl.idx.shape[0]
@@ -319,14 +324,13 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
                          _safe_norm(X[:, None, :] - X[nl.idx]))
         bond = jnp.where(alive, jnp.where(inherited, jnp.take_along_axis(ks.bond, pos, axis=1), 1.0), 0.0)
         tr = transpose(NeighborList(nl.idx, alive, nl.count, nl.overflow), n, cfg.transpose_capacity)
-        flags = jnp.where(nl.overflow, NEIGHBOR_OVERFLOW, 0) | jnp.where(tr.overflow, TRANSPOSE_OVERFLOW, 0)
-        new_ops = _operators(cfg, kp, X, volume, nl.idx, alive, bond, tr.slot, tr.mask, ks.n_broken)
-        ks = dataclasses.replace(ks, ops=new_ops, idx=nl.idx, valid=nl.mask, alive=alive, bond=bond, rest=rest,
-                                 overflow=ks.overflow | flags)
+        flags = flags | jnp.where(nl.overflow, NEIGHBOR_OVERFLOW, 0) | jnp.where(tr.overflow, TRANSPOSE_OVERFLOW, 0)
+        new_ops = rebuilt_operators(cfg, kp, X, volume, nl.idx, alive, bond, tr.slot, tr.mask, ks.n_broken)
+        ks = dataclasses.replace(ks, ops=new_ops, idx=nl.idx, valid=nl.mask, alive=alive, bond=bond, rest=rest)
     else:  # pseudo-Lagrangian: the initial neighbour set, functions at the current positions
-        new_ops = _operators(cfg, kp, X, volume, ks.idx, ks.alive, ks.bond, ops.T.slot, ops.T.mask, ks.n_broken)
+        new_ops = rebuilt_operators(cfg, kp, X, volume, ks.idx, ks.alive, ks.bond, ops.T.slot, ops.T.mask, ks.n_broken)
         ks = dataclasses.replace(ks, ops=new_ops)
-    return ks, X, jnp.broadcast_to(jnp.eye(3, dtype=F.dtype), F.shape)
+    return ks, X, jnp.broadcast_to(jnp.eye(3, dtype=F.dtype), F.shape), flags.astype(jnp.int32)
 
 
 def bonds_changed(cfg: KernelConfig, before: KernelState, after: KernelState):
@@ -371,5 +375,5 @@ def pad_kernel(ks: KernelState, old: KernelConfig, new: KernelConfig) -> KernelS
     )
     return dataclasses.replace(
         ks, ops=ops, idx=idx, valid=pad2(ks.valid, False, dk), alive=pad2(ks.alive, False, dk), bond=pad2(ks.bond, 0, dk),
-        rest=pad2(ks.rest, 0, dk), broken=pad2(ks.broken, n, db), overflow=jnp.zeros((), jnp.int32),
+        rest=pad2(ks.rest, 0, dk), broken=pad2(ks.broken, n, db),
     )

@@ -1,4 +1,4 @@
-"""Tests for spg_jax.io: host-side output files, plots, progress bar, formatting."""
+"""Tests for spg_jax.output: host-side output files, plots, progress bar, formatting."""
 import io as stdio
 import json
 import os
@@ -12,7 +12,7 @@ import meshio
 import numpy as np
 import pytest
 
-from spg_jax.io import (
+from spg_jax.output import (
     FrameWriter,
     Progress,
     device_description,

@@ -1,19 +1,18 @@
 """Generate the synthetic drilling targets of this folder with spg-jax itself.
 
-Runs the calibration forward model (``spg_jax.calibration.forward``: the same host set-up and
-fixed steps a fit of ``job.toml`` uses) of the built-in ``drilling`` scene, preset ``quick``,
-at the true values ``TRUE``, and writes
+Runs the calibration forward model (``spg_jax.calibration.forward``: the run ``spg-jax run
+drilling --preset quick`` makes, adaptive steps and kernel updates included) of the built-in
+``drilling`` scene at the true values ``TRUE`` over the whole 6 mm plunge, and writes
 
 * ``target.csv``: travel_mm, time_s (physical), thrust_N, torque_N_m at every time step;
 * ``target_noise5.csv``: the same with Gaussian noise of 5 % of each curve's RMS (over the job's
   range) added to thrust and torque (seed ``SEED``);
 * ``job.toml``: the job fitting material.A and tool.COF from 30 % off (``START``);
-* ``scene.json``: the validated scene the targets come from (preset and overrides applied), so
-  that a change of the built-in scene shows (the slow recovery test skips until regenerated).
+* ``fingerprint.json``: the validated scene (preset and overrides applied) and a hash of the
+  package's source, so that a recovery test sees when its targets are stale and regenerates them.
 
-    python calibration/drilling_quick_synthetic/generate.py            # this folder (2 mm travel)
-    python calibration/drilling_quick_synthetic/generate.py --out /tmp/short \
-        --set time.end_time=0.36 --set "tool.origin=[2.5e-4, 2.5e-4, -3.2e-4]"   # a shorter variant
+    python calibration/drilling_quick/generate.py                  # this folder
+    python calibration/drilling_quick/generate.py --out /tmp/short --set time.end_time=0.36
 
 ``--set`` replaces or adds scene overrides (as ``spg-jax run --set``); ``--range LO HI`` (mm)
 sets the job's abscissa window (default: from the first contact to the end of the run).
@@ -29,27 +28,33 @@ from pathlib import Path
 
 import numpy as np
 
-from spg_jax.scenes import square_plate
-
 HERE = Path(__file__).resolve().parent
 SCENE, PRESET = "drilling", "quick"
-# the quick preset's full plunge is 3.6 s (6 mm); this data set stops at 1.2 s = 2.0 mm of travel
-# (feed 100 mm/min), past the tip's piercing of the 1.5 mm plate (see README.md); graded bond
-# failure over FS 0.4 x (1 -/+ 0.25), so that the curves are continuous in A (README.md); and the
-# 12 x 12 mm plate clamped on its lateral faces (2,500 particles) that the scene had before it became
-# the whole 18 mm disk (4,580): 1.8 x cheaper per fit evaluation, and the targets stay those the
-# recovery was measured on
-# the targets were generated with the tangent-scaled plastic stabilization (the drilling scene's
-# until 2026-12-18; it now uses shared_yield): pinned so the recovery runs on the same forward model
-OVERRIDES = {"time.end_time": 1.2, "time.dt": 8.0e-7, "spg.failure_band": 0.5, "spg.plastic_stabilization": "tangent",
-             **square_plate(6.0e-3)}
+# the scene as users run it, with one override: graded bond failure over FS 0.4 x (1 -/+ 0.25).
+# With the sharp rule which bonds break at which kernel update changes with the parameters, so
+# the curves jump (+0.5 % of A moved the mean torque by -3.3 %); with the graded rule they are
+# continuous in A and the gradient sees failure (README.md)
+OVERRIDES = {"spg.failure_band": 0.5}
 TRUE = {"material.A": 205.0e6, "tool.COF": 0.2}          # aisi304_m2 yield, the paper's COF
 START = {"material.A": 266.5e6, "tool.COF": 0.14}       # +30 %, -30 %
 BOUNDS = {"material.A": (1.0e8, 5.0e8), "tool.COF": (0.05, 0.6)}
 UNITS = {"material.A": "Pa", "tool.COF": "-"}
-RANGE_MM = (0.2, 2.0)       # job window of this folder's variant (first contact at 0.1 mm)
 NOISE, SEED = 0.05, 5
 FILTER_WINDOW = 1.0e-4      # m: moving average over 0.1 mm of travel (the scene's tool.filter_window)
+
+
+def fingerprint(overrides: dict) -> dict:
+    """What the targets depend on: the validated scene and the package's source (sha256)."""
+    import hashlib
+
+    import spg_jax
+    from spg_jax.scene import load_scene
+
+    src = hashlib.sha256()
+    for f in sorted(Path(spg_jax.__file__).parent.rglob("*.py")):
+        src.update(f.read_bytes())
+    scene = {k: v for k, v in load_scene(SCENE, overrides, PRESET).items() if k != "preset"}
+    return json.loads(json.dumps({"scene": scene, "source_sha256": src.hexdigest()}))
 
 
 def _toml_value(v) -> str:
@@ -69,9 +74,9 @@ def job_text(overrides: dict, range_m: tuple) -> str:
     ov = ", ".join(f'"{k}" = {_toml_value(v)}' for k, v in overrides.items())
     lines = [
         "# Written by generate.py (edits here are lost when it runs again): fit material.A and tool.COF",
-        "# of the quick drilling preset, started 30 % off, to targets spg-jax generated at",
+        "# of the quick drilling preset over the whole plunge, started 30 % off, to targets spg-jax generated at",
         f"# material.A = {TRUE['material.A']:g} Pa, tool.COF = {TRUE['tool.COF']:g} (see README.md).",
-        'name = "drilling_quick_synthetic"',
+        'name = "drilling_quick"',
         f'scene = "{SCENE}"',
         f'preset = "{PRESET}"',
         f"overrides = {{ {ov} }}",
@@ -103,7 +108,7 @@ def job_text(overrides: dict, range_m: tuple) -> str:
 
 def write_csv(path: Path, travel, t, thrust, torque, note: str) -> None:
     table = np.stack([np.asarray(travel) * 1e3, np.asarray(t), np.asarray(thrust), np.asarray(torque)], axis=1)
-    header = (f"# {note}\n# spg-jax drilling --preset quick, forward model of spg_jax.calibration.forward at "
+    header = (f"# {note}\n# spg-jax drilling --preset quick (spg.failure_band 0.5), calibration forward at "
               f"material.A = {TRUE['material.A']:g} Pa, tool.COF = {TRUE['tool.COF']:g}\n"
               "travel_mm,time_s,thrust_N,torque_N_m")
     np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.10e")
@@ -121,7 +126,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     from spg_jax.calibration.forward import make_scene_forward
     from spg_jax.calibration.job import ParameterSpec
-    from spg_jax.scene import load_scene, parse_override
+    from spg_jax.scene import parse_override
 
     overrides = dict(OVERRIDES)
     overrides.update(parse_override(s) for s in args.set)
@@ -133,18 +138,18 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     state, rec = jax.block_until_ready(jax.jit(fwd.run)(theta))
     print(f"forward run: {time.perf_counter() - t0:.1f} s (with compilation)", file=sys.stderr)
-    if any(int(f) for f in fwd.flags(state)):
-        raise SystemExit(f"the run is not usable (error, overflow flags {[int(f) for f in fwd.flags(state)]})")
-    # exactly the forward's curves: travel, and the physical time t^n x time_scale of each step
-    travel, thrust, torque = (np.asarray(rec[k]) for k in ("tool_travel_m", "thrust_N", "torque_Nm"))
-    t = np.asarray(rec["t_n"]) * fwd.time_scale
+    if not bool(fwd.usable(state)):
+        raise SystemExit(f"the run is not usable (status {int(state.status)}, t = {float(state.time):.4g} s)")
+    # the forward's curves on the steps that advanced the clock: travel and the physical time
+    # t^n x time_scale at which each step evaluates the contact
+    moved = np.asarray(fwd.genuine(rec))
+    travel, thrust, torque = (np.asarray(rec[k])[moved] for k in ("tool_travel_m", "thrust_N", "torque_Nm"))
+    t = np.concatenate([[0.0], np.asarray(rec["time_s"])[moved][:-1]]) * fwd.time_scale
     if args.range:
         lo, hi = args.range[0] * 1e-3, args.range[1] * 1e-3
-    elif Path(args.out).resolve() == HERE and not args.set:
-        lo, hi = RANGE_MM[0] * 1e-3, RANGE_MM[1] * 1e-3  # clipped to the run below
-    else:  # from the first contact (rounded down to 0.01 mm) to the end
+    else:  # from the first contact (rounded up to 0.01 mm) to the end (rounded down)
         first = travel[np.argmax(thrust > 0)]
-        lo, hi = math.floor(first * 1e5) / 1e5, math.floor(travel[-1] * 1e5) / 1e5
+        lo, hi = math.ceil(first * 1e5) / 1e5, math.floor(travel[-1] * 1e5) / 1e5
     lo, hi = max(lo, float(travel[0])), math.floor(min(hi, float(travel[-1])) * 1e5) / 1e5
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -155,9 +160,8 @@ def main(argv=None) -> int:
     write_csv(out / "target_noise5.csv", travel, t, *noisy,
               f"synthetic with Gaussian noise of {NOISE:.0%} of each curve's RMS over [{lo * 1e3:g}, {hi * 1e3:g}] mm, seed {SEED}")
     (out / "job.toml").write_text(job_text(overrides, (lo, hi)), encoding="utf-8")
-    scene = {k: v for k, v in load_scene(SCENE, overrides, PRESET).items() if k != "preset"}
-    (out / "scene.json").write_text(json.dumps(scene, indent=1) + "\n", encoding="utf-8")
-    print(f"wrote {out}/target.csv, target_noise5.csv, job.toml, scene.json: {travel.size} steps, travel "
+    (out / "fingerprint.json").write_text(json.dumps(fingerprint(overrides), indent=1) + "\n", encoding="utf-8")
+    print(f"wrote {out}/target.csv, target_noise5.csv, job.toml, fingerprint.json: {travel.size} steps, travel "
           f"{travel[0] * 1e3:.3f}..{travel[-1] * 1e3:.3f} mm, peak thrust {thrust.max():.4g} N, peak torque "
           f"{torque.max():.4g} N m, window [{lo * 1e3:g}, {hi * 1e3:g}] mm", file=sys.stderr)
     return 0

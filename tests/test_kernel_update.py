@@ -10,10 +10,11 @@ import pytest
 import jax
 
 from spg_jax.integrate import make_step, update_kernel
-from spg_jax.kernel import damage
+from spg_jax.kernel_update import damage
 from spg_jax.scene import SceneError, load_scene
 from spg_fixtures import with_sections
-from spg_jax.simulate import initial_state, make_context, material_params, run, setup, simulate
+from spg_jax.problem import initial_state, make_context, material_params, setup
+from spg_jax.runner import run, simulate
 
 H = 1.0e-3  # m, lattice spacing
 L = 4 * H   # m, block edge (5 x 5 x 5 particles)
@@ -162,7 +163,7 @@ def test_broken_pairs_stay_broken_through_updates_and_recontact(kernel):
         assert not cut & alive
         # everything else is connected again (the pairs at rest length do not break: STRETCH 1 is strict)
         assert alive == before - cut
-    assert int(s.kernel.overflow) == 0
+    assert int(s.status) == 0
 
 
 def test_compression_keeps_every_bond():
@@ -219,7 +220,7 @@ def test_fading_weight_is_a_c1_ramp_over_the_band():
     """The weight a stretched bond may keep: 1 below FS (1 - b/2), 0 above FS (1 + b/2), 1/2 at FS
     (the band is centred on the sharp rule's threshold), monotone, with a continuous slope (C1
     smoothstep: slope 0 at both ends, -1.5 / (FS b) in the middle)."""
-    from spg_jax.kernel import fading_weight
+    from spg_jax.kernel_update import fading_weight
     import jax
     from types import SimpleNamespace
     fs, b = 0.02, 0.5
@@ -289,7 +290,7 @@ def test_kernel_updates_do_not_create_energy_in_a_rough_block(material, kernel, 
     a kernel update every 5 steps, near the stability limit (safety 0.9). Elastic, and Johnson–
     Cook (A = 200 MPa) at a rms speed that makes it yield.
 
-    The stabilization force is carried across each update with its stored energy (``kernel``).
+    The stabilization force is carried across each update with its stored energy (``kernel_update``).
     Two variants this rules out, measured on these runs: resetting q to zero at each update
     (the elastic block gained 14 times its initial energy in 200 steps, the plastic one 5 times
     in 400); carrying q without rescaling it to the new kappa (the plastic block: the

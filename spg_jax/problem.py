@@ -1,0 +1,482 @@
+"""From a scene to a ``Problem``: particles, the initial kernel, masses, the time step, boundary
+conditions and probes (host side, validated), and the pure builders of a run's context and
+initial state from the problem and its parameters (``make_context``, ``initial_state``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import particles as particles_mod
+from .contact import ContactParams, FrictionDrill, ToolMotion, TriangleSurface
+from .integrate import Model, State, StepContext, init_state
+from .kernel_update import (DEFAULT_SMSTEP, NO_FAILURE_FS, TOTAL_LAGRANGIAN, KernelConfig, KernelParams,
+                            initial_kernel)
+from .materials.johnson_cook import JohnsonCookOptions
+from .materials.library import make_params
+from .neighbors import GridSpec, build_neighbors, build_transpose, row_cell_capacity
+from .scene import SceneError, load_scene
+from .smoothing import SPGOperators, build_operators, interior_second_moment
+from .timestep import critical_dt, mass_scaling
+from .window import support_shape
+
+DTYPES = {"f32": jnp.float32, "f64": jnp.float64}
+AXES = {"x": 0, "y": 1, "z": 2}
+VOIGT = {"xx": 0, "yy": 1, "zz": 2, "xy": 3, "yz": 4, "zx": 5}
+MATERIAL_FIELDS = {
+    "elastic": ("density", "E", "nu"),
+    "johnson_cook": ("density", "E", "nu", "A", "B", "n", "C", "m", "T_melt", "T_room", "eps_dot0", "cp", "taylor_quinney"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """Everything ``setup`` fixes on the host for one scene.
+
+    scene: validated scene dict; model: static Model; particles: ParticleSet (host arrays);
+    ops: SPGOperators; base_mass: [N] kg (density x volume, unscaled);
+    added_mass: [N] kg from mass scaling; dt: s (the initial step of an adaptive run);
+    dt_critical: s (estimate without safety); end_time: s of model time; n_steps (fixed-step
+    runs: n_steps x dt = end_time; adaptive runs: end_time / dt rounded up, the step count at
+    the initial step), chunk_steps; dtype; ctx_arrays: BC and probe arrays; degenerate: count of particles
+    on the Shepard fallback; neighbor_capacity: K; kernel_build: the initial kernel's lists
+    (for kernel updates and bond failure).
+    """
+
+    scene: dict
+    model: Model
+    particles: object
+    ops: SPGOperators
+    base_mass: np.ndarray
+    added_mass: np.ndarray
+    dt: float
+    dt_critical: float
+    end_time: float
+    n_steps: int
+    chunk_steps: int
+    dtype: object
+    ctx_arrays: dict
+    degenerate: int
+    neighbor_capacity: int
+    kernel_build: KernelBuild | None = None
+
+    @property
+    def n(self) -> int:
+        return int(self.particles.X.shape[0])
+
+
+def material_params(scene: dict, dtype):
+    """Material parameter pytree (ElasticParams | JohnsonCookParams) of the scene, in dtype."""
+    m = scene["material"]
+    d = {k: m[k] for k in MATERIAL_FIELDS[m["model"]]}
+    d["model"] = m["model"]
+    try:
+        return make_params(d, dtype)
+    except ValueError as e:
+        raise SceneError(f"material: {e}") from None
+
+
+def jc_options(scene: dict):
+    m = scene["material"]
+    if m["model"] != "johnson_cook":
+        return None
+    return JohnsonCookOptions(return_mapping=m["return_mapping"], heating=m["heating"])
+
+
+def build_particles(scene: dict):
+    """ParticleSet of the scene geometry (host arrays)."""
+    g = scene["geometry"]
+    try:
+        if g["shape"] == "box":
+            pts, cells = particles_mod.box_mesh(g["lo"], g["hi"], g["spacing"])
+        elif g["shape"] == "cylinder":
+            pts, cells = particles_mod.cylinder_mesh(g["radius"], g["length"], g["spacing"], g["axis"], g["base"],
+                                                     fine_radius=g["fine_radius"] or None, axis_node=g["axis_node"])
+        else:
+            pts, cells = particles_mod.read_mesh(g["path"])
+            pts = pts * g["scale"]
+        ps = particles_mod.particles_from_mesh(pts, cells)
+        if g["shape"] == "cylinder" and g["curved_volume"]:
+            vol = particles_mod.curved_rim_volumes(ps.X, ps.volume, g["radius"], g["axis"], g["base"])
+            ps = dataclasses.replace(ps, volume=vol)
+    except ValueError as e:
+        raise SceneError(f"geometry: {e}") from None
+    if g["jitter"] > 0:
+        X = particles_mod.jitter(ps.X, ps.spacing, g["jitter"], seed=0, fixed="boundary")
+        ps = dataclasses.replace(ps, X=X)
+    return ps
+
+
+_build_operators_jit = jax.jit(build_operators, static_argnames=("ispline",))
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelBuild:
+    """The initial kernel of a scene: operators and the lists they were built on.
+
+    ops: SPGOperators; idx, mask: [N, K] neighbour lists (K = capacity, ascending over the valid
+    slots); grid: the search's GridSpec; cell_capacity: its per-cell capacity;
+    transpose_capacity: KT; support: [N, 3] half-widths (m); m_interior: [3] (-).
+    """
+
+    ops: SPGOperators
+    idx: jax.Array
+    mask: jax.Array
+    grid: object
+    cell_capacity: int
+    transpose_capacity: int
+    support: np.ndarray
+    m_interior: tuple
+
+    @property
+    def capacity(self) -> int:
+        return int(self.idx.shape[1])
+
+
+def round_capacity(v: float) -> int:
+    """A capacity of at least v, rounded up to a multiple of 8 (at least 8)."""
+    return max(8, int(math.ceil(v / 8.0)) * 8)
+
+
+# The Shepard fallback is meant for isolated particles (free corners, particles that lost their
+# bonds); an initial kernel that leaves most particles without a linear basis has no consistent
+# strain anywhere (a block at DX = 1.05 carried 2.5 % of the stress of DX = 1.6 under the same
+# push) and is refused.
+SHEPARD_MAJORITY = 0.5
+
+
+def check_linear_basis(problem_ops, n: int, spg: dict) -> None:
+    """SceneError when more than half of the n particles start on the Shepard fallback."""
+    bad = int(np.asarray(problem_ops.degenerate).sum())
+    if bad > SHEPARD_MAJORITY * n:
+        raise SceneError(
+            f"spg.DX, DY, DZ = {spg['DX']:g}, {spg['DY']:g}, {spg['DZ']:g}: {bad} of {n} particles have no "
+            f"linear basis in the initial kernel (too few neighbours with weight inside the support; they "
+            f"fall back to Shepard functions, which reproduce no strain): the support is too small for this "
+            f"particle spacing; raise spg.DX, DY, DZ (LS-DYNA recommends 1.4-1.8)")
+
+
+def tool_sweep_per_step(scene: dict, dt: float, tool_ctx: dict) -> tuple[float, str]:
+    """(distance in m, description) the tool surface moves in one step of dt (s, model time).
+
+    The feed moves every tool along its axis at feed x time_scale. The spin moves the surface of
+    a parametric drill not at all (a surface of revolution turning about its own axis stays in
+    place: the rim speed is a sliding speed, for the friction), but a triangle surface (``mesh``,
+    of any shape) sweeps up to omega r_max, r_max the largest distance of a vertex from the axis.
+    """
+    t = scene["tool"]
+    ts = time_scale(scene)
+    feed = abs(t["feed"]) * ts
+    what = f"tool.feed = {t['feed']:g} m/s x time.time_scale = {ts:g}"
+    speed = feed
+    if t["shape"] == "mesh":
+        v = np.asarray(tool_ctx["tool_geometry"].vertices, float).reshape(-1, 3)
+        r_max = float(np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2).max())
+        rim = abs(t["rpm"]) * ts * 2.0 * math.pi / 60.0 * r_max
+        speed = feed + rim
+        what += (f" plus the rim speed of the mesh tool, tool.rpm = {t['rpm']:g} /min x time_scale at "
+                 f"r = {r_max:.4g} m ({rim:.4g} m/s)")
+    return speed * dt, what
+
+
+def check_tool_speed(scene: dict, dt: float, spacing: float, tool_ctx: dict) -> None:
+    """SceneError when the tool surface moves more than one particle spacing (m) per step dt (s).
+
+    The penalty contact only sees particles that are inside the tool at the start of a step; a
+    tool that advances more than a spacing per step passes whole particle layers between two
+    contact evaluations, so it would go through the material undetected. The step of ``setup``
+    is the largest one of the run (adaptive steps only shrink it), so the check is done once.
+    """
+    sweep, what = tool_sweep_per_step(scene, dt, tool_ctx)
+    if sweep > spacing:
+        raise SceneError(
+            f"{what} moves the tool {sweep:.4g} m per time step (dt = {dt:.4g} s), more than one particle "
+            f"spacing ({spacing:.4g} m): the tool would pass through particles between two contact checks "
+            f"undetected; lower tool.feed, tool.rpm or time.time_scale, or the step (time.dt, time.safety, "
+            f"time.mass_scaling_dt)")
+
+
+def kernel_build(X, spacing, volume, spg: dict, dtype, headroom: float = 1.0, grid=None) -> KernelBuild:
+    """Neighbour search and SPG operators at reference positions X [N, 3] (m), host side.
+
+    headroom: capacity factor over the widest row (K) and in-degree (KT), rounded up to 8, for
+    runs whose kernel is rebuilt in the loop (1 = the exact width). grid: a GridSpec to search
+    on (default: one around X with room for motion when headroom > 1).
+    """
+    dil = np.array([spg["DX"], spg["DY"], spg["DZ"]])
+    a = spacing * dil[None, :]
+    shape = support_shape(spg["ISPLINE"])
+    if grid is None and headroom > 1.0:
+        grid = GridSpec.for_points(X, a, margin=0.25, cell_slack=0.1)
+    nl = build_neighbors(X, X, a, shape=shape, grid=grid)
+    if grid is None or not grid.fits(X, a):
+        grid = GridSpec.for_points(X, a)
+    k_need = int(np.asarray(nl.count).max())
+    k = k_need if headroom <= 1.0 else round_capacity(headroom * k_need)
+    idx, mask = np.asarray(nl.idx)[:, :k_need], np.asarray(nl.mask)[:, :k_need]
+    if k > k_need:  # pad: self index, invalid
+        pad = np.repeat(np.arange(X.shape[0], dtype=idx.dtype)[:, None], k - k_need, axis=1)
+        idx, mask = np.concatenate([idx, pad], 1), np.concatenate([mask, np.zeros_like(pad, bool)], 1)
+    nl = dataclasses.replace(nl, idx=jnp.asarray(idx), mask=jnp.asarray(mask))
+    tr = build_transpose(nl, X.shape[0])
+    kt_need = int(np.asarray(tr.mask).sum(axis=1).max())
+    kt = kt_need if headroom <= 1.0 else round_capacity(headroom * kt_need)
+    tr = build_transpose(nl, X.shape[0], kt) if kt > tr.slot.shape[1] else tr
+    tr = dataclasses.replace(tr, slot=tr.slot[:, :kt], mask=tr.mask[:, :kt])
+    m_int = interior_second_moment(tuple(float(d) for d in dil), spg["ISPLINE"])
+    cast = lambda v: jnp.asarray(v, dtype)
+    Xc = cast(X)
+    ops = _build_operators_jit(
+        Xc[:, None, :] - Xc[nl.idx], cast(a), cast(volume), cast(spacing), nl.idx, nl.mask, tr.slot, tr.mask,
+        ispline=spg["ISPLINE"], m_interior=cast(m_int),
+    )
+    cells = row_cell_capacity(grid, np.asarray(X, float))
+    cells = cells if headroom <= 1.0 else int(math.ceil(headroom * cells)) + 1
+    return KernelBuild(ops, nl.idx, nl.mask, grid, cells, int(kt), a, m_int)
+
+
+def kernel_operators(X, spacing, volume, spg: dict, dtype):
+    """Neighbour search and SPG operators at reference positions X [N, 3] (host entry point).
+
+    Returns (SPGOperators, K) with lists trimmed to their exact width.
+    """
+    kb = kernel_build(X, spacing, volume, spg, dtype)
+    return kb.ops, kb.capacity
+
+
+def _bc_arrays(scene, X, n):
+    """BC arrays of the model: velocities x time_scale, ramp/stop times / time_scale."""
+    ts = scene["time"]["time_scale"]
+    mask = np.zeros((n, 3), bool)
+    vel = np.zeros((n, 3))
+    ramp = np.zeros((n, 3))
+    stop = np.full((n, 3), np.inf)
+    members = {}
+    for i, bc in enumerate(scene["bc"]):
+        try:
+            idx = particles_mod.select(X, bc["set"])
+        except ValueError as e:
+            raise SceneError(f"bc.{i} ({bc['name']}).set: {e}") from None
+        members[bc["name"]] = idx
+        comps = [(c, v) for c, v in enumerate(bc["velocity"]) if v != "free"]
+        comps += [(AXES[c], 0.0) for c in bc["fixed"]]
+        for c, v in comps:
+            mask[idx, c] = True
+            vel[idx, c] = v * ts
+            ramp[idx, c] = bc["ramp"] / ts
+            stop[idx, c] = bc["stop"] / ts
+    return dict(bc_mask=mask, bc_velocity=vel, bc_ramp_s=ramp, bc_stop_s=stop), members
+
+
+def _probe_arrays(scene, X, n):
+    specs, weights = [], []
+    for i, p in enumerate(scene["probe"]):
+        if p["quantity"] == "reaction_force" and not p["set"]:
+            raise SceneError(f"probe.{i}: reaction_force needs a set (e.g. the bc's set)")
+        try:
+            idx = particles_mod.select(X, p["set"])
+        except ValueError as e:
+            raise SceneError(f"probe.{i} ({p['name']}).set: {e}") from None
+        w = np.zeros(n, bool)
+        w[idx] = True
+        comp = VOIGT[p["component"]] if p["quantity"] == "stress" else AXES[p["component"]]
+        reduce = p["reduce"] or ("sum" if p["quantity"] == "reaction_force" else "mean")
+        specs.append((p["name"], p["quantity"], comp, reduce))
+        weights.append(w)
+    return tuple(specs), weights
+
+
+def kernel_config(scene: dict):
+    """KernelConfig of the scene (capacities filled in by ``setup``), or None when the initial
+    kernel is kept and no bond can fail."""
+    spg = scene["spg"]
+    idam = spg["IDAM"] if spg["FS"] < NO_FAILURE_FS else 0
+    if idam == 1 and scene["material"]["model"] != "johnson_cook":
+        raise SceneError(
+            f"spg.FS = {spg['FS']:g} with IDAM = 1 (effective plastic strain) needs a plastic material: "
+            f"material.model = {scene['material']['model']!r} has none (use IDAM = 3, max shear strain)"
+        )
+    scheme = TOTAL_LAGRANGIAN if spg["total_lagrangian"] else spg["KERNEL"]
+    if scheme == TOTAL_LAGRANGIAN and not idam:
+        return None
+    smstep = spg["SMSTEP"] or DEFAULT_SMSTEP[spg["KERNEL"]]
+    return KernelConfig(scheme=scheme, smstep=smstep, ispline=spg["ISPLINE"], shape=support_shape(spg["ISPLINE"]),
+                        idam=idam, graded=bool(idam) and spg["failure_band"] > 0, capacity=0, transpose_capacity=0,
+                        broken_capacity=0, cell_capacity=0, grid_dims=())
+
+
+def setup(scene: dict | str, overrides=None, preset=None, precision: str | None = None,
+          check_dt: bool = True) -> Problem:
+    """Host-side set-up: particles, kernels, masses, time step (validated), BCs, probes.
+
+    ``check_dt=False`` lets verification tests run above the critical step on purpose.
+    """
+    scene = load_scene(scene, overrides, preset)  # validation is idempotent
+    if precision is not None:
+        if precision not in DTYPES:
+            raise SceneError(f"precision = {precision!r}; allowed: {sorted(DTYPES)}")
+        scene = {**scene, "output": {**scene["output"], "precision": precision}}
+    dtype = DTYPES[scene["output"]["precision"]]
+    ps = build_particles(scene)
+    n = ps.X.shape[0]
+    spg = scene["spg"]
+    kernel_cfg = kernel_config(scene)
+    tool_ctx = tool_fields(scene, dtype)  # validates the tool (raises SceneError)
+    kb = kernel_build(ps.X, ps.spacing, ps.volume, spg, dtype,
+                      headroom=spg["capacity_headroom"] if kernel_cfg is not None else 1.0)
+    ops, K = kb.ops, kb.capacity
+    check_linear_basis(ops, n, spg)
+    if kernel_cfg is not None:
+        kernel_cfg = dataclasses.replace(
+            kernel_cfg, capacity=K, transpose_capacity=kb.transpose_capacity,
+            broken_capacity=K if kernel_cfg.idam else 1, cell_capacity=kb.cell_capacity, grid_dims=kb.grid.dims,
+        )
+    params = material_params(scene, dtype)
+    base_mass = ps.volume * scene["material"]["density"]
+    bc, members = _bc_arrays(scene, ps.X, n)
+    probes, probe_w = _probe_arrays(scene, ps.X, n)
+    lam, mu = float(params.lame_lambda), float(params.shear_modulus)
+    kappa = ops.kappa_geo * mu
+    t = scene["time"]
+    fixed = jnp.asarray(bc["bc_mask"])
+    mass = base_mass
+    if t["mass_scaling_dt"] > 0:
+        mass, dt_crit = mass_scaling(ops, base_mass, lam, mu, kappa, t["mass_scaling_dt"], t["safety"], fixed)
+    else:
+        dt_crit = critical_dt(ops, jnp.asarray(mass, dtype), lam, mu, kappa, fixed, method=t["dt_method"])
+    dt_auto = t["safety"] * dt_crit
+    if t["dt"] > 0:
+        if check_dt and t["dt"] > dt_crit:
+            raise SceneError(
+                f"time.dt = {t['dt']:.4g} s exceeds the critical time step {dt_crit:.4g} s "
+                f"(estimate by {t['dt_method']}); allowed: 0 < dt <= {dt_crit:.4g} s, or 0 for {dt_auto:.4g} s"
+            )
+        dt = t["dt"]
+    else:
+        dt = dt_auto
+    if t["mass_scaling_dt"] > 0 and t["dt"] == 0:
+        dt = min(t["mass_scaling_dt"], dt_auto)
+    model_end_time = t["end_time"] / t["time_scale"]
+    n_steps = max(1, math.ceil(model_end_time / dt * (1 - 1e-12)))
+    n_chunks = max(1, scene["output"]["frames"])
+    chunk = scene["output"]["chunk_steps"] or math.ceil(n_steps / n_chunks)
+    if kernel_cfg is not None and kernel_cfg.active:  # whole kernel intervals per chunk
+        chunk = kernel_cfg.smstep * math.ceil(chunk / kernel_cfg.smstep)
+    adaptive = t["adaptive"] or (kernel_cfg is not None and kernel_cfg.active)
+    if not adaptive:
+        # fixed steps: whole chunks of equal steps land on the end time (the output settings
+        # shorten the step by less than chunk / n_steps). An adaptive run keeps its step, which
+        # the output must not change: its last step is cut short at the end time instead.
+        n_steps = math.ceil(n_steps / chunk) * chunk
+        dt = model_end_time / n_steps
+    if scene["tool"]["enabled"]:
+        check_tool_speed(scene, dt, float(ps.spacing.min()), tool_ctx)
+    model = Model(
+        material=scene["material"]["model"], jc_options=jc_options(scene),
+        prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["method"] if scene["wall"]["enabled"] else "",
+        adaptive_dt=adaptive,
+        probes=probes, kernel=kernel_cfg, tool=scene["tool"]["enabled"],
+        plastic_stabilization=scene["spg"]["plastic_stabilization"],
+    )
+    ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}
+    return Problem(
+        scene=scene, model=model, particles=ps, ops=ops, base_mass=base_mass,
+        added_mass=np.asarray(mass) - base_mass, dt=float(dt), dt_critical=float(dt_crit),
+        end_time=float(model_end_time), n_steps=int(n_steps), chunk_steps=int(chunk), dtype=dtype, ctx_arrays=ctx_arrays,
+        degenerate=int(np.asarray(ops.degenerate).sum()), neighbor_capacity=K, kernel_build=kb,
+    )
+
+
+def make_context(problem: Problem, params, dt=None) -> StepContext:
+    """StepContext for material parameters ``params`` (traced; mass follows their density)."""
+    d = problem.dtype
+    a = problem.ctx_arrays
+    wall = problem.scene["wall"]
+    normal = np.asarray(wall["normal"], float) / np.linalg.norm(wall["normal"])
+    vol = jnp.asarray(problem.particles.volume, d)
+    mass = params.density * vol + jnp.asarray(problem.added_mass, d)
+    return StepContext(
+        ops=problem.ops, mass=mass, kappa=problem.ops.kappa_geo * params.shear_modulus, material=params,
+        dt=jnp.asarray(problem.dt if dt is None else dt, d),
+        bc_mask=jnp.asarray(a["bc_mask"]), bc_velocity=jnp.asarray(a["bc_velocity"], d),
+        bc_ramp_s=jnp.asarray(a["bc_ramp_s"], d), bc_stop_s=jnp.asarray(a["bc_stop_s"], d),
+        f_ext=jnp.zeros((problem.n, 3), d), probe_sets=tuple(jnp.asarray(w) for w in a["probe_sets"]),
+        rate_scale=jnp.asarray(time_scale(problem.scene) if problem.scene["time"]["rate_physical"] else 1.0, d),
+        wall_point=jnp.asarray(wall["point"], d),
+        wall_normal=jnp.asarray(normal, d), wall_alpha=jnp.asarray(wall["alpha"], d),
+        wall_damping=jnp.asarray(wall["damping"], d),
+        end_time=jnp.asarray(problem.end_time, d),
+        x_initial=jnp.asarray(problem.particles.X, d), kernel_params=kernel_params(problem, params),
+        **tool_fields(problem.scene, d),
+    )
+
+
+def time_scale(scene: dict) -> float:
+    """The scene's process speed-up factor (time.time_scale, >= 1)."""
+    return float(scene["time"]["time_scale"])
+
+
+def tool_fields(scene: dict, dtype) -> dict:
+    """StepContext fields of the scene's tool (geometry, motion, contact parameters), or {}."""
+    t = scene["tool"]
+    if not t["enabled"]:
+        return {}
+    try:
+        if t["shape"] == "drill":
+            geom = FrictionDrill(
+                tip_angle=math.radians(t["tip_angle_deg"]), tip_diameter=t["tip_diameter"],
+                forming_length=t["forming_length"], cylinder_diameter=t["cylinder_diameter"],
+                cylinder_length=t["cylinder_length"], shoulder_diameter=t["shoulder_diameter"],
+                shoulder_length=t["shoulder_length"],
+            ).validated()
+            geom = jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), geom)
+        else:
+            geom = TriangleSurface.from_file(t["path"], margin=t["margin"], scale=t["scale"])
+        ts = time_scale(scene)
+        motion = ToolMotion.create(t["rpm"] * ts, t["feed"] * ts, origin=t["origin"], axis=t["axis"])
+    except ValueError as e:
+        raise SceneError(f"tool: {e}") from None
+    cast = lambda v: jnp.asarray(v, dtype)
+    params = ContactParams(alpha=cast(t["alpha"]), damping=cast(t["damping"]), fs=cast(t["FS"]), fd=cast(t["FD"]),
+                           dc=cast(t["DC"]), v_eps=cast(t["v_eps"]))
+    return {"tool_geometry": geom, "tool_motion": jax.tree_util.tree_map(cast, motion), "tool_params": params}
+
+
+def kernel_params(problem: Problem, params):
+    """KernelParams of the problem for material parameters ``params`` (None without kernel
+    updates and failure)."""
+    if problem.model.kernel is None:
+        return None
+    d, kb, spg, ps = problem.dtype, problem.kernel_build, problem.scene["spg"], problem.particles
+
+    return KernelParams(
+        fs=jnp.asarray(spg["FS"], d), fs_band=jnp.asarray(spg["failure_band"], d),
+        stretch=jnp.asarray(spg["STRETCH"], d),
+        grid_origin=jnp.asarray(kb.grid.origin, d), cell_size=jnp.asarray(kb.grid.cell_size, d),
+        support0=jnp.asarray(kb.support, d), spacing0=jnp.asarray(ps.spacing, d),
+        volume0=jnp.asarray(ps.volume, d), m_interior=jnp.asarray(kb.m_interior, d),
+        bonds0=jnp.sum(kb.mask, axis=1, dtype=jnp.int32) - 1,
+        safety=jnp.asarray(problem.scene["time"]["safety"], d),
+    )
+
+
+def initial_state(problem: Problem, params, v0) -> State:
+    """State at t = 0 with velocity v0 [N, 3] (m/s): stress-free, the initial kernel."""
+    X = jnp.asarray(problem.particles.X, problem.dtype)
+    kernel = None
+    if problem.model.kernel is not None:
+        kb = problem.kernel_build
+        kernel = initial_kernel(problem.model.kernel, problem.ops, X, kb.idx, kb.mask, params.shear_modulus)
+    return init_state(problem.model, X, v0, params, problem.dtype, kernel=kernel)
+
+
+def initial_velocity(problem: Problem):
+    """[N, 3] initial velocity of the scene (m/s), prescribed components at their t=0 value."""
+    v0 = np.broadcast_to(np.asarray(problem.scene["initial"]["velocity"], float) * time_scale(problem.scene), (problem.n, 3)).copy()
+    return jnp.asarray(v0, problem.dtype)
+
+

@@ -1,0 +1,388 @@
+"""Running a problem: ``simulate`` (pure and differentiable) and ``run`` / ``run_batch`` (the host
+loop around the one chunk function ``integrate.run_chunk``: checks after every chunk, capacity
+regrowth by ``grow_capacity``, frames, history and summary).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import output
+from .integrate import State, StepContext, end_reached, run_chunk, voigt_stress
+from .kernel_update import damage as kernel_damage, pad_kernel
+from .neighbors import GridSpec
+from .problem import (Problem, initial_state, initial_velocity, kernel_params, make_context, material_params,
+                      round_capacity, time_scale)
+from .status import BROKEN_OVERFLOW, CAPACITY, NEIGHBOR_OVERFLOW, NONFINITE, TRANSPOSE_OVERFLOW, describe
+from .summary import (ENERGY_CHECK_START, ScalingWarning, SeparationWarning, energy_error, energy_scale,
+                      filtered_tool_reactions, physical_time, separation_report, separation_warning, summarize)
+
+class SimulationError(RuntimeError):
+    """A run stopped by a host check (non-finite values, energy growth, overflow)."""
+
+
+
+def simulate(problem: Problem, params, v0, n_steps: int | None = None, dt=None):
+    """Pure, differentiable run of ``n_steps`` steps (one scan): returns (final State, records).
+
+    params: material parameter pytree; v0: [N, 3] initial velocity (m/s).
+    """
+    ctx = make_context(problem, params, dt)
+    state = initial_state(problem, params, v0)
+    return run_chunk(problem.model, ctx, state, problem.n_steps if n_steps is None else n_steps)
+
+
+@dataclasses.dataclass
+class RunResult:
+    """Outputs of ``run``: summary dict, history columns, final state, output folder."""
+
+    summary: dict
+    history: dict
+    state: State
+    out_dir: Path | None
+
+
+def frame_fields(problem: Problem, state: State) -> dict:
+    """Per-particle fields for a ParaView frame (SI units)."""
+    s = voigt_stress(state.sigma)
+    sig = np.asarray(state.sigma, float)
+    dev = sig - np.trace(sig, axis1=1, axis2=2)[:, None, None] / 3 * np.eye(3)
+    fields = {
+        "displacement_m": np.asarray(state.x, float) - problem.particles.X,
+        "velocity_m_s": np.asarray(state.v, float),
+        "stress_Pa": sig,
+        "von_mises_Pa": np.sqrt(1.5 * np.sum(dev * dev, axis=(1, 2))),
+        "pressure_Pa": -np.asarray(s[:, :3], float).mean(axis=1),
+        "effective_plastic_strain": np.asarray(state.history.get("eps_p", jnp.zeros(problem.n)), float),
+        "part": np.asarray(problem.particles.part),
+        "shepard_fallback": np.asarray((problem.ops if state.kernel is None else state.kernel.ops).degenerate, np.uint8),
+    }
+    if problem.model.kernel is not None and problem.model.kernel.idam:
+        kp = kernel_params(problem, material_params(problem.scene, problem.dtype))
+        fields["damage"] = np.asarray(kernel_damage(kp, state.kernel), float)
+    if "T" in state.history:
+        fields["temperature_K"] = np.asarray(state.history["T"], float)
+    return fields
+
+
+def check_status(state: State, problem: Problem) -> None:
+    """SimulationError naming the cause of every bit of ``state.status`` that stops a run: all but
+    the capacity bits, which the runner repairs (``regrow``)."""
+    code = int(state.status)
+    if code & NONFINITE:
+        what = " and ".join(c.removeprefix("non-finite ") for c in describe(code & NONFINITE))
+        raise SimulationError(
+            f"non-finite {what} at step {int(state.error_step)} "
+            f"(t = {int(state.error_step) * problem.dt:.4g} s), particle {int(state.error_particle)} "
+            f"at X = {np.round(problem.particles.X[int(state.error_particle)], 6).tolist()} m: "
+            f"the run is unstable (time step too large for the stiffness, or a material/contact blow-up)"
+        )
+    stop = code & ~CAPACITY
+    if stop:
+        raise SimulationError(f"stopped by step {int(state.step)} (t = {float(state.time):.4g} s of model time): "
+                              + "; ".join(describe(stop)))
+
+
+def regrow(problem: Problem, before: State, attempt, on_overflow=None):
+    """Repeat ``attempt(problem, before) -> (after, out)`` with larger capacities until
+    ``after.status`` has no capacity bit (``grow_capacity`` in between, at most MAX_REGROW times).
+
+    The one reallocation loop of the package: ``run`` drives it per chunk, the calibration
+    forward per run. on_overflow(after, out): called before each regrowth (``run`` reports an
+    instability there first: an unstable run overflows the neighbour grid too).
+    Returns (problem, before, after, out) at the capacities that fit.
+    """
+    for tries in range(MAX_REGROW + 1):
+        after, out = attempt(problem, before)
+        flags = int(after.status) & CAPACITY
+        if not flags:
+            return problem, before, after, out
+        if on_overflow is not None:
+            on_overflow(after, out)
+        if tries == MAX_REGROW:
+            raise SimulationError(f"kernel capacity still overflows after {MAX_REGROW} reallocations "
+                                  f"({'; '.join(describe(flags))}; {_describe_kernel(problem)})")
+        problem, before = grow_capacity(problem, flags, before, after)
+
+
+
+class RunMonitor:
+    """Host side of one run: checks each chunk (non-finite values, energy balance), keeps its
+    records, and builds the history and summary at the end (``finish``).
+
+    e0: initial kinetic energy (J). The energy check covers the steps from ENERGY_CHECK_START
+    steps after loading starts (t = 0, or the first contact of a run from rest).
+    """
+
+    def __init__(self, problem: Problem, ctx: StepContext, state: State):
+        v = np.asarray(state.v, float)
+        self.problem = problem
+        self.e0 = 0.5 * float(np.sum(np.asarray(ctx.mass, float) * np.sum(v * v, axis=1)))
+        self.tol = problem.scene["output"]["energy_tolerance"]
+        self.records, self.checked, self.scale, self.loaded = [], 0, 0.0, 0
+        self.separation, self.separated_max = None, 0  # first separation seen (``_separation``), most at once
+        self.warnings = []  # (category, text) of the summary's warnings, set by ``finish``
+
+    def check(self, rec, state: State, keep: bool = True):
+        """Check one chunk's records (kept in the history when ``keep``); raises SimulationError."""
+        problem = self.problem
+        rec = jax.tree_util.tree_map(np.asarray, rec)
+        if problem.model.adaptive_dt:  # drop the frozen steps past the end time
+            moved = np.concatenate([[True], np.diff(rec["time_s"]) > 0])
+            rec = {k: v[moved] for k, v in rec.items()}
+        check_status(state, problem)
+        if keep and problem.model.kernel is None and problem.kernel_build is not None:  # fixed TL kernel
+            sep = separation_report(problem, state, float(state.time) * time_scale(problem.scene))
+            if sep is not None:
+                self.separation = self.separation or sep
+                self.separated_max = max(self.separated_max, sep["count"])
+        # only this chunk's rows, carrying the energy scale (no quadratic re-check)
+        err, new_scale = energy_error(rec, self.e0, self.scale)
+        loaded = self.loaded + np.cumsum(energy_scale(rec, self.e0, self.scale) > 0)
+        err[loaded <= ENERGY_CHECK_START] = 0.0
+        worst = int(np.argmax(np.abs(err))) if err.size else 0
+        if err.size and abs(err[worst]) > self.tol:
+            v = np.linalg.norm(np.asarray(state.v, float), axis=1)
+            p = int(np.argmax(v))
+            raise SimulationError(
+                f"energy balance error {err[worst]:+.1%} at step {self.checked + worst} (t = {rec['time_s'][worst]:.4g} s) "
+                f"exceeds output.energy_tolerance = {self.tol:g}; fastest particle {p} at |v| = {v[p]:.4g} m/s: "
+                f"the run is unstable (reduce time.dt / time.safety) or energy is lost"
+            )
+        if keep:
+            self.records.append(rec)
+            self.checked += err.size
+            self.scale = new_scale
+            self.loaded = int(loaded[-1]) if loaded.size else self.loaded
+
+    def finish(self, state: State, wall: float, compile_s: float, status: str, error_msg) -> tuple[dict, dict]:
+        """(summary, history) of the run: history in physical time, tool work integrals and
+        filtered thrust and torque."""
+        problem, e0 = self.problem, self.e0
+        hist = {k: np.concatenate([r[k] for r in self.records]) for k in self.records[0]} if self.records else {}
+        checked_mask = None
+        if hist:
+            hist = {"step": np.arange(hist["time_s"].size, dtype=float), **hist}
+            hist["energy_error"] = energy_error(hist, e0)[0]
+            checked_mask = np.cumsum(energy_scale(hist, e0) > 0) > ENERGY_CHECK_START
+            hist = physical_time(hist, time_scale(problem.scene))
+            if "friction_power_W" in hist:  # work integrals of the tool (J), per step dt
+                dts = np.diff(np.concatenate([[0.0], hist["time_s"]]))
+                hist["tool_work_J"] = np.cumsum(hist["tool_power_W"] * dts)
+                hist["friction_work_J"] = np.cumsum(hist["friction_power_W"] * dts)
+            if "thrust_N" in hist and problem.scene["tool"]["filter_window"] > 0:
+                hist.update(filtered_tool_reactions(hist, problem.scene["tool"]["filter_window"]))
+        summary = summarize(problem, hist, int(state.step), wall, compile_s, status, error_msg, checked_mask, state)
+        summary["separated_particles"] = self.separated_max
+        self.warnings = [(ScalingWarning, w) for w in summary["warnings"]]
+        if self.separation is not None:
+            self.warnings.append((SeparationWarning, separation_warning(self.separation, self.separated_max)))
+        summary["warnings"] = [w for _, w in self.warnings]
+        return summary, hist
+
+
+def _write_outputs(out: Path | None, summary: dict, hist: dict) -> None:
+    if out is None:
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    output.write_summary(out / "summary.json", summary)
+    if hist:
+        output.write_history_csv(out / "history.csv", hist)
+
+
+def _max_chunks(problem: Problem) -> int:
+    # adaptive runs: chunks until the end time; a step that collapses below 1/50 of the
+    # initial one (extreme compression, inverted particles) stops the run
+    return math.ceil(problem.n_steps / problem.chunk_steps) * (50 if problem.model.adaptive_dt else 1)
+
+
+def _collapsed(problem: Problem, state: State) -> SimulationError:
+    return SimulationError(
+        f"time step collapsed: t = {float(state.time):.4g} s of {problem.end_time:.4g} s after "
+        f"{int(state.step)} steps (the current configuration is compressed or inverted)"
+    )
+
+
+def _reached(problem: Problem, t: float) -> bool:
+    """Whether the model clock t (s) has reached ``problem.end_time`` (``integrate.end_reached``)."""
+    return bool(end_reached(t, problem.end_time, problem.dtype))
+
+
+def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = True, write_frames: bool = True) -> RunResult:
+    """Chunked run with host checks between chunks; writes outputs when ``out_dir`` is given."""
+
+    params = material_params(problem.scene, problem.dtype)
+    ctx = make_context(problem, params)
+    state = initial_state(problem, params, initial_velocity(problem))
+    monitor = RunMonitor(problem, ctx, state)
+    out = Path(out_dir) if out_dir is not None else None
+    frames = output.FrameWriter(out, "particles") if (out is not None and write_frames) else None
+    ts = time_scale(problem.scene)
+    if frames is not None:
+        frames.write(0.0, np.asarray(state.x, float), frame_fields(problem, state))
+    frame_interval = problem.end_time / max(1, problem.scene["output"]["frames"])  # model time (s)
+    next_frame = frame_interval
+    chunks = {}  # the compiled chunk function and its context, per capacity set-up
+
+    def attempt(problem, before):
+        if problem.model not in chunks:
+            c = make_context(problem, params)
+            chunks[problem.model] = (run_chunk.lower(problem.model, c, before, n_steps=problem.chunk_steps).compile(), c)
+        compiled, c = chunks[problem.model]
+        return compiled(c, before)
+
+    t0 = time.perf_counter()
+    chunks[problem.model] = (run_chunk.lower(problem.model, ctx, state, n_steps=problem.chunk_steps).compile(), ctx)
+    compile_s = time.perf_counter() - t0
+    bar = output.Progress(problem.n_steps, problem.end_time, disable=not progress)
+    status, error_msg = "completed", None
+    t_run = time.perf_counter()
+    try:
+        for _ in range(_max_chunks(problem)):
+            problem, _, state, rec = regrow(problem, state, attempt,
+                                            on_overflow=lambda after, rec: monitor.check(rec, after, keep=False))
+            monitor.problem = problem
+            monitor.check(rec, state)
+            bar.update(min(int(state.step), problem.n_steps), float(state.time))
+            t = float(state.time)
+            if _reached(problem, t) or t >= next_frame * (1 - 1e-9):
+                if frames is not None:
+                    frames.write(t * ts, np.asarray(state.x, float), frame_fields(problem, state))
+                next_frame = (math.floor(t / frame_interval * (1 + 1e-9)) + 1) * frame_interval
+            if _reached(problem, t):
+                break
+        else:
+            if problem.model.adaptive_dt:
+                raise _collapsed(problem, state)
+    except SimulationError as e:
+        status, error_msg = "failed", str(e)
+    finally:
+        bar.close()
+        if frames is not None:
+            frames.close()
+    summary, hist = monitor.finish(state, time.perf_counter() - t_run, compile_s, status, error_msg)
+    for category, text in monitor.warnings:
+        warnings.warn(text, category, stacklevel=2)
+    _write_outputs(out, summary, hist)
+    if status == "failed":
+        raise SimulationError(error_msg)
+    return RunResult(summary, hist, state, out)
+
+
+class BatchUnavailable(ValueError):
+    """Problems that cannot run as one vmapped batch (different shapes or static settings), or a
+    batch member whose kernel capacity overflowed: run them one by one."""
+
+
+def batchable(problems) -> str | None:
+    """None if ``problems`` can run as one vmapped batch, else the reason they cannot."""
+    p0 = problems[0]
+    for p in problems[1:]:
+        if p.model != p0.model:
+            return "the static model differs (material model, kernel settings or capacities, tool, probes)"
+        if p.n != p0.n or p.dtype != p0.dtype or p.chunk_steps != p0.chunk_steps:
+            return "the particle count, precision or chunk length differs"
+        if not p0.model.adaptive_dt and p.n_steps != p0.n_steps:
+            return "the number of (fixed) steps differs"
+        shapes = lambda q: [a.shape for a in jax.tree_util.tree_leaves(q.ops)]
+        if shapes(p) != shapes(p0):
+            return "the kernel arrays differ in shape"
+    return None
+
+
+def run_batch(problems, out_dirs=None) -> list:
+    """Run problems that differ only in values (material, contact, failure parameters, BC and
+    tool values) as one ``vmap``-ed batch: one compile, every chunk advances all members. Each
+    member is checked as in ``run``; a member that fails is reported (its result is the
+    SimulationError) while the others go on. Returns [RunResult | SimulationError].
+
+    Raises BatchUnavailable when the problems cannot be batched (``batchable``) or when a
+    member's kernel capacity overflows (the caller then runs them one by one with ``run``,
+    which regrows capacities).
+    """
+    reason = batchable(problems)
+    if reason:
+        raise BatchUnavailable(reason)
+    p0 = problems[0]
+    params = [material_params(p.scene, p.dtype) for p in problems]
+    ctxs = [make_context(p, prm) for p, prm in zip(problems, params)]
+    states = [initial_state(p, prm, initial_velocity(p)) for p, prm in zip(problems, params)]
+    monitors = [RunMonitor(p, c, s) for p, c, s in zip(problems, ctxs, states)]
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+    ctx, state = stack(ctxs), stack(states)
+    t0 = time.perf_counter()
+    step = jax.jit(jax.vmap(lambda c, s: run_chunk(p0.model, c, s, n_steps=p0.chunk_steps)))
+    compiled = step.lower(ctx, state).compile()
+    compile_s = time.perf_counter() - t0
+    t_run = time.perf_counter()
+    failed = [None] * len(problems)
+    done = [False] * len(problems)
+    member = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
+    for _ in range(max(_max_chunks(p) for p in problems)):
+        state, rec = compiled(ctx, state)
+        for i, p in enumerate(problems):
+            if failed[i] is not None or done[i]:
+                continue
+            s_i = member(state, i)
+            if int(s_i.status) & CAPACITY:
+                raise BatchUnavailable(f"member {i}: kernel capacity overflow (run it alone to regrow)")
+            try:
+                monitors[i].check(member(rec, i), s_i)
+            except SimulationError as e:
+                failed[i] = e
+            done[i] = _reached(p, float(s_i.time))
+        if all(d or f is not None for d, f in zip(done, failed)):
+            break
+    wall = time.perf_counter() - t_run
+    results = []
+    for i, p in enumerate(problems):
+        s_i = member(state, i)
+        if failed[i] is None and not done[i]:
+            failed[i] = _collapsed(p, s_i)
+        status, msg = ("failed", str(failed[i])) if failed[i] is not None else ("completed", None)
+        # the batch's wall time is shared: each member is charged its share
+        summary, hist = monitors[i].finish(s_i, wall / len(problems), compile_s, status, msg)
+        summary["batch_size"] = len(problems)
+        _write_outputs(Path(out_dirs[i]) if out_dirs else None, summary, hist)
+        results.append(failed[i] if failed[i] is not None else RunResult(summary, hist, s_i, None))
+    return results
+
+
+MAX_REGROW = 4
+
+def _describe_kernel(problem: Problem) -> str:
+    c = problem.model.kernel
+    return (f"K = {c.capacity}, KT = {c.transpose_capacity}, broken capacity = {c.broken_capacity}, "
+            f"cell capacity = {c.cell_capacity}, grid {c.grid_dims}")
+
+
+def grow_capacity(problem: Problem, flags: int, before: State, after: State):
+    """Larger capacities after an overflow in a chunk (host side): returns the problem with the
+    new KernelConfig / search grid and the pre-chunk state re-padded to them."""
+    cfg, kb = problem.model.kernel, problem.kernel_build
+    new, grid = cfg, kb.grid
+    if flags & NEIGHBOR_OVERFLOW:  # row too long, cell too full or a centre outside the grid
+        x = np.concatenate([np.asarray(before.x, float), np.asarray(after.x, float)])
+        a = kb.support * (1.25 if cfg.scheme == 1 else 1.0)
+        x = x[np.all(np.isfinite(x), axis=1)]
+        grid = GridSpec.for_points(x, a, margin=0.5, cell_slack=0.25)
+        new = dataclasses.replace(new, capacity=round_capacity(1.5 * cfg.capacity), grid_dims=grid.dims,
+                                  cell_capacity=int(math.ceil(1.5 * cfg.cell_capacity)) + 1)
+    if flags & TRANSPOSE_OVERFLOW:
+        new = dataclasses.replace(new, transpose_capacity=round_capacity(1.5 * cfg.transpose_capacity))
+    if flags & BROKEN_OVERFLOW:
+        new = dataclasses.replace(new, broken_capacity=round_capacity(2 * cfg.broken_capacity))
+    problem = dataclasses.replace(
+        problem, model=dataclasses.replace(problem.model, kernel=new),
+        kernel_build=dataclasses.replace(kb, grid=grid, cell_capacity=new.cell_capacity),
+    )
+    return problem, dataclasses.replace(before, kernel=pad_kernel(before.kernel, cfg, new))
+
+

@@ -1,0 +1,33 @@
+"""The status word of a run: one int32 of bits in ``integrate.State.status``, set inside the jitted
+loop and never cleared, read by the host after every chunk (``describe``).
+
+Capacity bits (``CAPACITY``) are repaired by the host: it enlarges the capacity and repeats the
+chunk (``runner.grow_capacity``). Every other bit stops the run with its cause.
+"""
+from __future__ import annotations
+
+NONFINITE_VELOCITY = 1  # a velocity is NaN or inf
+NONFINITE_STRESS = 2  # a stress is NaN or inf
+NEIGHBOR_OVERFLOW = 4  # a rebuilt neighbour row, or a search cell, is longer than its capacity
+TRANSPOSE_OVERFLOW = 8  # a particle is the neighbour of more particles than the transpose holds
+BROKEN_OVERFLOW = 16  # a particle lost more bonds than the broken-bond list holds
+CONTACT_UNRESOLVED = 32  # a particle went deeper into a mesh tool than tool.margin
+
+NONFINITE = NONFINITE_VELOCITY | NONFINITE_STRESS
+CAPACITY = NEIGHBOR_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW
+
+CAUSES = {
+    NONFINITE_VELOCITY: "non-finite velocity",
+    NONFINITE_STRESS: "non-finite stress",
+    NEIGHBOR_OVERFLOW: "neighbour-list or search-cell capacity exceeded",
+    TRANSPOSE_OVERFLOW: "transpose (in-degree) capacity exceeded",
+    BROKEN_OVERFLOW: "broken-bond list capacity exceeded",
+    CONTACT_UNRESOLVED: ("a particle went deeper into the mesh tool than tool.margin, where the contact is not "
+                         "evaluated (it would pass through with no force): raise tool.margin, or lower the feed, "
+                         "the rpm or the step"),
+}
+
+
+def describe(status: int) -> list[str]:
+    """The causes of the bits set in ``status`` (in bit order)."""
+    return [text for bit, text in CAUSES.items() if status & bit]
