@@ -3,9 +3,9 @@ calibration data set's forward against material.A near the generating value, wit
 
     python benchmarks/calibration_landscape.py [--set spg.FS=100.0] [--ratios 1 1.005 1.01 1.02 1.04]
 
-The forward is the one of ``calibration/drilling_quick`` (quick drilling preset, 2 mm
-of travel at time.dt 8e-7 s), tool.COF fixed at its generating 0.2. For each A = 205 MPa x ratio
-it prints the means of thrust (N) and torque (N m) over the fitted travel window (0.2–1.99 mm),
+The forward is the one of ``calibration/drilling_quick`` (quick drilling preset, the whole
+plunge, adaptive steps), tool.COF fixed at its generating 0.2. For each A = 205 MPa x ratio
+it prints the means of thrust (N) and torque (N m) over the job's fitted travel window,
 then the forward-mode derivative at ratio 1 and 1.02, and the secant slopes from ratio 1, all per
 1 % of A. Where secants over 0.5–4 % scatter around the AD slope by more than the signal of the
 tolerance a fit is asked for, the forward (not the optimizer) limits the recovery.
@@ -31,7 +31,6 @@ from spg_jax.output import device_description  # noqa: E402
 
 DATASET = Path(__file__).resolve().parents[1] / "calibration" / "drilling_quick"
 A_TRUE, COF_TRUE = 205.0e6, 0.2        # Pa, - (the data set's generating values)
-WINDOW = (2e-4, 1.99e-3)               # m of tool travel, the job's target range
 
 
 def main():
@@ -44,15 +43,15 @@ def main():
     for item in args.set:
         key, value = item.split("=", 1)
         overrides[key] = eval(value, {})  # numbers and literals
-    fwd = make_scene_forward(job.scene, job.parameters, ["thrust", "torque"], "travel", job.preset, overrides,
-                             check=False)
+    fwd = make_scene_forward(job.scene, job.parameters, ["thrust", "torque"], "travel", job.preset, overrides)
+    window = job.targets[0].range  # m of tool travel
     print(f"device: {device_description()}, float64; {fwd}; overrides {args.set or 'none'}")
 
     def means(A):
         curves = fwd({"material.A": A, "tool.COF": jnp.asarray(COF_TRUE)})
         travel, thrust = curves["thrust"]
         torque = curves["torque"][1]
-        w = (travel > WINDOW[0]) & (travel < WINDOW[1])
+        w = (travel > window[0]) & (travel < window[1])
         return jnp.stack([jnp.sum(jnp.where(w, thrust, 0.0)), jnp.sum(jnp.where(w, torque, 0.0))]) / jnp.sum(w)
 
     value = jax.jit(means)

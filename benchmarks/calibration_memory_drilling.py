@@ -1,8 +1,9 @@
 """Peak memory of one calibration gradient through the real simulator, by gradient mode and run length.
 
 The forward model is the one ``spg-jax calibrate`` uses (``calibration.forward.make_scene_forward``)
-for the quick drilling preset at the fixed step of the synthetic data set (time.dt = 8e-7 s,
-calibration/drilling_quick), fitting material.A and tool.COF; the loss is the mean
+for the quick drilling preset at the base step of the former 2 mm data set (time.dt = 8e-7 s),
+fitting material.A and tool.COF, with as many scan units as the base step needs (the set-up's
+count, unchecked: an adaptive run may need more); the loss is the mean
 square of the thrust and torque curves over their start-value RMS (the shape of the job's MSE).
 For runs of increasing length (time.end_time, i.e. tool travel) it measures
 

@@ -1,4 +1,4 @@
-"""The paper's friction-drilling findings (validation.md section 1) on the quick preset, the effect
+"""The paper's friction-drilling findings (docs/drilling.md) on the quick preset, the effect
 of time and mass scaling, and of the modelled outer boundary; writes a markdown report.
 
 Each variant is one run of ``drilling --preset quick`` with overrides; results are kept in

@@ -1,4 +1,4 @@
-"""The paper's FS and DX findings (validation.md section 1: FS 0.4 vs 0.7 and DX 1.6 vs 1.8 each
+"""The paper's FS and DX findings (docs/drilling.md: FS 0.4 vs 0.7 and DX 1.6 vs 1.8 each
 change peak thrust and torque by less than 10 %) against the particle spacing; writes a markdown
 report.
 

@@ -1,4 +1,4 @@
-"""Kernel updates (issue 4): SMSTEP independence of a large-deformation compression, and the
+"""Kernel updates: SMSTEP independence of a large-deformation compression, and the
 cost of the updates.
 
 1. Upsetting of a Johnson–Cook steel block (4340 steel, rate term off, no heating), 6 x 6 x 6 mm:

@@ -77,24 +77,24 @@ def bar_wave(scene: dict, history: dict) -> dict:
     return out
 
 
-# validation.md section 2: composite-tet FE history (h = 0.19 mm) and the acceptance band
+# docs/benchmarks.md, References: composite-tet FE history (h = 0.19 mm) and the acceptance band
 TAYLOR_REFERENCE = {
     "time_us": [0, 10, 20, 30, 40, 50, 60, 70, 80],
     "radius_mm": [3.200, 5.233, 6.205, 6.820, 7.147, 7.237, 7.234, 7.234, 7.233],
     "length_mm": [32.400, 30.139, 28.065, 26.189, 24.562, 23.221, 22.213, 21.593, 21.430],
 }
 TAYLOR_BAND = {"final_radius_mm": (7.0, 7.35), "final_length_mm": (21.2, 21.7)}
-# validation.md section 2 at 12 us: impact-face radius and impact-end peak pressure (FE ranges)
+# docs/benchmarks.md, References at 12 us: impact-face radius and impact-end peak pressure (FE ranges)
 TAYLOR_AT_12US = {"radius_mm": (5.44, 5.46), "impact_end_peak_pressure_GPa": (1.54, 1.67)}
 
 
 def taylor_bar(scene: dict, history: dict) -> dict:
-    """Final length and impact-face radius of the Taylor bar, against validation.md section 2.
+    """Final length and impact-face radius of the Taylor bar, against docs/benchmarks.md, References.
 
     Length = highest minus lowest particle (z); radius = largest distance from the axis among the
     particles of the initial impact face. When the run reaches 12 us it also reports the radius
     and (with the scene's ``impact_end_pressure_Pa`` probe) the impact-end peak pressure there,
-    with validation.md's FE ranges (``TAYLOR_AT_12US``), interpolated in time between records.
+    with the references' FE ranges (``TAYLOR_AT_12US``), interpolated in time between records.
     """
     length = (history["top_z_m"] - history["bottom_z_m"]) * 1e3
     radius = history["face_radius_m"] * 1e3
@@ -138,7 +138,7 @@ def taylor_bar_plot(path, scene: dict, history: dict):
 
 def drilling(scene: dict, history: dict) -> dict:
     """Peak thrust and torque of a drilling run (raw and filtered), where they occur in tool
-    travel, and the peak effective plastic strain (validation.md section 1, finding 6)."""
+    travel, and the peak effective plastic strain (docs/drilling.md, finding 6)."""
     travel_mm = history["tool_travel_m"] * 1e3
     out = {}
     for name, unit in (("thrust", "N"), ("torque", "Nm")):

@@ -225,14 +225,33 @@ def capped_step(ctx: StepContext, s: State, dt_stable):
     return jax.lax.stop_gradient(jnp.clip(jnp.minimum(dt_stable, ctx.end_time - s.time), 0.0, None))
 
 
+# The adaptive step takes values on a geometric ladder, ctx.dt x 2^(-k / STEP_LEVELS): the step
+# sequence is then piecewise constant in the parameters (a small change of a material or
+# contact value moves no step, except where a factor crosses a level), so the gradient along the
+# non-differentiated schedule is the derivative of the loss a fit sees. With a continuous
+# factor, the schedule followed the parameters and a finite difference of the short drilling
+# loss differed from the gradient by 2.3e-3 (relative); on the ladder they agree to 1.2e-8. A
+# step is at most one level (2.2 %) below its stable value: the quick drilling preset takes
+# 3,480 steps instead of 3,336 (+4.3 %, at the same cost per step).
+STEP_LEVELS = 32  # ladder levels per halving of the step
+
+
+def step_ladder(factor):
+    """The largest ladder level 2^(-k / STEP_LEVELS) (k = 0, 1, ...) at or below factor [] (-),
+    up to 1e-9 of a level (round-off below 1 stays at 1); 0 for factor 0."""
+    ok = factor > 0
+    level = jnp.floor(jnp.log2(jnp.where(ok, factor, 1.0)) * STEP_LEVELS + 1e-9)
+    return jnp.where(ok, jnp.exp2(jnp.minimum(level, 0.0) / STEP_LEVELS), 0.0)
+
+
 def stable_step(ctx: StepContext, s: State):
     """The adaptive step before its cap at the end time (s): ctx.dt x min(1, sigma_min(F)) x the
-    kernel's step factor, never above ctx.dt (penalty contacts size their stiffness
-    alpha m / ctx.dt^2 for it)."""
-    dt = ctx.dt * jnp.minimum(1.0, min_singular_value(s.F))
+    kernel's step factor, rounded down to the step ladder (``STEP_LEVELS``), never above ctx.dt
+    (penalty contacts size their stiffness alpha m / ctx.dt^2 for it)."""
+    factor = jnp.minimum(1.0, min_singular_value(s.F))
     if s.kernel is not None:
-        dt = dt * s.kernel.step_factor
-    return jax.lax.stop_gradient(dt)
+        factor = factor * s.kernel.step_factor
+    return jax.lax.stop_gradient(ctx.dt * step_ladder(factor))
 
 
 def internal_force(ops: SPGOperators, F, sigma, q):
@@ -332,6 +351,12 @@ def make_step(model: Model):
 
     def step(ctx: StepContext, s: State):
         dt = capped_step(ctx, s, stable_step(ctx, s)) if model.adaptive_dt else ctx.dt
+        if model.adaptive_dt:
+            # past the end time the step does nothing: it is computed at the base step and
+            # discarded, so that its unused branch holds no 0/0 (dt = 0), whose NaN a reverse-mode
+            # cotangent of zero would still carry back (0 x NaN)
+            active = dt > 0
+            dt = jnp.where(active, dt, ctx.dt)
         # velocity interval (dt^{n-1/2} + dt^{n+1/2}) / 2; the first step uses dt (v0 = v^{-1/2})
         dt_v = jnp.where(s.dt_prev >= 0, 0.5 * (s.dt_prev + dt), dt) if model.adaptive_dt else dt
         force = -internal_force(operators(ctx, s), s.F, s.sigma, s.q)
@@ -366,7 +391,6 @@ def make_step(model: Model):
             unresolved = jnp.where(contact.overflow, CONTACT_UNRESOLVED, 0).astype(jnp.int32)
             new = dataclasses.replace(new, status=new.status | unresolved)
         if model.adaptive_dt:  # past the end time: the step does nothing
-            active = dt > 0
             new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, s)
             v_new = new.v
         record = {

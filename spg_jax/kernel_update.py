@@ -66,6 +66,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from .fields import in_range, non_negative, parameter
 from .linalg3 import det3, sym3_eigvals
 from .neighbors import cell_list_search, transpose, NeighborList
 from .smoothing import SPGOperators, build_operators, smoothed_gradient
@@ -132,9 +133,15 @@ class KernelParams:
     bonds per particle (the self slot excluded), for the damage fraction; safety: the time-step
     safety factor (-)."""
 
-    fs: jax.Array
-    fs_band: jax.Array
-    stretch: jax.Array
+    fs: jax.Array = parameter(1.0e11, "-", "critical value of the IDAM quantity for bond failure (pair mean); >= 1e10 = "
+                              "no failure (LS-DYNA default 1e11)", non_negative, key="FS")
+    fs_band: jax.Array = parameter(0.0, "-", "graded bond failure (spg-jax option): a stretched bond's weight in the "
+                                   "kernel falls smoothly from 1 at FS (1 - b/2) to 0 at FS (1 + b/2), b this value, so "
+                                   "forces are continuous in the parameters and gradients see failure (for "
+                                   "calibration); 0 = LS-DYNA's sharp rule, a bond dies when the pair mean reaches FS",
+                                   in_range(0.0, 2.0, hi_open=True), key="failure_band")
+    stretch: jax.Array = parameter(1.0, "-", "critical relative stretch |x_K - x_J| / rest length of a bond, >= 1 "
+                                   "(bonds fail only in tension)", in_range(1.0), key="STRETCH")
     grid_origin: jax.Array
     cell_size: jax.Array
     support0: jax.Array

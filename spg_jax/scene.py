@@ -8,52 +8,20 @@ the unit of every field is in the schema (SI throughout).
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
+
+from .contact.tool import ContactParams
+from .fields import Field, declared, in_range, one_of, positive, non_negative
+from .kernel_update import KernelParams
+from .materials.johnson_cook import JohnsonCookParams
 
 
 class SceneError(ValueError):
     """A scene that cannot be run: the message names the field, the value and what is allowed."""
-
-
-@dataclasses.dataclass(frozen=True)
-class Field:
-    default: Any
-    unit: str
-    doc: str
-    kind: type | tuple = float
-    check: Callable[[Any], str | None] | None = None  # returns an error text or None
-
-
-def _range(lo=None, hi=None, lo_open=False, hi_open=False, finite=True):
-    """Interval check; ``finite=False`` admits +inf when there is no upper bound (e.g. bc.stop)."""
-
-    def check(v):
-        if isinstance(v, bool):
-            return None
-        bad = (lo is not None and (v <= lo if lo_open else v < lo)) or (
-            hi is not None and (v >= hi if hi_open else v > hi)
-        )
-        if isinstance(v, float) and (math.isnan(v) or (finite and math.isinf(v))):
-            bad = True
-        if bad:
-            left = "(" if lo_open or lo is None else "["
-            right = ")" if hi_open or (hi is None and finite) else "]"
-            return f"outside the allowed range {left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{right}"
-        return None
-
-    return check
-
-
-def _choice(*options):
-    def check(v):
-        return None if v in options else f"not one of the allowed values {list(options)}"
-
-    return check
 
 
 def _finite_number(c) -> bool:
@@ -71,11 +39,7 @@ def _vec3_or_free(v):
     return None if ok else 'not a list of three entries, each a finite number or "free"'
 
 
-positive = _range(0.0, lo_open=True)
-non_negative = _range(0.0)
-
-
-_above_one = _range(1.0, lo_open=True)
+_above_one = in_range(1.0, lo_open=True)
 
 
 def _support_size(v):
@@ -89,66 +53,54 @@ def _support_size(v):
 
 
 GEOMETRY = {
-    "shape": Field("box", "-", "box | cylinder | mesh", str, _choice("box", "cylinder", "mesh")),
+    "shape": Field("box", "-", "box | cylinder | mesh", str, one_of("box", "cylinder", "mesh")),
     "lo": Field([0.0, 0.0, 0.0], "m", "box: lower corner", list, _vec3),
     "hi": Field([0.01, 0.01, 0.01], "m", "box: upper corner", list, _vec3),
     "spacing": Field(1.0e-3, "m", "box/cylinder: nodal spacing of the hexahedral lattice", float, positive),
     "radius": Field(1.0e-3, "m", "cylinder: radius", float, positive),
     "length": Field(1.0e-2, "m", "cylinder: length along its axis", float, positive),
-    "axis": Field("z", "-", "cylinder: axis direction", str, _choice("x", "y", "z")),
+    "axis": Field("z", "-", "cylinder: axis direction", str, one_of("x", "y", "z")),
     "base": Field([0.0, 0.0, 0.0], "m", "cylinder: centre of its first end face", list, _vec3),
     "axis_node": Field(False, "-", "cylinder: a line of particles on the axis (the O-grid's central block gets an even cell count), e.g. for a tool entering on the axis", bool),
     "curved_volume": Field(False, "-", "cylinder: give the rim particles the volume between the O-grid's inscribed polygon and the circle (particles.curved_rim_volumes), so they carry the cylinder's mass rho pi R^2 L; off: the polygon's, short by about (2 pi / n)^2 / 6 for n rim nodes (2.5 % at the Taylor bar's 1.07 mm, 0.34 % at 0.4 mm)", bool),
     "fine_radius": Field(0.0, "m", "cylinder: 0 = uniform section; else the section has the spacing inside this radius and rings whose in-plane spacing grows in proportion to r out to the radius (the axial spacing is kept)", float, non_negative),
     "path": Field("", "-", "mesh: a solid mesh meshio reads (hexahedra/tetrahedra); relative to the scene file", str),
     "scale": Field(1.0, "-", "mesh: factor applied to the mesh coordinates (e.g. 1e-3 for a mesh in mm)", float, positive),
-    "jitter": Field(0.0, "-", "random perturbation of interior particles, fraction of the spacing", float, _range(0.0, 0.45)),
+    "jitter": Field(0.0, "-", "random perturbation of interior particles, fraction of the spacing", float, in_range(0.0, 0.45)),
 }
 
 MATERIAL = {
-    "model": Field("elastic", "-", "elastic | johnson_cook", str, _choice("elastic", "johnson_cook")),
+    "model": Field("elastic", "-", "elastic | johnson_cook", str, one_of("elastic", "johnson_cook")),
     "library": Field("", "-", "named parameter set of the material library (fields below override it)", str),
-    "density": Field(7850.0, "kg/m^3", "mass density", float, positive),
-    "E": Field(2.0e11, "Pa", "Young's modulus", float, positive),
-    "nu": Field(0.3, "-", "Poisson's ratio", float, _range(-1.0, 0.5, True, True)),
-    "A": Field(3.0e8, "Pa", "JC: initial yield stress", float, positive),
-    "B": Field(0.0, "Pa", "JC: hardening modulus", float, non_negative),
-    "n": Field(1.0, "-", "JC: hardening exponent", float, positive),
-    "C": Field(0.0, "-", "JC: strain-rate coefficient", float, non_negative),
-    "m": Field(1.0, "-", "JC: thermal-softening exponent", float, positive),
-    "T_melt": Field(1800.0, "K", "JC: melting temperature", float, positive),
-    "T_room": Field(293.15, "K", "JC: room (reference) temperature", float, positive),
-    "eps_dot0": Field(1.0, "1/s", "JC: reference strain rate EPSO", float, positive),
-    "cp": Field(500.0, "J/(kg K)", "JC: specific heat", float, positive),
-    "taylor_quinney": Field(0.9, "-", "fraction of plastic work turned into heat", float, _range(0.0, 1.0)),
+    **{k: f for k, (_, f) in declared(JohnsonCookParams).items()},  # the elastic ones first
     "heating": Field(False, "-", "adiabatic heating on/off (off: no temperature is carried)", bool),
-    "return_mapping": Field("newton", "-", "newton (LS-DYNA IT=1) | linearized (IT=0)", str, _choice("newton", "linearized")),
+    "return_mapping": Field("newton", "-", "newton (LS-DYNA IT=1) | linearized (IT=0)", str, one_of("newton", "linearized")),
 }
 
 SPG = {
     "DX": Field(1.6, "-", "normalized support size along x (support / nodal spacing), > 1.0; setup also refuses supports that leave most particles without a linear basis", float, _support_size),
     "DY": Field(1.6, "-", "normalized support size along y, > 1.0", float, _support_size),
     "DZ": Field(1.6, "-", "normalized support size along z, > 1.0", float, _support_size),
-    "ISPLINE": Field(0, "-", "0 cubic spline cubical support, 1 quadratic spline cubical, 2 cubic spline spherical", int, _choice(0, 1, 2)),
-    "KERNEL": Field(0, "-", "kernel update scheme: 0 updated Lagrangian (new search in the current positions, fixed supports), 1 Eulerian (as 0, supports follow the nodal volume), 2 pseudo-Lagrangian (initial neighbours, functions re-evaluated at the current positions)", int, _choice(0, 1, 2)),
-    "SMSTEP": Field(0, "-", "steps between kernel updates and bond-failure checks; 0 = LS-DYNA default (15 for KERNEL 0, 5 for 1, 30 for 2)", int, _range(0)),
+    "ISPLINE": Field(0, "-", "0 cubic spline cubical support, 1 quadratic spline cubical, 2 cubic spline spherical", int, one_of(0, 1, 2)),
+    "KERNEL": Field(0, "-", "kernel update scheme: 0 updated Lagrangian (new search in the current positions, fixed supports), 1 Eulerian (as 0, supports follow the nodal volume), 2 pseudo-Lagrangian (initial neighbours, functions re-evaluated at the current positions)", int, one_of(0, 1, 2)),
+    "SMSTEP": Field(0, "-", "steps between kernel updates and bond-failure checks; 0 = LS-DYNA default (15 for KERNEL 0, 5 for 1, 30 for 2)", int, in_range(0)),
     "total_lagrangian": Field(False, "-", "keep the initial kernel for the whole run (no kernel updates; bonds are still checked every SMSTEP steps)", bool),
-    "IDAM": Field(1, "-", "bond-failure quantity: 1 effective plastic strain, 3 maximum shear strain (eps1 - eps3)/2", int, _choice(1, 3)),
-    "FS": Field(1.0e11, "-", "critical value of the IDAM quantity for bond failure (pair mean); >= 1e10 = no failure (LS-DYNA default 1e11)", float, non_negative),
-    "failure_band": Field(0.0, "-", "graded bond failure (spg-jax option): a stretched bond's weight in the kernel falls smoothly from 1 at FS (1 - b/2) to 0 at FS (1 + b/2), b this value, so forces are continuous in the parameters and gradients see failure (for calibration); 0 = LS-DYNA's sharp rule, a bond dies when the pair mean reaches FS", float, _range(0.0, 2.0, hi_open=True)),
-    "STRETCH": Field(1.0, "-", "critical relative stretch |x_K - x_J| / rest length of a bond, >= 1 (bonds fail only in tension)", float, _range(1.0)),
-    "plastic_stabilization": Field("tangent", "-", "the stabilization in Johnson-Cook plastic flow: tangent = stiffness scaled by the J2 tangent H / (3G + H) (soft: particles can slide past their neighbours in large plastic flow); shared_yield = elastic stiffness, its equivalent shear stress |q| / sqrt(V kappa_geo) shares the particle's yield surface and is returned with the stress (docs/benchmarks.md, Taylor bar)", str, _choice("tangent", "shared_yield")),
-    "capacity_headroom": Field(1.5, "-", "neighbour-array capacity over the initial widest row when the kernel is rebuilt in the loop (overflow regrows it)", float, _range(1.0)),
+    "IDAM": Field(1, "-", "bond-failure quantity: 1 effective plastic strain, 3 maximum shear strain (eps1 - eps3)/2", int, one_of(1, 3)),
+    "FS": declared(KernelParams)["FS"][1],
+    "failure_band": declared(KernelParams)["failure_band"][1],
+    "STRETCH": declared(KernelParams)["STRETCH"][1],
+    "plastic_stabilization": Field("tangent", "-", "the stabilization in Johnson-Cook plastic flow: tangent = stiffness scaled by the J2 tangent H / (3G + H) (soft: particles can slide past their neighbours in large plastic flow); shared_yield = elastic stiffness, its equivalent shear stress |q| / sqrt(V kappa_geo) shares the particle's yield surface and is returned with the stress (docs/benchmarks.md, Taylor bar)", str, one_of("tangent", "shared_yield")),
+    "capacity_headroom": Field(1.5, "-", "neighbour-array capacity over the initial widest row when the kernel is rebuilt in the loop (overflow regrows it)", float, in_range(1.0)),
 }
 
 TIME = {
     "end_time": Field(1.0e-5, "s", "simulated duration", float, positive),
     "dt": Field(0.0, "s", "time step; 0 = safety x critical step; larger than the critical step is refused", float, non_negative),
-    "safety": Field(0.9, "-", "time-step safety factor (LS-DYNA TSSFAC)", float, _range(0.0, 1.0, True)),
-    "dt_method": Field("power", "-", "critical-step estimate: power (iteration) | gerschgorin (rigorous bound)", str, _choice("power", "gerschgorin")),
+    "safety": Field(0.9, "-", "time-step safety factor (LS-DYNA TSSFAC)", float, in_range(0.0, 1.0, True)),
+    "dt_method": Field("power", "-", "critical-step estimate: power (iteration) | gerschgorin (rigorous bound)", str, one_of("power", "gerschgorin")),
     "adaptive": Field(False, "-", "shrink the step as the current configuration compresses (step x smallest stretch of F relative to the kernel reference) and stop exactly at end_time; always on when the kernel is rebuilt in the loop (kernel updates or bond failure), where the step also follows the stiffening of the rebuilt kernel", bool),
     "mass_scaling_dt": Field(0.0, "s", "target step for mass scaling (mass is added to the particles whose critical step is below it, as LS-DYNA DT2MS); 0 = off", float, non_negative),
-    "time_scale": Field(1.0, "-", "process speed-up: prescribed velocities (tool rpm and feed, bc and initial velocities) are multiplied and prescribed times (end_time, bc ramp/stop) divided by this factor, so a process runs in 1/time_scale of its duration; feed per revolution is kept; end_time and the history's time_s stay in physical time", float, _range(1.0)),
+    "time_scale": Field(1.0, "-", "process speed-up: prescribed velocities (tool rpm and feed, bc and initial velocities) are multiplied and prescribed times (end_time, bc ramp/stop) divided by this factor, so a process runs in 1/time_scale of its duration; feed per revolution is kept; end_time and the history's time_s stay in physical time", float, in_range(1.0)),
     "rate_physical": Field(True, "-", "with time_scale > 1: evaluate the Johnson-Cook rate term at the physical strain rate (model rate / time_scale) instead of the sped-up one", bool),
 }
 
@@ -162,33 +114,33 @@ BC = {
     "velocity": Field(["free", "free", "free"], "m/s", 'prescribed velocity per component, "free" = unconstrained', list, _vec3_or_free),
     "fixed": Field([], "-", 'components held at zero velocity, e.g. ["x", "z"]', list),
     "ramp": Field(0.0, "s", "linear ramp time of the prescribed velocity (0 = step)", float, non_negative),
-    "stop": Field(math.inf, "s", "time after which the prescribed velocity is zero (prescribed displacement = velocity x stop)", float, _range(0.0, lo_open=True, finite=False)),
+    "stop": Field(math.inf, "s", "time after which the prescribed velocity is zero (prescribed displacement = velocity x stop)", float, in_range(0.0, lo_open=True, finite=False)),
 }
 
 PROBE = {
     "name": Field("probe", "-", "history column name (choose one that carries its unit, e.g. v_mid_m_s)", str),
     "set": Field({}, "-", "particle set (as for bc)", dict),
-    "quantity": Field("velocity", "-", "velocity (m/s) | displacement (m) | position (m) | radial (m, distance from the coordinate axis given as component) | stress (Pa) | pressure (Pa, -trace(sigma)/3, positive in compression; component unused) | reaction_force (N)", str, _choice("velocity", "displacement", "position", "radial", "stress", "pressure", "reaction_force")),
-    "component": Field("x", "-", "x|y|z, or for stress xx|yy|zz|xy|yz|zx", str, _choice("x", "y", "z", "xx", "yy", "zz", "xy", "yz", "zx")),
-    "reduce": Field("", "-", "mean | max | min | sum over the set ('' = sum for reaction_force, else mean)", str, _choice("", "mean", "max", "min", "sum")),
+    "quantity": Field("velocity", "-", "velocity (m/s) | displacement (m) | position (m) | radial (m, distance from the coordinate axis given as component) | stress (Pa) | pressure (Pa, -trace(sigma)/3, positive in compression; component unused) | reaction_force (N)", str, one_of("velocity", "displacement", "position", "radial", "stress", "pressure", "reaction_force")),
+    "component": Field("x", "-", "x|y|z, or for stress xx|yy|zz|xy|yz|zx", str, one_of("x", "y", "z", "xx", "yy", "zz", "xy", "yz", "zx")),
+    "reduce": Field("", "-", "mean | max | min | sum over the set ('' = sum for reaction_force, else mean)", str, one_of("", "mean", "max", "min", "sum")),
 }
 
 WALL = {
     "enabled": Field(False, "-", "rigid planar wall, frictionless (method: penalty or kinematic)", bool),
     "point": Field([0.0, 0.0, 0.0], "m", "a point on the wall", list, _vec3),
     "normal": Field([0.0, 0.0, 1.0], "-", "wall normal, pointing into the half-space of the body (normalized on use)", list, _vec3),
-    "method": Field("penalty", "-", "penalty (spring k = alpha m / dt^2 with damping) | kinematic (velocity constraint, like LS-DYNA *RIGIDWALL_PLANAR: a particle is stopped on the wall, no penetration; alpha and damping unused)", str, _choice("penalty", "kinematic")),
-    "alpha": Field(0.1, "-", "penalty stiffness k = alpha m / dt^2; stable while (2 safety)^2 + alpha < 4", float, _range(0.0, 1.0, True)),
-    "damping": Field(1.0, "-", "contact damping, fraction of critical (like LS-DYNA VDC/100); stops particles bouncing off the penalty spring", float, _range(0.0, 1.0)),
+    "method": Field("penalty", "-", "penalty (spring k = alpha m / dt^2 with damping) | kinematic (velocity constraint, like LS-DYNA *RIGIDWALL_PLANAR: a particle is stopped on the wall, no penetration; alpha and damping unused)", str, one_of("penalty", "kinematic")),
+    "alpha": Field(0.1, "-", "penalty stiffness k = alpha m / dt^2; stable while (2 safety)^2 + alpha < 4", float, in_range(0.0, 1.0, True)),
+    "damping": Field(1.0, "-", "contact damping, fraction of critical (like LS-DYNA VDC/100); stops particles bouncing off the penalty spring", float, in_range(0.0, 1.0)),
 }
 
 TOOL = {
     "enabled": Field(False, "-", "rigid moving tool with penalty contact and Coulomb friction (spg_jax.contact.tool)", bool),
-    "shape": Field("drill", "-", "drill (parametric friction drill of revolution) | mesh (closed triangle surface meshio reads)", str, _choice("drill", "mesh")),
+    "shape": Field("drill", "-", "drill (parametric friction drill of revolution) | mesh (closed triangle surface meshio reads)", str, one_of("drill", "mesh")),
     "path": Field("", "-", "mesh: triangle surface file (STL, OBJ, ...) in the tool frame (axis +z, tip at the origin); relative to the scene file", str),
     "scale": Field(1.0, "-", "mesh: factor applied to the mesh coordinates", float, positive),
     "margin": Field(5.0e-4, "m", "mesh: contact is evaluated within this distance of the surface", float, positive),
-    "tip_angle_deg": Field(90.0, "deg", "drill: included angle of the tip cone", float, _range(0.0, 180.0, True, True)),
+    "tip_angle_deg": Field(90.0, "deg", "drill: included angle of the tip cone", float, in_range(0.0, 180.0, True, True)),
     "tip_diameter": Field(2.0e-3, "m", "drill: diameter where the tip cone meets the forming cone (assumption)", float, positive),
     "forming_length": Field(4.0e-3, "m", "drill: axial length of the forming cone (assumption)", float, positive),
     "cylinder_diameter": Field(5.3e-3, "m", "drill: diameter of the cylindrical region (M6 class)", float, positive),
@@ -199,20 +151,20 @@ TOOL = {
     "axis": Field([0.0, 0.0, 1.0], "-", "spindle axis from the tip into the tool body; the feed moves the tool along -axis", list, _vec3),
     "rpm": Field(3000.0, "1/min", "spindle speed, right-handed about the axis", float),
     "feed": Field(100.0e-3 / 60.0, "m/s", "plunge speed along -axis (100 mm/min = 1.667e-3 m/s)", float),
-    "alpha": Field(0.1, "-", "penalty stiffness k = alpha m / dt^2 with dt the run's base step (fixed in time; explicit-stable while < 4)", float, _range(0.0, 4.0, True, True)),
-    "damping": Field(0.0, "-", "normal contact damping on approach, fraction of critical (LS-DYNA VDC/100)", float, _range(0.0, 1.0)),
-    "FS": Field(0.2, "-", "static friction coefficient", float, non_negative),
-    "FD": Field(0.2, "-", "dynamic friction coefficient, mu = FD + (FS - FD) exp(-DC |v_t|)", float, non_negative),
-    "DC": Field(0.0, "s/m", "exponential decay coefficient of the friction law", float, non_negative),
-    "v_eps": Field(1.0e-3, "m/s", "friction regularization speed (about 1e-3 of the slowest sliding speed of interest)", float, positive),
+    "alpha": declared(ContactParams)["alpha"][1],
+    "damping": declared(ContactParams)["damping"][1],
+    "FS": declared(ContactParams)["FS"][1],
+    "FD": declared(ContactParams)["FD"][1],
+    "DC": declared(ContactParams)["DC"][1],
+    "v_eps": declared(ContactParams)["v_eps"][1],
     "filter_window": Field(1.0e-4, "m", "filtered thrust and torque: centred moving average over this much tool travel (0.1 mm = 3 revolutions at 0.033 mm/rev); 0 = no filtered columns", float, non_negative),
 }
 
 OUTPUT = {
-    "frames": Field(10, "-", "number of ParaView frames after the initial one, at equal intervals of physical time, each written at the first chunk boundary at or past its time (0 = initial and final only; a chunk_steps longer than an interval writes fewer)", int, _range(0)),
-    "chunk_steps": Field(0, "-", "steps per jitted chunk between host checks (0 = automatic)", int, _range(0)),
+    "frames": Field(10, "-", "number of ParaView frames after the initial one, at equal intervals of physical time, each written at the first chunk boundary at or past its time (0 = initial and final only; a chunk_steps longer than an interval writes fewer)", int, in_range(0)),
+    "chunk_steps": Field(0, "-", "steps per jitted chunk between host checks (0 = automatic)", int, in_range(0)),
     "energy_tolerance": Field(0.05, "-", "stop when |energy balance error| exceeds this fraction of the energy scale", float, positive),
-    "precision": Field("f64", "-", "f32 | f64", str, _choice("f32", "f64")),
+    "precision": Field("f64", "-", "f32 | f64", str, one_of("f32", "f64")),
     "kinetic_warning": Field(0.1, "-", "with time or mass scaling: warn when the kinetic energy exceeds this fraction of the internal energy (the run is no longer quasi-static: the scaling is too aggressive)", float, positive),
 }
 
@@ -224,7 +176,7 @@ LISTS = {"bc": BC, "probe": PROBE}
 TOP = {
     "name": Field("scene", "-", "scene name", str),
     "description": Field("", "-", "what the scene shows", str),
-    "analysis": Field("", "-", "built-in post-processing of the results: '' | bar_wave | taylor_bar | drilling | notched_tension", str, _choice("", "bar_wave", "taylor_bar", "drilling", "notched_tension")),
+    "analysis": Field("", "-", "built-in post-processing of the results: '' | bar_wave | taylor_bar | drilling | notched_tension", str, one_of("", "bar_wave", "taylor_bar", "drilling", "notched_tension")),
 }
 
 

@@ -12,7 +12,7 @@ Two gather passes each. A transposed pass forms the per-slot products (no gather
 them per column through the transposed neighbour list (``SlotTranspose``), so it is a gather
 of 3 values per slot too, never a scatter-add.
 
-Stabilization of direct nodal integration (``spg_formulation.md`` §2.3, a reconstruction — the
+Stabilization of direct nodal integration (a reconstruction — the
 exact LS-DYNA operator is unpublished). Smoothing alone leaves the checkerboard (zero-energy)
 modes of nodal integration in place; a separate displacement-smoothing penalty removes them:
 

@@ -10,7 +10,7 @@ its ``result.json`` stays in ``OUT/SCENE/NAME/``, so a sweep can be stopped and 
 Errors (fractions, signed where a single output is compared):
 
 * ``taylor_bar``: final length and impact-face radius against the FE reference at 80 us
-  (``analysis.TAYLOR_REFERENCE``, validation.md section 2);
+  (``analysis.TAYLOR_REFERENCE``, docs/benchmarks.md, References);
 * ``bar_wave``: wave speed and stress jump against the uniaxial-strain solution;
 * ``drilling``: peak and mean filtered thrust and torque against the plan's reference run
   (the finest setting of every knob at once that this machine affords), and the curve error,

@@ -138,8 +138,7 @@ def folder(tmp_path_factory):
 @pytest.fixture(scope="module")
 def drill():
     """(forward, jitted primal) of the short drilling run, parameters A and COF."""
-    fwd = make_scene_forward("drilling", specs(TRUE), ["thrust", "torque"], "travel", "quick", DRILL_OVERRIDES,
-                             check=False)
+    fwd = make_scene_forward("drilling", specs(TRUE), ["thrust", "torque"], "travel", "quick", DRILL_OVERRIDES)
     return fwd, jax.jit(fwd)
 
 
@@ -193,9 +192,10 @@ def test_drilling_torque_and_thrust_gradients_match_finite_differences(drill):
 
     A0, mu0 = TRUE["material.A"], TRUE["tool.COF"]
     c0 = f(theta(TRUE))
-    x = np.asarray(c0["thrust"][0])
+    moved = np.asarray(fwd.genuine(jax.jit(fwd.run)(theta(TRUE))[1]))
+    x = np.asarray(c0["thrust"][0])[moved]
     assert x[0] == 0.0 and np.all(np.diff(x) > 0) and x[-1] == pytest.approx(0.3e-3, rel=0.01)
-    thrust = np.asarray(c0["thrust"][1])
+    thrust = np.asarray(c0["thrust"][1])[moved]
     assert np.all(np.isfinite(thrust))
     assert np.all(thrust[x < 0.03e-3] == 0.0) and np.all(thrust[x > 0.04e-3] > 0.0)  # contact from 0.034 mm
     assert thrust[-1] > 100.0 and np.asarray(c0["torque"][1])[-1] > 0.0  # the tip is in the plate
@@ -207,17 +207,20 @@ def test_drilling_torque_and_thrust_gradients_match_finite_differences(drill):
     # measured 2.6e-8 at 1e-7, so ~3e-9 at 1e-6. Why not 1e-4 .. 1e-3: the run is piecewise
     # smooth with small jumps (PIECEWISE above), and at the fit's start values (A +30 %, COF
     # -30 %) a step of 1e-4 already straddled one (error 9e-5), 1e-5 .. 1e-7 none (< 4e-8).
-    # Both errors are far below the 1e-3 asked for.
+    # Both errors are far below the 1e-4 asked for. The steps adapt (not differentiated) on the
+    # step ladder (integrate.STEP_LEVELS), which these small changes do not move.
     hA, hm = 1e-6 * A0, 1e-6 * mu0
     fd_A = (means(f(theta({**TRUE, "material.A": A0 + hA}))) - means(f(theta({**TRUE, "material.A": A0 - hA})))) / (2 * hA)
     fd_mu = (means(f(theta({**TRUE, "tool.COF": mu0 + hm}))) - means(f(theta({**TRUE, "tool.COF": mu0 - hm})))) / (2 * hm)
+    print(f"relative error against central differences: d/dA {np.abs(dA / np.asarray(fd_A) - 1)}, "
+          f"d/dCOF {np.abs(dmu / np.asarray(fd_mu) - 1)}")
     assert dA[0] > 0          # a higher yield stress: more thrust
     assert dmu[1] > 0         # more friction: more torque
-    np.testing.assert_allclose(dA[0], float(fd_A[0]), rtol=1e-3)   # d thrust / d A
-    np.testing.assert_allclose(dmu[1], float(fd_mu[1]), rtol=1e-3)  # d torque / d COF
+    np.testing.assert_allclose(dA[0], float(fd_A[0]), rtol=1e-4)   # d thrust / d A
+    np.testing.assert_allclose(dmu[1], float(fd_mu[1]), rtol=1e-4)  # d torque / d COF
     # the cross terms too
-    np.testing.assert_allclose(dA[1], float(fd_A[1]), rtol=1e-3)
-    np.testing.assert_allclose(dmu[0], float(fd_mu[0]), rtol=1e-3)
+    np.testing.assert_allclose(dA[1], float(fd_A[1]), rtol=1e-4)
+    np.testing.assert_allclose(dmu[0], float(fd_mu[0]), rtol=1e-4)
 
 
 # ----------------------------------------------------------------------------- loss gradients
@@ -310,6 +313,18 @@ def test_tool_cof_alias_is_accepted_and_sets_both_coefficients(folder, plate, pl
     assert float(ctx.material.shear_modulus) == pytest.approx(193e9 / (2 * 1.29))  # derived from E, nu
 
 
+def test_parameter_units_and_bounds_are_checked_against_the_scene_declaration(folder):
+    """A parameter's unit and bounds are those the scene declares for the field (one declaration:
+    unit, range, meaning): a yield stress in MPa or a negative friction bound is refused before
+    any run, naming the field, the declared unit and range."""
+    mpa = [{"name": "material.A", "start": 250.0, "lower": 100.0, "upper": 500.0, "unit": "MPa"}]
+    with pytest.raises(JobError, match=r"'material\.A': unit 'MPa', but the scene declares it in 'Pa'"):
+        make_forward(load_job(dummy_job(folder, mpa), folder=folder))
+    cof = [{"name": "tool.COF", "start": 0.2, "lower": -0.1, "upper": 0.6}]
+    with pytest.raises(JobError, match=r"'tool\.COF': lower = -0\.1 is outside the allowed range \[0\.0, inf\)"):
+        make_forward(load_job(dummy_job(folder, cof), folder=folder))
+
+
 def test_job_abscissa_and_curve_checks(folder):
     params = [{"name": "material.A", "start": 2e8, "lower": 1e8, "upper": 3e8}]
     (folder / "timed.csv").write_text("time_ms,thrust_N\n0,1\n1,2\n2,3\n")
@@ -345,7 +360,8 @@ def test_drilling_loss_gradient_forward_and_reverse_match_finite_differences(dri
     raw = plate_job(tmp_path, target="t.csv", scene="drilling")
     raw["target"][0]["curves"] = {"thrust": "thrust_N", "torque": "torque_N_m"}
     raw["target"][0]["range"] = [4.0e-5, 2.9e-4]
-    obj, data = make_objective(load_job(raw, folder=tmp_path), fwd)
+    # the forward with the scan units the start needs (None: those of the true values suffice)
+    obj, data = make_objective(load_job(raw, folder=tmp_path), fwd.recover(START) or fwd)
     u = jnp.asarray(obj.space.scaled([START[n] for n in obj.space.names]))
     t0 = time.perf_counter()
     v_f, g_f = optimize._value_and_grad(obj, "forward", data, u)
@@ -356,6 +372,8 @@ def test_drilling_loss_gradient_forward_and_reverse_match_finite_differences(dri
     loss = jax.jit(obj.loss)
     h = 1e-6  # as in the plate test
     fd = np.array([(loss(u.at[i].add(h), data) - loss(u.at[i].add(-h), data)) / (2 * h) for i in range(u.size)])
+    print(f"relative error against central differences: forward {np.abs(np.asarray(g_f) / fd - 1)}, "
+          f"reverse {np.abs(np.asarray(g_r) / fd - 1)}")
     for i, name in enumerate(obj.space.names):
         assert abs(float(g_f[i])) > 1e-3, name
         assert float(g_f[i]) == pytest.approx(fd[i], rel=1e-4), name
@@ -448,8 +466,8 @@ def test_forward_gives_the_run_history_step_for_step(drill):
 def test_small_recovery_of_yield_and_friction_from_30_percent_off(folder, plate, plate_target):
     """The whole fit in the default suite, on the small plate (243 particles, 390 steps): from
     30 % off, L-BFGS with forward-mode gradients recovers A and COF of the noise-free targets
-    within 1 % in at most 30 iterations. A wrong gradient sends L-BFGS's line search astray
-    and a broken optimizer does not move: either fails this test. 1 %: the targets are the
+    within 1 % in at most 30 iterations. A wrong gradient sends L-BFGS's line search astray and
+    a broken optimizer does not move: either fails this test. 1 %: the targets are the
     forward's own curves, so the optimum is exact; the fit stops on its ftol (1e-10 relative
     loss change) or gradient tolerance well inside it."""
     fwd, _ = plate
@@ -459,3 +477,66 @@ def test_small_recovery_of_yield_and_friction_from_30_percent_off(folder, plate,
     assert all(abs(res.start[n] / TRUE[n] - 1) > 0.29 for n in TRUE)
     assert res.iterations <= 30 and res.loss < 1e-3 * res.initial_loss
     assert all(abs(e) < 0.01 for e in errors.values()), errors
+
+
+@pytest.mark.slow  # about 2 min: two forwards and their gradients
+def test_small_joint_recovery_of_yield_and_friction_from_30_percent_off(folder, plate, plate_target):
+    """The small plate under two process conditions fitted jointly: the scene's 7500 rpm and a
+    second test at 3000 rpm (its own target with ``overrides``, its own run). From 30 % off,
+    L-BFGS recovers A and COF of the noise-free targets within 1 % in at most 30 iterations."""
+    from spg_jax.calibration.forward import JointForward
+
+    slow = {"tool.rpm": 3000.0}
+    fwd_slow = make_scene_forward(str(folder / "plate.toml"), specs(TRUE), ["thrust", "torque"], "travel",
+                                  overrides=slow)
+    c = jax.jit(fwd_slow)(theta(TRUE))
+    x, thrust = (np.asarray(a) for a in c["thrust"])
+    np.savetxt(folder / "plate_slow.csv", np.stack([x * 1e3, thrust, np.asarray(c["torque"][1]) * 1e3], 1),
+               delimiter=",", header="travel_mm,thrust_N,torque_N_mm", comments="")
+    assert not np.allclose(np.asarray(c["torque"][1]), np.asarray(plate_target["torque"][1]))  # another test
+    raw = plate_job(folder)
+    second = dict(raw["target"][0], name="slow", file="plate_slow.csv", overrides=slow)
+    raw["target"].append(second)
+    job = load_job(raw, folder=folder)
+    fwd = make_forward(job)
+    assert isinstance(fwd, JointForward) and sorted(fwd.forwards) == ["", "slow/"]
+    assert fwd.forwards["slow/"].problem.scene["tool"]["rpm"] == 3000.0
+    res = calibrate(job, fwd, progress=False, report_identifiability=False)
+    errors = {n: res.params[n] / TRUE[n] - 1 for n in TRUE}
+    assert all(abs(res.start[n] / TRUE[n] - 1) > 0.29 for n in TRUE)
+    assert res.iterations <= 30 and res.loss < 1e-3 * res.initial_loss
+    assert all(abs(e) < 0.01 for e in errors.values()), errors
+
+
+@pytest.mark.slow
+def test_joint_recovery_on_two_process_conditions(dataset_forward):
+    """The data set's joint job: the 3000 rpm and 2000 rpm tests of the whole plunge fitted
+    together (each its own run) recover A and COF from 30 % off within 2 %, as the single test."""
+    _, _, folder = dataset_forward
+    job = load_job(folder / "job_joint.toml")
+    t0 = time.perf_counter()
+    res = calibrate(job, make_forward(job), progress=True, report_identifiability=False)
+    errors = {n: res.params[n] / TRUE[n] - 1 for n in TRUE}
+    print(f"joint: {res.status} after {res.iterations} iterations, {time.perf_counter() - t0:.0f} s, errors {errors}")
+    assert res.iterations <= 30
+    assert all(abs(e) < 0.02 for e in errors.values()), errors
+
+
+@pytest.mark.slow
+def test_forward_gives_the_quick_preset_history_step_for_step():
+    """The built-in drilling scene at its quick preset, the whole plunge: ``spg-jax run``'s
+    history and the calibration forward's records agree step for step to 1e-12 (float64)."""
+    from spg_jax.problem import setup
+    from spg_jax.runner import run
+
+    fwd = make_scene_forward("drilling", specs(TRUE), ["thrust", "torque"], "travel", "quick")
+    problem = setup("drilling", {"material.A": TRUE["material.A"], "tool.FS": TRUE["tool.COF"],
+                                 "tool.FD": TRUE["tool.COF"]}, "quick")
+    hist = run(problem, progress=False, write_frames=False).history
+    _, rec = jax.jit(fwd.run)(theta(TRUE))
+    n = int(np.asarray(fwd.genuine(rec)).sum())
+    assert n == hist["step"].size
+    for key, ref in (("tool_travel_m", hist["tool_travel_m"]), ("thrust_N", hist["thrust_N"]),
+                     ("torque_Nm", hist["torque_Nm"]), ("time_s", hist["model_time_s"])):
+        np.testing.assert_allclose(np.asarray(rec[key])[:n], ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max(),
+                                   err_msg=key)

@@ -1,4 +1,4 @@
-"""The built-in friction-drilling scene (validation.md section 1) from the command line: its set-up,
+"""The built-in friction-drilling scene (docs/drilling.md) from the command line: its set-up,
 its outputs, and (slow) the shape of the thrust and torque curves of the quick preset."""
 import json
 from functools import lru_cache
@@ -16,7 +16,7 @@ FEED = 100e-3 / 60  # m/s, the scene's physical plunge speed
 def test_quick_preset_is_the_paper_process_sped_up():
     p = setup("drilling", preset="quick")
     s, t = p.scene, p.scene["tool"]
-    # the paper's process and SPG settings (validation.md section 1)
+    # the paper's process and SPG settings (docs/drilling.md)
     assert t["rpm"] == 3000.0 and t["feed"] == pytest.approx(FEED, rel=1e-4) and t["FS"] == t["FD"] == 0.2
     assert s["spg"]["KERNEL"] == 1 and s["spg"]["FS"] == 0.4 and s["spg"]["DX"] == 1.6
     assert s["material"]["E"] == 193e9 and s["material"]["A"] == 205e6
@@ -69,7 +69,7 @@ def test_first_contact_outputs(tmp_path_factory):
 def test_quick_preset_thrust_and_torque_have_the_shape_of_a_drilling_test(tmp_path_factory):
     """The README's headline run: thrust rises as the tip enters, peaks and falls after
     breakthrough; torque rises as the forming cone and cylinder engage; no mass is lost; the
-    plastic strain exceeds FS (validation.md section 1, findings 1 and 6)."""
+    plastic strain exceeds FS (docs/drilling.md, findings 1 and 6)."""
     out = tmp_path_factory.mktemp("drill_quick")
     s, h = cli_run(out)
     x = h["tool_travel_m"] * 1e3  # mm

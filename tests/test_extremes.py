@@ -1,4 +1,4 @@
-"""Stability at the extremes (issue 7, item 3): every scenario either runs stably (energy balance
+"""Stability at the extremes: every scenario either runs stably (energy balance
 within 5 %, every field finite, no mass lost) or stops with a message that names the cause.
 The outcomes, with measured numbers, are tabulated in docs/stability.md.
 

@@ -295,7 +295,7 @@ def test_taylor_bar_coarse_trend_and_mass():
     the face stays on the wall and the face's reactions balance the momentum.
 
     The coarse run is far from converged (3 particles per radius); the acceptance band of
-    validation.md is checked by the benchmark at finer spacing. Here: the trend, plastic flow,
+    the reference band (docs/benchmarks.md, References) is checked by the benchmark at finer spacing. Here: the trend, plastic flow,
     the energy balance (kinetic + internal + stabilization - contact work, 2 % of the impact
     energy) and mass.
     """
@@ -326,7 +326,7 @@ def test_taylor_bar_coarse_trend_and_mass():
     at = lambda t_us: length[np.searchsorted(t, t_us * 1e-6)]
     # shortening slows down but continues (elastic waves add ~0.1 mm wiggles on top)
     assert 32.4e-3 > at(10) > at(20) > at(40) > length[-1] - 1e-4
-    # the 12 us check point of validation.md: the face has spread part of the way, and the impact
+    # the 12 us check point of the references (docs/benchmarks.md): the face has spread part of the way, and the impact
     # end is in compression below the uniaxial-strain shock pressure rho c_P v of the contact
     lam, mu = lam_mu(117e9, 0.35)
     shock = 8930.0 * np.sqrt((lam + 2 * mu) / 8930.0) * 227.0
@@ -414,7 +414,7 @@ def test_shared_yield_stabilization_returns_the_force_with_the_stress():
 
 @pytest.mark.slow
 def test_taylor_bar_in_acceptance_band():
-    """validation.md section 2 band at 0.8 mm spacing (about a minute on 2 cores)."""
+    """docs/benchmarks.md, References band at 0.8 mm spacing (about a minute on 2 cores)."""
     from spg_jax.analysis import TAYLOR_BAND, taylor_bar
 
     problem = setup("taylor_bar", overrides={"geometry.spacing": 0.8e-3, "output.frames": 4})
@@ -512,3 +512,21 @@ def test_output_frames_do_not_change_an_adaptive_run():
     assert dt1 == dt3 and n1 == n3 and t1 == pytest.approx(15e-6, rel=1e-12)
     assert res.summary["dt_min_s"] < 0.8 * dt3  # the step did adapt
     np.testing.assert_array_equal(x1, x3)
+
+
+def test_step_ladder_rounds_down_by_at_most_one_level():
+    """The adaptive step's ladder: levels 2^(-k/32), the largest at or below the factor (never
+    above it, beyond the 1e-9-level tolerance that keeps round-off below 1 at 1), at most one
+    level (2.2 %) below it, and locally constant, so a small parameter change moves no step."""
+    from spg_jax.integrate import STEP_LEVELS, step_ladder
+
+    f = np.concatenate([np.linspace(1e-3, 1.0, 20001), [1.0 - 1e-15, 0.5, 0.25]])
+    q = np.asarray(step_ladder(jnp.asarray(f)))
+    level = 2.0 ** (-1.0 / STEP_LEVELS)
+    assert np.all(q <= f * (1 + 1e-9)) and np.all(q > f * level * (1 - 1e-12))
+    k = np.log2(q) * STEP_LEVELS
+    np.testing.assert_allclose(k, np.round(k), atol=1e-9)  # on the ladder
+    assert q[-3] == 1.0 and q[-2] == 0.5 and q[-1] == 0.25
+    assert float(step_ladder(jnp.asarray(0.0))) == 0.0
+    g = jax.grad(lambda x: step_ladder(x))(jnp.asarray(0.9))
+    assert float(g) == 0.0  # piecewise constant

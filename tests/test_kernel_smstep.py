@@ -1,4 +1,4 @@
-"""Kernel updates (issue 4, the paper's Fig. 8 claim on a simpler scene): the force history of a
+"""Kernel updates (the paper's Fig. 8 claim on a simpler scene): the force history of a
 large-deformation elastic-plastic compression does not depend on SMSTEP.
 
 Scene (as ``benchmarks/kernel_updates.py``): a Johnson–Cook 4340 steel cube (rate term off, no

@@ -1,4 +1,4 @@
-"""The built-in fracture scene ``notched_tension`` (issue 4 item 5): the bar separates into two
+"""The built-in fracture scene ``notched_tension``: the bar separates into two
 pieces and the pulling force falls to ~0; the separation strain moves with FS; plastic strain
 grows past FS where the bonds stay in compression; mass, finiteness and energy balance.
 

@@ -1,4 +1,4 @@
-"""The user notebooks in ``notebooks/`` run top to bottom and produce their plots (issue 7).
+"""The user notebooks in ``notebooks/`` run top to bottom and produce their plots.
 
 Each notebook is executed in a fresh ``python3`` Jupyter kernel through ``nbclient`` (what
 ``pytest --nbmake`` does), with

@@ -8,6 +8,8 @@ drilling --preset quick`` makes, adaptive steps and kernel updates included) of 
 * ``target_noise5.csv``: the same with Gaussian noise of 5 % of each curve's RMS (over the job's
   range) added to thrust and torque (seed ``SEED``);
 * ``job.toml``: the job fitting material.A and tool.COF from 30 % off (``START``);
+* ``target_rpm2000.csv`` and ``job_joint.toml``: the same at 2000 rpm (``SECOND``) and the job
+  fitting both process conditions jointly;
 * ``fingerprint.json``: the validated scene (preset and overrides applied) and a hash of the
   package's source, so that a recovery test sees when its targets are stale and regenerates them.
 
@@ -40,6 +42,8 @@ START = {"material.A": 266.5e6, "tool.COF": 0.14}       # +30 %, -30 %
 BOUNDS = {"material.A": (1.0e8, 5.0e8), "tool.COF": (0.05, 0.6)}
 UNITS = {"material.A": "Pa", "tool.COF": "-"}
 NOISE, SEED = 0.05, 5
+# the second process condition of the joint job (job_joint.toml): the spindle at 2000 rpm
+SECOND = ("rpm2000", {"tool.rpm": 2000.0})
 FILTER_WINDOW = 1.0e-4      # m: moving average over 0.1 mm of travel (the scene's tool.filter_window)
 
 
@@ -69,14 +73,16 @@ def _toml_value(v) -> str:
     return repr(float(v)) if isinstance(v, float) else repr(v)
 
 
-def job_text(overrides: dict, range_m: tuple) -> str:
-    """job.toml for these targets (scene overrides, abscissa window in m)."""
+def job_text(overrides: dict, range_m: tuple, second: tuple | None = None) -> str:
+    """job.toml for these targets (scene overrides, abscissa window in m); with second = (name,
+    overrides, window): the joint job, with that condition's target too."""
     ov = ", ".join(f'"{k}" = {_toml_value(v)}' for k, v in overrides.items())
     lines = [
         "# Written by generate.py (edits here are lost when it runs again): fit material.A and tool.COF",
         "# of the quick drilling preset over the whole plunge, started 30 % off, to targets spg-jax generated at",
-        f"# material.A = {TRUE['material.A']:g} Pa, tool.COF = {TRUE['tool.COF']:g} (see README.md).",
-        'name = "drilling_quick"',
+        f"# material.A = {TRUE['material.A']:g} Pa, tool.COF = {TRUE['tool.COF']:g} (see README.md)"
+        + (f"; jointly with the test at {second[1]}." if second else "."),
+        f'name = "drilling_quick{"_joint" if second else ""}"',
         f'scene = "{SCENE}"',
         f'preset = "{PRESET}"',
         f"overrides = {{ {ov} }}",
@@ -103,6 +109,15 @@ def job_text(overrides: dict, range_m: tuple) -> str:
         "points = 200",
         f'filter = {{ kind = "moving_average", window = {FILTER_WINDOW!r} }}   # m', "",
     ]
+    if second:
+        name, ov2, (lo, hi) = second
+        lines += [
+            "[[target]]", f'name = "{name}"', f'file = "target_{name}.csv"', 'abscissa = "travel_mm"',
+            'curves = { thrust = "thrust_N", torque = "torque_N_m" }',
+            f"range = [{lo!r}, {hi!r}]   # m of tool travel", "points = 200",
+            f'filter = {{ kind = "moving_average", window = {FILTER_WINDOW!r} }}   # m',
+            "overrides = { " + ", ".join(f'"{k}" = {_toml_value(v)}' for k, v in ov2.items()) + " }", "",
+        ]
     return "\n".join(lines)
 
 
@@ -131,26 +146,32 @@ def main(argv=None) -> int:
     overrides = dict(OVERRIDES)
     overrides.update(parse_override(s) for s in args.set)
     params = [ParameterSpec(n, TRUE[n], *BOUNDS[n], UNITS[n]) for n in TRUE]
-    t0 = time.perf_counter()
-    fwd = make_scene_forward(SCENE, params, ["thrust", "torque"], "travel", PRESET, overrides)
-    print(f"{fwd} (set-up and start check {time.perf_counter() - t0:.1f} s)", file=sys.stderr)
-    theta = {n: jnp.asarray(v) for n, v in TRUE.items()}
-    t0 = time.perf_counter()
-    state, rec = jax.block_until_ready(jax.jit(fwd.run)(theta))
-    print(f"forward run: {time.perf_counter() - t0:.1f} s (with compilation)", file=sys.stderr)
-    if not bool(fwd.usable(state)):
-        raise SystemExit(f"the run is not usable (status {int(state.status)}, t = {float(state.time):.4g} s)")
-    # the forward's curves on the steps that advanced the clock: travel and the physical time
-    # t^n x time_scale at which each step evaluates the contact
-    moved = np.asarray(fwd.genuine(rec))
-    travel, thrust, torque = (np.asarray(rec[k])[moved] for k in ("tool_travel_m", "thrust_N", "torque_Nm"))
-    t = np.concatenate([[0.0], np.asarray(rec["time_s"])[moved][:-1]]) * fwd.time_scale
-    if args.range:
-        lo, hi = args.range[0] * 1e-3, args.range[1] * 1e-3
-    else:  # from the first contact (rounded up to 0.01 mm) to the end (rounded down)
-        first = travel[np.argmax(thrust > 0)]
-        lo, hi = math.ceil(first * 1e5) / 1e5, math.floor(travel[-1] * 1e5) / 1e5
-    lo, hi = max(lo, float(travel[0])), math.floor(min(hi, float(travel[-1])) * 1e5) / 1e5
+
+    def curves(ov):
+        """(travel m, physical time s, thrust N, torque N m) of the forward at TRUE, on the steps
+        that advanced the clock (t: t^n x time_scale, where each step evaluates the contact)."""
+        t0 = time.perf_counter()
+        fwd = make_scene_forward(SCENE, params, ["thrust", "torque"], "travel", PRESET, ov)
+        print(f"{fwd} (set-up and start check {time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+        t0 = time.perf_counter()
+        state, rec = jax.block_until_ready(jax.jit(fwd.run)({n: jnp.asarray(v) for n, v in TRUE.items()}))
+        print(f"forward run: {time.perf_counter() - t0:.1f} s (with compilation)", file=sys.stderr)
+        if not bool(fwd.usable(state)):
+            raise SystemExit(f"the run is not usable (status {int(state.status)}, t = {float(state.time):.4g} s)")
+        moved = np.asarray(fwd.genuine(rec))
+        travel, thrust, torque = (np.asarray(rec[k])[moved] for k in ("tool_travel_m", "thrust_N", "torque_Nm"))
+        t = np.concatenate([[0.0], np.asarray(rec["time_s"])[moved][:-1]]) * fwd.time_scale
+        return travel, t, thrust, torque
+
+    def window(travel, thrust):
+        if args.range:
+            lo, hi = args.range[0] * 1e-3, args.range[1] * 1e-3
+        else:  # from the first contact (rounded up to 0.01 mm) to the end (rounded down)
+            lo, hi = math.ceil(travel[np.argmax(thrust > 0)] * 1e5) / 1e5, math.floor(travel[-1] * 1e5) / 1e5
+        return max(lo, float(travel[0])), math.floor(min(hi, float(travel[-1])) * 1e5) / 1e5
+
+    travel, t, thrust, torque = curves(overrides)
+    lo, hi = window(travel, thrust)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "target.csv", travel, t, thrust, torque, "synthetic, noise-free")
@@ -160,8 +181,14 @@ def main(argv=None) -> int:
     write_csv(out / "target_noise5.csv", travel, t, *noisy,
               f"synthetic with Gaussian noise of {NOISE:.0%} of each curve's RMS over [{lo * 1e3:g}, {hi * 1e3:g}] mm, seed {SEED}")
     (out / "job.toml").write_text(job_text(overrides, (lo, hi)), encoding="utf-8")
+    name, ov2 = SECOND
+    travel2, t2, thrust2, torque2 = curves({**overrides, **ov2})
+    write_csv(out / f"target_{name}.csv", travel2, t2, thrust2, torque2, f"synthetic, noise-free, at {ov2}")
+    (out / "job_joint.toml").write_text(job_text(overrides, (lo, hi), (name, ov2, window(travel2, thrust2))),
+                                        encoding="utf-8")
     (out / "fingerprint.json").write_text(json.dumps(fingerprint(overrides), indent=1) + "\n", encoding="utf-8")
-    print(f"wrote {out}/target.csv, target_noise5.csv, job.toml, fingerprint.json: {travel.size} steps, travel "
+    print(f"wrote {out}/target.csv, target_noise5.csv, job.toml, target_{name}.csv, job_joint.toml, fingerprint.json: "
+          f"{travel.size} steps, travel "
           f"{travel[0] * 1e3:.3f}..{travel[-1] * 1e3:.3f} mm, peak thrust {thrust.max():.4g} N, peak torque "
           f"{torque.max():.4g} N m, window [{lo * 1e3:g}, {hi * 1e3:g}] mm", file=sys.stderr)
     return 0

@@ -80,26 +80,32 @@ import warnings
 import jax
 import jax.numpy as jnp
 
+from ..contact.tool import ContactParams
+from ..fields import declared
 from ..integrate import end_reached, run_chunk
-from ..kernel_update import NO_FAILURE_FS, pad_kernel
-from ..problem import MATERIAL_FIELDS, initial_state, initial_velocity, make_context, material_params, setup, time_scale
+from ..kernel_update import NO_FAILURE_FS, KernelParams, pad_kernel
+from ..problem import MATERIAL_CLASSES, initial_state, initial_velocity, make_context, material_params, setup, time_scale
 from ..runner import SimulationError, check_status, regrow
 from ..scene import SECTIONS, SceneError, flatten_keys, load_scene
 from .gradients import checkpointed_scan
-from .job import PARAMETER_ALIASES, Job, JobError
+from .job import PARAMETER_ALIASES, Job, JobError, schema_field
 
-__all__ = ["make_forward", "make_scene_forward", "SimulatorForward", "fittable_fields", "forward_curves",
+__all__ = ["make_forward", "make_scene_forward", "SimulatorForward", "JointForward", "fittable_fields", "forward_curves",
            "CONTACT_FIELDS", "KERNEL_FIELDS", "COF_ALIAS", "ForwardCheckError"]
 
-# scene field -> ContactParams fields it sets
-CONTACT_FIELDS = {
-    "tool.FS": ("fs",), "tool.FD": ("fd",), "tool.DC": ("dc",), "tool.alpha": ("alpha",),
-    "tool.damping": ("damping",), "tool.v_eps": ("v_eps",), "tool.COF": ("fs", "fd"),
-}
+# scene field -> ContactParams fields it sets (declared on ContactParams), and the alias tool.COF
 COF_ALIAS = "tool.COF"
 assert COF_ALIAS in PARAMETER_ALIASES  # load_job accepts it (job.PARAMETER_ALIASES)
-# scene field -> KernelParams field (gradient zero almost everywhere: discrete bond failure)
-KERNEL_FIELDS = {"spg.FS": "fs", "spg.STRETCH": "stretch"}
+CONTACT_FIELDS = {f"tool.{key}": (name,) for key, (name, _) in declared(ContactParams).items()}
+CONTACT_FIELDS[COF_ALIAS] = (CONTACT_FIELDS["tool.FS"][0], CONTACT_FIELDS["tool.FD"][0])
+# scene field -> KernelParams field (gradient zero almost everywhere: discrete bond failure);
+# spg.failure_band is declared there too but switches the graded rule on, a static setting
+KERNEL_FIELDS = {f"spg.{key}": name for key, (name, _) in declared(KernelParams).items() if key != "failure_band"}
+# where each group of fitted values goes in the run's context (the material enters make_context)
+CONTEXT_GROUPS = {"tool_params": CONTACT_FIELDS, "kernel_params": {k: (v,) for k, v in KERNEL_FIELDS.items()}}
+# scene field -> material pytree field, per material model
+MATERIAL_FIELDS_OF = {model: {f"material.{key}": name for key, (name, _) in declared(cls).items()}
+                      for model, cls in MATERIAL_CLASSES.items()}
 _RECORDS = {"thrust": "thrust_N", "torque": "torque_Nm"}  # curve -> record of integrate.make_step
 # scan units beyond those the start run needed: other parameters may take smaller steps (an
 # evaluation that needs more is repeated with more, ``SimulatorForward.recover``)
@@ -113,7 +119,7 @@ class ForwardCheckError(JobError):
 
 def fittable_fields(scene: dict) -> list[str]:
     """Sorted parameter names the forward can fit for a validated scene dict."""
-    out = [f"material.{k}" for k in MATERIAL_FIELDS[scene["material"]["model"]]]
+    out = list(MATERIAL_FIELDS_OF[scene["material"]["model"]])
     if scene["tool"]["enabled"]:
         out += list(CONTACT_FIELDS)
     out += list(KERNEL_FIELDS)
@@ -152,6 +158,15 @@ def _check_parameters(parameters, scene: dict) -> None:
     allowed = fittable_fields(scene)
     for p in parameters:
         if p.name in allowed:
+            field = schema_field(p.name)
+            if p.unit != field.unit:
+                raise JobError(f"parameter {p.name!r}: unit {p.unit!r}, but the scene declares it in {field.unit!r}: "
+                               f"give start, lower and upper in {field.unit!r} (or leave unit out)")
+            for k, v in (("lower", p.lower), ("upper", p.upper)):
+                error = field.check(v) if field.check else None
+                if error:
+                    raise JobError(f"parameter {p.name!r}: {k} = {v!r} is {error} declared for it ({field.unit}): "
+                                   f"the fit would try values the scene refuses")
             continue
         sec, _, key = p.name.partition(".")
         if p.name in CONTACT_FIELDS:
@@ -254,15 +269,13 @@ class SimulatorForward:
         """(StepContext, initial State) at parameters theta {name: scalar} (traced)."""
         d = self.problem.dtype
         cast = lambda v: jnp.asarray(v, d)
-        mat = dataclasses.replace(self._base, **{n.split(".", 1)[1]: cast(theta[n]) for n in self.names
-                                                 if n.startswith("material.")})
+        material = MATERIAL_FIELDS_OF[self.problem.scene["material"]["model"]]
+        mat = dataclasses.replace(self._base, **{material[n]: cast(theta[n]) for n in self.names if n in material})
         ctx = make_context(self.problem, mat)  # masses and stabilization stiffness follow mat
-        tool = {f: cast(theta[n]) for n in self.names if n in CONTACT_FIELDS for f in CONTACT_FIELDS[n]}
-        if tool:
-            ctx = dataclasses.replace(ctx, tool_params=dataclasses.replace(ctx.tool_params, **tool))
-        kern = {KERNEL_FIELDS[n]: cast(theta[n]) for n in self.names if n in KERNEL_FIELDS}
-        if kern:
-            ctx = dataclasses.replace(ctx, kernel_params=dataclasses.replace(ctx.kernel_params, **kern))
+        for attr, fields in CONTEXT_GROUPS.items():
+            values = {f: cast(theta[n]) for n in self.names if n in fields for f in fields[n]}
+            if values:
+                ctx = dataclasses.replace(ctx, **{attr: dataclasses.replace(getattr(ctx, attr), **values)})
         s0 = initial_state(self._initial_problem, mat, self._v0)
         old, new = self._initial_problem.model.kernel, self.problem.model.kernel
         if old != new:
@@ -401,11 +414,49 @@ def _abscissa_kind(job: Job) -> str:
     return kind
 
 
-def make_forward(job: Job, check: bool = True) -> SimulatorForward:
+class JointForward:
+    """The forward of a job whose targets run under several process conditions (targets with
+    their own ``overrides``): one ``SimulatorForward`` per condition, called in turn on the same
+    parameters. Curves: {prefix + curve}, prefix "" for the job's own condition and "TARGET/" for
+    a target with overrides (``TargetSpec.forward_curve``). Hashable by identity."""
+
+    def __init__(self, forwards: dict):
+        self.forwards = dict(forwards)  # {prefix: SimulatorForward}
+
+    def __repr__(self):
+        return "JointForward(" + ", ".join(f"{p or 'job'}: {f!r}" for p, f in self.forwards.items()) + ")"
+
+    def __call__(self, theta: dict) -> dict:
+        return {prefix + c: v for prefix, f in self.forwards.items() for c, v in f(theta).items()}
+
+    def recover(self, theta: dict) -> JointForward | None:
+        """``SimulatorForward.recover`` of every condition: the joint forward with the ones that
+        needed more capacity or scan units replaced (None when none did)."""
+        new = {p: f.recover(theta) for p, f in self.forwards.items()}
+        if all(f is None for f in new.values()):
+            return None
+        return JointForward({p: new[p] or f for p, f in self.forwards.items()})
+
+
+def make_forward(job: Job, check: bool = True) -> SimulatorForward | JointForward:
     """The forward model of a calibration job (module docstring): its scene, preset and
     overrides, its parameters, the curves its targets name against their abscissa kind, and
-    ``job.gradient.segment``. ``check``: run the start once (``SimulatorForward.check``).
+    ``job.gradient.segment``; a ``JointForward`` when targets carry process conditions of their
+    own (``overrides``). ``check``: run the start once (``SimulatorForward.check``).
     Raises JobError (unfittable parameter, unknown curve, mixed abscissas, unusable start)."""
-    curves = sorted({c for t in job.targets for c in t.curves})
-    return make_scene_forward(job.scene, job.parameters, curves, _abscissa_kind(job), job.preset, job.overrides,
-                              job.gradient.segment, check)
+    kind = _abscissa_kind(job)
+    plain = [t for t in job.targets if not t.overrides]
+    forwards = {}
+    if plain:
+        curves = sorted({c for t in plain for c in t.curves})
+        forwards[""] = make_scene_forward(job.scene, job.parameters, curves, kind, job.preset, job.overrides,
+                                          job.gradient.segment, check)
+    for t in job.targets:
+        if t.overrides:
+            try:
+                forwards[f"{t.name}/"] = make_scene_forward(
+                    job.scene, job.parameters, sorted(t.curves), kind, job.preset, {**job.overrides, **t.overrides},
+                    job.gradient.segment, check)
+            except JobError as e:
+                raise JobError(f"target {t.name!r} (overrides {t.overrides}): {e}") from None
+    return forwards[""] if list(forwards) == [""] else JointForward(forwards)

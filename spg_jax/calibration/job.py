@@ -45,6 +45,12 @@ A job file::
     range = [1.0e-3, 8.0e-3]      # optional abscissa window, SI (here m)
     points = 200                  # common abscissa: uniform points over the window
     filter = { kind = "butterworth", cutoff = 2000.0 }   # none | moving_average (window) | butterworth (cutoff)
+    overrides = { "tool.rpm" = 2000.0 }   # optional: this test's process condition, scene fields on
+                                          # top of the job's overrides (its own simulator run)
+
+Targets with ``overrides`` are tests under other process conditions, fitted jointly with the
+others: each gets a run of its own, whose curves the forward names ``TARGET/CURVE`` (e.g.
+``test2/thrust``); targets without share the job's run and its plain curve names.
 
 CSV files: comma separated, lines starting with ``#`` skipped, one header line. Every header
 names its unit, either as a suffix after ``_`` (``travel_mm``, ``thrust_kN``, ``torque_N_m``,
@@ -174,6 +180,12 @@ class TargetSpec:
     window: tuple
     points: int
     filter: FilterSpec
+    overrides: dict = dataclasses.field(default_factory=dict)
+
+    def forward_curve(self, curve: str) -> str:
+        """The name of the forward's curve this target's ``curve`` is compared with: plain for a
+        target under the job's process condition, ``TARGET/CURVE`` for one with overrides."""
+        return f"{self.name}/{curve}" if self.overrides else curve
 
 
 @dataclasses.dataclass(frozen=True)
@@ -322,24 +334,23 @@ def _parse_loss(raw: dict, where: str) -> LossSpec:
 _SECTION_PARSERS = {"gradient": _parse_gradient, "optimizer": _parse_optimizer, "loss": _parse_loss}
 
 
-# parameter names that are no scene field but a shorthand the forward model expands -> unit
-# (tool.COF: one Coulomb friction coefficient, sets tool.FS = tool.FD; calibration.forward)
-PARAMETER_ALIASES = {"tool.COF": "-"}
+# parameter names that are no scene field but a shorthand the forward model expands -> the scene
+# field whose declaration (unit, range) it shares (tool.COF: one Coulomb friction coefficient,
+# sets tool.FS = tool.FD; calibration.forward)
+PARAMETER_ALIASES = {"tool.COF": "tool.FS"}
 
 
-def _schema_unit(name: str) -> str | None:
-    """Unit of a scene field from the scene schema (or of an alias, ``PARAMETER_ALIASES``); None
+def _schema_field(name: str):
+    """The scene schema's ``Field`` of a parameter (an alias: of the field it stands for); None
     when the section is not in the schema. Raises JobError for an unknown key of a known section."""
     from ..scene import SECTIONS
 
-    if name in PARAMETER_ALIASES:
-        return PARAMETER_ALIASES[name]
-    sec, _, key = name.partition(".")
+    sec, _, key = PARAMETER_ALIASES.get(name, name).partition(".")
     if sec not in SECTIONS:
         return None
     if key not in SECTIONS[sec]:
         raise JobError(f"{name!r}: [{sec}] has no field {key!r}; allowed: {sorted(SECTIONS[sec])}")
-    return SECTIONS[sec][key].unit
+    return SECTIONS[sec][key]
 
 
 def _parse_parameter(raw, where: str) -> ParameterSpec:
@@ -352,7 +363,7 @@ def _parse_parameter(raw, where: str) -> ParameterSpec:
     if not re.fullmatch(r"[A-Za-z_][\w]*(\.[\w]+)+", name):
         raise JobError(f"{where}.name = {name!r} is not a dotted scene field path such as 'material.A' or 'contact.FS'")
     try:
-        unit = _schema_unit(name)
+        field = _schema_field(name)
     except JobError as e:
         raise JobError(f"{where}.name = {e}") from None
     start = _number(f"{where}.start", raw["start"])
@@ -362,8 +373,14 @@ def _parse_parameter(raw, where: str) -> ParameterSpec:
         raise JobError(f"{where}.lower = {lower!r} must be below {where}.upper = {upper!r}")
     if not lower < start < upper:
         raise JobError(f"{where}.start = {start!r} must lie strictly inside ({lower!r}, {upper!r}) = ({where}.lower, {where}.upper)")
-    unit = _string(f"{where}.unit", raw.get("unit", unit or ""))
+    unit = _string(f"{where}.unit", raw.get("unit", field.unit if field is not None else ""))
     return ParameterSpec(name, start, lower, upper, unit)
+
+
+def schema_field(name: str):
+    """The scene schema's ``Field`` of a parameter name (an alias: of the field it stands for),
+    or None when it names no scene section."""
+    return _schema_field(name)
 
 
 def _parse_filter(raw, where: str) -> FilterSpec:
@@ -384,7 +401,7 @@ def _parse_filter(raw, where: str) -> FilterSpec:
 
 def _parse_target(raw, where: str, folder: Path | None) -> TargetSpec:
     raw = _table(where, raw)
-    _keys(where, raw, ("name", "file", "abscissa", "curves", "weights", "range", "points", "filter"))
+    _keys(where, raw, ("name", "file", "abscissa", "curves", "weights", "range", "points", "filter", "overrides"))
     for k in ("file", "abscissa", "curves"):
         if k not in raw:
             raise JobError(f"{where}.{k} is missing (a target needs file, abscissa and curves)")
@@ -437,7 +454,11 @@ def _parse_target(raw, where: str, folder: Path | None) -> TargetSpec:
                        f"{0.5 / spacing:.6g} of the grid ({points} points over [{lo:.6g}, {hi:.6g}])")
     if filt.kind == "moving_average" and not filt.window < hi - lo:
         raise JobError(f"{where}.filter.window = {filt.window:.6g} must be shorter than the range {hi - lo:.6g}")
-    return TargetSpec(name, file, absc, x, curves, weights, units, (lo, hi), points, filt)
+    overrides = dict(_table(f"{where}.overrides", raw.get("overrides", {})))
+    if "/" in name and overrides:
+        raise JobError(f"{where}.name = {name!r}: a target with overrides names its forward curves "
+                       f"'{name}/CURVE', so its name may not contain '/'")
+    return TargetSpec(name, file, absc, x, curves, weights, units, (lo, hi), points, filt, overrides)
 
 
 TOP_KEYS = ("name", "scene", "preset", "overrides", "gradient", "optimizer", "loss", "parameter", "target")

@@ -157,8 +157,8 @@ def build_terms(job: Job) -> tuple:
     terms, data = [], {}
     for t in job.targets:
         for curve, y in t.curves.items():
-            term = CurveTerm(f"{t.name}:{curve}", curve, t.units[curve], t.window[0], t.window[1], t.points,
-                             t.weights[curve] / total, t.filter)
+            term = CurveTerm(f"{t.name}:{curve}", t.forward_curve(curve), t.units[curve], t.window[0], t.window[1],
+                             t.points, t.weights[curve] / total, t.filter)
             target = np.asarray(process(term, jnp.asarray(t.x), jnp.asarray(y)), float)
             scale = float(np.sqrt(np.mean(target ** 2)) if job.loss.normalize == "rms" else np.ptp(target))
             if not scale > 0:

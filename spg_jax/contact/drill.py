@@ -15,7 +15,7 @@ in the point's meridian half-plane, so the 3-D distance is the 2-D distance to t
 the signed distance is exact (negative inside), not a bound.
 
 The defaults describe a friction drill for M6-class holes (cylinder diameter 5.3 mm). The
-source paper shows the tool in a figure only (validation.md §1), so every other dimension is an
+source paper shows the tool in a figure only (docs/drilling.md), so every other dimension is an
 assumption chosen to be plausible: a 90° tip cone to 2 mm diameter, a 4 mm forming cone (22.4°
 half angle), a 6 mm cylinder (longer than the 1.5 mm sheet plus its bushing) and a 10 mm
 shoulder collar 4 mm high (the shank above it is not modelled).

@@ -11,7 +11,7 @@ tables in time (constant outside them) integrated exactly for the angle and the 
     angle(t) = 2 pi / 60 int_0^t rpm,   origin(t) = origin_0 - e int_0^t feed,
     R(t) = R_0 Rz(angle(t)),   omega = 2 pi rpm(t) / 60 (rad/s about e),   v_trans = -feed(t) e.
 
-Contact (``tool_contact``, after spg_formulation.md §7). For a particle with gap g < 0 (signed
+Contact (``tool_contact``, the penalty and friction of LS-DYNA's contacts). For a particle with gap g < 0 (signed
 distance to the tool surface, outward normal n, contact point x_c = x - g n), stiffness
 k = alpha m / dt^2 and approaching relative normal speed w = max(0, -(v_rel . n)):
 
@@ -34,7 +34,7 @@ Reactions on the tool (particle forces f = f_n n + f_t, summed): tool_force = -s
 thrust = tool_force . e, positive when it pushes the tool back against its feed (the feed is
 along -e); torque = sum ((x_c - origin) x f) . e, the torque the spindle must supply about +e,
 positive when it resists a positive rpm (this is minus the moment on the tool, the opposite sign
-of the formula in spg_formulation.md §7.3). Powers: tool_power = sum f . v_tool (= omega torque +
+of the usual moment-on-the-tool formula). Powers: tool_power = sum f . v_tool (= omega torque +
 feed thrust, delivered by the spindle and the feed drive), friction_dissipation = -sum f_t . v_t
 >= 0, damping_dissipation = sum c w^2 >= 0.
 """
@@ -46,6 +46,8 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from ..fields import in_range, non_negative, parameter, positive
 
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 
@@ -135,7 +137,7 @@ class ToolMotion:
                feed_time=None) -> ToolMotion:
         """Host constructor: rpm (rev/min) and feed (m/s) scalars (constant) or tables with
         rpm_time / feed_time (s, strictly increasing); origin [3] m and axis [3] at t = 0.
-        Example (validation.md §1): ``ToolMotion.create(3000.0, 100e-3 / 60)``."""
+        Example (docs/drilling.md): ``ToolMotion.create(3000.0, 100e-3 / 60)``."""
         def table(name, values, times):
             values = np.atleast_1d(np.asarray(values, np.float64))
             times = np.zeros(1) if times is None else np.asarray(times, np.float64)
@@ -181,12 +183,17 @@ class ContactParams:
         interest).
     """
 
-    alpha: float = 0.1
-    damping: float = 0.0
-    fs: float = 0.2
-    fd: float = 0.2
-    dc: float = 0.0
-    v_eps: float = 1e-3
+    alpha: float = parameter(0.1, "-", "penalty stiffness k = alpha m / dt^2 with dt the run's base step (fixed in "
+                             "time; explicit-stable while < 4)", in_range(0.0, 4.0, True, True), default=0.1)
+    damping: float = parameter(0.0, "-", "normal contact damping on approach, fraction of critical (LS-DYNA VDC/100)",
+                               in_range(0.0, 1.0), default=0.0)
+    fs: float = parameter(0.2, "-", "static friction coefficient", non_negative, key="FS", default=0.2)
+    fd: float = parameter(0.2, "-", "dynamic friction coefficient, mu = FD + (FS - FD) exp(-DC |v_t|)", non_negative,
+                          key="FD", default=0.2)
+    dc: float = parameter(0.0, "s/m", "exponential decay coefficient of the friction law", non_negative, key="DC",
+                          default=0.0)
+    v_eps: float = parameter(1.0e-3, "m/s", "friction regularization speed (about 1e-3 of the slowest sliding speed "
+                             "of interest)", positive, default=1e-3)
 
 
 @jax.tree_util.register_dataclass

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
+from spg_jax.fields import declared, in_range, parameter, positive
+
 
 class ElasticModuli:
     """Mixin: derived isotropic moduli (Pa) from the fields ``E`` (Pa) and ``nu`` (-)."""
@@ -43,13 +45,13 @@ class ElasticParams(ElasticModuli):
       nu: Poisson's ratio, dimensionless, in (-1, 0.5).
     """
 
-    density: jax.Array | float
-    E: jax.Array | float
-    nu: jax.Array | float
+    density: jax.Array | float = parameter(7850.0, "kg/m^3", "mass density", positive)
+    E: jax.Array | float = parameter(2.0e11, "Pa", "Young's modulus", positive)
+    nu: jax.Array | float = parameter(0.3, "-", "Poisson's ratio", in_range(-1.0, 0.5, True, True))
 
 
-jax.tree_util.register_dataclass(
-    ElasticParams, data_fields=["density", "E", "nu"], meta_fields=[])
+jax.tree_util.register_dataclass(ElasticParams, data_fields=[f for f, _ in declared(ElasticParams).values()],
+                                 meta_fields=[])
 
 
 def trace(a):

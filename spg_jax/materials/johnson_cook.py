@@ -18,7 +18,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from spg_jax.materials.elastic import ElasticModuli, deviator, elastic_update, trace
+from spg_jax.fields import declared, in_range, non_negative, parameter, positive
+from spg_jax.materials.elastic import ElasticParams, deviator, elastic_update, trace
 
 RATE_SMOOTHING_WIDTH = 1.0e-2
 """Width w (in units of the rate ratio eps_rate/eps_dot0) of the softplus that replaces max(., 1).
@@ -29,8 +30,9 @@ at most 4.6e-7 for ``|r - 1| >= 0.1``, 2.1e-11 for ``|r - 1| >= 0.2`` and ln(1 +
 
 
 @dataclass(frozen=True)
-class JohnsonCookParams(ElasticModuli):
-    """Johnson–Cook parameters; a JAX pytree whose leaves are all the fields below.
+class JohnsonCookParams(ElasticParams):
+    """Johnson–Cook parameters (the elastic ones first); a JAX pytree whose leaves are all the
+    fields below.
 
     Attributes:
       density: mass density rho, kg/m^3.
@@ -48,23 +50,20 @@ class JohnsonCookParams(ElasticModuli):
       taylor_quinney: fraction of plastic work turned into heat, dimensionless (default 0.9).
     """
 
-    density: jax.Array | float
-    E: jax.Array | float
-    nu: jax.Array | float
-    A: jax.Array | float
-    B: jax.Array | float
-    n: jax.Array | float
-    C: jax.Array | float
-    m: jax.Array | float
-    T_melt: jax.Array | float
-    T_room: jax.Array | float
-    eps_dot0: jax.Array | float
-    cp: jax.Array | float
-    taylor_quinney: jax.Array | float = 0.9
+    A: jax.Array | float = parameter(3.0e8, "Pa", "JC: initial yield stress", positive)
+    B: jax.Array | float = parameter(0.0, "Pa", "JC: hardening modulus", non_negative)
+    n: jax.Array | float = parameter(1.0, "-", "JC: hardening exponent", positive)
+    C: jax.Array | float = parameter(0.0, "-", "JC: strain-rate coefficient", non_negative)
+    m: jax.Array | float = parameter(1.0, "-", "JC: thermal-softening exponent", positive)
+    T_melt: jax.Array | float = parameter(1800.0, "K", "JC: melting temperature", positive)
+    T_room: jax.Array | float = parameter(293.15, "K", "JC: room (reference) temperature", positive)
+    eps_dot0: jax.Array | float = parameter(1.0, "1/s", "JC: reference strain rate EPSO", positive)
+    cp: jax.Array | float = parameter(500.0, "J/(kg K)", "JC: specific heat", positive)
+    taylor_quinney: jax.Array | float = parameter(0.9, "-", "fraction of plastic work turned into heat",
+                                                  in_range(0.0, 1.0), default=0.9)
 
 
-JC_FIELDS = ("density", "E", "nu", "A", "B", "n", "C", "m", "T_melt", "T_room", "eps_dot0",
-             "cp", "taylor_quinney")
+JC_FIELDS = tuple(f for f, _ in declared(JohnsonCookParams).values())
 
 jax.tree_util.register_dataclass(JohnsonCookParams, data_fields=list(JC_FIELDS), meta_fields=[])
 

@@ -1,35 +1,18 @@
 """Named material parameter sets (``spg_jax/data/materials.toml``) and validated params."""
+import dataclasses
 import functools
 import importlib.resources
-import math
 import tomllib
 
 import jax.numpy as jnp
 
+from spg_jax.fields import declared
 from spg_jax.materials.elastic import ElasticParams
 from spg_jax.materials.johnson_cook import JC_FIELDS, JohnsonCookParams
 
-ELASTIC_FIELDS = ("density", "E", "nu")
-_MODELS = {"elastic": (ElasticParams, ELASTIC_FIELDS), "johnson_cook": (JohnsonCookParams, JC_FIELDS)}
-_OPTIONAL = {"taylor_quinney"}  # JohnsonCookParams default 0.9
+_MODELS = {"elastic": ElasticParams, "johnson_cook": JohnsonCookParams}
+ELASTIC_FIELDS = tuple(f for f, _ in declared(ElasticParams).values())
 _TEXT_FIELDS = ("model", "source")
-
-# field -> (test, allowed range in words); T_melt > T_room is checked in make_params.
-_RANGES = {
-    "density": (lambda v: v > 0.0, "> 0 kg/m^3"),
-    "E": (lambda v: v > 0.0, "> 0 Pa"),
-    "nu": (lambda v: -1.0 < v < 0.5, "in (-1, 0.5)"),
-    "A": (lambda v: v > 0.0, "> 0 Pa"),
-    "B": (lambda v: v >= 0.0, ">= 0 Pa"),
-    "n": (lambda v: v > 0.0, "> 0"),
-    "C": (lambda v: v >= 0.0, ">= 0"),
-    "m": (lambda v: v > 0.0, "> 0"),
-    "T_melt": (math.isfinite, "finite (K), > T_room"),
-    "T_room": (math.isfinite, "finite (K)"),
-    "eps_dot0": (lambda v: v > 0.0, "> 0 1/s"),
-    "cp": (lambda v: v > 0.0, "> 0 J/(kg K)"),
-    "taylor_quinney": (lambda v: 0.0 <= v <= 1.0, "in [0, 1]"),
-}
 
 
 @functools.lru_cache(maxsize=1)
@@ -72,14 +55,17 @@ def load_material(name, overrides=None):
     return d
 
 
-def _check(field, value):
+def _check(cls, field, value):
+    """The value as a float, or ValueError naming the field and its declared range and unit."""
     try:
         v = float(value)
     except (TypeError, ValueError):
         raise ValueError(f"{field} = {value!r} is not a number") from None
-    test, allowed = _RANGES[field]
-    if math.isnan(v) or not test(v):
-        raise ValueError(f"{field} = {v!r} out of range; allowed: {allowed}")
+    spec = declared(cls)[field][1]
+    error = spec.check(v) if spec.check else None
+    if error:
+        allowed = error.removeprefix("outside the allowed range ")
+        raise ValueError(f"{field} = {v!r} out of range; allowed: {allowed} ({spec.unit})")
     return v
 
 
@@ -102,15 +88,17 @@ def make_params(d, dtype=jnp.float64):
     model = d.get("model")
     if model not in _MODELS:
         raise ValueError(f"model = {model!r}; allowed: {', '.join(_MODELS)}")
-    cls, fields = _MODELS[model]
+    cls = _MODELS[model]
+    fields = tuple(f for f, _ in declared(cls).values())
+    optional = {f.name for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
     known = set(_TEXT_FIELDS) | set(ELASTIC_FIELDS) | set(JC_FIELDS)
     unknown = sorted(set(d) - known)
     if unknown:
         raise ValueError(f"unknown field(s) {', '.join(unknown)}; allowed: {', '.join(fields)}")
-    missing = [f for f in fields if f not in d and f not in _OPTIONAL]
+    missing = [f for f in fields if f not in d and f not in optional]
     if missing:
         raise ValueError(f"missing field(s) for model {model!r}: {', '.join(missing)}")
-    values = {f: _check(f, d[f]) for f in fields if f in d}
+    values = {f: _check(cls, f, d[f]) for f in fields if f in d}
     if model == "johnson_cook" and not values["T_melt"] > values["T_room"]:
         raise ValueError(f"T_melt = {values['T_melt']!r} out of range; allowed: "
                          f"> T_room = {values['T_room']!r} K")
