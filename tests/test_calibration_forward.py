@@ -20,7 +20,8 @@ whole fit on the small plate recovers A and COF from 30 % off.
 
 Slow (``-m slow``): the drilling loss gradient in both modes, and the recovery of A and COF
 from 30 % off on the data set ``calibration/drilling_quick`` (the built-in scene over the whole
-plunge; noise-free within 2 %, 5 % noise within 5 %, <= 30 iterations), whose targets are
+plunge; noise-free within 2 %, 5 % noise within 5 % and within 3 reported standard errors,
+<= 30 iterations; the joint job of two process conditions within 2 %), whose targets are
 regenerated when stale. ``SPG_CALIB_DATASET=DIR`` runs the recovery on another folder with a
 ``generate.py`` of the same form.
 
@@ -421,13 +422,17 @@ def test_recovery_of_yield_and_friction_from_30_percent_off(dataset_forward, tar
     raw["target"][0]["file"] = target
     job = load_job(raw, folder=folder)
     t0 = time.perf_counter()
-    res = calibrate(job, fwd, progress=True, report_identifiability=False)
+    noisy = "noise" in target
+    res = calibrate(job, fwd, progress=True, report_identifiability=noisy)
     errors = {n: res.params[n] / TRUE[n] - 1 for n in TRUE}
     print(f"{target}: {res.status} after {res.iterations} iterations, {time.perf_counter() - t0:.0f} s, "
-          f"errors {errors}")
+          f"errors {errors}" + (f", standard errors {res.identifiability['standard_error']}" if noisy else ""))
     assert all(abs(res.start[n] / TRUE[n] - 1) > 0.29 for n in TRUE)  # started 30 % off
     assert res.iterations <= 30
     assert all(abs(e) < tolerance for e in errors.values()), errors
+    if noisy:  # the reported uncertainty covers the truth (the standard errors allow for correlated residuals)
+        se = res.identifiability["standard_error"]
+        assert all(abs(res.params[n] - TRUE[n]) < 3 * se[n] for n in TRUE), (errors, se)
 
 
 # ----------------------------------------------------------------------------- one forward model
