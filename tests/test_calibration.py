@@ -226,6 +226,35 @@ def test_adam_recovers_the_parameters(folder):
     assert all(abs(e) < 0.02 for e in errors(res.params).values()), errors(res.params)
 
 
+class UnstableBelow:
+    """The toy forward, but its run 'goes unstable' (NaN curves) for E below ``limit``, and its
+    ``recover`` (what the simulator forward does for an unusable evaluation) names the cause."""
+
+    def __init__(self, limit):
+        self.limit, self.asked = limit, []
+
+    def __call__(self, p):
+        bad = p["material.E"] < self.limit
+        return {c: (x, jnp.where(bad, jnp.nan, y)) for c, (x, y) in toy_forward(p).items()}
+
+    def recover(self, theta):
+        self.asked.append(theta["material.E"])
+        raise JobError(f"non-finite velocity at material.E = {theta['material.E']:.4g}")
+
+
+def test_an_unusable_iterate_ends_the_fit_as_failed_with_its_cause(folder, capsys):
+    """An iterate where the run stops (here: E below 1.2e5, on the way from 1.3e5 to the true
+    1e5): the fit asks the forward to recover, hears the cause, and ends as failed keeping the
+    best finite iterate, instead of raising out of the fit."""
+    fwd = UnstableBelow(1.2e5)
+    job = load_job(toy_job(folder, method="adam", max_iter=30), folder=folder)
+    res = calibrate(job, fwd, progress=True, report_identifiability=False)
+    assert res.status == "failed" and "non-finite loss" in res.reason
+    assert fwd.asked and min(fwd.asked) < 1.2e5
+    assert res.params["material.E"] >= 1.2e5 and math.isfinite(res.loss)
+    assert "is not usable: non-finite velocity" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("method", ["lbfgs", "adam"])
 def test_recovery_from_noisy_curves(folder, method):
     job = load_job(toy_job(folder, method=method, target="noisy.csv"), folder=folder)

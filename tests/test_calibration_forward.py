@@ -484,6 +484,26 @@ def test_small_recovery_of_yield_and_friction_from_30_percent_off(folder, plate,
     assert all(abs(e) < 0.01 for e in errors.values()), errors
 
 
+def test_conditions_of_one_model_run_as_one_batch_with_the_same_curves(folder, plate, plate_target):
+    """Two process conditions of the plate (7500 and 3000 rpm: the same particles, capacities
+    and steps) run as one vmapped batch of the joint forward and give the curves each gives
+    alone, to round-off."""
+    from spg_jax.calibration.forward import JointForward
+
+    fwd, f = plate
+    slow = make_scene_forward(str(folder / "plate.toml"), specs(TRUE), ["thrust", "torque"], "travel",
+                              overrides={"tool.rpm": 3000.0}, check=False)
+    joint = JointForward({"": fwd, "slow/": slow})
+    assert [len(g) for g in joint.batches(theta(TRUE))] == [2]
+    both = jax.jit(joint)(theta(TRUE))
+    alone = {**f(theta(TRUE)), **{"slow/" + c: v for c, v in jax.jit(slow)(theta(TRUE)).items()}}
+    assert sorted(both) == sorted(alone) == ["slow/thrust", "slow/torque", "thrust", "torque"]
+    for c in alone:
+        for a, b in zip(both[c], alone[c]):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * np.abs(b).max())
+    assert not np.allclose(np.asarray(both["torque"][1]), np.asarray(both["slow/torque"][1]))
+
+
 @pytest.mark.slow  # about 2 min: two forwards and their gradients
 def test_small_joint_recovery_of_yield_and_friction_from_30_percent_off(folder, plate, plate_target):
     """The small plate under two process conditions fitted jointly: the scene's 7500 rpm and a

@@ -286,8 +286,11 @@ class SimulatorForward:
         """(final State, records [n_steps] of ``integrate.make_step``) at theta: the records of
         ``runner.run``'s history, before its conversion to physical time; steps past the end
         time have a non-increasing ``time_s`` (``genuine``)."""
+        return self.run_from(*self.contexts(theta))
+
+    def run_from(self, ctx, s0):
+        """``run`` from a context and initial state (``contexts``); vmappable over both."""
         model, unit_steps = self.model, self.unit_steps
-        ctx, s0 = self.contexts(theta)
 
         def advance(s):
             return run_chunk(model, ctx, s, unit_steps)
@@ -303,6 +306,13 @@ class SimulatorForward:
         state, rec = checkpointed_scan(jax.checkpoint(unit, prevent_cse=False), s0, self.n_units, self.segment)
         return state, jax.tree_util.tree_map(lambda r: r.reshape((self.n_steps,) + r.shape[2:]), rec)
 
+    def batch_key(self, theta: dict):
+        """What must match for two forwards to run as one vmapped batch: the static model and
+        scan, and the structure and shapes of their contexts and states at theta."""
+        shapes = jax.eval_shape(self.contexts, theta)
+        return (self.model, self.n_units, self.unit_steps, self.segment, self.problem.dtype,
+                jax.tree_util.tree_structure(shapes), tuple((a.shape, a.dtype) for a in jax.tree_util.tree_leaves(shapes)))
+
     @staticmethod
     def genuine(rec):
         """[n_steps] bool: the steps that advanced the clock (the rest lie past the end time)."""
@@ -314,7 +324,10 @@ class SimulatorForward:
         return (state.status == 0) & end_reached(state.time, self.problem.end_time, self.problem.dtype)
 
     def __call__(self, theta: dict) -> dict:
-        state, rec = self.run(theta)
+        return self.curves_of(*self.run(theta))
+
+    def curves_of(self, state, rec) -> dict:
+        """{curve: (abscissa [T], values [T])} of a run's final state and records (``run``)."""
         moved = self.genuine(rec)
         last = jnp.maximum(jnp.sum(moved) - 1, 0)
         t_n = jnp.concatenate([jnp.zeros(1, rec["time_s"].dtype), rec["time_s"][:-1]])  # the contact's t^n
@@ -416,18 +429,47 @@ def _abscissa_kind(job: Job) -> str:
 
 class JointForward:
     """The forward of a job whose targets run under several process conditions (targets with
-    their own ``overrides``): one ``SimulatorForward`` per condition, called in turn on the same
-    parameters. Curves: {prefix + curve}, prefix "" for the job's own condition and "TARGET/" for
+    their own ``overrides``): one ``SimulatorForward`` per condition on the same parameters;
+    conditions whose shapes and static settings match run as one vmapped batch (``batches``). Curves: {prefix + curve}, prefix "" for the job's own condition and "TARGET/" for
     a target with overrides (``TargetSpec.forward_curve``). Hashable by identity."""
 
     def __init__(self, forwards: dict):
-        self.forwards = dict(forwards)  # {prefix: SimulatorForward}
+        # {prefix: SimulatorForward}; conditions of one model scan the same number of units
+        # (the most any of them needs), so that they can batch
+        units = {}
+        for f in forwards.values():
+            key = (f.model, f.unit_steps)
+            units[key] = max(units.get(key, 0), f.n_units)
+        self.forwards = {p: f if f.n_units == units[(f.model, f.unit_steps)]
+                         else f.replaced(n_units=units[(f.model, f.unit_steps)]) for p, f in forwards.items()}
 
     def __repr__(self):
         return "JointForward(" + ", ".join(f"{p or 'job'}: {f!r}" for p, f in self.forwards.items()) + ")"
 
     def __call__(self, theta: dict) -> dict:
-        return {prefix + c: v for prefix, f in self.forwards.items() for c, v in f(theta).items()}
+        out = {}
+        for group in self.batches(theta):
+            if len(group) == 1:
+                states, recs = group[0][1].run(theta)
+                runs = [(states, recs)]
+            else:  # one vmapped run of every condition in the group
+                ctxs, s0s = zip(*(f.contexts(theta) for _, f in group))
+                stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+                states, recs = jax.vmap(group[0][1].run_from)(stack(ctxs), stack(s0s))
+                member = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
+                runs = [(member(states, i), member(recs, i)) for i in range(len(group))]
+            for (prefix, f), (state, rec) in zip(group, runs):
+                out.update({prefix + c: v for c, v in f.curves_of(state, rec).items()})
+        return out
+
+    def batches(self, theta: dict) -> list:
+        """The conditions grouped into vmapped batches: [[(prefix, SimulatorForward), ...], ...],
+        those with equal ``SimulatorForward.batch_key`` together (e.g. other rpm or feed values,
+        the same particles and capacities)."""
+        groups = {}
+        for prefix, f in self.forwards.items():
+            groups.setdefault(f.batch_key(theta), []).append((prefix, f))
+        return list(groups.values())
 
     def recover(self, theta: dict) -> JointForward | None:
         """``SimulatorForward.recover`` of every condition: the joint forward with the ones that

@@ -43,7 +43,7 @@ import optax
 from ..output import device_description, format_si, write_summary
 from . import identifiability
 from .gradients import choose_mode, value_and_grad, with_mode
-from .job import Job, load_job, parse_unit
+from .job import Job, JobError, load_job, parse_unit
 from .loss import build_terms, make_loss, processed, residuals
 
 __all__ = ["ParameterSpace", "Objective", "make_objective", "check_forward", "build_optimizer", "FitResult",
@@ -418,7 +418,11 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
         recover = getattr(obj.forward, "recover", None)  # a forward that can regrow its capacities
         if not math.isfinite(float(value)) and recover is not None:
             theta = space.physical(x)
-            fitted = recover({n: theta[i] for i, n in enumerate(space.names)})
+            try:
+                fitted = recover({n: theta[i] for i, n in enumerate(space.names)})
+            except JobError as e:  # the run stops there (an instability): the loss stays NaN
+                say(f"the run at {space.describe(theta)} is not usable: {e}")
+                fitted = None
             if fitted is not None:
                 say(f"the run at {space.describe(theta)} needed more capacity: {fitted}; evaluated again")
                 obj = dataclasses.replace(obj, forward=fitted)
