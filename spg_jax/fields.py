@@ -64,6 +64,11 @@ def parameter(scene_default, unit: str, doc: str, check=None, key: str | None = 
     return dataclasses.field(metadata={"declared": (key, spec)}, **dataclass_field)
 
 
+def declared_names(cls) -> tuple[str, ...]:
+    """The dataclass field names of the ``parameter`` fields of cls, in order."""
+    return tuple(name for name, _ in declared(cls).values())
+
+
 def declared(cls) -> dict[str, tuple[str, Field]]:
     """{scene key: (dataclass field name, Field)} of the ``parameter`` fields of cls, in order."""
     out = {}

@@ -350,13 +350,15 @@ def make_step(model: Model):
     """Build the pure step function ``step(ctx, state) -> (state, record)`` for this model."""
 
     def step(ctx: StepContext, s: State):
-        dt = capped_step(ctx, s, stable_step(ctx, s)) if model.adaptive_dt else ctx.dt
         if model.adaptive_dt:
+            dt = capped_step(ctx, s, stable_step(ctx, s))
             # past the end time the step does nothing: it is computed at the base step and
             # discarded, so that its unused branch holds no 0/0 (dt = 0), whose NaN a reverse-mode
             # cotangent of zero would still carry back (0 x NaN)
             active = dt > 0
             dt = jnp.where(active, dt, ctx.dt)
+        else:
+            dt = ctx.dt
         # velocity interval (dt^{n-1/2} + dt^{n+1/2}) / 2; the first step uses dt (v0 = v^{-1/2})
         dt_v = jnp.where(s.dt_prev >= 0, 0.5 * (s.dt_prev + dt), dt) if model.adaptive_dt else dt
         force = -internal_force(operators(ctx, s), s.F, s.sigma, s.q)

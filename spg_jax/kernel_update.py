@@ -78,7 +78,6 @@ FAILURE_QUANTITIES = {1: "effective plastic strain", 3: "maximum shear strain"}
 NO_FAILURE_FS = 1e10  # FS at or above this means no failure (LS-DYNA's default FS is 1e11)
 
 
-
 @dataclasses.dataclass(frozen=True)
 class KernelConfig:
     """Static kernel-update settings (hashable: part of ``integrate.Model``).

@@ -16,10 +16,9 @@ from .contact import ContactParams, FrictionDrill, ToolMotion, TriangleSurface
 from .integrate import Model, State, StepContext, init_state
 from .kernel_update import (DEFAULT_SMSTEP, NO_FAILURE_FS, TOTAL_LAGRANGIAN, KernelConfig, KernelParams,
                             initial_kernel)
-from .fields import declared
-from .materials.elastic import ElasticParams
-from .materials.johnson_cook import JohnsonCookOptions, JohnsonCookParams
-from .materials.library import make_params
+from .fields import declared_names
+from .materials.johnson_cook import JohnsonCookOptions
+from .materials.library import MATERIAL_CLASSES, make_params
 from .neighbors import GridSpec, build_neighbors, build_transpose, row_cell_capacity
 from .scene import SceneError, load_scene
 from .smoothing import SPGOperators, build_operators, interior_second_moment
@@ -29,9 +28,8 @@ from .window import support_shape
 DTYPES = {"f32": jnp.float32, "f64": jnp.float64}
 AXES = {"x": 0, "y": 1, "z": 2}
 VOIGT = {"xx": 0, "yy": 1, "zz": 2, "xy": 3, "yz": 4, "zx": 5}
-# the parameter pytree of each material model; its declared fields are the scene's material numbers
-MATERIAL_CLASSES = {"elastic": ElasticParams, "johnson_cook": JohnsonCookParams}
-MATERIAL_FIELDS = {model: tuple(declared(cls)) for model, cls in MATERIAL_CLASSES.items()}
+# the scene's material numbers of each model: the declared fields of its parameter pytree
+MATERIAL_FIELDS = {model: declared_names(cls) for model, cls in MATERIAL_CLASSES.items()}
 
 
 @dataclasses.dataclass(frozen=True)

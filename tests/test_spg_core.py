@@ -92,9 +92,17 @@ def test_window_gradient_matches_autodiff():
 
 
 def test_interior_second_moment_matches_reference_check():
-    """m/h^2 of Psi on a regular lattice, DX = 1.6, cubic spline: 0.348 (reference/checks/t3d.py)."""
+    """m/h^2 of Psi on a regular lattice, DX = 1.6, cubic spline, against its closed form.
+
+    At an interior node of a symmetric lattice the first moments vanish, so the linear RK
+    function is the normalized window: per axis Phi = w(k / DX) / sum_k w(k / DX), k = -1, 0, 1
+    (|k| < DX), w the cubic spline (2/3 at 0, 4/3 (1 - s)^3 for 1/2 < s <= 1). Psi = Phi * Phi is
+    a convolution, so its second moment is twice Phi's: m = 2 (2 w(1/DX)) / (w(0) + 2 w(1/DX)),
+    54/155 = 0.3484 at DX = 1.6."""
+    w0, w1 = 2.0 / 3.0, 4.0 / 3.0 * (1.0 - 1.0 / 1.6) ** 3
     m = interior_second_moment((1.6, 1.6, 1.6), 0)
-    np.testing.assert_allclose(m, 0.3483870967741935, rtol=1e-12)
+    np.testing.assert_allclose(m, 2.0 * 2.0 * w1 / (w0 + 2.0 * w1), rtol=1e-12)
+    assert 2.0 * 2.0 * w1 / (w0 + 2.0 * w1) == pytest.approx(54.0 / 155.0, rel=1e-14)
 
 
 def test_zero_energy_modes_periodic_lattice():

@@ -84,7 +84,8 @@ from ..contact.tool import ContactParams
 from ..fields import declared
 from ..integrate import end_reached, run_chunk
 from ..kernel_update import NO_FAILURE_FS, KernelParams, pad_kernel
-from ..problem import MATERIAL_CLASSES, initial_state, initial_velocity, make_context, material_params, setup, time_scale
+from ..materials.library import MATERIAL_CLASSES
+from ..problem import initial_state, initial_velocity, make_context, material_params, setup, time_scale
 from ..runner import SimulationError, check_status, regrow
 from ..scene import SECTIONS, SceneError, flatten_keys, load_scene
 from .gradients import checkpointed_scan
@@ -430,8 +431,9 @@ def _abscissa_kind(job: Job) -> str:
 class JointForward:
     """The forward of a job whose targets run under several process conditions (targets with
     their own ``overrides``): one ``SimulatorForward`` per condition on the same parameters;
-    conditions whose shapes and static settings match run as one vmapped batch (``batches``). Curves: {prefix + curve}, prefix "" for the job's own condition and "TARGET/" for
-    a target with overrides (``TargetSpec.forward_curve``). Hashable by identity."""
+    conditions whose shapes and static settings match run as one vmapped batch (``batches``).
+    Curves: {prefix + curve}, prefix "" for the job's own condition and "TARGET/" for a target
+    with overrides (``TargetSpec.forward_curve``). Hashable by identity."""
 
     def __init__(self, forwards: dict):
         # {prefix: SimulatorForward}; conditions of one model scan the same number of units
@@ -450,8 +452,7 @@ class JointForward:
         out = {}
         for group in self.batches(theta):
             if len(group) == 1:
-                states, recs = group[0][1].run(theta)
-                runs = [(states, recs)]
+                runs = [group[0][1].run(theta)]
             else:  # one vmapped run of every condition in the group
                 ctxs, s0s = zip(*(f.contexts(theta) for _, f in group))
                 stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)

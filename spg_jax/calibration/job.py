@@ -340,7 +340,7 @@ _SECTION_PARSERS = {"gradient": _parse_gradient, "optimizer": _parse_optimizer, 
 PARAMETER_ALIASES = {"tool.COF": "tool.FS"}
 
 
-def _schema_field(name: str):
+def schema_field(name: str):
     """The scene schema's ``Field`` of a parameter (an alias: of the field it stands for); None
     when the section is not in the schema. Raises JobError for an unknown key of a known section."""
     from ..scene import SECTIONS
@@ -363,7 +363,7 @@ def _parse_parameter(raw, where: str) -> ParameterSpec:
     if not re.fullmatch(r"[A-Za-z_][\w]*(\.[\w]+)+", name):
         raise JobError(f"{where}.name = {name!r} is not a dotted scene field path such as 'material.A' or 'contact.FS'")
     try:
-        field = _schema_field(name)
+        field = schema_field(name)
     except JobError as e:
         raise JobError(f"{where}.name = {e}") from None
     start = _number(f"{where}.start", raw["start"])
@@ -375,12 +375,6 @@ def _parse_parameter(raw, where: str) -> ParameterSpec:
         raise JobError(f"{where}.start = {start!r} must lie strictly inside ({lower!r}, {upper!r}) = ({where}.lower, {where}.upper)")
     unit = _string(f"{where}.unit", raw.get("unit", field.unit if field is not None else ""))
     return ParameterSpec(name, start, lower, upper, unit)
-
-
-def schema_field(name: str):
-    """The scene schema's ``Field`` of a parameter name (an alias: of the field it stands for),
-    or None when it names no scene section."""
-    return _schema_field(name)
 
 
 def _parse_filter(raw, where: str) -> FilterSpec:

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from spg_jax.fields import declared, in_range, parameter, positive
+from spg_jax.fields import declared_names, in_range, parameter, positive
 
 
 class ElasticModuli:
@@ -50,7 +50,7 @@ class ElasticParams(ElasticModuli):
     nu: jax.Array | float = parameter(0.3, "-", "Poisson's ratio", in_range(-1.0, 0.5, True, True))
 
 
-jax.tree_util.register_dataclass(ElasticParams, data_fields=[f for f, _ in declared(ElasticParams).values()],
+jax.tree_util.register_dataclass(ElasticParams, data_fields=list(declared_names(ElasticParams)),
                                  meta_fields=[])
 
 

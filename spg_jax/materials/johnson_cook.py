@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from spg_jax.fields import declared, in_range, non_negative, parameter, positive
+from spg_jax.fields import declared_names, in_range, non_negative, parameter, positive
 from spg_jax.materials.elastic import ElasticParams, deviator, elastic_update, trace
 
 RATE_SMOOTHING_WIDTH = 1.0e-2
@@ -63,7 +63,7 @@ class JohnsonCookParams(ElasticParams):
                                                   in_range(0.0, 1.0), default=0.9)
 
 
-JC_FIELDS = tuple(f for f, _ in declared(JohnsonCookParams).values())
+JC_FIELDS = declared_names(JohnsonCookParams)
 
 jax.tree_util.register_dataclass(JohnsonCookParams, data_fields=list(JC_FIELDS), meta_fields=[])
 

@@ -6,12 +6,13 @@ import tomllib
 
 import jax.numpy as jnp
 
-from spg_jax.fields import declared
+from spg_jax.fields import declared, declared_names
 from spg_jax.materials.elastic import ElasticParams
 from spg_jax.materials.johnson_cook import JC_FIELDS, JohnsonCookParams
 
-_MODELS = {"elastic": ElasticParams, "johnson_cook": JohnsonCookParams}
-ELASTIC_FIELDS = tuple(f for f, _ in declared(ElasticParams).values())
+# the parameter pytree of each material model; its declared fields are the model's numbers
+MATERIAL_CLASSES = {"elastic": ElasticParams, "johnson_cook": JohnsonCookParams}
+ELASTIC_FIELDS = declared_names(ElasticParams)
 _TEXT_FIELDS = ("model", "source")
 
 
@@ -86,10 +87,10 @@ def make_params(d, dtype=jnp.float64):
         message names the field, the value and the allowed range).
     """
     model = d.get("model")
-    if model not in _MODELS:
-        raise ValueError(f"model = {model!r}; allowed: {', '.join(_MODELS)}")
-    cls = _MODELS[model]
-    fields = tuple(f for f, _ in declared(cls).values())
+    if model not in MATERIAL_CLASSES:
+        raise ValueError(f"model = {model!r}; allowed: {', '.join(MATERIAL_CLASSES)}")
+    cls = MATERIAL_CLASSES[model]
+    fields = declared_names(cls)
     optional = {f.name for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
     known = set(_TEXT_FIELDS) | set(ELASTIC_FIELDS) | set(JC_FIELDS)
     unknown = sorted(set(d) - known)
