@@ -7,7 +7,7 @@ contact and the kernel has been rebuilt), then time each piece, jitted alone, as
 
 * step: one drilling step (``integrate.make_step``), timed over SMSTEP steps (one interval);
 * step without contact: the same model with the tool off (the contact share is the difference);
-* contact: ``contact.tool.tool_contact`` alone on the state;
+* contact: ``contact.tool.tool_contact`` alone on the state, with the step's broad-phase slots;
 * step size: ``integrate.stable_step`` alone;
 * rebuild: ``integrate.update_kernel`` (search, shape functions, operators, Lanczos re-estimate);
 * interval: ``run_chunk`` of SMSTEP steps (SMSTEP steps and one rebuild), the unit a run repeats.
@@ -30,7 +30,6 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from spg_jax.contact.tool import tool_contact
 from spg_jax.integrate import make_step, run_chunk, stable_step, update_kernel
@@ -67,7 +66,9 @@ def measure(preset: str, advance: int, repeat: int) -> dict:
     steps = jax.jit(lambda c, s: jax.lax.scan(lambda q, _: step(c, q), s, None, length=m)[0].x)
     steps_bare = jax.jit(lambda c, s: jax.lax.scan(lambda q, _: bare(c, q), s, None, length=m)[0].x)
     pose = lambda c, s: c.tool_motion.pose(s.time)
-    contact = jax.jit(lambda c, s: tool_contact(s.x, s.v, c.mass, c.dt, c.tool_geometry, pose(c, s), c.tool_params).force)
+    slots = model.contact_capacity
+    contact = jax.jit(lambda c, s: tool_contact(s.x, s.v, c.mass, c.dt, c.tool_geometry, pose(c, s), c.tool_params,
+                                                slots).force)
     step_size = jax.jit(lambda c, s: stable_step(c, s))
     rebuild = jax.jit(lambda c, s: update_kernel(model, c, s).kernel.ops.weight)
     interval = jax.jit(lambda c, s: run_chunk(model, c, s, m)[0].x)
@@ -83,7 +84,8 @@ def measure(preset: str, advance: int, repeat: int) -> dict:
     per_step = t["interval_s"] / m
     bare_rate = bare_gather_step(n, k, problem.dtype, 50)
     return {
-        "preset": preset, "n_particles": n, "K": k, "smstep": m, "precision": problem.scene["output"]["precision"],
+        "preset": preset, "n_particles": n, "K": k, "contact_capacity": slots, "smstep": m,
+        "precision": problem.scene["output"]["precision"],
         "setup_s": setup_s, "compile_s": compile_s, **t,
         "contacts": int(jnp.sum(tool_contact(state.x, state.v, ctx.mass, ctx.dt, ctx.tool_geometry,
                                              ctx.tool_motion.pose(state.time), ctx.tool_params).in_contact)),

@@ -39,7 +39,7 @@ from .materials.elastic import elastic_update
 from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update
 from .materials.objective import hughes_winget, rotation_matrix
 from .smoothing import SPGOperators, resisting_force
-from .status import CONTACT_UNRESOLVED, NONFINITE, NONFINITE_STRESS, NONFINITE_VELOCITY
+from .status import CONTACT_OVERFLOW, CONTACT_UNRESOLVED, NONFINITE, NONFINITE_STRESS, NONFINITE_VELOCITY
 
 
 PROBE_QUANTITIES = ("velocity", "displacement", "position", "radial", "stress", "pressure", "reaction_force")
@@ -62,6 +62,8 @@ class Model:
     kernel: ``kernel_update.KernelConfig`` when the kernel is updated or bonds can fail (None: the
     initial kernel for the whole run, ``StepContext.ops``);
     tool: whether a rigid moving tool (``contact.tool``: penalty + Coulomb friction) is present;
+    contact_capacity: the tool contact's candidate slots M (``contact.tool.tool_contact``'s broad
+    phase; 0: every particle is evaluated);
     plastic_stabilization: how the stabilization behaves in Johnson–Cook plastic flow
     (``material_update``): "tangent" (stiffness scaled by H / (3G + H)) or "shared_yield"
     (elastic stiffness, its shear stress shares the particle's yield surface).
@@ -76,6 +78,7 @@ class Model:
     probes: tuple = ()
     kernel: KernelConfig | None = None
     tool: bool = False
+    contact_capacity: int = 0
     plastic_stabilization: str = "tangent"
 
 
@@ -371,7 +374,8 @@ def make_step(model: Model):
             # stiffness alpha m / ctx.dt^2 like the wall's: the base step is the largest the run
             # takes, so the penalty stays stable, and it is fixed in time, so a sudden fall of
             # the adaptive step (a rebuild after bond failures) does not scale the contact force
-            contact = tool_contact(s.x, s.v, ctx.mass, ctx.dt, ctx.tool_geometry, pose, ctx.tool_params)
+            contact = tool_contact(s.x, s.v, ctx.mass, ctx.dt, ctx.tool_geometry, pose, ctx.tool_params,
+                                   model.contact_capacity)
             force = force + contact.force
         v_free = s.v + dt_v * force / ctx.mass[:, None]
         if model.wall == "kinematic":  # before prescribed velocities, which override it
@@ -388,9 +392,11 @@ def make_step(model: Model):
         if model.tool:
             applied = applied + contact.force
         new, _ = advance(model, ctx, s, v_new, applied, dt, dt_v)
-        if model.tool:  # a particle beyond the mesh tool's margin got no force: flagged, never silent
-            unresolved = jnp.where(contact.overflow, CONTACT_UNRESOLVED, 0).astype(jnp.int32)
-            new = dataclasses.replace(new, status=new.status | unresolved)
+        if model.tool:  # a particle beyond the mesh tool's margin, or past the last slot, got no force: flagged
+            code = jnp.where(contact.overflow, CONTACT_UNRESOLVED, 0)
+            if model.contact_capacity:
+                code = code | jnp.where(contact.candidates > model.contact_capacity, CONTACT_OVERFLOW, 0)
+            new = dataclasses.replace(new, status=new.status | code.astype(jnp.int32))
         if model.adaptive_dt:  # past the end time: the step does nothing
             new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, s)
             v_new = new.v

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import particles as particles_mod
-from .contact import ContactParams, FrictionDrill, ToolMotion, TriangleSurface, WallParams
+from .contact import ContactParams, FrictionDrill, ToolMotion, TriangleSurface, WallParams, swept_candidates
 from .integrate import Model, State, StepContext, init_state
 from .kernel_update import (DEFAULT_SMSTEP, NO_FAILURE_FS, TOTAL_LAGRANGIAN, KernelConfig, KernelParams,
                             initial_kernel)
@@ -140,6 +140,21 @@ class KernelBuild:
 def round_capacity(v: float) -> int:
     """A capacity of at least v, rounded up to a multiple of 8 (at least 8)."""
     return max(8, int(math.ceil(v / 8.0)) * 8)
+
+
+# Slots of the tool contact's broad phase over the most particles the bounding cylinders hold
+# on the undeformed particles during the planned motion (``contact.tool.swept_candidates``):
+# the material the tool pushes aside, piles up or compresses may crowd them more (an overflow
+# regrows the slots and repeats the chunk).
+CONTACT_HEADROOM = 1.5
+
+
+def contact_capacity(n: int, candidates: float) -> int:
+    """The broad phase's slots M for ``candidates`` particles in the tool's bounding cylinders:
+    CONTACT_HEADROOM times as many, rounded up to 8; 0 (every particle is evaluated) when that
+    is not fewer than the n particles."""
+    m = round_capacity(CONTACT_HEADROOM * candidates)
+    return 0 if m >= n else m
 
 
 # The Shepard fallback is meant for isolated particles (free corners, particles that lost their
@@ -557,13 +572,16 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         # the output must not change: its last step is cut short at the end time instead.
         n_steps = math.ceil(n_steps / chunk) * chunk
         dt = model_end_time / n_steps
+    slots = 0
     if scene["tool"]["enabled"]:
         check_tool_speed(scene, dt, float(ps.spacing.min()), tool_ctx)
+        slots = contact_capacity(n, swept_candidates(ps.X, tool_ctx["tool_geometry"], tool_ctx["tool_motion"], 0.0,
+                                                     model_end_time))
     model = Model(
         material=scene["material"]["model"], jc_options=jc_options(scene),
         prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["method"] if scene["wall"]["enabled"] else "",
         adaptive_dt=adaptive,
-        probes=probes, kernel=kernel_cfg, tool=scene["tool"]["enabled"],
+        probes=probes, kernel=kernel_cfg, tool=scene["tool"]["enabled"], contact_capacity=slots,
         plastic_stabilization=scene["spg"]["plastic_stabilization"],
     )
     ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}

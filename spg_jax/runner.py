@@ -21,10 +21,12 @@ from . import output, run_folder
 from .integrate import State, StepContext, end_reached, run_chunk, voigt_stress
 from .kernel_update import damage as kernel_damage, pad_kernel
 from .neighbors import GridSpec
-from .problem import (Problem, initial_state, initial_velocity, kernel_params, make_context, material_params,
-                      round_capacity, time_scale)
+from .contact import swept_candidates
+from .problem import (Problem, contact_capacity, initial_state, initial_velocity, kernel_params, make_context,
+                      material_params, round_capacity, time_scale, tool_fields)
 from .scene import scene_digest
-from .status import BROKEN_OVERFLOW, CAPACITY, NEIGHBOR_OVERFLOW, NONFINITE, TRANSPOSE_OVERFLOW, describe
+from .status import (BROKEN_OVERFLOW, CAPACITY, CONTACT_OVERFLOW, NEIGHBOR_OVERFLOW, NONFINITE, TRANSPOSE_OVERFLOW,
+                     describe)
 from .output import device_description
 from .summary import (ENERGY_CHECK_START, SeparationWarning, energy_error, energy_scale, filtered_tool_reactions,
                       physical_time, run_warnings, running_summary, separation_report, separation_warning,
@@ -113,8 +115,8 @@ def regrow(problem: Problem, before: State, attempt, on_overflow=None):
         if on_overflow is not None:
             on_overflow(after, out)
         if tries == MAX_REGROW:
-            raise SimulationError(f"kernel capacity still overflows after {MAX_REGROW} reallocations "
-                                  f"({'; '.join(describe(flags))}; {_describe_kernel(problem)})")
+            raise SimulationError(f"capacity still overflows after {MAX_REGROW} reallocations "
+                                  f"({'; '.join(describe(flags))}; {_describe_capacity(problem)})")
         problem, before = grow_capacity(problem, flags, before, after)
 
 
@@ -297,19 +299,25 @@ def _announce(text: str) -> None:
 
 
 def capacity_record(problem: Problem) -> dict | None:
-    """The kernel capacities and search grid of ``problem`` (JSON), which a resumed run restores."""
+    """The kernel capacities, search grid and contact slots of ``problem`` (JSON), which a resumed
+    run restores (None when it has none)."""
     cfg, kb = problem.model.kernel, problem.kernel_build
-    if cfg is None:
-        return None
-    g = kb.grid
-    return {"capacity": cfg.capacity, "transpose_capacity": cfg.transpose_capacity,
-            "broken_capacity": cfg.broken_capacity, "cell_capacity": cfg.cell_capacity,
-            "grid": {"origin": list(g.origin), "cell_size": g.cell_size, "dims": list(g.dims)}}
+    record = {"contact_capacity": problem.model.contact_capacity} if problem.model.tool else {}
+    if cfg is not None:
+        g = kb.grid
+        record.update(capacity=cfg.capacity, transpose_capacity=cfg.transpose_capacity,
+                      broken_capacity=cfg.broken_capacity, cell_capacity=cfg.cell_capacity,
+                      grid={"origin": list(g.origin), "cell_size": g.cell_size, "dims": list(g.dims)})
+    return record or None
 
 
 def restore_capacity(problem: Problem, record: dict | None) -> Problem:
     """``problem`` at the capacities of ``capacity_record`` (a run's regrowths, for a resume)."""
     if record is None:
+        return problem
+    if "contact_capacity" in record:
+        problem = with_contact_capacity(problem, record["contact_capacity"])
+    if "grid" not in record:
         return problem
     grid = GridSpec(tuple(record["grid"]["origin"]), record["grid"]["cell_size"], tuple(record["grid"]["dims"]))
     cfg = dataclasses.replace(problem.model.kernel, capacity=record["capacity"], transpose_capacity=record["transpose_capacity"],
@@ -323,6 +331,11 @@ def with_capacity(problem: Problem, cfg, grid: GridSpec) -> Problem:
     return dataclasses.replace(problem, model=dataclasses.replace(problem.model, kernel=cfg),
                                kernel_build=dataclasses.replace(problem.kernel_build, grid=grid,
                                                                 cell_capacity=cfg.cell_capacity))
+
+
+def with_contact_capacity(problem: Problem, slots: int) -> Problem:
+    """``problem`` with ``slots`` tool-contact candidate slots (0: every particle is evaluated)."""
+    return dataclasses.replace(problem, model=dataclasses.replace(problem.model, contact_capacity=int(slots)))
 
 
 def _state_arrays(state: State) -> dict:
@@ -473,14 +486,23 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
 
 class BatchUnavailable(ValueError):
     """Problems that cannot run as one vmapped batch (different shapes or static settings), or a
-    batch member whose kernel capacity overflowed: run them one by one."""
+    batch member whose capacity overflowed: run them one by one."""
+
+
+def batch_model(problems):
+    """The static model of a batch of ``problems``: the first one's with the contact slots that
+    serve every member (the most; 0, every particle, when a member evaluates every particle)."""
+    slots = [p.model.contact_capacity for p in problems]
+    return dataclasses.replace(problems[0].model, contact_capacity=0 if 0 in slots else max(slots))
 
 
 def batchable(problems) -> str | None:
-    """None if ``problems`` can run as one vmapped batch, else the reason they cannot."""
+    """None if ``problems`` can run as one vmapped batch, else the reason they cannot (their
+    contact slots may differ: ``batch_model``)."""
     p0 = problems[0]
+    slotless = lambda q: dataclasses.replace(q.model, contact_capacity=0)
     for p in problems[1:]:
-        if p.model != p0.model:
+        if slotless(p) != slotless(p0):
             return "the static model differs (material model, kernel settings or capacities, tool, probes)"
         if p.n != p0.n or p.dtype != p0.dtype or p.chunk_steps != p0.chunk_steps:
             return "the particle count, precision or chunk length differs"
@@ -499,7 +521,7 @@ def run_batch(problems, out_dirs=None) -> list:
     SimulationError) while the others go on. Returns [RunResult | SimulationError].
 
     Raises BatchUnavailable when the problems cannot be batched (``batchable``) or when a
-    member's kernel capacity overflows (the caller then runs them one by one with ``run``,
+    member's capacity overflows (the caller then runs them one by one with ``run``,
     which regrows capacities). out_dirs: each member's folder (new or empty; it gets the
     history and a running summary after every chunk, and a run.json). SIGINT / SIGTERM stop the
     batch at the next chunk boundary; the members not done end ``interrupted`` (a batch is not
@@ -520,7 +542,8 @@ def run_batch(problems, out_dirs=None) -> list:
     stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
     ctx, state = stack(ctxs), stack(states)
     t0 = time.perf_counter()
-    step = jax.jit(jax.vmap(lambda c, s: run_chunk(p0.model, c, s, n_steps=p0.chunk_steps)))
+    model = batch_model(problems)
+    step = jax.jit(jax.vmap(lambda c, s: run_chunk(model, c, s, n_steps=p0.chunk_steps)))
     compiled = step.lower(ctx, state).compile()
     compile_s = time.perf_counter() - t0
     t_run = time.perf_counter()
@@ -536,7 +559,7 @@ def run_batch(problems, out_dirs=None) -> list:
                     continue
                 s_i = member(state, i)
                 if int(s_i.status) & CAPACITY:
-                    raise BatchUnavailable(f"member {i}: kernel capacity overflow (run it alone to regrow)")
+                    raise BatchUnavailable(f"member {i}: capacity overflow (run it alone to regrow)")
                 try:
                     rows = monitors[i].check(member(rec, i), s_i)
                 except SimulationError as e:
@@ -571,15 +594,26 @@ def run_batch(problems, out_dirs=None) -> list:
 
 MAX_REGROW = 4
 
-def _describe_kernel(problem: Problem) -> str:
-    c = problem.model.kernel
-    return (f"K = {c.capacity}, KT = {c.transpose_capacity}, broken capacity = {c.broken_capacity}, "
-            f"cell capacity = {c.cell_capacity}, grid {c.grid_dims}")
+def _describe_capacity(problem: Problem) -> str:
+    c, parts = problem.model.kernel, []
+    if c is not None:
+        parts.append(f"K = {c.capacity}, KT = {c.transpose_capacity}, broken capacity = {c.broken_capacity}, "
+                     f"cell capacity = {c.cell_capacity}, grid {c.grid_dims}")
+    if problem.model.tool:
+        parts.append(f"contact slots = {problem.model.contact_capacity or 'every particle'}")
+    return ", ".join(parts)
 
 
 def grow_capacity(problem: Problem, flags: int, before: State, after: State):
     """Larger capacities after an overflow in a chunk (host side): returns the problem with the
-    new KernelConfig / search grid and the pre-chunk state re-padded to them."""
+    new KernelConfig / search grid / contact slots and the pre-chunk state re-padded to them."""
+    if flags & CONTACT_OVERFLOW:  # the headroom over the slots, or over the chunk's swept count when larger
+        tool = tool_fields(problem.scene, problem.dtype)
+        seen = max(swept_candidates(s.x, tool["tool_geometry"], tool["tool_motion"], float(before.time),
+                                    float(after.time)) for s in (before, after))
+        problem = with_contact_capacity(problem, contact_capacity(problem.n, max(seen, problem.model.contact_capacity)))
+    if not flags & (NEIGHBOR_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW):
+        return problem, before
     cfg, kb = problem.model.kernel, problem.kernel_build
     new, grid = cfg, kb.grid
     if flags & NEIGHBOR_OVERFLOW:  # row too long, cell too full or a centre outside the grid
@@ -594,5 +628,3 @@ def grow_capacity(problem: Problem, flags: int, before: State, after: State):
     if flags & BROKEN_OVERFLOW:
         new = dataclasses.replace(new, broken_capacity=round_capacity(2 * cfg.broken_capacity))
     return with_capacity(problem, new, grid), dataclasses.replace(before, kernel=pad_kernel(before.kernel, cfg, new))
-
-

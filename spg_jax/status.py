@@ -12,9 +12,10 @@ NEIGHBOR_OVERFLOW = 4  # a rebuilt neighbour row, or a search cell, is longer th
 TRANSPOSE_OVERFLOW = 8  # a particle is the neighbour of more particles than the transpose holds
 BROKEN_OVERFLOW = 16  # a particle lost more bonds than the broken-bond list holds
 CONTACT_UNRESOLVED = 32  # a particle went deeper into a mesh tool than tool.margin
+CONTACT_OVERFLOW = 64  # more particles inside the tool's bounding cylinders than the contact's slots
 
 NONFINITE = NONFINITE_VELOCITY | NONFINITE_STRESS
-CAPACITY = NEIGHBOR_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW
+CAPACITY = NEIGHBOR_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW | CONTACT_OVERFLOW
 
 CAUSES = {
     NONFINITE_VELOCITY: "non-finite velocity",
@@ -25,6 +26,7 @@ CAUSES = {
     CONTACT_UNRESOLVED: ("a particle went deeper into the mesh tool than tool.margin, where the contact is not "
                          "evaluated (it would pass through with no force): raise tool.margin, or lower the feed, "
                          "the rpm or the step"),
+    CONTACT_OVERFLOW: "tool-contact candidate capacity exceeded (particles inside the tool's bounding cylinders)",
 }
 
 

@@ -115,7 +115,7 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
 
     batch: run the combinations as one ``vmap``-ed batch when they differ only in values (same
     particles, kernel capacities and static settings: ``runner.batchable``), else one by one.
-    A batch whose kernel capacity overflows is rerun one by one (``run`` regrows capacities).
+    A batch whose capacity (kernel or contact) overflows is rerun one by one (``run`` regrows capacities).
     out_dir: must be new or empty, or an earlier study's folder with ``overwrite`` (cleared);
     it gets a ``run.json`` (command, versions, device, times) like a run's folder. A run that is
     interrupted (SIGINT / SIGTERM) ends the study: the runs not started are reported as such."""

@@ -79,6 +79,16 @@ class FrictionDrill:
         z = [zero, z1, z2, z3, z3, z4, z4]
         return jnp.stack([jnp.stack(r), jnp.stack(z)], axis=1)
 
+    def bounding_cylinders(self) -> jax.Array:
+        """[6, 3] coaxial cylinders (radius, z_min, z_max; m, tool frame) that hold the solid, one
+        per profile segment: as wide as the segment's outer end, as high as it spans. A radial
+        ray from a point inside leaves the solid through a segment at the point's height, so the
+        point is no farther from the axis than that segment's cylinder."""
+        v = self.profile()
+        a, b = v[:-1], v[1:]
+        return jnp.stack([jnp.maximum(a[:, 0], b[:, 0]), jnp.minimum(a[:, 1], b[:, 1]),
+                          jnp.maximum(a[:, 1], b[:, 1])], axis=1)
+
     def signed_distance(self, p):
         """Exact signed distance of points p [N, 3] (m, tool frame) to the tool surface.
 

@@ -37,19 +37,42 @@ positive when it resists a positive rpm (this is minus the moment on the tool, t
 of the usual moment-on-the-tool formula). Powers: tool_power = sum f . v_tool (= omega torque +
 feed thrust, delivered by the spindle and the feed drive), friction_dissipation = -sum f_t . v_t
 >= 0, damping_dissipation = sum c w^2 >= 0.
+
+Broad phase (``tool_contact`` with a capacity M). Each geometry bounds its solid by a few coaxial
+cylinders about the spindle axis (``bounding_cylinders``: rows of radius, z_min, z_max in the
+tool frame). A particle is a candidate when it lies in one of them, grown by BOUND_SLACK of their
+size: one shift, two dot products (z = (x - origin) . e, r^2 = |x - origin|^2 - z^2; the cylinders
+are coaxial, so the spin drops out) and three compares per cylinder. The candidates are compacted
+in ascending order into M slots (a cumsum and one scatter of N indices), the exact contact is
+evaluated on the M slots alone, and its per-particle fields are scattered back into [N]
+(particles outside the cylinders: no force, not in contact, gap +inf, normal and slip 0). The
+sums (thrust, torque, powers) are those of the particles in contact, the same as over all N.
+The test uses the positions and the pose of the step the contact is evaluated at, so no travel
+margin is needed: a particle with gap < 0 is inside the tool's solid (the drill's exact sign; the
+mesh's pseudo-normal sign, exact for a closed surface, including points deeper than tool.margin,
+which are flagged ``overflow``), and the solid lies inside its cylinders. The slack only absorbs
+the rounding between this test and the exact distance's own transform (1e-4 of the cylinders'
+size: ~800 float32 ulps, 1.5 um on the default drill). The selection is not differentiated;
+gradients flow through the gathered candidates exactly as without the broad phase. More
+candidates than M are reported (``candidates`` > M) and the caller must enlarge M and repeat
+the step (the runner's capacity regrowth): the particles past the last slot got no force.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from ..fields import in_range, non_negative, parameter, positive
 
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
+BOUND_SLACK = 1e-4  # growth of the bounding cylinders, fraction of their largest dimension
+SWEEP_INTERVALS = 64  # time intervals of the host's candidate count over a stretch of motion
 
 
 def frame_from_axis(axis) -> np.ndarray:
@@ -202,12 +225,14 @@ class ContactResult:
     """Tool contact on N particles (pytree); signs and powers as in the module docstring.
 
     force: [N, 3] total contact force on the particles (N); normal_force: [N] f_n >= 0 (N);
-    friction_force: [N, 3] tangential force f_t (N); gap: [N] signed distance (m); normal:
-    [N, 3] outward tool normal (world); slip_velocity: [N, 3] v_t (m/s); tool_velocity: [N, 3]
-    tool surface velocity at the contact points (m/s, 0 out of contact); in_contact: [N] bool
-    (gap < 0); tool_force: [3] (N); thrust (N); torque (N m); friction_dissipation,
-    damping_dissipation, tool_power (W); overflow: [] bool, some particle could not be evaluated
-    (deeper than the triangle grid's margin inside the tool).
+    friction_force: [N, 3] tangential force f_t (N); gap: [N] signed distance (m; +inf outside the
+    broad phase's cylinders); normal: [N, 3] outward tool normal (world; 0 outside the cylinders);
+    slip_velocity: [N, 3] v_t (m/s; 0 outside the cylinders); tool_velocity: [N, 3] tool surface
+    velocity at the contact points (m/s, 0 out of contact); in_contact: [N] bool (gap < 0);
+    tool_force: [3] (N); thrust (N); torque (N m); friction_dissipation, damping_dissipation,
+    tool_power (W); overflow: [] bool, some particle could not be evaluated (deeper than the
+    triangle grid's margin inside the tool); candidates: [] int32, the particles inside the broad
+    phase's cylinders (N without a broad phase); more than its capacity M left the rest out.
     """
 
     force: jax.Array
@@ -225,6 +250,7 @@ class ContactResult:
     damping_dissipation: jax.Array
     tool_power: jax.Array
     overflow: jax.Array
+    candidates: jax.Array
 
 
 def friction_coefficient(params: ContactParams, slip):
@@ -232,19 +258,77 @@ def friction_coefficient(params: ContactParams, slip):
     return params.fd + (params.fs - params.fd) * jnp.exp(-params.dc * slip)
 
 
-def tool_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams) -> ContactResult:
+def inside_cylinders(r2, z, cylinders, sweep=0.0, xp=jnp):
+    """[N] bool: tool-frame points at squared radius r2 [N] (m^2) and at some height of
+    [z, z + sweep] (z [N], sweep >= 0; m) inside one of the coaxial cylinders [B, 3] (radius,
+    z_min, z_max; m), each grown by BOUND_SLACK of the largest entry of ``cylinders``.
+    xp: jax.numpy (traceable) or numpy (host counts)."""
+    slack = BOUND_SLACK * xp.max(xp.abs(cylinders))
+    radius, lo, hi = cylinders[:, 0] + slack, cylinders[:, 1] - slack, cylinders[:, 2] + slack
+    return xp.any((r2[:, None] <= radius**2) & (z[:, None] + sweep >= lo) & (z[:, None] <= hi), axis=1)
+
+
+def _axial_coordinates(x, origin, axis, xp=jnp):
+    """(r^2 [N] m^2, z [N] m) of world points x [N, 3] about the axis [3] through origin [3]."""
+    d = x - origin
+    z = xp.sum(d * axis, axis=1)
+    return xp.sum(d * d, axis=1) - z * z, z
+
+
+def swept_candidates(x, geom, motion: ToolMotion, t0: float, t1: float, intervals: int = SWEEP_INTERVALS) -> int:
+    """Host: the most of the points x [N, 3] (m, held in place) inside the tool's bounding
+    cylinders during one of ``intervals`` equal parts of the time [t0, t1] (s), each counted
+    against the cylinders swept through the part's travel (so at least the count at any instant
+    of it, up to the curvature of the travel within a part of a feed table)."""
+    x = np.asarray(x, np.float64)
+    cylinders = np.asarray(geom.bounding_cylinders(), np.float64)
+    origins = np.asarray(jax.vmap(motion.pose)(jnp.linspace(t0, t1, intervals + 1)).origin, np.float64)
+    axis = np.asarray(motion.rotation[:, 2], np.float64)
+    r2, z = _axial_coordinates(x[np.all(np.isfinite(x), axis=1)], origins[0], axis, np)
+    travel = (origins[0] - origins) @ axis  # the feed moves the tool along -axis: z grows by it
+    ever = inside_cylinders(r2, z + travel.min(), cylinders, np.ptp(travel), np)  # the rest is never in
+    r2, z = r2[ever], z[ever]
+    most = 0
+    for a, b in zip(travel[:-1], travel[1:]):
+        most = max(most, int(np.sum(inside_cylinders(r2, z + min(a, b), cylinders, abs(b - a), np))))
+    return most
+
+
+def tool_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams, capacity: int = 0) -> ContactResult:
     """Penalty contact with friction between N particles and a rigid moving tool.
 
     x: [N, 3] positions (m); v: [N, 3] velocities (m/s); mass: [N] (kg); dt: the step the
     penalty stiffness alpha m / dt^2 is sized for (s; the SPG step passes its base step, the
     largest it takes, so that the stiffness does not jump with the adaptive step);
-    geom: a tool geometry with ``signed_distance(p_local) -> (gap, normal, unresolved)``
-    (``FrictionDrill``, ``TriangleSurface``); pose: the tool frame at this time
-    (``ToolMotion.pose``); params: ``ContactParams``.
+    geom: a tool geometry with ``signed_distance(p_local) -> (gap, normal, unresolved)`` and
+    ``bounding_cylinders()`` (``FrictionDrill``, ``TriangleSurface``); pose: the tool frame at
+    this time (``ToolMotion.pose``); params: ``ContactParams``; capacity: 0 evaluates every
+    particle, M > 0 only the candidates of the broad phase in M slots (module docstring; static).
     """
+    n = x.shape[0]
+    if not capacity:
+        return _penalty_contact(x, v, mass, dt, geom, pose, params, jnp.ones(n, bool), jnp.asarray(n, jnp.int32))
+    r2, z = _axial_coordinates(lax.stop_gradient(x), pose.origin, pose.axis)
+    near = inside_cylinders(r2, z, lax.stop_gradient(geom.bounding_cylinders()))
+    slot = jnp.where(near, jnp.cumsum(near, dtype=jnp.int32) - 1, capacity)  # past the last slot: dropped
+    idx = jnp.full(capacity, n, jnp.int32).at[slot].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+    take = lambda a: a.at[idx].get(mode="clip")  # empty slots (idx = n) evaluate a masked copy of the last particle
+    res = _penalty_contact(take(x), take(v), take(mass), dt, geom, pose, params, idx < n,
+                           jnp.sum(near, dtype=jnp.int32))
+    put = lambda a, fill: jnp.full((n,) + a.shape[1:], fill, a.dtype).at[idx].set(a, mode="drop")
+    return dataclasses.replace(
+        res, force=put(res.force, 0.0), normal_force=put(res.normal_force, 0.0),
+        friction_force=put(res.friction_force, 0.0), gap=put(res.gap, jnp.inf), normal=put(res.normal, 0.0),
+        slip_velocity=put(res.slip_velocity, 0.0), tool_velocity=put(res.tool_velocity, 0.0),
+        in_contact=put(res.in_contact, False))
+
+
+def _penalty_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams, valid, candidates) -> ContactResult:
+    """``tool_contact`` of the particles x [M, 3], v [M, 3], mass [M] whose mask valid [M] is set
+    (the others get no force and are left out of the sums); candidates: the result's count."""
     gap, n_local, unresolved = geom.signed_distance(pose.to_local(x))
     normal = n_local @ pose.rotation.T
-    in_contact = gap < 0.0
+    in_contact = (gap < 0.0) & valid
     pen = jnp.where(in_contact, -gap, 0.0)
     x_c = x - gap[:, None] * normal
     v_tool = jnp.where(in_contact[:, None], pose.surface_velocity(x_c), 0.0)
@@ -267,5 +351,6 @@ def tool_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams) ->
         friction_dissipation=-jnp.sum(f_t * v_t),
         damping_dissipation=jnp.sum(c * w**2),
         tool_power=jnp.sum(force * v_tool),
-        overflow=jnp.any(unresolved),
+        overflow=jnp.any(unresolved & valid),
+        candidates=candidates,
     )

@@ -45,6 +45,7 @@ from jax import lax
 
 _FAR_OUTSIDE, _FAR_INSIDE = -1, -2  # cell_row codes of far cells
 _CHUNK = 1 << 16  # pairs per host distance evaluation
+BOUND_SLABS = 16  # slabs of equal height of the bounding cylinders (``TriangleSurface.bounding_cylinders``)
 
 
 def closest_point_on_triangle(p, a, b, c, xp=jnp):
@@ -103,6 +104,7 @@ class TriangleSurface:
         0-2, edges 01, 12, 20).
     cell_row: [n_cells] int32, row of a near cell in ``rows``; -1 far outside, -2 far inside.
     rows: [n_near, C] int32 candidate triangles of the near cells; row_mask: [n_near, C] bool.
+    cylinders: [BOUND_SLABS, 3] coaxial cylinders (radius, z_min, z_max; m) holding the solid.
     origin (m), cell_size (m), dims: the grid (static); margin: contact evaluation margin (m);
     far_gap: gap reported for points beyond the margin (m, the grid diagonal).
     """
@@ -112,6 +114,7 @@ class TriangleSurface:
     cell_row: jax.Array
     rows: jax.Array
     row_mask: jax.Array
+    cylinders: jax.Array
     origin: tuple = field(metadata=dict(static=True))
     cell_size: float = field(metadata=dict(static=True))
     dims: tuple = field(metadata=dict(static=True))
@@ -160,7 +163,13 @@ class TriangleSurface:
         origin, dims, cell_row, rows, mask = _build_grid(verts, pn, float(margin), h)
         far_gap = float(h * np.linalg.norm(dims))
         return cls(jnp.asarray(verts), jnp.asarray(pn), jnp.asarray(cell_row), jnp.asarray(rows),
-                   jnp.asarray(mask), origin, h, dims, float(margin), far_gap)
+                   jnp.asarray(mask), jnp.asarray(_bounding_cylinders(verts)), origin, h, dims, float(margin),
+                   far_gap)
+
+    def bounding_cylinders(self) -> jax.Array:
+        """[BOUND_SLABS, 3] coaxial cylinders (radius, z_min, z_max; m, tool frame) that hold the
+        solid (``_bounding_cylinders``)."""
+        return self.cylinders
 
     def signed_distance(self, p):
         """Signed distance of points p [N, 3] (m, tool frame): gap [N] (m, negative inside;
@@ -209,6 +218,17 @@ def brute_force_signed_distance(vertices, pseudo_normals, p, xp=np):
     q = xp.take_along_axis(q, best[:, None, None], axis=1)[:, 0]
     pn = pseudo_normals[best, xp.take_along_axis(feature, best[:, None], axis=1)[:, 0]]
     return _signed_from_closest(p, q, pn, xp)
+
+
+def _bounding_cylinders(verts):
+    """Host: [BOUND_SLABS, 3] coaxial cylinders (radius, z_min, z_max; m) of equal height over
+    the z range of the triangles verts [T, 3, 3], each as wide as the widest triangle reaching
+    into it. A radial ray from a point inside leaves the closed surface through a triangle at
+    the point's height, and a triangle's farthest point from the axis is a vertex."""
+    z, r = verts[..., 2], np.hypot(verts[..., 0], verts[..., 1]).max(axis=1)
+    edges = np.linspace(z.min(), z.max(), BOUND_SLABS + 1)
+    reach = (z.min(axis=1)[:, None] <= edges[1:]) & (z.max(axis=1)[:, None] >= edges[:-1])  # [T, B]
+    return np.stack([np.max(np.where(reach, r[:, None], 0.0), axis=0), edges[:-1], edges[1:]], axis=1)
 
 
 def _closed_surface(points, triangles, name):
