@@ -70,7 +70,7 @@ from .fields import in_range, non_negative, parameter
 from .linalg3 import det3, sym3_eigvals
 from .neighbors import cell_list_search, transpose, NeighborList
 from .smoothing import SPGOperators, build_operators, smoothed_gradient
-from .status import BROKEN_OVERFLOW, NEIGHBOR_OVERFLOW, TRANSPOSE_OVERFLOW
+from .status import BROKEN_OVERFLOW, NEIGHBOR_OVERFLOW, SEARCH_OVERFLOW, TRANSPOSE_OVERFLOW
 
 TOTAL_LAGRANGIAN, UPDATED_LAGRANGIAN, EULERIAN, PSEUDO_LAGRANGIAN = -1, 0, 1, 2
 DEFAULT_SMSTEP = {UPDATED_LAGRANGIAN: 15, EULERIAN: 5, PSEUDO_LAGRANGIAN: 30, TOTAL_LAGRANGIAN: 15}
@@ -290,7 +290,8 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
     x: [N, 3] current positions (m); x_ref: [N, 3] kernel reference X^ (m); F: [N, 3, 3]
     deformation gradient relative to X^; history: material history (failure quantity).
     Returns (KernelState, new X^ [N, 3], new F [N, 3, 3], status bits of the capacities that
-    overflowed: ``status.NEIGHBOR_OVERFLOW``, ``TRANSPOSE_OVERFLOW``, ``BROKEN_OVERFLOW``).
+    overflowed: ``status.NEIGHBOR_OVERFLOW``, ``SEARCH_OVERFLOW``, ``TRANSPOSE_OVERFLOW``,
+    ``BROKEN_OVERFLOW``).
     """
     before = ks
     flags = jnp.zeros((), jnp.int32)
@@ -330,7 +331,12 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
                          _safe_norm(X[:, None, :] - X[nl.idx]))
         bond = jnp.where(alive, jnp.where(inherited, jnp.take_along_axis(ks.bond, pos, axis=1), 1.0), 0.0)
         tr = transpose(NeighborList(nl.idx, alive, nl.count, nl.overflow), n, cfg.transpose_capacity)
-        flags = flags | jnp.where(nl.overflow, NEIGHBOR_OVERFLOW, 0) | jnp.where(tr.overflow, TRANSPOSE_OVERFLOW, 0)
+        # a row longer than K is told apart from a grid that no longer fits, so that the host grows
+        # only what overflowed (a grown K widens every row of every later step). With a full search
+        # window the counts are lower bounds: a K overflow hidden behind it shows in the repeat.
+        long_row = jnp.any(nl.count > cfg.capacity)
+        flags = (flags | jnp.where(long_row, NEIGHBOR_OVERFLOW, 0) | jnp.where(nl.overflow & ~long_row, SEARCH_OVERFLOW, 0)
+                 | jnp.where(tr.overflow, TRANSPOSE_OVERFLOW, 0))
         new_ops = rebuilt_operators(cfg, kp, X, volume, nl.idx, alive, bond, tr.slot, tr.mask, ks.n_broken)
         ks = dataclasses.replace(ks, ops=new_ops, idx=nl.idx, valid=nl.mask, alive=alive, bond=bond, rest=rest)
     else:  # pseudo-Lagrangian: the initial neighbour set, functions at the current positions

@@ -25,8 +25,8 @@ from .contact import swept_candidates
 from .problem import (Problem, contact_capacity, initial_state, initial_velocity, kernel_params, make_context,
                       material_params, round_capacity, time_scale, tool_fields)
 from .scene import scene_digest
-from .status import (BROKEN_OVERFLOW, CAPACITY, CONTACT_OVERFLOW, NEIGHBOR_OVERFLOW, NONFINITE, TRANSPOSE_OVERFLOW,
-                     describe)
+from .status import (BROKEN_OVERFLOW, CAPACITY, CONTACT_OVERFLOW, NEIGHBOR_OVERFLOW, NONFINITE, SEARCH_OVERFLOW,
+                     TRANSPOSE_OVERFLOW, describe)
 from .output import device_description
 from .summary import (ENERGY_CHECK_START, SeparationWarning, energy_error, energy_scale, filtered_tool_reactions,
                       physical_time, run_warnings, running_summary, separation_report, separation_warning,
@@ -612,17 +612,18 @@ def grow_capacity(problem: Problem, flags: int, before: State, after: State):
         seen = max(swept_candidates(s.x, tool["tool_geometry"], tool["tool_motion"], float(before.time),
                                     float(after.time)) for s in (before, after))
         problem = with_contact_capacity(problem, contact_capacity(problem.n, max(seen, problem.model.contact_capacity)))
-    if not flags & (NEIGHBOR_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW):
+    if not flags & (NEIGHBOR_OVERFLOW | SEARCH_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW):
         return problem, before
     cfg, kb = problem.model.kernel, problem.kernel_build
     new, grid = cfg, kb.grid
-    if flags & NEIGHBOR_OVERFLOW:  # row too long, cell too full or a centre outside the grid
+    if flags & NEIGHBOR_OVERFLOW:  # a row longer than K
+        new = dataclasses.replace(new, capacity=round_capacity(1.5 * cfg.capacity))
+    if flags & SEARCH_OVERFLOW:  # a centre outside the grid, a support wider than a cell, a cell too full
         x = np.concatenate([np.asarray(before.x, float), np.asarray(after.x, float)])
         a = kb.support * (1.25 if cfg.scheme == 1 else 1.0)
         x = x[np.all(np.isfinite(x), axis=1)]
         grid = GridSpec.for_points(x, a, margin=0.5, cell_slack=0.25)
-        new = dataclasses.replace(new, capacity=round_capacity(1.5 * cfg.capacity), grid_dims=grid.dims,
-                                  cell_capacity=int(math.ceil(1.5 * cfg.cell_capacity)) + 1)
+        new = dataclasses.replace(new, grid_dims=grid.dims, cell_capacity=int(math.ceil(1.5 * cfg.cell_capacity)) + 1)
     if flags & TRANSPOSE_OVERFLOW:
         new = dataclasses.replace(new, transpose_capacity=round_capacity(1.5 * cfg.transpose_capacity))
     if flags & BROKEN_OVERFLOW:

@@ -8,25 +8,28 @@ from __future__ import annotations
 
 NONFINITE_VELOCITY = 1  # a velocity is NaN or inf
 NONFINITE_STRESS = 2  # a stress is NaN or inf
-NEIGHBOR_OVERFLOW = 4  # a rebuilt neighbour row, or a search cell, is longer than its capacity
+NEIGHBOR_OVERFLOW = 4  # a rebuilt neighbour row is longer than its capacity K
 TRANSPOSE_OVERFLOW = 8  # a particle is the neighbour of more particles than the transpose holds
 BROKEN_OVERFLOW = 16  # a particle lost more bonds than the broken-bond list holds
 CONTACT_UNRESOLVED = 32  # a particle went deeper into a mesh tool than tool.margin
 CONTACT_OVERFLOW = 64  # more particles inside the tool's bounding cylinders than the contact's slots
+SEARCH_OVERFLOW = 128  # the search grid no longer fits: a centre outside it, a support wider than a cell, or
+                       # a row of three cells with more particles than the search window
 
 NONFINITE = NONFINITE_VELOCITY | NONFINITE_STRESS
-CAPACITY = NEIGHBOR_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW | CONTACT_OVERFLOW
+CAPACITY = NEIGHBOR_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW | CONTACT_OVERFLOW | SEARCH_OVERFLOW
 
 CAUSES = {
     NONFINITE_VELOCITY: "non-finite velocity",
     NONFINITE_STRESS: "non-finite stress",
-    NEIGHBOR_OVERFLOW: "neighbour-list or search-cell capacity exceeded",
+    NEIGHBOR_OVERFLOW: "neighbour-list capacity exceeded",
     TRANSPOSE_OVERFLOW: "transpose (in-degree) capacity exceeded",
     BROKEN_OVERFLOW: "broken-bond list capacity exceeded",
     CONTACT_UNRESOLVED: ("a particle went deeper into the mesh tool than tool.margin, where the contact is not "
                          "evaluated (it would pass through with no force): raise tool.margin, or lower the feed, "
                          "the rpm or the step"),
     CONTACT_OVERFLOW: "tool-contact candidate capacity exceeded (particles inside the tool's bounding cylinders)",
+    SEARCH_OVERFLOW: "neighbour-search grid exceeded (a particle outside it, a support wider than a cell, or a cell too full)",
 }
 
 
