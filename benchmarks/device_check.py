@@ -36,6 +36,7 @@ from spg_jax.analysis import HEADLINE
 from spg_jax.output import device_description
 from spg_jax.problem import setup
 from spg_jax.runner import run
+from spg_jax.scene import scene_digest
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "docs" / "data" / "device_check_cpu.json"
@@ -68,6 +69,8 @@ def run_one(scene: str, preset, overrides: dict, precision: str) -> dict:
     headline = {k: s[k] for k in HEADLINE.get(analysis, ()) if isinstance(s.get(k), (int, float))
                 and not isinstance(s.get(k), bool)}
     return {
+        "scene_digest": scene_digest({**problem.scene, "output": {k: v for k, v in problem.scene["output"].items()
+                                                                  if k != "precision"}}),
         "status": s["status"], "particles": problem.n, "steps": s["n_steps"], "setup_s": setup_s,
         "time_loop_s": s["wall_s"], "compile_s": s["compile_s"], "particle_steps_per_s": s["particle_steps_per_s"],
         "energy_error": s["energy_error"], "headline": headline,
@@ -75,8 +78,9 @@ def run_one(scene: str, preset, overrides: dict, precision: str) -> dict:
 
 
 def relative_differences(result: dict, reference: dict | None) -> dict:
-    """Headline key -> (value - reference) / |reference| (NaN where the reference lacks it)."""
-    if reference is None:
+    """Headline key -> (value - reference) / |reference| (NaN where the reference lacks it); empty
+    without a reference or when the reference ran another scene (regenerate it: --write-reference)."""
+    if reference is None or reference.get("scene_digest") != result["scene_digest"]:
         return {}
     out = {}
     for key, value in result["headline"].items():
@@ -132,6 +136,8 @@ def main() -> int:
             report["runs"][key] = result
             ref = (reference or {}).get("runs", {}).get(key)
             diff = relative_differences(result, ref)
+            if ref is not None and not diff:
+                print(f"note: the CPU reference of {key} ran another scene (regenerate it on a CPU with --write-reference)")
             report["differences_from_cpu"][key] = diff
             worst = max((abs(v) for v in diff.values() if not math.isnan(v)), default=float("nan"))
             print(f"{key:22s} {result['status']:10s} N {result['particles']:6d} steps {result['steps']:6d} "
