@@ -36,6 +36,34 @@ def test_quick_preset_is_the_paper_process_sped_up():
     assert clamped.sum() > 0 and r[~clamped].max() < 9.0e-3 - 0.5 * s["geometry"]["spacing"]
 
 
+def test_paper_preset_is_fine_where_the_tool_works_and_graded_outside():
+    """The paper preset: the paper's 0.2 mm spacing wherever the tool forms the hole (out to its
+    cylinder's radius and a spacing beyond), coarser in proportion to r outside, the whole disk's
+    volume and its clamped rim kept; about a third of the uniform 0.2 mm disk's particles (what
+    that costs in accuracy: docs/drilling_grading.md)."""
+    from spg_jax.contact.drill import FrictionDrill
+    from spg_jax.particles import cylinder_node_count
+    from spg_jax.problem import build_particles
+    from spg_jax.scene import load_scene
+
+    scene = load_scene("drilling", preset="paper")
+    g = scene["geometry"]
+    ps = build_particles(scene)
+    r = np.hypot(ps.X[:, 0], ps.X[:, 1])
+    in_plane = ps.spacing[:, :2].max(axis=1)
+    tool_zone = r < FrictionDrill().cylinder_diameter / 2 + g["spacing"]
+    assert g["spacing"] == 0.2e-3 and in_plane[tool_zone].max() < 1.2 * g["spacing"]
+    assert ps.spacing[:, 2].max() <= g["spacing"]  # the layers through the thickness are kept everywhere
+    rim = np.isclose(r, g["radius"], rtol=1e-12, atol=0.0)
+    assert rim.sum() > 0 and in_plane[rim].min() > 2.0 * g["spacing"]  # graded: coarser at the rim
+    # the nodal volumes fill the section, the polygon inscribed in the rim circle, times the thickness
+    sides = rim.sum() // np.unique(ps.X[rim, 2]).size
+    polygon = 0.5 * sides * g["radius"] ** 2 * np.sin(2 * np.pi / sides)
+    np.testing.assert_allclose(ps.volume.sum(), polygon * g["length"], rtol=1e-12)
+    uniform = cylinder_node_count(g["radius"], g["length"], g["spacing"], None, g["axis_node"])
+    assert ps.n < 0.4 * uniform
+
+
 @lru_cache(maxsize=None)
 def cli_run(out, *extra):
     code = main(["run", "drilling", "--preset", "quick", "--out", str(out), "--quiet", *extra])
