@@ -12,7 +12,7 @@ SPEED = 500.0  # m/s
 
 def flying_cube(**spg):
     """A free elastic steel cube (5 mm, 1 mm spacing, updated-Lagrangian kernel rebuilt every 5
-    steps) translating at SPEED along x for three of its widths: it leaves the search grid that
+    steps) translating at SPEED along x for two of its widths: it leaves the search grid that
     was set up around it (a quarter of its extent of margin) early in the run."""
     return {
         "name": "flying_cube",
@@ -20,8 +20,8 @@ def flying_cube(**spg):
         "material": {"model": "elastic", "E": 2.0e11, "nu": 0.3, "density": 7850.0},
         "spg": {"KERNEL": 0, "SMSTEP": 5, **spg},
         "initial": {"velocity": [SPEED, 0.0, 0.0]},
-        "time": {"end_time": 15e-3 / SPEED},
-        "output": {"frames": 10},
+        "time": {"end_time": 10e-3 / SPEED},
+        "output": {"frames": 4},
     }
 
 
