@@ -136,7 +136,7 @@ def main() -> int:
             report["runs"][key] = result
             ref = (reference or {}).get("runs", {}).get(key)
             diff = relative_differences(result, ref)
-            if ref is not None and not diff:
+            if ref is not None and not diff and not args.write_reference:
                 print(f"note: the CPU reference of {key} ran another scene (regenerate it on a CPU with --write-reference)")
             report["differences_from_cpu"][key] = diff
             worst = max((abs(v) for v in diff.values() if not math.isnan(v)), default=float("nan"))
