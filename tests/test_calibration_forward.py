@@ -502,6 +502,15 @@ def test_conditions_of_one_model_run_as_one_batch_with_the_same_curves(folder, p
         for a, b in zip(both[c], alone[c]):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * np.abs(b).max())
     assert not np.allclose(np.asarray(both["torque"][1]), np.asarray(both["slow/torque"][1]))
+    # another feed sweeps another number of contact candidates: the conditions share the larger
+    # slot count and still batch
+    feed = make_scene_forward(str(folder / "plate.toml"), specs(TRUE), ["thrust", "torque"], "travel",
+                              overrides={"tool.feed": 1.5 * fwd.problem.scene["tool"]["feed"]}, check=False)
+    assert feed.model.contact_capacity != fwd.model.contact_capacity
+    joint = JointForward({"": fwd, "fast/": feed})
+    assert [len(g) for g in joint.batches(theta(TRUE))] == [2]
+    assert {f.model.contact_capacity for f in joint.forwards.values()} == {max(fwd.model.contact_capacity,
+                                                                                feed.model.contact_capacity)}
 
 
 @pytest.mark.slow  # about 2 min: two forwards and their gradients
