@@ -489,6 +489,12 @@ class BatchUnavailable(ValueError):
     batch member whose capacity overflowed: run them one by one."""
 
 
+def slotless_model(model):
+    """``model`` without its contact slots: what must match for problems to batch (``batch_model``
+    gives the batch the slots that serve every member)."""
+    return dataclasses.replace(model, contact_capacity=0)
+
+
 def batch_model(problems):
     """The static model of a batch of ``problems``: the first one's with the contact slots that
     serve every member (the most; 0, every particle, when a member evaluates every particle)."""
@@ -500,9 +506,8 @@ def batchable(problems) -> str | None:
     """None if ``problems`` can run as one vmapped batch, else the reason they cannot (their
     contact slots may differ: ``batch_model``)."""
     p0 = problems[0]
-    slotless = lambda q: dataclasses.replace(q.model, contact_capacity=0)
     for p in problems[1:]:
-        if slotless(p) != slotless(p0):
+        if slotless_model(p.model) != slotless_model(p0.model):
             return "the static model differs (material model, kernel settings or capacities, tool, probes)"
         if p.n != p0.n or p.dtype != p0.dtype or p.chunk_steps != p0.chunk_steps:
             return "the particle count, precision or chunk length differs"

@@ -88,7 +88,7 @@ from ..integrate import end_reached, run_chunk
 from ..kernel_update import NO_FAILURE_FS, KernelParams, pad_kernel
 from ..materials.library import MATERIAL_CLASSES
 from ..problem import initial_state, initial_velocity, make_context, material_params, setup, time_scale
-from ..runner import SimulationError, batch_model, check_status, regrow, with_contact_capacity
+from ..runner import SimulationError, batch_model, check_status, regrow, slotless_model, with_contact_capacity
 from ..scene import SECTIONS, SceneError, flatten_keys, load_scene
 from .gradients import checkpointed_scan
 from .job import PARAMETER_ALIASES, Job, JobError, schema_field
@@ -448,7 +448,7 @@ class JointForward:
         # {prefix: SimulatorForward}; conditions of one model take the same contact slots (other
         # feeds sweep other counts: ``runner.batch_model``) and scan the same number of units (the
         # most any of them needs), so that they can batch
-        slotless = lambda f: dataclasses.replace(f.model, contact_capacity=0)
+        slotless = lambda f: slotless_model(f.model)
         members = {}
         for f in forwards.values():
             members.setdefault(slotless(f), []).append(f.problem)
