@@ -88,7 +88,7 @@ def main():
         rows = {m: measure(f, p, run) for m, f in
                 (("primal", loss), ("forward", forward_value_and_grad(loss, "sequential")),
                  ("batched", forward_value_and_grad(loss, "batched")), ("reverse", value_and_grad(loss, "reverse")))}
-        _, s0 = fwd.contexts({n: v for n, v in zip(fwd.names, p)})
+        _, _, s0 = fwd.inputs({n: v for n, v in zip(fwd.names, p)})
         state_mib = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(s0)) / 2**20
         seg = fwd.segment or default_segment(fwd.n_units)
         mib = {m: r["temp"] / 2**20 for m, r in rows.items()}

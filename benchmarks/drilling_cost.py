@@ -32,9 +32,9 @@ import jax
 import jax.numpy as jnp
 
 from spg_jax.contact.tool import tool_contact
-from spg_jax.integrate import make_step, run_chunk, stable_step, update_kernel
+from spg_jax.integrate import make_step, masses, run_chunk, stable_step, tool_motion, update_kernel
 from spg_jax.output import device_description
-from spg_jax.problem import initial_state, initial_velocity, make_context, material_params, setup
+from spg_jax.problem import initial_state, make_static, run_params, setup
 
 from kernel_updates import best_ms
 from step_throughput import bare_gather_step
@@ -52,10 +52,10 @@ def measure(preset: str, advance: int, repeat: int) -> dict:
     problem = setup("drilling", preset=preset)
     setup_s = time.perf_counter() - t0
     model, m = problem.model, problem.model.kernel.smstep
-    params = material_params(problem.scene, problem.dtype)
-    ctx = make_context(problem, params)
-    state = initial_state(problem, params, initial_velocity(problem))
-    chunk = jax.jit(lambda c, s: run_chunk(model, c, s, m))
+    static, params = make_static(problem), run_params(problem)
+    ctx = (static, params)  # the chunk function's static arrays and parameters
+    state = initial_state(problem, params)
+    chunk = jax.jit(lambda c, s: run_chunk(model, *c, s, m))
     t0 = time.perf_counter()
     state, _ = chunk(ctx, state)  # compiles, then advances into contact
     compile_s = time.perf_counter() - t0
@@ -63,15 +63,15 @@ def measure(preset: str, advance: int, repeat: int) -> dict:
         state, _ = chunk(ctx, state)
     step = make_step(model)
     bare = make_step(dataclasses.replace(model, tool=False))
-    steps = jax.jit(lambda c, s: jax.lax.scan(lambda q, _: step(c, q), s, None, length=m)[0].x)
-    steps_bare = jax.jit(lambda c, s: jax.lax.scan(lambda q, _: bare(c, q), s, None, length=m)[0].x)
-    pose = lambda c, s: c.tool_motion.pose(s.time)
+    steps = jax.jit(lambda c, s: jax.lax.scan(lambda q, _: step(*c, q), s, None, length=m)[0].x)
+    steps_bare = jax.jit(lambda c, s: jax.lax.scan(lambda q, _: bare(*c, q), s, None, length=m)[0].x)
+    pose = lambda c, s: tool_motion(*c).pose(s.time)
     slots = model.contact_capacity
-    contact = jax.jit(lambda c, s: tool_contact(s.x, s.v, c.mass, c.dt, c.tool_geometry, pose(c, s), c.tool_params,
-                                                slots).force)
-    step_size = jax.jit(lambda c, s: stable_step(c, s))
-    rebuild = jax.jit(lambda c, s: update_kernel(model, c, s).kernel.ops.weight)
-    interval = jax.jit(lambda c, s: run_chunk(model, c, s, m)[0].x)
+    contact = jax.jit(lambda c, s: tool_contact(s.x, s.v, masses(*c), c[0].dt, c[0].tool_geometry, pose(c, s),
+                                                c[1].contact, slots).force)
+    step_size = jax.jit(lambda c, s: stable_step(c[0], s))
+    rebuild = jax.jit(lambda c, s: update_kernel(model, *c, s).kernel.ops.weight)
+    interval = jax.jit(lambda c, s: run_chunk(model, *c, s, m)[0].x)
     t = {
         "step_s": timed(steps, ctx, state, repeat=repeat) / m,
         "step_without_contact_s": timed(steps_bare, ctx, state, repeat=repeat) / m,
@@ -87,8 +87,8 @@ def measure(preset: str, advance: int, repeat: int) -> dict:
         "preset": preset, "n_particles": n, "K": k, "contact_capacity": slots, "smstep": m,
         "precision": problem.scene["output"]["precision"],
         "setup_s": setup_s, "compile_s": compile_s, **t,
-        "contacts": int(jnp.sum(tool_contact(state.x, state.v, ctx.mass, ctx.dt, ctx.tool_geometry,
-                                             ctx.tool_motion.pose(state.time), ctx.tool_params).in_contact)),
+        "contacts": int(jnp.sum(tool_contact(state.x, state.v, masses(*ctx), static.dt, static.tool_geometry,
+                                             pose(ctx, state), params.contact).in_contact)),
         "particle_steps_per_s": n / per_step,
         "ns_per_particle_cycle": 1e9 * per_step / n,
         "bare_gather_particle_steps_per_s": bare_rate,

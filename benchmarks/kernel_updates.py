@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 
 from spg_jax.integrate import make_step, run_chunk, update_kernel  # noqa: E402
 from spg_jax.output import device_description  # noqa: E402
-from spg_jax.problem import initial_state, make_context, material_params, setup  # noqa: E402
+from spg_jax.problem import initial_state, make_static, run_params, setup  # noqa: E402
 from spg_jax.runner import run  # noqa: E402
 
 SIZE = 6.0e-3  # m, block edge
@@ -221,23 +221,23 @@ def rebuild_cost(dims=(32, 16, 16), steps=30, repeat=10):
              "material": {"model": "johnson_cook", "library": "steel_4340", "C": 0.0},
              "spg": {"KERNEL": 0, "SMSTEP": 15}, "time": {"end_time": 1e-6}, "output": {"frames": 1}}
     problem = setup(scene)
-    params = material_params(problem.scene, problem.dtype)
-    ctx = make_context(problem, params)
+    static, params = make_static(problem), run_params(problem)
+    ctx = (static, params)  # the chunk function's static arrays and parameters
     rng = np.random.default_rng(0)
     s = initial_state(problem, params, jnp.asarray(rng.standard_normal((problem.n, 3)) * 1e-2))
     # a slightly moved configuration, so that nothing is trivially the initial build
     s = s.__class__(**{**s.__dict__, "x": s.x + jnp.asarray(rng.uniform(-0.05, 0.05, (problem.n, 3)) * h)})
-    model, cfg, kp, ks = problem.model, problem.model.kernel, ctx.kernel_params, s.kernel
+    model, cfg, kg, ks = problem.model, problem.model.kernel, static.kernel_geometry, s.kernel
     out = {"n": problem.n, "K": cfg.capacity, "KT": cfg.transpose_capacity}
 
     upd = jax.jit(update_kernel, static_argnums=0)
     t0 = time.perf_counter()
-    upd.lower(model, ctx, s).compile()
+    upd.lower(model, static, params, s).compile()
     out["update_compile_s"] = time.perf_counter() - t0
-    out["update_kernel"] = best_ms(lambda c, st: upd(model, c, st).kernel.ops.P.vals, ctx, s, repeat=repeat)
+    out["update_kernel"] = best_ms(lambda c, st: upd(model, *c, st).kernel.ops.P.vals, ctx, s, repeat=repeat)
     # its parts, as kernel.update calls them
-    a, _ = K.supports(cfg, kp, ks.ops.volume)
-    search = jax.jit(lambda x, a: cell_list_search(x, x, a, kp.grid_origin, kp.cell_size, dims=cfg.grid_dims,
+    a, _ = K.supports(cfg, kg, ks.ops.volume)
+    search = jax.jit(lambda x, a: cell_list_search(x, x, a, kg.grid_origin, kg.cell_size, dims=cfg.grid_dims,
                                           capacity=cfg.capacity, cell_capacity=cfg.cell_capacity, shape=cfg.shape))
     nl = search(s.x, a)
     out["search"] = best_ms(lambda x, a: search(x, a).idx, s.x, a, repeat=repeat)
@@ -246,24 +246,23 @@ def rebuild_cost(dims=(32, 16, 16), steps=30, repeat=10):
     out["transpose"] = best_ms(lambda *a: tr_f(*a).slot, nl.idx, nl.mask, nl.count, repeat=repeat)
     tr = tr_f(nl.idx, nl.mask, nl.count)
     ops_f = jax.jit(lambda x, vol, idx, alive, slot, sm, n_broken:
-                    K.rebuilt_operators(cfg, kp, x, vol, idx, alive, alive.astype(x.dtype), slot, sm, n_broken))
+                    K.rebuilt_operators(cfg, kg, x, vol, idx, alive, alive.astype(x.dtype), slot, sm, n_broken))
     out["shape_functions"] = best_ms(lambda *a: ops_f(*a).D.vals, s.x, ks.ops.volume, nl.idx, nl.mask, tr.slot,
                                      tr.mask, ks.n_broken, repeat=repeat)
     # one plain step: a single jitted call, and per step inside a scan (no update), with the
     # kernel-update model's operators (K with headroom) ...
     step = make_step(model)
     one = jax.jit(step)
-    out["step_single"] = best_ms(lambda c, st: one(c, st)[0].x, ctx, s, repeat=repeat)
-    scan = jax.jit(lambda c, st: jax.lax.scan(lambda q, _: step(c, q), st, None, length=steps)[0])
+    out["step_single"] = best_ms(lambda c, st: one(*c, st)[0].x, ctx, s, repeat=repeat)
+    scan = jax.jit(lambda c, st: jax.lax.scan(lambda q, _: step(*c, q), st, None, length=steps)[0])
     b, m = best_ms(lambda c, st: scan(c, st).x, ctx, s, repeat=max(3, repeat // 3))
     out["step_in_scan"] = (b / steps, m / steps)
     # ... and the total-Lagrangian step (exact K of the initial build) with run_chunk
     tl = setup({**scene, "spg": {"total_lagrangian": True}})
-    tl_params = material_params(tl.scene, tl.dtype)
-    tl_ctx = make_context(tl, tl_params)
-    tl_s = initial_state(tl, tl_params, s.v)
-    tl_run = run_chunk.lower(tl.model, tl_ctx, tl_s, n_steps=steps).compile()
-    b, m = best_ms(lambda c, st: tl_run(c, st)[0].x, tl_ctx, tl_s, repeat=max(3, repeat // 3))
+    tl_ctx = (make_static(tl), run_params(tl))
+    tl_s = initial_state(tl, tl_ctx[1], s.v)
+    tl_run = run_chunk.lower(tl.model, *tl_ctx, tl_s, n_steps=steps).compile()
+    b, m = best_ms(lambda c, st: tl_run(*c, st)[0].x, tl_ctx, tl_s, repeat=max(3, repeat // 3))
     out["tl_step_in_scan"] = (b / steps, m / steps)
     out["K_tl"] = tl.neighbor_capacity
     return out

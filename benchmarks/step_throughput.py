@@ -18,7 +18,7 @@ import numpy as np
 
 from spg_jax.integrate import run_chunk, init_state
 from spg_jax.output import device_description
-from spg_jax.problem import make_context, material_params, setup
+from spg_jax.problem import make_static, run_params, setup
 
 
 def lattice_dims(n_target):
@@ -75,18 +75,17 @@ def measure(n_target, precision, steps, variant="elastic"):
     t0 = time.perf_counter()
     problem = problem_for(n_target, precision, variant)
     setup_s = time.perf_counter() - t0
-    params = material_params(problem.scene, problem.dtype)
-    ctx = make_context(problem, params)
+    static, params = make_static(problem), run_params(problem)
     rng = np.random.default_rng(0)
     v0 = jnp.asarray(rng.standard_normal((problem.n, 3)) * 1e-2, problem.dtype)
-    state = init_state(problem.model, jnp.asarray(problem.particles.X, problem.dtype), v0, params, problem.dtype)
+    state = init_state(problem.model, jnp.asarray(problem.particles.X, problem.dtype), v0, params.material, problem.dtype)
     t0 = time.perf_counter()
-    compiled = run_chunk.lower(problem.model, ctx, state, n_steps=steps).compile()
+    compiled = run_chunk.lower(problem.model, static, params, state, n_steps=steps).compile()
     compile_s = time.perf_counter() - t0
-    s, _ = compiled(ctx, state)
+    s, _ = compiled(static, params, state)
     jax.block_until_ready(s.x)
     t0 = time.perf_counter()
-    s, _ = compiled(ctx, s)
+    s, _ = compiled(static, params, s)
     jax.block_until_ready(s.x)
     wall = time.perf_counter() - t0
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

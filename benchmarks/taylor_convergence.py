@@ -27,7 +27,7 @@ import numpy as np
 from spg_jax.analysis import TAYLOR_BAND, TAYLOR_REFERENCE, taylor_bar
 from spg_jax.output import device_description
 from spg_jax.scene import load_scene
-from spg_jax.problem import initial_velocity, setup
+from spg_jax.problem import initial_state, run_params, setup
 from spg_jax.runner import run
 
 
@@ -70,7 +70,7 @@ def main():
             hist = res.history
             dr = [float(np.interp(t * 1e-6, hist["time_s"], hist["face_radius_m"])) * 1e3
                   - TAYLOR_REFERENCE["radius_mm"][TAYLOR_REFERENCE["time_us"].index(t)] for t in (10, 40)]
-            v0 = np.asarray(initial_velocity(problem), float)
+            v0 = np.asarray(initial_state(problem, run_params(problem)).v, float)
             e0 = 0.5 * float(np.sum((problem.base_mass + problem.added_mass) * np.sum(v0 * v0, axis=1)))
             stab = float(hist["stabilization_energy_J"][-1]) / e0
             on_face = np.abs(problem.particles.X[:, 2]) < 1e-9

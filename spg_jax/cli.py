@@ -131,6 +131,29 @@ def plot_history_png(path, problem, h):
     return plot_panels(path, h["time_s"], panels, xlabel="time [s]", title=problem.scene["name"])
 
 
+def parameter_table(scene: dict) -> str:
+    """The run parameters of a validated scene: scalar name, value, unit, whether a calibration
+    job can fit it, meaning (``parameters.scalar_names``)."""
+    from .calibration.forward import fittable_fields
+    from .parameters import AXES, locate, scalar_names
+
+    fit = set(fittable_fields(scene))
+    rows = []
+    for name in scalar_names(scene):
+        _, _, index, field = locate(name, scene["material"]["model"])
+        section, _, rest = name.partition(".")
+        if len(index) == 2:  # bc.I.velocity.AXIS
+            value = scene["bc"][index[0]]["velocity"][index[1]]
+        else:
+            value = scene[section][rest.rpartition(".")[0] if index else rest]
+            value = value[AXES.index(rest.rpartition(".")[2])] if index else value
+        rows.append((name, f"{value:.6g}", field.unit, "yes" if name in fit else "", " ".join(field.doc.split())))
+    head = ("parameter", "value", "unit", "fittable", "meaning")
+    widths = [max(len(r[i]) for r in rows + [head]) for i in range(4)]
+    line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r[:4], widths)) + "  " + r[4][:100]
+    return "\n".join([line(head)] + [line(r) for r in rows]) + "\n"
+
+
 def _scenes(args) -> int:
     from .run_folder import resolved_toml
     from .scene import SceneError, builtin_scene_names, describe, load_scene
@@ -138,13 +161,16 @@ def _scenes(args) -> int:
     if args.fields:
         print(describe())
         return 0
+    if args.parameters and args.name is None:
+        print("spg-jax: error: --parameters lists one scene's run parameters: give the scene", file=sys.stderr)
+        return 2
     if args.name is not None:  # one scene's resolved fields, as `spg-jax run` would use them
         try:
             scene = load_scene(args.name, args.set, args.preset)
         except SceneError as e:
             print(f"spg-jax: error: {e}", file=sys.stderr)
             return 2
-        print(resolved_toml(scene), end="")
+        print(parameter_table(scene) if args.parameters else resolved_toml(scene), end="")
         return 0
     for name in builtin_scene_names():
         desc = " ".join(load_scene(name)["description"].split())
@@ -213,6 +239,9 @@ def main(argv=None) -> int:
     s.add_argument("--preset", help="with NAME: apply this preset")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="with NAME: apply an override")
     s.add_argument("--fields", action="store_true", help="describe every scene field with unit and default")
+    s.add_argument("--parameters", action="store_true",
+                   help="with NAME: list the scene's run parameters (what a study can vary and a calibration fit), "
+                        "with value and unit")
     s.set_defaults(func=_scenes)
     st = sub.add_parser("study", help="run every combination of varied scene fields; overlaid plots and a table of peaks")
     st.add_argument("scene")

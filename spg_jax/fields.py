@@ -56,11 +56,31 @@ positive = in_range(0.0, lo_open=True)
 non_negative = in_range(0.0)
 
 
-def parameter(scene_default, unit: str, doc: str, check=None, key: str | None = None, **dataclass_field):
+def finite_number(c) -> bool:
+    """Whether c is an int or float (not a bool) and finite."""
+    return isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c)
+
+
+def vector3(v):
+    """Check: a list of three finite numbers."""
+    if not (isinstance(v, list) and len(v) == 3 and all(finite_number(c) for c in v)):
+        return "not a list of three finite numbers"
+    return None
+
+
+def vector3_or_free(v):
+    """Check: a list of three entries, each a finite number or "free"."""
+    ok = isinstance(v, list) and len(v) == 3 and all(finite_number(c) or c == "free" for c in v)
+    return None if ok else 'not a list of three entries, each a finite number or "free"'
+
+
+def parameter(scene_default, unit: str, doc: str, check=None, key: str | None = None, kind=float, **dataclass_field):
     """A dataclass field that is a traced parameter: its scene default, unit, range and meaning.
-    key: the scene's name of the field where it differs (LS-DYNA's ``FS`` for ``fs``);
-    dataclass_field: passed on to ``dataclasses.field`` (e.g. the dataclass's own default)."""
-    spec = Field(scene_default, unit, doc, float, check)
+    key: the scene's name of the field where it differs (LS-DYNA's ``FS`` for ``fs``; a dotted
+    ``section.field`` for a pytree whose fields come from several sections); kind: the scene
+    value's Python type (float, or list for a vector); dataclass_field: passed on to
+    ``dataclasses.field`` (e.g. the dataclass's own default)."""
+    spec = Field(scene_default, unit, doc, kind, check)
     return dataclasses.field(metadata={"declared": (key, spec)}, **dataclass_field)
 
 

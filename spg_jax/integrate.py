@@ -30,9 +30,10 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from .contact.tool import ContactParams, ToolMotion, tool_contact
-from .contact.wall import WallParams, wall_force, wall_projection
-from .kernel_update import KernelConfig, KernelParams, KernelState, bonds_changed, update as kernel_update
+from .contact.tool import ToolMotion, tool_contact
+from .contact.wall import wall_force, wall_projection
+from .kernel_update import KernelConfig, KernelGeometry, KernelState, bonds_changed, update as kernel_update
+from .parameters import RunParams
 from .timestep import gerschgorin_rows, lanczos_max
 from .linalg3 import adjugate3, det3, inv3, sym3_eigvals
 from .materials.elastic import elastic_update
@@ -55,12 +56,12 @@ class Model:
     wall: "" (none), "penalty" or "kinematic": the rigid planar wall's method (frictionless,
     ``contact.wall``);
     adaptive_dt: shrink the step with the compression of the current configuration
-    (``adaptive_step``) and stop exactly at ``StepContext.end_time``;
+    (``adaptive_step``) and stop exactly at ``Static.end_time``;
     probes: tuple of (name, quantity, component, reduce) recorded every step; component an int
     in 0..2 (stress: 0..5 in Voigt order xx, yy, zz, xy, yz, zx; radial: the axis; pressure:
     unused); reduce "mean" | "max" | "min" | "sum" over the probe's set;
     kernel: ``kernel_update.KernelConfig`` when the kernel is updated or bonds can fail (None: the
-    initial kernel for the whole run, ``StepContext.ops``);
+    initial kernel for the whole run, ``Static.ops``);
     tool: whether a rigid moving tool (``contact.tool``: penalty + Coulomb friction) is present;
     contact_capacity: the tool contact's candidate slots M (``contact.tool.tool_contact``'s broad
     phase; 0: every particle is evaluated);
@@ -85,52 +86,68 @@ class Model:
 @partial(
     jax.tree_util.register_dataclass,
     data_fields=[
-        "ops", "mass", "kappa", "material", "dt", "bc_mask", "bc_velocity", "bc_ramp_s", "bc_stop_s",
-        "f_ext", "probe_sets", "rate_scale", "wall_point", "wall_normal", "wall_params",
-        "end_time", "x_initial", "kernel_params", "tool_geometry", "tool_motion",
-        "tool_params",
+        "ops", "volume", "added_mass", "dt", "bc_mask", "bc_entry", "bc_ramp_s", "bc_stop_s", "f_ext", "probe_sets",
+        "time_scale", "rate_scale", "wall_point", "wall_normal", "end_time", "x_initial", "safety", "kernel_geometry",
+        "tool_geometry", "tool_origin", "tool_rotation",
     ],
     meta_fields=[],
 )
 @dataclasses.dataclass(frozen=True)
-class StepContext:
-    """Everything constant during a run (pytree; differentiable leaves).
+class Static:
+    """What the set-up fixes for a run (pytree of arrays), apart from the parameters a user may
+    vary or fit (``parameters.RunParams``) and from the state.
 
-    ops: SPGOperators; mass: [N] kg; kappa: [N] stabilization stiffness (N/m); material:
-    ElasticParams | JohnsonCookParams; dt: s; bc_mask: [N, 3] bool prescribed components;
-    bc_velocity: [N, 3] m/s; bc_ramp_s: [N, 3] linear ramp time (s, 0 = step); bc_stop_s: [N, 3]
-    time after which the prescribed velocity is zero (s, inf = never); f_ext: [N, 3] N;
-    probe_sets: tuple of [N] bool set membership per probe;
-    rate_scale: time speed-up factor seen by rate-dependent materials (1 = physical time);
-    wall_point: [3] m, wall_normal: [3] unit, wall_params: the penalty wall's ``WallParams``
-    (``contact.wall``); end_time: s, where adaptive runs stop;
-    x_initial: [N, 3] initial positions (m, for displacements); kernel_params:
-    ``kernel_update.KernelParams`` (None without kernel updates and failure); tool_geometry
-    (``contact.FrictionDrill`` | ``contact.TriangleSurface``), tool_motion (``ToolMotion``),
-    tool_params (``ContactParams``): the tool, None without one.
+    ops: SPGOperators of the initial kernel; volume: [N] nodal volumes (m^3); added_mass: [N]
+    (kg, mass scaling); dt: the base step (s); bc_mask: [N, 3] bool prescribed components;
+    bc_entry: [N, 3] int32, the bc entry whose velocity (``MotionParams.bc_velocity``) a
+    prescribed component follows (-1: held at zero); bc_ramp_s: [N, 3] linear ramp time (s of
+    model time, 0 = step); bc_stop_s: [N, 3] model time after which the prescribed velocity is
+    zero (s, inf = never); f_ext: [N, 3] N; probe_sets: tuple of [N] bool set membership per
+    probe; time_scale: the process speed-up (-): prescribed and initial velocities and the
+    spindle speed are multiplied by it; rate_scale: time speed-up factor seen by rate-dependent
+    materials (1 = physical time); wall_point: [3] m, wall_normal: [3] unit; end_time: s of
+    model time, where adaptive runs stop; x_initial: [N, 3] initial positions (m, for
+    displacements); safety: the time-step safety factor (-); kernel_geometry:
+    ``kernel_update.KernelGeometry`` (None without kernel updates and failure); tool_geometry
+    (``contact.FrictionDrill`` | ``contact.TriangleSurface``), tool_origin [3] (m, the tip at
+    t = 0), tool_rotation [3, 3] (tool to world at t = 0): the tool, None without one.
     """
 
     ops: SPGOperators
-    mass: jax.Array
-    kappa: jax.Array
-    material: object
+    volume: jax.Array
+    added_mass: jax.Array
     dt: jax.Array
     bc_mask: jax.Array
-    bc_velocity: jax.Array
+    bc_entry: jax.Array
     bc_ramp_s: jax.Array
     bc_stop_s: jax.Array
     f_ext: jax.Array
     probe_sets: tuple
+    time_scale: jax.Array
     rate_scale: jax.Array
     wall_point: jax.Array
     wall_normal: jax.Array
-    wall_params: WallParams
     end_time: jax.Array
     x_initial: jax.Array
-    kernel_params: KernelParams | None = None
+    safety: jax.Array
+    kernel_geometry: KernelGeometry | None = None
     tool_geometry: object = None
-    tool_motion: ToolMotion | None = None
-    tool_params: ContactParams | None = None
+    tool_origin: jax.Array | None = None
+    tool_rotation: jax.Array | None = None
+
+
+def masses(static: Static, params: RunParams):
+    """Particle masses [N] (kg): density x volume, plus the mass-scaling mass."""
+    return params.material.density * static.volume + static.added_mass
+
+
+def tool_motion(static: Static, params: RunParams) -> ToolMotion:
+    """The tool's motion in model time: constant spin and feed (``MotionParams``) x time_scale."""
+    d = static.dt.dtype
+    zero = jnp.zeros(1, d)
+    m = params.motion
+    return ToolMotion(static.tool_origin, static.tool_rotation, zero, (m.tool_rpm * static.time_scale)[None].astype(d),
+                      zero, (m.tool_feed * static.time_scale)[None].astype(d))
 
 
 @partial(
@@ -153,7 +170,7 @@ class State:
     e_int, e_stab, w_ext: internal, stabilization energy and external work (J);
     status: int32 bits of ``status`` (0 = ok; set bits stay set); error_step, error_particle:
     the step and particle of the first non-finite value (0 while there is none);
-    kernel: ``kernel_update.KernelState`` (current operators, bonds) or None (the kernel of the context).
+    kernel: ``kernel_update.KernelState`` (current operators, bonds) or None (the set-up's kernel, ``Static.ops``).
     """
 
     x: jax.Array
@@ -203,8 +220,8 @@ def min_singular_value(F):
     return jnp.sqrt(jnp.maximum(jnp.min(lo), 0.0))
 
 
-def adaptive_step(ctx: StepContext, s: State):
-    """dt^{n+1/2} = ctx.dt * min(1, min_N sigma_min(F_N)), capped at the time left to end_time.
+def adaptive_step(static: Static, s: State):
+    """dt^{n+1/2} = static.dt * min(1, min_N sigma_min(F_N)), capped at the time left to end_time.
 
     In the total-Lagrangian kernel the current gradient is grad_X Psi F^-1, so the internal
     stiffness grows at most as ||F^-1||^2 = 1 / sigma_min^2 and the critical step shrinks at most
@@ -212,7 +229,7 @@ def adaptive_step(ctx: StepContext, s: State):
     ``step_factor`` (local stiffening after bond loss, ``kernel_update.stiffening_step_factor``).
     The step is not differentiated (stop_gradient): gradients flow at fixed steps.
     """
-    return capped_step(ctx, s, stable_step(ctx, s))
+    return capped_step(static, s, stable_step(static, s))
 
 
 def end_reached(t, end_time, dtype):
@@ -222,12 +239,12 @@ def end_reached(t, end_time, dtype):
     return t >= end_time * (1 - tol)
 
 
-def capped_step(ctx: StepContext, s: State, dt_stable):
+def capped_step(static: Static, s: State, dt_stable):
     """The step dt_stable (s) capped at the time left to the end time (never negative)."""
-    return jax.lax.stop_gradient(jnp.clip(jnp.minimum(dt_stable, ctx.end_time - s.time), 0.0, None))
+    return jax.lax.stop_gradient(jnp.clip(jnp.minimum(dt_stable, static.end_time - s.time), 0.0, None))
 
 
-# The adaptive step takes values on a geometric ladder, ctx.dt x 2^(-k / STEP_LEVELS): the step
+# The adaptive step takes values on a geometric ladder, static.dt x 2^(-k / STEP_LEVELS): the step
 # sequence is then piecewise constant in the parameters (a small change of a material or
 # contact value moves no step, except where a factor crosses a level), so the gradient along the
 # non-differentiated schedule is the derivative of the loss a fit sees. With a continuous
@@ -246,14 +263,14 @@ def step_ladder(factor):
     return jnp.where(ok, jnp.exp2(jnp.minimum(level, 0.0) / STEP_LEVELS), 0.0)
 
 
-def stable_step(ctx: StepContext, s: State):
-    """The adaptive step before its cap at the end time (s): ctx.dt x min(1, sigma_min(F)) x the
-    kernel's step factor, rounded down to the step ladder (``STEP_LEVELS``), never above ctx.dt
-    (penalty contacts size their stiffness alpha m / ctx.dt^2 for it)."""
+def stable_step(static: Static, s: State):
+    """The adaptive step before its cap at the end time (s): static.dt x min(1, sigma_min(F)) x
+    the kernel's step factor, rounded down to the step ladder (``STEP_LEVELS``), never above
+    static.dt (penalty contacts size their stiffness alpha m / static.dt^2 for it)."""
     factor = jnp.minimum(1.0, min_singular_value(s.F))
     if s.kernel is not None:
         factor = factor * s.kernel.step_factor
-    return jax.lax.stop_gradient(ctx.dt * step_ladder(factor))
+    return jax.lax.stop_gradient(static.dt * step_ladder(factor))
 
 
 def internal_force(ops: SPGOperators, F, sigma, q):
@@ -265,10 +282,17 @@ def internal_force(ops: SPGOperators, F, sigma, q):
     return resisting_force(ops, piola, q)
 
 
-def prescribed_velocity(ctx: StepContext, t):
-    """Prescribed velocity [N, 3] at time t: v * clip(t / ramp, 0, 1), zero after the stop time."""
-    ramp = jnp.where(ctx.bc_ramp_s > 0, jnp.clip(t / jnp.where(ctx.bc_ramp_s > 0, ctx.bc_ramp_s, 1.0), 0, 1), 1.0)
-    return jnp.where(t < ctx.bc_stop_s, ctx.bc_velocity * ramp, 0.0)
+def prescribed_velocity(static: Static, params: RunParams, t):
+    """Prescribed velocity [N, 3] (m/s, model) at model time t (s): the bc entry's velocity x
+    time_scale x clip(t / ramp, 0, 1), zero after the stop time and where a component is held."""
+    table = params.motion.bc_velocity
+    if table.shape[0] == 0:  # no bc entry: every prescribed component is held
+        table = jnp.zeros((1, 3), table.dtype)
+    held = static.bc_entry < 0
+    comp = jnp.broadcast_to(jnp.arange(3), static.bc_entry.shape)
+    v = jnp.where(held, 0.0, table[jnp.where(held, 0, static.bc_entry), comp] * static.time_scale)
+    ramp = jnp.where(static.bc_ramp_s > 0, jnp.clip(t / jnp.where(static.bc_ramp_s > 0, static.bc_ramp_s, 1.0), 0, 1), 1.0)
+    return jnp.where(t < static.bc_stop_s, v * ramp, 0.0)
 
 
 def material_update(model: Model, params, sigma, history, d_eps, d_omega, dt, rate_scale, stab_shear_sq=None):
@@ -333,7 +357,7 @@ def voigt_stress(sigma):
     )
 
 
-def leapfrog_balance(ctx: StepContext, s: State, v_new, applied_force, dt_v):
+def leapfrog_balance(mass, s: State, v_new, applied_force, dt_v):
     """E^n - W^n (J) at t^n: the energy that central difference conserves, less the work done.
 
     E^n = 1/2 v^{n-1/2} . M v^{n+1/2} + e_int^n + e_stab^n; W^n = w_ext^{n-1} + 1/2 dt_v
@@ -342,56 +366,60 @@ def leapfrog_balance(ctx: StepContext, s: State, v_new, applied_force, dt_v):
     internal energy telescope); the half-step kinetic energy 1/2 |v^{n+1/2}|^2_M is instead
     weighted by 1 / (1 - (omega dt / 2)^2) per mode, which near the stability limit looks like a
     large energy error in a stable run. Nonlinear response and varying steps leave an O(dt^2) error.
+    mass: [N] kg.
     """
-    kinetic = 0.5 * jnp.sum(ctx.mass * jnp.sum(s.v * v_new, axis=-1))
+    kinetic = 0.5 * jnp.sum(mass * jnp.sum(s.v * v_new, axis=-1))
     work = s.w_ext + (0.5 * dt_v * jnp.sum(applied_force * s.v)).astype(jnp.float64)
     return kinetic.astype(jnp.float64) + s.e_int + s.e_stab - work
 
 
 def make_step(model: Model):
-    """Build the pure step function ``step(ctx, state) -> (state, record)`` for this model."""
+    """Build the pure step function ``step(static, params, state) -> (state, record)`` for this
+    model (``Static``, ``parameters.RunParams``, ``State``)."""
 
-    def step(ctx: StepContext, s: State):
+    def step(static: Static, params: RunParams, s: State):
+        mass = masses(static, params)
         if model.adaptive_dt:
-            dt = capped_step(ctx, s, stable_step(ctx, s))
+            dt = capped_step(static, s, stable_step(static, s))
             # past the end time the step does nothing: it is computed at the base step and
             # discarded, so that its unused branch holds no 0/0 (dt = 0), whose NaN a reverse-mode
             # cotangent of zero would still carry back (0 x NaN)
             active = dt > 0
-            dt = jnp.where(active, dt, ctx.dt)
+            dt = jnp.where(active, dt, static.dt)
         else:
-            dt = ctx.dt
+            dt = static.dt
         # velocity interval (dt^{n-1/2} + dt^{n+1/2}) / 2; the first step uses dt (v0 = v^{-1/2})
         dt_v = jnp.where(s.dt_prev >= 0, 0.5 * (s.dt_prev + dt), dt) if model.adaptive_dt else dt
-        force = -internal_force(operators(ctx, s), s.F, s.sigma, s.q)
+        force = -internal_force(operators(static, s), s.F, s.sigma, s.q)
         if model.external_force:
-            force = force + ctx.f_ext
+            force = force + static.f_ext
         if model.wall == "penalty":
-            f_wall = wall_force(s.x, s.v, ctx.mass, ctx.dt, ctx.wall_point, ctx.wall_normal, ctx.wall_params)
+            f_wall = wall_force(s.x, s.v, mass, static.dt, static.wall_point, static.wall_normal, params.wall)
             force = force + f_wall
         if model.tool:  # at t^n, with the velocity v^{n-1/2} for the damping and the slip
-            pose = ctx.tool_motion.pose(s.time)
-            # stiffness alpha m / ctx.dt^2 like the wall's: the base step is the largest the run
+            motion = tool_motion(static, params)
+            pose = motion.pose(s.time)
+            # stiffness alpha m / static.dt^2 like the wall's: the base step is the largest the run
             # takes, so the penalty stays stable, and it is fixed in time, so a sudden fall of
             # the adaptive step (a rebuild after bond failures) does not scale the contact force
-            contact = tool_contact(s.x, s.v, ctx.mass, ctx.dt, ctx.tool_geometry, pose, ctx.tool_params,
+            contact = tool_contact(s.x, s.v, mass, static.dt, static.tool_geometry, pose, params.contact,
                                    model.contact_capacity)
             force = force + contact.force
-        v_free = s.v + dt_v * force / ctx.mass[:, None]
+        v_free = s.v + dt_v * force / mass[:, None]
         if model.wall == "kinematic":  # before prescribed velocities, which override it
-            v_free, f_wall = wall_projection(s.x, v_free, ctx.mass, dt, dt_v, ctx.wall_point, ctx.wall_normal)
+            v_free, f_wall = wall_projection(s.x, v_free, mass, dt, dt_v, static.wall_point, static.wall_normal)
         if model.prescribed_motion:
-            v_new = jnp.where(ctx.bc_mask, prescribed_velocity(ctx, s.time + 0.5 * dt), v_free)
-            reaction = ctx.mass[:, None] * (v_new - v_free) / dt_v
+            v_new = jnp.where(static.bc_mask, prescribed_velocity(static, params, s.time + 0.5 * dt), v_free)
+            reaction = mass[:, None] * (v_new - v_free) / dt_v
         else:
             v_new = v_free
             reaction = jnp.zeros_like(v_free)
-        applied = reaction + ctx.f_ext if model.external_force else reaction
+        applied = reaction + static.f_ext if model.external_force else reaction
         if model.wall:
             applied = applied + f_wall
         if model.tool:
             applied = applied + contact.force
-        new, _ = advance(model, ctx, s, v_new, applied, dt, dt_v)
+        new, _ = advance(model, static, params, s, v_new, applied, dt, dt_v)
         if model.tool:  # a particle beyond the mesh tool's margin, or past the last slot, got no force: flagged
             code = jnp.where(contact.overflow, CONTACT_UNRESOLVED, 0)
             if model.contact_capacity:
@@ -402,19 +430,19 @@ def make_step(model: Model):
             v_new = new.v
         record = {
             "time_s": new.time,
-            "kinetic_energy_J": (0.5 * jnp.sum(ctx.mass * jnp.sum(v_new * v_new, axis=-1))).astype(jnp.float64),
+            "kinetic_energy_J": (0.5 * jnp.sum(mass * jnp.sum(v_new * v_new, axis=-1))).astype(jnp.float64),
             # at t^{n+1/2}, like the kinetic energy and the work up to step n (a record at t^{n+1}
             # would be half a step's work ahead: an O(dt) error of the balance under steady loading)
             "internal_energy_J": 0.5 * (s.e_int + new.e_int),
             "stabilization_energy_J": 0.5 * (s.e_stab + new.e_stab),
             "external_work_J": new.w_ext,
             # what the energy check balances: the energy central difference conserves, at t^n
-            "energy_balance_J": leapfrog_balance(ctx, s, v_new, applied, dt_v),
+            "energy_balance_J": leapfrog_balance(mass, s, v_new, applied, dt_v),
         }
         if model.wall:
-            record["wall_force_N"] = jnp.sum(f_wall @ ctx.wall_normal).astype(jnp.float64)
+            record["wall_force_N"] = jnp.sum(f_wall @ static.wall_normal).astype(jnp.float64)
         if model.tool:
-            record["tool_travel_m"] = jnp.dot(ctx.tool_motion.origin - pose.origin, pose.axis).astype(jnp.float64)
+            record["tool_travel_m"] = jnp.dot(motion.origin - pose.origin, pose.axis).astype(jnp.float64)
             record["thrust_N"] = contact.thrust.astype(jnp.float64)
             record["torque_Nm"] = contact.torque.astype(jnp.float64)
             record["tool_power_W"] = contact.tool_power.astype(jnp.float64)
@@ -427,24 +455,24 @@ def make_step(model: Model):
         if model.kernel is not None and model.kernel.idam:
             n_broken = jnp.sum(new.kernel.n_broken)
             record["broken_bonds"] = n_broken.astype(jnp.float64)
-            record["broken_fraction"] = (n_broken / jnp.maximum(jnp.sum(ctx.kernel_params.bonds0), 1)).astype(jnp.float64)
-        for (name, quantity, comp, reduce), members in zip(model.probes, ctx.probe_sets):
-            record[name] = _probe(quantity, comp, reduce, members, new, reaction, ctx.x_initial)
+            record["broken_fraction"] = (n_broken / jnp.maximum(jnp.sum(static.kernel_geometry.bonds0), 1)).astype(jnp.float64)
+        for (name, quantity, comp, reduce), members in zip(model.probes, static.probe_sets):
+            record[name] = _probe(quantity, comp, reduce, members, new, reaction, static.x_initial)
         return new, record
 
     return step
 
 
-def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=None, dt_v=None):
+def advance(model: Model, static: Static, params: RunParams, s: State, v_new, applied_force, dt=None, dt_v=None):
     """Move with the half-step velocity v_new [N, 3] and update stress, stabilization, energies.
 
     applied_force: [N, 3] external + reaction forces at step n (N), for the external work;
-    dt: this step dt^{n+1/2} (s, default ctx.dt); dt_v: the velocity interval of step n
+    dt: this step dt^{n+1/2} (s, default static.dt); dt_v: the velocity interval of step n
     (s, default dt). Returns (new State, external work increment of this step in J).
     """
-    dt = ctx.dt if dt is None else dt
+    dt = static.dt if dt is None else dt
     dt_v = dt if dt_v is None else dt_v
-    ops = operators(ctx, s)
+    ops = operators(static, s)
     du = dt * v_new
     # kinematics through the smoothed gradient, one shared P pass
     p = ops.P.apply(du)
@@ -464,11 +492,11 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
         q_c = jnp.einsum("nab,nb->na", rotation_matrix(d_omega), kernel.q_carried)
         q_trial = q_c + (s.q - kernel.q_carried) + kernel.kappa[:, None] * r_inc
     else:
-        kappa = ctx.kappa if kernel is None else ops.kappa_geo * ctx.material.shear_modulus
+        kappa = ops.kappa_geo * params.material.shear_modulus
         q_trial = s.q + kappa[:, None] * r_inc  # the elastic predictor; "tangent" scales it below
     tau_sq = stabilization_shear_sq(ops, q_trial) if shared else None
     sigma_new, history, stab_factor = material_update(
-        model, ctx.material, s.sigma, s.history, d_eps, d_omega, dt, ctx.rate_scale, tau_sq
+        model, params.material, s.sigma, s.history, d_eps, d_omega, dt, static.rate_scale, tau_sq
     )
     if "strain" in s.history:  # objectively integrated total strain (bond failure IDAM 3)
         history = {**history, "strain": hughes_winget(s.history["strain"], d_omega) + d_eps}
@@ -508,9 +536,9 @@ def advance(model: Model, ctx: StepContext, s: State, v_new, applied_force, dt=N
     return new, dw_ext
 
 
-def operators(ctx: StepContext, s: State):
-    """The SPG operators in use: the state's current kernel, else the context's fixed one."""
-    return ctx.ops if s.kernel is None else s.kernel.ops
+def operators(static: Static, s: State):
+    """The SPG operators in use: the state's current kernel, else the set-up's fixed one."""
+    return static.ops if s.kernel is None else s.kernel.ops
 
 
 # Lanczos steps (warm-started) on the rebuilt kernel after new bond failures, and the margin on
@@ -530,7 +558,7 @@ KERNEL_LANCZOS_STEPS, KERNEL_OMEGA_MARGIN = 10, 1.1
 KERNEL_STEP_GROWTH = 1.05
 
 
-def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
+def update_kernel(model: Model, static: Static, params: RunParams, s: State) -> State:
     """Kernel update / bond check at the end of an interval (``kernel_update.update``).
 
     After every rebuild of a rebased kernel, and after new bond failures, the critical step is
@@ -541,8 +569,10 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
     min(1, safety 2 / omega / dt) of the base step, but at most ``KERNEL_STEP_GROWTH`` times the
     previous factor: a fall of the step is followed at once, a rise slowly.
     """
-    ks, x_ref, F, overflow = kernel_update(model.kernel, ctx.kernel_params, s.kernel, s.x, s.x_ref, s.F, s.history)
-    mu, lam = ctx.material.shear_modulus, ctx.material.lame_lambda
+    ks, x_ref, F, overflow = kernel_update(model.kernel, static.kernel_geometry, params.failure, s.kernel, s.x, s.x_ref,
+                                           s.F, s.history)
+    mu, lam = params.material.shear_modulus, params.material.lame_lambda
+    mass = masses(static, params)
     q = jnp.where(ks.ops.weight[:, None] > 0, s.q, 0.0)  # no stabilization at inactive particles
     if model.kernel.rebases:
         # the force is carried into the next interval with its stored energy |q|^2 / (2 kappa)
@@ -556,17 +586,17 @@ def update_kernel(model: Model, ctx: StepContext, s: State) -> State:
             # start: the previous mode plus a random vector weighted by the Gerschgorin row
             # bounds, which points at the particles that just stiffened
             kappa = ks.ops.kappa_geo * mu
-            rows = jnp.where(ctx.bc_mask, 0.0, gerschgorin_rows(ks.ops, lam, mu, kappa) / ctx.mass[:, None])
+            rows = jnp.where(static.bc_mask, 0.0, gerschgorin_rows(ks.ops, lam, mu, kappa) / mass[:, None])
             stiff = jnp.max(rows) > 0  # else nothing is bonded any more: any step is stable
             local = ks.mode * jnp.sqrt(rows / jnp.where(stiff, jnp.max(rows), 1.0))
             y0 = ks.mode / _norm(ks.mode) + local / _norm(local)
-            w2, mode = lanczos_max(ks.ops, ctx.mass, lam, mu, kappa, ctx.bc_mask, jnp.where(stiff, y0, ks.mode),
+            w2, mode = lanczos_max(ks.ops, mass, lam, mu, kappa, static.bc_mask, jnp.where(stiff, y0, ks.mode),
                                    KERNEL_LANCZOS_STEPS)
             good = stiff & (w2 > 0) & jnp.isfinite(w2)
-            dt_max = ctx.kernel_params.safety * 2.0 * jax.lax.rsqrt(KERNEL_OMEGA_MARGIN * jnp.where(good, w2, 1.0))
+            dt_max = static.safety * 2.0 * jax.lax.rsqrt(KERNEL_OMEGA_MARGIN * jnp.where(good, w2, 1.0))
             # a failed estimate (NaN/inf from an inverted particle) keeps the previous factor:
             # only a kernel with no bonds left (not stiff) may go back to the full step
-            capped = jnp.minimum(1.0, jnp.minimum(dt_max / ctx.dt, KERNEL_STEP_GROWTH * ks.step_factor))
+            capped = jnp.minimum(1.0, jnp.minimum(dt_max / static.dt, KERNEL_STEP_GROWTH * ks.step_factor))
             factor = jnp.where(good, capped, jnp.where(stiff, ks.step_factor, 1.0))
             return dataclasses.replace(ks, mode=jnp.where(good, mode, ks.mode), step_factor=factor)
 
@@ -618,22 +648,26 @@ def _probe(quantity, comp, reduce, members, s: State, reaction, x_initial):
 
 
 @partial(jax.jit, static_argnames=("model", "n_steps"))
-def run_chunk(model: Model, ctx: StepContext, state: State, n_steps: int):
+def run_chunk(model: Model, static: Static, params: RunParams, state: State, n_steps: int):
     """Advance ``n_steps`` steps with ``lax.scan``; returns (state, records {name: [n_steps]}).
+
+    The one chunk function: ``runner.run`` and ``run_batch``, ``study`` and the calibration
+    forward all drive it. model: static settings (hashable); static: the set-up's arrays;
+    params: the run's parameters (differentiable); state: the state at the chunk's start.
 
     With kernel updates (``model.kernel.active``) the scan runs intervals of SMSTEP steps, each
     followed by ``update_kernel``; n_steps must then be a multiple of SMSTEP.
     """
     step = make_step(model)
     if model.kernel is None or not model.kernel.active:
-        return jax.lax.scan(lambda s, _: step(ctx, s), state, None, length=n_steps)
+        return jax.lax.scan(lambda s, _: step(static, params, s), state, None, length=n_steps)
     m = model.kernel.smstep
     if n_steps % m:
         raise ValueError(f"n_steps = {n_steps} must be a multiple of SMSTEP = {m}")
 
     def interval(s, _):
-        s, rec = jax.lax.scan(lambda c, _: step(ctx, c), s, None, length=m)
-        return update_kernel(model, ctx, s), rec
+        s, rec = jax.lax.scan(lambda c, _: step(static, params, c), s, None, length=m)
+        return update_kernel(model, static, params, s), rec
 
     state, rec = jax.lax.scan(interval, state, None, length=n_steps // m)
     return state, jax.tree_util.tree_map(lambda r: r.reshape((n_steps,) + r.shape[2:]), rec)
@@ -641,6 +675,6 @@ def run_chunk(model: Model, ctx: StepContext, state: State, n_steps: int):
 
 
 __all__ = [
-    "Model", "StepContext", "State", "advance", "init_state", "make_step", "run_chunk", "internal_force",
+    "Model", "Static", "State", "masses", "tool_motion", "advance", "init_state", "make_step", "run_chunk", "internal_force",
     "material_update", "prescribed_velocity", "voigt_stress",
 ]

@@ -86,7 +86,7 @@ class KernelConfig:
     smstep: steps between updates (and bond checks); ispline: kernel function; shape: search
     support shape; idam: 0 = no bond failure, 1 or 3 (``FAILURE_QUANTITIES``);
     capacity K, transpose_capacity KT, broken_capacity B: array widths; cell_capacity and
-    grid_dims: the search grid (origin and cell size are runtime values in ``KernelParams``);
+    grid_dims: the search grid (origin and cell size are runtime values in ``KernelGeometry``);
     graded: graded failure (``spg.failure_band`` > 0), bonds fade with weights.
     """
 
@@ -116,21 +116,12 @@ class KernelConfig:
         return self.rebases or self.idam != 0
 
 
-@partial(
-    jax.tree_util.register_dataclass,
-    data_fields=["fs", "fs_band", "stretch", "grid_origin", "cell_size", "support0", "spacing0", "volume0",
-                 "m_interior", "bonds0", "safety"],
-    meta_fields=[],
-)
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class KernelParams:
-    """Runtime constants of the updates. fs: failure value (unit of the quantity, - for strains);
-    fs_band: relative width of the graded-failure band (-, used when ``KernelConfig.graded``);
-    stretch: critical relative stretch (-, >= 1); grid_origin [3] (m), cell_size (m);
-    support0 [N, 3] initial half-widths (m); spacing0 [N, 3] (m); volume0 [N] (m^3);
-    m_interior [3] (-, see ``smoothing.interior_second_moment``); bonds0 [N] initial number of
-    bonds per particle (the self slot excluded), for the damage fraction; safety: the time-step
-    safety factor (-)."""
+class FailureParams:
+    """Bond-failure parameters (pytree, scene section ``spg``): fs: failure value (unit of the
+    quantity, - for strains); fs_band: relative width of the graded-failure band (-, used when
+    ``KernelConfig.graded``); stretch: critical relative stretch (-, >= 1)."""
 
     fs: jax.Array = parameter(1.0e11, "-", "critical value of the IDAM quantity for bond failure (pair mean); >= 1e10 = "
                               "no failure (LS-DYNA default 1e11)", non_negative, key="FS")
@@ -141,6 +132,16 @@ class KernelParams:
                                    in_range(0.0, 2.0, hi_open=True), key="failure_band")
     stretch: jax.Array = parameter(1.0, "-", "critical relative stretch |x_K - x_J| / rest length of a bond, >= 1 "
                                    "(bonds fail only in tension)", in_range(1.0), key="STRETCH")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class KernelGeometry:
+    """What the set-up fixes for the updates (pytree): grid_origin [3] (m), cell_size (m) of the
+    search grid; support0 [N, 3] initial half-widths (m); spacing0 [N, 3] (m); volume0 [N] (m^3);
+    m_interior [3] (-, see ``smoothing.interior_second_moment``); bonds0 [N] initial number of
+    bonds per particle (the self slot excluded), for the damage fraction."""
+
     grid_origin: jax.Array
     cell_size: jax.Array
     support0: jax.Array
@@ -148,7 +149,6 @@ class KernelParams:
     volume0: jax.Array
     m_interior: jax.Array
     bonds0: jax.Array
-    safety: jax.Array
 
 
 @partial(
@@ -185,24 +185,24 @@ class KernelState:
     q_carried: jax.Array
 
 
-def supports(cfg: KernelConfig, kp: KernelParams, volume):
+def supports(cfg: KernelConfig, geometry: KernelGeometry, volume):
     """Support half-widths [N, 3] (m) and spacings [N, 3] (m) for nodal volumes [N] (m^3)."""
     if cfg.scheme == EULERIAN:
-        s = (volume / kp.volume0) ** (1.0 / 3.0)
-        return kp.support0 * s[:, None], kp.spacing0 * s[:, None]
-    return kp.support0, kp.spacing0
+        s = (volume / geometry.volume0) ** (1.0 / 3.0)
+        return geometry.support0 * s[:, None], geometry.spacing0 * s[:, None]
+    return geometry.support0, geometry.spacing0
 
 
-def rebuilt_operators(cfg, kp, X, volume, idx, alive, bond, slot, slot_mask, n_broken):
+def rebuilt_operators(cfg, geometry, X, volume, idx, alive, bond, slot, slot_mask, n_broken):
     """SPG operators of a kernel rebuilt at reference positions X [N, 3] (m) with nodal volumes
     [N] (m^3), lists idx / alive / bond [N, K], transpose slot / slot_mask [N, KT] and the broken
     counts [N] (a particle that lost bonds is guarded as lopsided)."""
-    a, spacing = supports(cfg, kp, volume)
+    a, spacing = supports(cfg, geometry, volume)
     lost = n_broken > 0
     if cfg.graded:  # a particle with a fading bond is as lopsided as one that lost it
         lost = lost | jnp.any(alive & (bond < 1), axis=1)
     return build_operators(X[:, None, :] - X[idx], a, volume, spacing, idx, alive, slot, slot_mask,
-                           ispline=cfg.ispline, m_interior=kp.m_interior, guard=lost if cfg.idam else None,
+                           ispline=cfg.ispline, m_interior=geometry.m_interior, guard=lost if cfg.idam else None,
                            bond=bond if cfg.graded else None)
 
 
@@ -242,17 +242,17 @@ def failure_quantity(idam: int, history: dict):
     raise ValueError(f"IDAM = {idam} is not supported; allowed: {sorted(FAILURE_QUANTITIES)}")
 
 
-def fading_weight(kp: KernelParams, pair_q):
+def fading_weight(failure: FailureParams, pair_q):
     """Graded failure: the weight 1 - s(t) [...] a stretched bond may keep at pair mean pair_q
-    (s the C1 smoothstep over the band FS (1 -/+ b/2), b = ``kp.fs_band``; FS = 0 breaks every
-    stretched bond)."""
-    width = kp.fs * kp.fs_band
+    (s the C1 smoothstep over the band FS (1 -/+ b/2), b = ``failure.fs_band``; FS = 0 breaks
+    every stretched bond)."""
+    width = failure.fs * failure.fs_band
     ok = width > 0
-    t = jnp.clip((pair_q - (kp.fs - 0.5 * width)) / jnp.where(ok, width, 1.0), 0.0, 1.0)
+    t = jnp.clip((pair_q - (failure.fs - 0.5 * width)) / jnp.where(ok, width, 1.0), 0.0, 1.0)
     return jnp.where(ok, 1.0 - t * t * (3.0 - 2.0 * t), 0.0)
 
 
-def break_bonds(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, quantity):
+def break_bonds(cfg: KernelConfig, failure: FailureParams, ks: KernelState, x, quantity):
     """Apply the failure rule to every alive bond at positions x [N, 3] (m); latch the result
     (sharp rule, or the weights of graded failure). Returns (KernelState, status bits:
     ``status.BROKEN_OVERFLOW`` when a particle lost more bonds than the list holds)."""
@@ -265,13 +265,13 @@ def break_bonds(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, quantit
     # stretch^2 > STRETCH^2 rest^2 beyond round-off (no division; strict, so with STRETCH = 1 a
     # pair that only moved rigidly, whose length changes by round-off alone, stays bonded)
     tol = 1.0 + 16.0 * jnp.finfo(dist2.dtype).eps
-    stretched = dist2 > (kp.stretch * kp.stretch * tol) * rest2
+    stretched = dist2 > (failure.stretch * failure.stretch * tol) * rest2
     candidate = ks.alive & ~self_slot & stretched
     if cfg.graded:
-        bond = jnp.where(candidate, jnp.minimum(ks.bond, fading_weight(kp, pair_q)), ks.bond)
+        bond = jnp.where(candidate, jnp.minimum(ks.bond, fading_weight(failure, pair_q)), ks.bond)
         newly = candidate & (bond <= 0)
     else:
-        newly = candidate & (pair_q >= kp.fs)
+        newly = candidate & (pair_q >= failure.fs)
         bond = ks.bond
     bond = jnp.where(newly, 0.0, bond)
     new_ids = jnp.where(newly, ks.idx, n).astype(jnp.int32)
@@ -284,9 +284,12 @@ def break_bonds(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, quantit
     ), overflow.astype(jnp.int32)
 
 
-def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, history):
+def update(cfg: KernelConfig, geometry: KernelGeometry, failure: FailureParams | None, ks: KernelState, x, x_ref, F,
+           history):
     """One kernel update at the end of an interval: bond check, then rebase and rebuild.
 
+    geometry: the set-up's search grid and supports; failure: the bond-failure parameters (used
+    when ``cfg.idam``).
     x: [N, 3] current positions (m); x_ref: [N, 3] kernel reference X^ (m); F: [N, 3, 3]
     deformation gradient relative to X^; history: material history (failure quantity).
     Returns (KernelState, new X^ [N, 3], new F [N, 3, 3], status bits of the capacities that
@@ -297,11 +300,11 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
     flags = jnp.zeros((), jnp.int32)
     if cfg.idam:
         quantity = failure_quantity(cfg.idam, history)
-        ks, flags = break_bonds(cfg, kp, ks, x, quantity if cfg.graded else jax.lax.stop_gradient(quantity))
+        ks, flags = break_bonds(cfg, failure, ks, x, quantity if cfg.graded else jax.lax.stop_gradient(quantity))
     ops = ks.ops
     if not cfg.rebases:  # total Lagrangian with failure: same X^ and lists, new mask, F = G x
         def rebuild(_):
-            new_ops = rebuilt_operators(cfg, kp, x_ref, ops.volume, ks.idx, ks.alive, ks.bond, ops.T.slot, ops.T.mask,
+            new_ops = rebuilt_operators(cfg, geometry, x_ref, ops.volume, ks.idx, ks.alive, ks.bond, ops.T.slot, ops.T.mask,
                                  ks.n_broken)
             # an inactive particle has a zero D row: keep F = I there (no force, finite F^-1)
             F_new = jnp.where(new_ops.weight[:, None, None] > 0, smoothed_gradient(new_ops, x), jnp.eye(3, dtype=F.dtype))
@@ -317,9 +320,9 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
     volume = ops.volume * jnp.where(J > 0, J, 1.0)
     X = x
     if cfg.researches:
-        a, _ = supports(cfg, kp, volume)
+        a, _ = supports(cfg, geometry, volume)
         nl = cell_list_search(jax.lax.stop_gradient(X), jax.lax.stop_gradient(X), jax.lax.stop_gradient(a),
-                     kp.grid_origin, kp.cell_size, dims=cfg.grid_dims, capacity=cfg.capacity,
+                     geometry.grid_origin, geometry.cell_size, dims=cfg.grid_dims, capacity=cfg.capacity,
                      cell_capacity=cfg.cell_capacity, shape=cfg.shape)
         n = nl.idx.shape[0]
         alive = nl.mask & ~_is_broken(ks.broken, nl.idx)
@@ -337,10 +340,10 @@ def update(cfg: KernelConfig, kp: KernelParams, ks: KernelState, x, x_ref, F, hi
         long_row = jnp.any(nl.count > cfg.capacity)
         flags = (flags | jnp.where(long_row, NEIGHBOR_OVERFLOW, 0) | jnp.where(nl.overflow & ~long_row, SEARCH_OVERFLOW, 0)
                  | jnp.where(tr.overflow, TRANSPOSE_OVERFLOW, 0))
-        new_ops = rebuilt_operators(cfg, kp, X, volume, nl.idx, alive, bond, tr.slot, tr.mask, ks.n_broken)
+        new_ops = rebuilt_operators(cfg, geometry, X, volume, nl.idx, alive, bond, tr.slot, tr.mask, ks.n_broken)
         ks = dataclasses.replace(ks, ops=new_ops, idx=nl.idx, valid=nl.mask, alive=alive, bond=bond, rest=rest)
     else:  # pseudo-Lagrangian: the initial neighbour set, functions at the current positions
-        new_ops = rebuilt_operators(cfg, kp, X, volume, ks.idx, ks.alive, ks.bond, ops.T.slot, ops.T.mask, ks.n_broken)
+        new_ops = rebuilt_operators(cfg, geometry, X, volume, ks.idx, ks.alive, ks.bond, ops.T.slot, ops.T.mask, ks.n_broken)
         ks = dataclasses.replace(ks, ops=new_ops)
     return ks, X, jnp.broadcast_to(jnp.eye(3, dtype=F.dtype), F.shape), flags.astype(jnp.int32)
 
@@ -360,12 +363,12 @@ def _safe_norm(d):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
 
 
-def damage(kp: KernelParams, ks: KernelState):
+def damage(geometry: KernelGeometry, ks: KernelState):
     """Per-particle damage [N]: broken bonds, plus 1 - w of the fading ones (graded failure), over
     the initial bonds: 0..1 with a total-Lagrangian kernel; a rebuilt (Eulerian) kernel brings
     new neighbours whose bonds can break too, so there it can exceed 1 (1.3 seen in drilling)."""
     fading = jnp.sum(jnp.where(ks.alive, 1.0 - ks.bond, 0.0), axis=1)
-    return (ks.n_broken + fading) / jnp.maximum(kp.bonds0, 1)
+    return (ks.n_broken + fading) / jnp.maximum(geometry.bonds0, 1)
 
 
 def pad_kernel(ks: KernelState, old: KernelConfig, new: KernelConfig) -> KernelState:

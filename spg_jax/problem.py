@@ -1,6 +1,6 @@
 """From a scene to a ``Problem``: particles, the initial kernel, masses, the time step, boundary
-conditions and probes (host side, validated), and the pure builders of a run's context and
-initial state from the problem and its parameters (``make_context``, ``initial_state``).
+conditions and probes (host side, validated), and the builders of a run's static arrays, its
+parameters and its initial state (``make_static``, ``run_params``, ``initial_state``).
 """
 from __future__ import annotations
 
@@ -14,9 +14,10 @@ import numpy as np
 
 from . import particles as particles_mod
 from .contact import ContactParams, FrictionDrill, ToolMotion, TriangleSurface, WallParams, swept_candidates
-from .integrate import Model, State, StepContext, init_state
-from .kernel_update import (DEFAULT_SMSTEP, NO_FAILURE_FS, TOTAL_LAGRANGIAN, KernelConfig, KernelParams,
-                            initial_kernel)
+from .integrate import Model, State, Static, init_state
+from .kernel_update import (DEFAULT_SMSTEP, NO_FAILURE_FS, TOTAL_LAGRANGIAN, FailureParams, KernelConfig,
+                            KernelGeometry, initial_kernel)
+from .parameters import MotionParams, RunParams
 from .fields import declared, declared_names
 from .materials.johnson_cook import JohnsonCookOptions
 from .materials.library import MATERIAL_CLASSES, make_params
@@ -264,10 +265,11 @@ def kernel_operators(X, spacing, volume, spg: dict, dtype):
 
 
 def _bc_arrays(scene, X, n):
-    """BC arrays of the model: velocities x time_scale, ramp/stop times / time_scale."""
+    """BC arrays of the model: mask, the entry each prescribed component follows (-1: held at
+    zero; a later entry overrides an earlier one), ramp/stop times / time_scale (model time)."""
     ts = scene["time"]["time_scale"]
     mask = np.zeros((n, 3), bool)
-    vel = np.zeros((n, 3))
+    entry = np.full((n, 3), -1, np.int32)
     ramp = np.zeros((n, 3))
     stop = np.full((n, 3), np.inf)
     members = {}
@@ -277,14 +279,14 @@ def _bc_arrays(scene, X, n):
         except ValueError as e:
             raise SceneError(f"bc.{i} ({bc['name']}).set: {e}") from None
         members[bc["name"]] = idx
-        comps = [(c, v) for c, v in enumerate(bc["velocity"]) if v != "free"]
-        comps += [(AXES[c], 0.0) for c in bc["fixed"]]
-        for c, v in comps:
+        comps = [(c, i) for c, v in enumerate(bc["velocity"]) if v != "free"]
+        comps += [(AXES[c], -1) for c in bc["fixed"]]
+        for c, e in comps:
             mask[idx, c] = True
-            vel[idx, c] = v * ts
+            entry[idx, c] = e
             ramp[idx, c] = bc["ramp"] / ts
             stop[idx, c] = bc["stop"] / ts
-    return dict(bc_mask=mask, bc_velocity=vel, bc_ramp_s=ramp, bc_stop_s=stop), members
+    return dict(bc_mask=mask, bc_entry=entry, bc_ramp_s=ramp, bc_stop_s=stop), members
 
 
 def _probe_arrays(scene, X, n):
@@ -593,27 +595,47 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     )
 
 
-def make_context(problem: Problem, params, dt=None) -> StepContext:
-    """StepContext for material parameters ``params`` (traced; mass follows their density)."""
+def make_static(problem: Problem, dt=None) -> Static:
+    """The run's static arrays (``integrate.Static``); dt: the base step (s, default the
+    problem's)."""
     d = problem.dtype
     a = problem.ctx_arrays
     wall = problem.scene["wall"]
     normal = np.asarray(wall["normal"], float) / np.linalg.norm(wall["normal"])
-    vol = jnp.asarray(problem.particles.volume, d)
-    mass = params.density * vol + jnp.asarray(problem.added_mass, d)
-    return StepContext(
-        ops=problem.ops, mass=mass, kappa=problem.ops.kappa_geo * params.shear_modulus, material=params,
+    tool = tool_fields(problem.scene, d)
+    motion = tool.get("tool_motion")
+    return Static(
+        ops=problem.ops, volume=jnp.asarray(problem.particles.volume, d), added_mass=jnp.asarray(problem.added_mass, d),
         dt=jnp.asarray(problem.dt if dt is None else dt, d),
-        bc_mask=jnp.asarray(a["bc_mask"]), bc_velocity=jnp.asarray(a["bc_velocity"], d),
+        bc_mask=jnp.asarray(a["bc_mask"]), bc_entry=jnp.asarray(a["bc_entry"]),
         bc_ramp_s=jnp.asarray(a["bc_ramp_s"], d), bc_stop_s=jnp.asarray(a["bc_stop_s"], d),
         f_ext=jnp.zeros((problem.n, 3), d), probe_sets=tuple(jnp.asarray(w) for w in a["probe_sets"]),
+        time_scale=jnp.asarray(time_scale(problem.scene), d),
         rate_scale=jnp.asarray(time_scale(problem.scene) if problem.scene["time"]["rate_physical"] else 1.0, d),
-        wall_point=jnp.asarray(wall["point"], d),
-        wall_normal=jnp.asarray(normal, d),
-        wall_params=WallParams(**{name: jnp.asarray(wall[key], d) for key, (name, _) in declared(WallParams).items()}),
-        end_time=jnp.asarray(problem.end_time, d),
-        x_initial=jnp.asarray(problem.particles.X, d), kernel_params=kernel_params(problem, params),
-        **tool_fields(problem.scene, d),
+        wall_point=jnp.asarray(wall["point"], d), wall_normal=jnp.asarray(normal, d),
+        end_time=jnp.asarray(problem.end_time, d), x_initial=jnp.asarray(problem.particles.X, d),
+        safety=jnp.asarray(problem.scene["time"]["safety"], d), kernel_geometry=kernel_geometry(problem),
+        tool_geometry=tool.get("tool_geometry"),
+        tool_origin=None if motion is None else motion.origin, tool_rotation=None if motion is None else motion.rotation,
+    )
+
+
+def run_params(problem: Problem, material=None) -> RunParams:
+    """The run's parameters as the scene declares them (``parameters.RunParams``, in the
+    problem's precision); material: a material pytree to use instead of the scene's."""
+    sc, d = problem.scene, problem.dtype
+    cast = lambda v: jnp.asarray(v, d)
+    group = lambda cls, section: cls(**{name: cast(section[key]) for key, (name, _) in declared(cls).items()})
+    free = lambda v: [0.0 if c == "free" else c for c in v]
+    motion = MotionParams(
+        initial_velocity=cast(sc["initial"]["velocity"]),
+        bc_velocity=jnp.asarray([free(bc["velocity"]) for bc in sc["bc"]], d).reshape(len(sc["bc"]), 3),
+        tool_rpm=cast(sc["tool"]["rpm"]), tool_feed=cast(sc["tool"]["feed"]),
+    )
+    return RunParams(
+        material=material_params(sc, d) if material is None else material, motion=motion,
+        wall=group(WallParams, sc["wall"]), contact=group(ContactParams, sc["tool"]) if sc["tool"]["enabled"] else None,
+        failure=group(FailureParams, sc["spg"]) if problem.model.kernel is not None else None,
     )
 
 
@@ -623,7 +645,7 @@ def time_scale(scene: dict) -> float:
 
 
 def tool_fields(scene: dict, dtype) -> dict:
-    """StepContext fields of the scene's tool (geometry, motion, contact parameters), or {}."""
+    """The scene's tool on the host, {"tool_geometry", "tool_motion" (model time)}, or {}."""
     t = scene["tool"]
     if not t["enabled"]:
         return {}
@@ -643,42 +665,31 @@ def tool_fields(scene: dict, dtype) -> dict:
     except ValueError as e:
         raise SceneError(f"tool: {e}") from None
     cast = lambda v: jnp.asarray(v, dtype)
-    params = ContactParams(alpha=cast(t["alpha"]), damping=cast(t["damping"]), fs=cast(t["FS"]), fd=cast(t["FD"]),
-                           dc=cast(t["DC"]), v_eps=cast(t["v_eps"]))
-    return {"tool_geometry": geom, "tool_motion": jax.tree_util.tree_map(cast, motion), "tool_params": params}
+    return {"tool_geometry": geom, "tool_motion": jax.tree_util.tree_map(cast, motion)}
 
 
-def kernel_params(problem: Problem, params):
-    """KernelParams of the problem for material parameters ``params`` (None without kernel
-    updates and failure)."""
+def kernel_geometry(problem: Problem) -> KernelGeometry | None:
+    """The set-up's ``KernelGeometry`` (None without kernel updates and failure)."""
     if problem.model.kernel is None:
         return None
-    d, kb, spg, ps = problem.dtype, problem.kernel_build, problem.scene["spg"], problem.particles
-
-    return KernelParams(
-        fs=jnp.asarray(spg["FS"], d), fs_band=jnp.asarray(spg["failure_band"], d),
-        stretch=jnp.asarray(spg["STRETCH"], d),
+    d, kb, ps = problem.dtype, problem.kernel_build, problem.particles
+    return KernelGeometry(
         grid_origin=jnp.asarray(kb.grid.origin, d), cell_size=jnp.asarray(kb.grid.cell_size, d),
         support0=jnp.asarray(kb.support, d), spacing0=jnp.asarray(ps.spacing, d),
         volume0=jnp.asarray(ps.volume, d), m_interior=jnp.asarray(kb.m_interior, d),
         bonds0=jnp.sum(kb.mask, axis=1, dtype=jnp.int32) - 1,
-        safety=jnp.asarray(problem.scene["time"]["safety"], d),
     )
 
 
-def initial_state(problem: Problem, params, v0) -> State:
-    """State at t = 0 with velocity v0 [N, 3] (m/s): stress-free, the initial kernel."""
+def initial_state(problem: Problem, params: RunParams, v0=None) -> State:
+    """State at t = 0, stress-free, with the initial kernel: every particle at the initial
+    velocity of ``params`` x time_scale (m/s, model time), or at v0 [N, 3] (m/s, model time; a
+    field the scene cannot express, e.g. a mode shape)."""
     X = jnp.asarray(problem.particles.X, problem.dtype)
+    if v0 is None:
+        v0 = jnp.broadcast_to(params.motion.initial_velocity * time_scale(problem.scene), (problem.n, 3))
     kernel = None
     if problem.model.kernel is not None:
         kb = problem.kernel_build
-        kernel = initial_kernel(problem.model.kernel, problem.ops, X, kb.idx, kb.mask, params.shear_modulus)
-    return init_state(problem.model, X, v0, params, problem.dtype, kernel=kernel)
-
-
-def initial_velocity(problem: Problem):
-    """[N, 3] initial velocity of the scene (m/s), prescribed components at their t=0 value."""
-    v0 = np.broadcast_to(np.asarray(problem.scene["initial"]["velocity"], float) * time_scale(problem.scene), (problem.n, 3)).copy()
-    return jnp.asarray(v0, problem.dtype)
-
-
+        kernel = initial_kernel(problem.model.kernel, problem.ops, X, kb.idx, kb.mask, params.material.shear_modulus)
+    return init_state(problem.model, X, v0, params.material, problem.dtype, kernel=kernel)

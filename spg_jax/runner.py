@@ -18,12 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import output, run_folder
-from .integrate import State, StepContext, end_reached, run_chunk, voigt_stress
+from .integrate import State, end_reached, masses, run_chunk, voigt_stress
 from .kernel_update import damage as kernel_damage, pad_kernel
 from .neighbors import GridSpec
 from .contact import swept_candidates
-from .problem import (Problem, contact_capacity, initial_state, initial_velocity, kernel_params, make_context,
-                      material_params, round_capacity, time_scale, tool_fields)
+from .parameters import RunParams
+from .problem import (Problem, contact_capacity, initial_state, kernel_geometry, make_static, round_capacity, run_params,
+                      time_scale, tool_fields)
 from .scene import scene_digest
 from .status import (BROKEN_OVERFLOW, CAPACITY, CONTACT_OVERFLOW, NEIGHBOR_OVERFLOW, NONFINITE, SEARCH_OVERFLOW,
                      TRANSPOSE_OVERFLOW, describe)
@@ -37,14 +38,17 @@ class SimulationError(RuntimeError):
 
 
 
-def simulate(problem: Problem, params, v0, n_steps: int | None = None, dt=None):
-    """Pure, differentiable run of ``n_steps`` steps (one scan): returns (final State, records).
+def simulate(problem: Problem, params: RunParams | None = None, v0=None, n_steps: int | None = None, dt=None):
+    """Pure, differentiable run of ``n_steps`` steps (one chunk): returns (final State, records).
 
-    params: material parameter pytree; v0: [N, 3] initial velocity (m/s).
+    params: the run's parameters (``parameters.RunParams``, differentiable; default the scene's,
+    ``problem.run_params``); v0: [N, 3] initial velocity field (m/s, model time; default the
+    uniform one of params); dt: the base step (s, default the problem's).
     """
-    ctx = make_context(problem, params, dt)
+    params = run_params(problem) if params is None else params
     state = initial_state(problem, params, v0)
-    return run_chunk(problem.model, ctx, state, problem.n_steps if n_steps is None else n_steps)
+    return run_chunk(problem.model, make_static(problem, dt), params, state,
+                     problem.n_steps if n_steps is None else n_steps)
 
 
 @dataclasses.dataclass
@@ -73,8 +77,7 @@ def frame_fields(problem: Problem, state: State) -> dict:
         "shepard_fallback": np.asarray((problem.ops if state.kernel is None else state.kernel.ops).degenerate, np.uint8),
     }
     if problem.model.kernel is not None and problem.model.kernel.idam:
-        kp = kernel_params(problem, material_params(problem.scene, problem.dtype))
-        fields["damage"] = np.asarray(kernel_damage(kp, state.kernel), float)
+        fields["damage"] = np.asarray(kernel_damage(kernel_geometry(problem), state.kernel), float)
     if "T" in state.history:
         fields["temperature_K"] = np.asarray(state.history["T"], float)
     return fields
@@ -130,10 +133,10 @@ class RunMonitor:
     steps after loading starts (t = 0, or the first contact of a run from rest).
     """
 
-    def __init__(self, problem: Problem, ctx: StepContext, state: State):
+    def __init__(self, problem: Problem, mass, state: State):
         v = np.asarray(state.v, float)
         self.problem = problem
-        self.e0 = 0.5 * float(np.sum(np.asarray(ctx.mass, float) * np.sum(v * v, axis=1)))
+        self.e0 = 0.5 * float(np.sum(np.asarray(mass, float) * np.sum(v * v, axis=1)))
         self.tol = problem.scene["output"]["energy_tolerance"]
         self.rows, self.checked_rows = [], []  # history rows and energy-check masks, per chunk
         self.checked, self.scale, self.loaded = 0, 0.0, 0
@@ -375,9 +378,9 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
         raise ValueError("mode = 'resume' needs the out_dir of the run to resume")
     out = run_folder.claim(out_dir, mode) if out_dir is not None else None
     resume = out is not None and mode == "resume"
-    params = material_params(problem.scene, problem.dtype)
-    state = initial_state(problem, params, initial_velocity(problem))
-    monitor = RunMonitor(problem, make_context(problem, params), state)
+    params = run_params(problem)
+    state = initial_state(problem, params)
+    monitor = RunMonitor(problem, masses(make_static(problem), params), state)
     ts = time_scale(problem.scene)
     frame_interval = problem.end_time / max(1, problem.scene["output"]["frames"])  # model time (s)
     next_frame, chunks_done, wall_before, frames = frame_interval, 0, 0.0, None
@@ -407,14 +410,15 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
             (out / "history.csv").unlink(missing_ok=True)
             if hist:
                 output.write_history_csv(out / "history.csv", hist)
-    chunks = {}  # the compiled chunk function and its context, per capacity set-up
+    chunks = {}  # the compiled chunk function and its static arrays, per capacity set-up
 
     def attempt(problem, before):
         if problem.model not in chunks:
-            c = make_context(problem, params)
-            chunks[problem.model] = (run_chunk.lower(problem.model, c, before, n_steps=problem.chunk_steps).compile(), c)
+            c = make_static(problem)
+            chunks[problem.model] = (run_chunk.lower(problem.model, c, params, before, n_steps=problem.chunk_steps).compile(),
+                                     c)
         compiled, c = chunks[problem.model]
-        return compiled(c, before)
+        return compiled(c, params, before)
 
     def checkpoint():
         arrays, meta = monitor.snapshot()
@@ -425,8 +429,9 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
         run_folder.save_checkpoint(out, {**arrays, **_state_arrays(state)}, meta)
 
     t0 = time.perf_counter()
-    ctx = make_context(problem, params)
-    chunks[problem.model] = (run_chunk.lower(problem.model, ctx, state, n_steps=problem.chunk_steps).compile(), ctx)
+    static = make_static(problem)
+    chunks[problem.model] = (run_chunk.lower(problem.model, static, params, state, n_steps=problem.chunk_steps).compile(),
+                             static)
     compile_s = time.perf_counter() - t0
     bar = output.Progress(problem.end_time * ts, disable=not progress, start_time_s=float(state.time) * ts)
     every = problem.scene["output"]["checkpoint_chunks"]
@@ -520,8 +525,8 @@ def batchable(problems) -> str | None:
 
 
 def run_batch(problems, out_dirs=None) -> list:
-    """Run problems that differ only in values (material, contact, failure parameters, BC and
-    tool values) as one ``vmap``-ed batch: one compile, every chunk advances all members. Each
+    """Run problems that differ only in values (their run parameters, ``parameters.RunParams``,
+    and the values of their static arrays) as one ``vmap``-ed batch: one compile, every chunk advances all members. Each
     member is checked as in ``run``; a member that fails is reported (its result is the
     SimulationError) while the others go on. Returns [RunResult | SimulationError].
 
@@ -540,16 +545,16 @@ def run_batch(problems, out_dirs=None) -> list:
         if d is not None:
             provenance[i] = run_folder.start_provenance(run_folder.claim(d), device_description(), None, resumed=False)
     p0 = problems[0]
-    params = [material_params(p.scene, p.dtype) for p in problems]
-    ctxs = [make_context(p, prm) for p, prm in zip(problems, params)]
-    states = [initial_state(p, prm, initial_velocity(p)) for p, prm in zip(problems, params)]
-    monitors = [RunMonitor(p, c, s) for p, c, s in zip(problems, ctxs, states)]
+    params = [run_params(p) for p in problems]
+    statics = [make_static(p) for p in problems]
+    states = [initial_state(p, prm) for p, prm in zip(problems, params)]
+    monitors = [RunMonitor(p, masses(c, prm), s) for p, c, prm, s in zip(problems, statics, params, states)]
     stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
-    ctx, state = stack(ctxs), stack(states)
+    static, param, state = stack(statics), stack(params), stack(states)
     t0 = time.perf_counter()
     model = batch_model(problems)
-    step = jax.jit(jax.vmap(lambda c, s: run_chunk(model, c, s, n_steps=p0.chunk_steps)))
-    compiled = step.lower(ctx, state).compile()
+    step = jax.jit(jax.vmap(lambda c, prm, s: run_chunk(model, c, prm, s, n_steps=p0.chunk_steps)))
+    compiled = step.lower(static, param, state).compile()
     compile_s = time.perf_counter() - t0
     t_run = time.perf_counter()
     failed = [None] * len(problems)
@@ -558,7 +563,7 @@ def run_batch(problems, out_dirs=None) -> list:
     member = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
     with StopRequest() as stop:
         for chunk in range(max(_max_chunks(p) for p in problems)):
-            state, rec = compiled(ctx, state)
+            state, rec = compiled(static, param, state)
             for i, p in enumerate(problems):
                 if failed[i] is not None or done[i]:
                     continue

@@ -18,28 +18,14 @@ from typing import Any
 
 from .contact.tool import ContactParams
 from .contact.wall import WallParams
-from .fields import Field, declared, in_range, one_of, positive, non_negative
-from .kernel_update import KernelParams
+from .fields import Field, declared, in_range, one_of, positive, non_negative, vector3
+from .kernel_update import FailureParams
 from .materials.johnson_cook import JohnsonCookParams
+from .parameters import MotionParams
 
 
 class SceneError(ValueError):
     """A scene that cannot be run: the message names the field, the value and what is allowed."""
-
-
-def _finite_number(c) -> bool:
-    return isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c)
-
-
-def _vec3(v):
-    if not (isinstance(v, list) and len(v) == 3 and all(_finite_number(c) for c in v)):
-        return "not a list of three finite numbers"
-    return None
-
-
-def _vec3_or_free(v):
-    ok = isinstance(v, list) and len(v) == 3 and all(_finite_number(c) or c == "free" for c in v)
-    return None if ok else 'not a list of three entries, each a finite number or "free"'
 
 
 _above_one = in_range(1.0, lo_open=True)
@@ -57,13 +43,13 @@ def _support_size(v):
 
 GEOMETRY = {
     "shape": Field("box", "-", "box | cylinder | mesh", str, one_of("box", "cylinder", "mesh")),
-    "lo": Field([0.0, 0.0, 0.0], "m", "box: lower corner", list, _vec3),
-    "hi": Field([0.01, 0.01, 0.01], "m", "box: upper corner", list, _vec3),
+    "lo": Field([0.0, 0.0, 0.0], "m", "box: lower corner", list, vector3),
+    "hi": Field([0.01, 0.01, 0.01], "m", "box: upper corner", list, vector3),
     "spacing": Field(1.0e-3, "m", "box/cylinder: nodal spacing of the hexahedral lattice", float, positive),
     "radius": Field(1.0e-3, "m", "cylinder: radius", float, positive),
     "length": Field(1.0e-2, "m", "cylinder: length along its axis", float, positive),
     "axis": Field("z", "-", "cylinder: axis direction", str, one_of("x", "y", "z")),
-    "base": Field([0.0, 0.0, 0.0], "m", "cylinder: centre of its first end face", list, _vec3),
+    "base": Field([0.0, 0.0, 0.0], "m", "cylinder: centre of its first end face", list, vector3),
     "axis_node": Field(False, "-", "cylinder: a line of particles on the axis (the O-grid's central block gets an even cell count), e.g. for a tool entering on the axis", bool),
     "curved_volume": Field(False, "-", "cylinder: give the rim particles the volume between the O-grid's inscribed polygon and the circle (particles.curved_rim_volumes), so they carry the cylinder's mass rho pi R^2 L; off: the polygon's, short by about (2 pi / n)^2 / 6 for n rim nodes (2.5 % at the Taylor bar's 1.07 mm, 0.34 % at 0.4 mm)", bool),
     "fine_radius": Field(0.0, "m", "cylinder: 0 = uniform section; else the section has the spacing inside this radius and rings whose in-plane spacing grows in proportion to r out to the radius (the axial spacing is kept)", float, non_negative),
@@ -89,9 +75,9 @@ SPG = {
     "SMSTEP": Field(0, "-", "steps between kernel updates and bond-failure checks; 0 = LS-DYNA default (15 for KERNEL 0, 5 for 1, 30 for 2)", int, in_range(0)),
     "total_lagrangian": Field(False, "-", "keep the initial kernel for the whole run (no kernel updates; bonds are still checked every SMSTEP steps)", bool),
     "IDAM": Field(1, "-", "bond-failure quantity: 1 effective plastic strain, 3 maximum shear strain (eps1 - eps3)/2", int, one_of(1, 3)),
-    "FS": declared(KernelParams)["FS"][1],
-    "failure_band": declared(KernelParams)["failure_band"][1],
-    "STRETCH": declared(KernelParams)["STRETCH"][1],
+    "FS": declared(FailureParams)["FS"][1],
+    "failure_band": declared(FailureParams)["failure_band"][1],
+    "STRETCH": declared(FailureParams)["STRETCH"][1],
     "plastic_stabilization": Field("tangent", "-", "the stabilization in Johnson-Cook plastic flow: tangent = stiffness scaled by the J2 tangent H / (3G + H) (soft: particles can slide past their neighbours in large plastic flow); shared_yield = elastic stiffness, its equivalent shear stress |q| / sqrt(V kappa_geo) shares the particle's yield surface and is returned with the stress (docs/benchmarks.md, Taylor bar)", str, one_of("tangent", "shared_yield")),
     "capacity_headroom": Field(1.5, "-", "neighbour-array capacity over the initial widest row when the kernel is rebuilt in the loop (overflow regrows it)", float, in_range(1.0)),
 }
@@ -108,13 +94,13 @@ TIME = {
 }
 
 INITIAL = {
-    "velocity": Field([0.0, 0.0, 0.0], "m/s", "initial velocity of every particle", list, _vec3),
+    "velocity": declared(MotionParams)["initial.velocity"][1],
 }
 
 BC = {
     "name": Field("bc", "-", "label used in messages and probes", str),
     "set": Field({}, "-", "particle set: {all=true} | {box=[[x0,y0,z0],[x1,y1,z1]]} | {plane={axis, value}} | {cylinder={axis, center, r_min, r_max}} | {indices=[...]}", dict),
-    "velocity": Field(["free", "free", "free"], "m/s", 'prescribed velocity per component, "free" = unconstrained', list, _vec3_or_free),
+    "velocity": declared(MotionParams)["bc.velocity"][1],
     "fixed": Field([], "-", 'components held at zero velocity, e.g. ["x", "z"]', list),
     "ramp": Field(0.0, "s", "linear ramp time of the prescribed velocity (0 = step)", float, non_negative),
     "stop": Field(math.inf, "s", "time after which the prescribed velocity is zero (prescribed displacement = velocity x stop)", float, in_range(0.0, lo_open=True, finite=False)),
@@ -130,8 +116,8 @@ PROBE = {
 
 WALL = {
     "enabled": Field(False, "-", "rigid planar wall, frictionless (method: penalty or kinematic)", bool),
-    "point": Field([0.0, 0.0, 0.0], "m", "a point on the wall", list, _vec3),
-    "normal": Field([0.0, 0.0, 1.0], "-", "wall normal, pointing into the half-space of the body (normalized on use)", list, _vec3),
+    "point": Field([0.0, 0.0, 0.0], "m", "a point on the wall", list, vector3),
+    "normal": Field([0.0, 0.0, 1.0], "-", "wall normal, pointing into the half-space of the body (normalized on use)", list, vector3),
     "method": Field("penalty", "-", "penalty (spring k = alpha m / dt^2 with damping) | kinematic (velocity constraint, like LS-DYNA *RIGIDWALL_PLANAR: a particle is stopped on the wall, no penetration; alpha and damping unused)", str, one_of("penalty", "kinematic")),
     **{k: f for k, (_, f) in declared(WallParams).items()},
 }
@@ -149,10 +135,10 @@ TOOL = {
     "cylinder_length": Field(6.0e-3, "m", "drill: axial length of the cylindrical region (assumption)", float, positive),
     "shoulder_diameter": Field(10.0e-3, "m", "drill: diameter of the shoulder collar (assumption)", float, positive),
     "shoulder_length": Field(4.0e-3, "m", "drill: axial height of the collar (assumption)", float, positive),
-    "origin": Field([0.0, 0.0, 0.0], "m", "tool tip (tool-frame origin) at t = 0", list, _vec3),
-    "axis": Field([0.0, 0.0, 1.0], "-", "spindle axis from the tip into the tool body; the feed moves the tool along -axis", list, _vec3),
-    "rpm": Field(3000.0, "1/min", "spindle speed, right-handed about the axis", float),
-    "feed": Field(100.0e-3 / 60.0, "m/s", "plunge speed along -axis (100 mm/min = 1.667e-3 m/s)", float),
+    "origin": Field([0.0, 0.0, 0.0], "m", "tool tip (tool-frame origin) at t = 0", list, vector3),
+    "axis": Field([0.0, 0.0, 1.0], "-", "spindle axis from the tip into the tool body; the feed moves the tool along -axis", list, vector3),
+    "rpm": declared(MotionParams)["tool.rpm"][1],
+    "feed": declared(MotionParams)["tool.feed"][1],
     "alpha": declared(ContactParams)["alpha"][1],
     "damping": declared(ContactParams)["damping"][1],
     "FS": declared(ContactParams)["FS"][1],

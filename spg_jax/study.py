@@ -1,8 +1,9 @@
 """Parameter studies: ``spg-jax study SCENE --vary FIELD=V1,V2,... [--vary ...]``.
 
 Every combination of the varied scene fields is set up; combinations that differ only in
-values (material, contact or failure parameters: same particles, capacities and static settings)
-run as one ``vmap``-ed batch (``runner.run_batch``: one compile, all members advance together,
+values (run parameters, ``parameters.RunParams``: material, velocities and the tool's rpm and
+feed, wall, contact or failure parameters; or values of the set-up's arrays: same particles,
+capacities and static settings) run as one ``vmap``-ed batch (``runner.run_batch``: one compile, all members advance together,
 which amortizes the per-step overhead that dominates small scenes on a CPU), the others one after
 the other (``runner.run``). A run that stops (``SimulationError``) is recorded with its message
 and the study goes on. Outputs in the study folder:

@@ -288,7 +288,7 @@ def dummy_job(folder, parameters):
 
 
 def test_unfittable_fields_are_refused_with_the_fittable_list(folder):
-    for name in ("geometry.spacing", "spg.DX", "spg.SMSTEP", "time.end_time", "tool.rpm"):
+    for name in ("geometry.spacing", "spg.DX", "spg.SMSTEP", "time.end_time", "tool.cylinder_diameter"):
         job = load_job(dummy_job(folder, [{"name": name, "start": 1.5, "lower": 1.2, "upper": 2.0}]), folder=folder)
         with pytest.raises(JobError) as e:
             make_forward(job)
@@ -300,7 +300,8 @@ def test_unfittable_fields_are_refused_with_the_fittable_list(folder):
     with pytest.raises(JobError, match="'material.heating' cannot be fitted.*a switch"):
         make_forward(job)
     sc = load_scene(str(folder / "plate.toml"))
-    assert {"material.A", "material.E", "tool.COF", "tool.FS", "tool.FD", "tool.DC"} <= set(fittable_fields(sc))
+    assert {"material.A", "material.E", "tool.COF", "tool.FS", "tool.FD", "tool.DC", "tool.rpm", "tool.feed"} <= set(
+        fittable_fields(sc))
     assert "geometry.spacing" not in fittable_fields(sc)
 
 
@@ -308,10 +309,10 @@ def test_tool_cof_alias_is_accepted_and_sets_both_coefficients(folder, plate, pl
     job = load_job(plate_job(folder), folder=folder)
     assert [p.name for p in job.parameters] == ["material.A", "tool.COF"] and job.parameters[1].unit == "-"
     fwd, _ = plate
-    ctx, _ = fwd.contexts(theta({"material.A": 3.0e8, "tool.COF": 0.31}))
-    assert float(ctx.tool_params.fs) == float(ctx.tool_params.fd) == 0.31
-    assert float(ctx.material.A) == 3.0e8
-    assert float(ctx.material.shear_modulus) == pytest.approx(193e9 / (2 * 1.29))  # derived from E, nu
+    params = fwd.params(theta({"material.A": 3.0e8, "tool.COF": 0.31}))
+    assert float(params.contact.fs) == float(params.contact.fd) == 0.31
+    assert float(params.material.A) == 3.0e8
+    assert float(params.material.shear_modulus) == pytest.approx(193e9 / (2 * 1.29))  # derived from E, nu
 
 
 def test_parameter_units_and_bounds_are_checked_against_the_scene_declaration(folder):

@@ -62,6 +62,18 @@ def test_scenes_fields_prints_every_field_with_its_unit(capsys):
     assert "1.6" in rows["DX"] and "[-]" in rows["DX"]
 
 
+def test_scenes_parameters_lists_what_a_study_can_vary_and_a_job_fit(capsys):
+    """One row per scalar run parameter, with the scene's value (an override shows) and its
+    declared unit; the fittable column follows the calibration forward's rules."""
+    assert main(["scenes", "drilling", "--preset", "quick", "--set", "tool.rpm=2000", "--parameters"]) == 0
+    rows = {line.split()[0]: line.split() for line in capsys.readouterr().out.splitlines()[1:]}
+    assert rows["tool.rpm"][1:4] == ["2000", "1/min", "yes"]
+    assert rows["material.A"][1:4] == ["2.05e+08", "Pa", "yes"]
+    assert rows["initial.velocity.z"][1:3] == ["0", "m/s"]
+    assert rows["wall.alpha"][3] != "yes"  # the drilling scene has no wall
+    assert main(["scenes", "--parameters"]) == 2
+
+
 def test_entry_point_in_a_subprocess_lists_bar_wave():
     exe = Path(sys.executable).with_name("spg-jax")
     cmd = [str(exe), "scenes"] if exe.is_file() else [sys.executable, "-m", "spg_jax.cli", "scenes"]

@@ -28,7 +28,8 @@ import pytest
 
 from spg_jax.integrate import advance, init_state, run_chunk
 from spg_jax.scene import SceneError, load_scene
-from spg_jax.problem import (check_tool_speed, initial_state, make_context, material_params, setup,
+from spg_jax.integrate import masses
+from spg_jax.problem import (check_tool_speed, initial_state, make_static, material_params, run_params, setup,
                              tool_sweep_per_step)
 from spg_jax.runner import RunMonitor, RunResult, SimulationError, run
 from spg_jax.status import CONTACT_UNRESOLVED
@@ -92,14 +93,13 @@ def monitored_run(problem, v0) -> RunResult:
     """``run`` from the initial velocity field v0 [N, 3] (m/s; a scene only has uniform ones):
     the same chunks and the same host checks (RunMonitor: non-finite values, energy balance), no
     kernel regrowth (not needed by these runs)."""
-    params = material_params(problem.scene, problem.dtype)
-    ctx = make_context(problem, params)
+    static, params = make_static(problem), run_params(problem)
     state = initial_state(problem, params, jnp.asarray(v0, problem.dtype))
-    monitor = RunMonitor(problem, ctx, state)
-    compiled = run_chunk.lower(problem.model, ctx, state, n_steps=problem.chunk_steps).compile()
+    monitor = RunMonitor(problem, masses(static, params), state)
+    compiled = run_chunk.lower(problem.model, static, params, state, n_steps=problem.chunk_steps).compile()
     t0 = time.perf_counter()
     for _ in range(problem.n_steps // problem.chunk_steps):
-        state, rec = compiled(ctx, state)
+        state, rec = compiled(static, params, state)
         monitor.check(rec, state)
     summary, hist = monitor.finish(state, time.perf_counter() - t0, 0.0, "completed", None)
     return RunResult(summary, hist, state, None)
@@ -309,7 +309,7 @@ def test_ten_turns_of_rigid_rotation_make_no_stress():
     params = material_params(problem.scene, jnp.float64)
     # the rotation is imposed through the velocity handed to advance (the bc of the scene plays
     # no part there), as in test_integrate.test_rigid_rotation_is_objective
-    ctx = make_context(problem, params)
+    static, prm = make_static(problem), run_params(problem)
     model = problem.model
     X = jnp.asarray(problem.particles.X)
     c = X.mean(0)
@@ -327,7 +327,7 @@ def test_ten_turns_of_rigid_rotation_make_no_stress():
     def spin(s0, s_pre):
         def body(k, states):
             target = (X - c) @ rot((k + 1) * theta).T + c
-            return tuple(advance(model, ctx, s, (target - s.x) / ctx.dt, jnp.zeros_like(s.x))[0] for s in states)
+            return tuple(advance(model, static, prm, s, (target - s.x) / static.dt, jnp.zeros_like(s.x))[0] for s in states)
         return jax.lax.fori_loop(0, n_steps, body, (s0, s_pre))
 
     s0 = init_state(model, X, jnp.zeros_like(X), params)
@@ -644,9 +644,9 @@ def test_mesh_tool_deeper_than_its_margin_stops_with_the_cause(tmp_path):
 
     def first_step_status(scene):
         problem = setup(scene)
-        params = material_params(problem.scene, problem.dtype)
+        params = run_params(problem)
         state = initial_state(problem, params, jnp.zeros((problem.n, 3)))
-        return int(run_chunk(problem.model, make_context(problem, params), state, 1)[0].status)
+        return int(run_chunk(problem.model, make_static(problem), params, state, 1)[0].status)
 
     assert first_step_status(scene) & CONTACT_UNRESOLVED
     # a margin deeper than the plunge resolves every particle: no bit

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from spg_jax.integrate import run_chunk
-from spg_jax.problem import initial_state, make_context, material_params, setup
+from spg_jax.problem import initial_state, make_static, material_params, run_params, setup
 from test_tool_step import plate
 
 H = 1.0e-3
@@ -38,8 +38,8 @@ def test_gradient_through_kernel_updates_matches_finite_differences():
     v0 = jnp.zeros((problem.n, 3))
 
     def reaction(A):
-        params = dataclasses.replace(base, A=A)
-        _, rec = run_chunk(problem.model, make_context(problem, params), initial_state(problem, params, v0), 20)
+        params = run_params(problem, dataclasses.replace(base, A=A))
+        _, rec = run_chunk(problem.model, make_static(problem), params, initial_state(problem, params, v0), 20)
         return jnp.sum(rec["f"])
 
     A0 = jnp.asarray(2.0e8)
@@ -52,13 +52,12 @@ def test_gradient_through_kernel_updates_matches_finite_differences():
 
 def test_gradient_of_torque_with_respect_to_friction_matches_finite_differences():
     problem = fixed_steps(setup(plate(FS=0.2, FD=0.2, v_eps=1.0, origin=[0.0, 0.0, -2.0e-5])))
-    params = material_params(problem.scene, problem.dtype)
-    ctx0 = make_context(problem, params)
+    static, params = make_static(problem), run_params(problem)
     s0 = initial_state(problem, params, jnp.zeros((problem.n, 3)))
 
     def torque(fs):
-        tp = dataclasses.replace(ctx0.tool_params, fs=fs, fd=fs)
-        _, rec = run_chunk(problem.model, dataclasses.replace(ctx0, tool_params=tp), s0, 40)
+        tp = dataclasses.replace(params.contact, fs=fs, fd=fs)
+        _, rec = run_chunk(problem.model, static, dataclasses.replace(params, contact=tp), s0, 40)
         return jnp.sum(rec["torque_Nm"])
 
     mu = jnp.asarray(0.2)
@@ -86,8 +85,8 @@ def test_gradient_through_graded_bond_failure_matches_finite_differences():
     @jax.jit
     def tangent(A):
         def run(A):
-            params = dataclasses.replace(base, A=A)
-            s, _ = run_chunk(problem.model, make_context(problem, params), initial_state(problem, params, v0), 10)
+            params = run_params(problem, dataclasses.replace(base, A=A))
+            s, _ = run_chunk(problem.model, make_static(problem), params, initial_state(problem, params, v0), 10)
             return jnp.sum(problem.base_mass[:, None] * s.v**2), s.kernel.bond
         return jax.jvp(run, (A,), (jnp.ones_like(A),), has_aux=True)
 
@@ -99,3 +98,30 @@ def test_gradient_through_graded_bond_failure_matches_finite_differences():
     fd = (tangent(A0 + h)[0] - tangent(A0 - h)[0]) / (2 * h)
     assert abs(float(fd)) > 0
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
+
+
+def test_gradients_with_respect_to_the_tool_spin_and_feed_match_finite_differences():
+    """d(torque)/d(tool.rpm) and d(thrust)/d(tool.feed): the spindle speed and the plunge speed
+    are run parameters (``MotionParams``, physical values, the step applies time_scale), so the
+    tool's pose and surface velocity carry their derivative. 40 fixed steps of the clamped plate,
+    the tip pressed 20 um in; relative FD steps of 1e-6 stay inside one smooth piece of the
+    contact, and 1e-5 bounds truncation and round-off."""
+    from spg_jax.parameters import with_values
+
+    problem = fixed_steps(setup(plate(FS=0.2, FD=0.2, v_eps=1.0, origin=[0.0, 0.0, -2.0e-5])))
+    static, params = make_static(problem), run_params(problem)
+    s0 = initial_state(problem, params, jnp.zeros((problem.n, 3)))
+
+    def sums(rpm, feed):
+        p = with_values(params, {"tool.rpm": rpm, "tool.feed": feed}, "johnson_cook")
+        _, rec = run_chunk(problem.model, static, p, s0, 40)
+        return jnp.sum(rec["torque_Nm"]), jnp.sum(rec["thrust_N"])
+
+    rpm, feed = jnp.asarray(30000.0), jnp.asarray(5.0)
+    g_rpm = jax.jvp(lambda r: sums(r, feed)[0], (rpm,), (jnp.ones_like(rpm),))[1]
+    g_feed = jax.jvp(lambda f: sums(rpm, f)[1], (feed,), (jnp.ones_like(feed),))[1]
+    fd_rpm = (sums(rpm * (1 + 1e-6), feed)[0] - sums(rpm * (1 - 1e-6), feed)[0]) / (2e-6 * rpm)
+    fd_feed = (sums(rpm, feed * (1 + 1e-6))[1] - sums(rpm, feed * (1 - 1e-6))[1]) / (2e-6 * feed)
+    assert float(fd_rpm) != 0.0 and float(fd_feed) > 0  # a faster plunge presses harder
+    np.testing.assert_allclose(float(g_rpm), float(fd_rpm), rtol=1e-5)
+    np.testing.assert_allclose(float(g_feed), float(fd_feed), rtol=1e-5)

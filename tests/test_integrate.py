@@ -10,7 +10,9 @@ from spg_jax.analysis import bar_wave
 from spg_jax.integrate import Model, advance, init_state, make_step
 from spg_jax.scene import SceneError, load_scene
 from spg_jax.runner import SimulationError, run, simulate
-from spg_jax.problem import make_context, material_params, setup
+from spg_jax.integrate import masses
+from spg_jax.parameters import with_values
+from spg_jax.problem import make_static, material_params, run_params, setup
 from spg_fixtures import assembled_stiffness, lam_mu
 
 BLOCK = {
@@ -80,7 +82,7 @@ def test_free_vibration_frequency_and_energy_drift():
     c = np.sqrt((lam + 2 * mu) / m["density"])
     f_exact = c / (4 * L)  # fixed-free rod in uniaxial strain
     n_steps = int(10.5 / f_exact / problem.dt)
-    state, rec = simulate(problem, material_params(problem.scene, jnp.float64), jnp.asarray(v0), n_steps)
+    state, rec = simulate(problem, None, jnp.asarray(v0), n_steps)
     t = np.asarray(rec["time_s"])
     u = np.asarray(rec["tip_u_m"])
     s = np.sign(u[1:])
@@ -99,7 +101,7 @@ def test_free_vibration_frequency_and_energy_drift():
 def test_clamped_boundary_holds():
     """Clamped coefficients stay exactly put; the RK field there stays within 1 % of the peak."""
     problem, L, v0 = cantilever_bar()
-    state, rec = simulate(problem, material_params(problem.scene, jnp.float64), jnp.asarray(v0), 300)
+    state, rec = simulate(problem, None, jnp.asarray(v0), 300)
     clamp = problem.ctx_arrays["members"]["piston"]
     u = np.asarray(state.x - state.x_ref)
     assert np.abs(u[clamp, 0]).max() == 0.0
@@ -116,15 +118,15 @@ def test_free_flight_conserves_momentum():
     rng = np.random.default_rng(0)
     v0 = jnp.asarray(rng.standard_normal((problem.n, 3)))
     params = material_params(problem.scene, jnp.float64)
-    ctx = make_context(problem, params)
+    static, prm = make_static(problem), run_params(problem)
     step = jax.jit(make_step(problem.model))
     s = init_state(problem.model, jnp.asarray(problem.particles.X), v0, params)
-    m = np.asarray(ctx.mass)[:, None]
+    m = np.asarray(masses(static, prm))[:, None]
     p0 = (m * np.asarray(s.v)).sum(0)
     L0 = np.cross(np.asarray(s.x), m * np.asarray(s.v)).sum(0)  # mixed x^n x v^{n+1/2}: exact for leapfrog
     for _ in range(50):
         x_before = np.asarray(s.x)
-        s, _ = step(ctx, s)
+        s, _ = step(static, prm, s)
     p = (m * np.asarray(s.v)).sum(0)
     L = np.cross(x_before, m * np.asarray(s.v)).sum(0)
     scale = (m * np.abs(np.asarray(s.v))).sum()
@@ -145,16 +147,16 @@ def test_kinematic_wall_stops_the_face_and_balances_momentum():
     problem = setup(block_scene(**{"wall.enabled": True, "wall.method": "kinematic"}))
     assert problem.model.wall == "kinematic"
     params = material_params(problem.scene, jnp.float64)
-    ctx = make_context(problem, params)
+    static, prm = make_static(problem), run_params(problem)
     step = jax.jit(make_step(problem.model))
     v0 = jnp.zeros((problem.n, 3)).at[:, 0].set(3.0).at[:, 2].set(-50.0)
     s = init_state(problem.model, jnp.asarray(problem.particles.X), v0, params)
-    m = np.asarray(ctx.mass)[:, None]
+    m = np.asarray(masses(static, prm))[:, None]
     p0 = (m * np.asarray(s.v)).sum(0)
     ke0 = 0.5 * float((m * np.asarray(s.v) ** 2).sum())
     impulse, z_min, f_min, energy_max = 0.0, np.inf, np.inf, 0.0
     for _ in range(60):
-        s, rec = step(ctx, s)
+        s, rec = step(static, prm, s)
         impulse += float(rec["wall_force_N"]) * problem.dt
         z_min, f_min = min(z_min, float(s.x[:, 2].min())), min(f_min, float(rec["wall_force_N"]))
         energy_max = max(energy_max, float(rec["kinetic_energy_J"] + rec["internal_energy_J"]))
@@ -171,7 +173,7 @@ def test_rigid_rotation_is_objective():
     """Prescribed rigid rotation by 120 degrees: zero stress stays zero, a pre-stress co-rotates."""
     problem = setup(block_scene())
     params = material_params(problem.scene, jnp.float64)
-    ctx = make_context(problem, params)
+    static, prm = make_static(problem), run_params(problem)
     model = problem.model
     X = jnp.asarray(problem.particles.X)
     c = X.mean(0)
@@ -184,11 +186,11 @@ def test_rigid_rotation_is_objective():
     pre = jnp.diag(jnp.array([1e8, -5e7, 2e7]))
     s0 = init_state(model, X, jnp.zeros_like(X), params)
     s_pre = s0.__class__(**{**s0.__dict__, "sigma": jnp.broadcast_to(pre, s0.sigma.shape)})
-    adv = jax.jit(lambda s, v: advance(model, ctx, s, v, jnp.zeros_like(v))[0])
+    adv = jax.jit(lambda s, v: advance(model, static, prm, s, v, jnp.zeros_like(v))[0])
     for k in range(n_steps):
         target = (X - c) @ rot((k + 1) * theta).T + c
-        s0 = adv(s0, (target - s0.x) / ctx.dt)
-        s_pre = adv(s_pre, (target - s_pre.x) / ctx.dt)
+        s0 = adv(s0, (target - s0.x) / static.dt)
+        s_pre = adv(s_pre, (target - s_pre.x) / static.dt)
     assert float(jnp.abs(s0.sigma).max()) < 1e-6 * 1e8  # Pa: round-off of a 2e11 Pa modulus
     R = rot(2 * np.pi / 3)
     np.testing.assert_allclose(np.asarray(s_pre.sigma), np.broadcast_to(R @ pre @ R.T, s_pre.sigma.shape), atol=1e-4 * 1e8)
@@ -227,33 +229,36 @@ def test_mass_scaling_reaches_target_and_reports_added_mass():
 
 
 def test_gradients_match_finite_differences():
-    """d(output)/dE and d(output)/d(v0) of a short elastic run against central differences."""
+    """d(output)/dE, d(output)/d(initial.velocity.y) and d(output)/d(bc.0.velocity.x) (the
+    declared run parameters, ``parameters.with_values``) of a short elastic run against central
+    differences."""
     scene = block_scene(**{"bc": [{"name": "push", "set": {"plane": {"axis": "x", "value": 0.0}}, "velocity": [1.0, "free", "free"]}]})
     problem = setup(scene)
-    base = material_params(problem.scene, jnp.float64)
+    base = run_params(problem)
     far = problem.particles.X[:, 0] > 0.004
 
-    def output(E, v_scale):
-        p = base.__class__(density=base.density, E=E, nu=base.nu)
-        v0 = jnp.zeros((problem.n, 3)).at[:, 1].set(v_scale)
-        state, rec = simulate(problem, p, v0, 60)
+    def output(E, v_scale, push):
+        p = with_values(base, {"material.E": E, "initial.velocity.y": v_scale, "bc.0.velocity.x": push}, "elastic")
+        state, rec = simulate(problem, p, None, 60)
         return jnp.sum(jnp.where(far[:, None], state.x - state.x_ref, 0.0)[:, 0]) + jnp.sum(rec["kinetic_energy_J"])
 
-    E0, s0 = 2.0e11, 0.3
-    gE, gs = jax.grad(output, argnums=(0, 1))(E0, s0)
-    hE, hs = 1e-4 * E0, 1e-4
-    fdE = (output(E0 + hE, s0) - output(E0 - hE, s0)) / (2 * hE)
-    fds = (output(E0, s0 + hs) - output(E0, s0 - hs)) / (2 * hs)
+    E0, s0, b0 = 2.0e11, 0.3, 1.0
+    gE, gs, gb = jax.grad(output, argnums=(0, 1, 2))(E0, s0, b0)
+    hE, hs, hb = 1e-4 * E0, 1e-4, 1e-4
+    fdE = (output(E0 + hE, s0, b0) - output(E0 - hE, s0, b0)) / (2 * hE)
+    fds = (output(E0, s0 + hs, b0) - output(E0, s0 - hs, b0)) / (2 * hs)
+    fdb = (output(E0, s0, b0 + hb) - output(E0, s0, b0 - hb)) / (2 * hb)
     # central differences: truncation O(h^2) ~ 1e-8 relative, round-off ~1e-16/1e-4
     assert float(gE) == pytest.approx(float(fdE), rel=1e-5)
     assert float(gs) == pytest.approx(float(fds), rel=1e-5)
+    assert float(gb) == pytest.approx(float(fdb), rel=1e-5) and abs(float(gb)) > 0
 
 
 def test_step_compiles_only_declared_components():
     """A scene without prescribed motion does not trace the BC code; elastic traces no JC."""
     problem = setup(block_scene())
     params = material_params(problem.scene, jnp.float64)
-    ctx = make_context(problem, params)
+    static, prm = make_static(problem), run_params(problem)
     s = init_state(problem.model, jnp.asarray(problem.particles.X), jnp.zeros((problem.n, 3)), params)
 
     def primitives(jaxpr, found):
@@ -267,8 +272,8 @@ def test_step_compiles_only_declared_components():
                         primitives(sub.jaxpr, found)
         return found
 
-    def eqns(model, c=ctx, st=s):
-        jaxpr = jax.make_jaxpr(lambda c, st: make_step(model)(c, st))(c, st).jaxpr
+    def eqns(model, prm=prm, st=s):
+        jaxpr = jax.make_jaxpr(lambda c, p, st: make_step(model)(c, p, st))(static, prm, st).jaxpr
         return len(jaxpr.eqns), primitives(jaxpr, set())
 
     n_free, prims_free = eqns(Model())
@@ -284,9 +289,8 @@ def test_step_compiles_only_declared_components():
 
     jc = make_params(load_material("copper_taylor_bilinear"), jnp.float64)
     jc_model = Model(material="johnson_cook", jc_options=JohnsonCookOptions())
-    jc_ctx = ctx.__class__(**{**ctx.__dict__, "material": jc})
     jc_state = init_state(jc_model, s.x, s.v, jc)
-    _, prims_jc = eqns(jc_model, jc_ctx, jc_state)
+    _, prims_jc = eqns(jc_model, run_params(problem, jc), jc_state)
     assert {"log", "scan"} <= prims_jc
 
 
@@ -461,7 +465,7 @@ def test_gradients_through_plasticity_and_wall_contact(stabilization, wall):
     base = material_params(problem.scene, jnp.float64)
 
     def output(A, speed):
-        p = base.__class__(**{**base.__dict__, "A": A})
+        p = run_params(problem, base.__class__(**{**base.__dict__, "A": A}))
         v0 = jnp.zeros((problem.n, 3)).at[:, 2].set(-speed)
         state, rec = simulate(problem, p, v0, 40)
         return jnp.sum(state.x[:, 2] - state.x_ref[:, 2]) + 1e-3 * jnp.sum(rec["wall_force_N"])
@@ -471,14 +475,14 @@ def test_gradients_through_plasticity_and_wall_contact(stabilization, wall):
     hA, hs = 1e-6 * A0, 1e-6 * s0
     fdA = (output(A0 + hA, s0) - output(A0 - hA, s0)) / (2 * hA)
     fds = (output(A0, s0 + hs) - output(A0, s0 - hs)) / (2 * hs)
-    assert float(jnp.max(simulate(problem, base, jnp.zeros((problem.n, 3)).at[:, 2].set(-s0), 40)[0].history["eps_p"])) > 0
+    assert float(jnp.max(simulate(problem, run_params(problem, base), jnp.zeros((problem.n, 3)).at[:, 2].set(-s0), 40)[0].history["eps_p"])) > 0
     assert float(gA) == pytest.approx(float(fdA), rel=1e-4)
     assert float(gs) == pytest.approx(float(fds), rel=1e-4)
 
 
 def test_gradients_with_respect_to_the_penalty_wall_parameters():
     """d(output)/d(wall.alpha) and d(output)/d(wall.damping) of a short elastic impact on the
-    penalty wall (``WallParams`` in the context, as the calibration forward sets them) against
+    penalty wall (``RunParams.wall``, as the calibration forward sets them) against
     central differences. The output is piecewise smooth (contact switches); a relative FD step
     of 1e-6 stays inside one smooth piece, and 1e-4 relative bounds truncation and round-off."""
     import dataclasses
@@ -491,13 +495,11 @@ def test_gradients_with_respect_to_the_penalty_wall_parameters():
     scene = block_scene(**{"wall.enabled": True, "wall.point": [0.0, 0.0, 0.0], "wall.normal": [0.0, 0.0, 1.0]})
     assert set(WALL_FIELDS) <= set(fittable_fields(scene))
     problem = setup(scene)
-    params = material_params(problem.scene, jnp.float64)
-    ctx0 = make_context(problem, params)
-    state = initial_state(problem, params, jnp.zeros((problem.n, 3)).at[:, 2].set(-20.0))
+    static, prm = make_static(problem), run_params(problem)
+    state = initial_state(problem, prm, jnp.zeros((problem.n, 3)).at[:, 2].set(-20.0))
 
     def output(alpha, damping):
-        ctx = dataclasses.replace(ctx0, wall_params=WallParams(alpha, damping))
-        s, rec = run_chunk(problem.model, ctx, state, 40)
+        s, rec = run_chunk(problem.model, static, dataclasses.replace(prm, wall=WallParams(alpha, damping)), state, 40)
         return jnp.sum(s.x[:, 2] - s.x_ref[:, 2]) + 1e-3 * jnp.sum(rec["wall_force_N"])
 
     a0, z0 = 0.1, 0.5

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from spg_jax.integrate import make_step, update_kernel
-from spg_jax.problem import initial_state, initial_velocity, make_context, material_params, setup
+from spg_jax.problem import initial_state, make_static, run_params, setup
 from spg_jax.runner import run
 
 VELOCITY = 20.0  # m/s
@@ -110,22 +110,23 @@ def test_large_compression_force_history_is_independent_of_smstep():
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
-def drive(ctx, state, smstep, step, update):
+def drive(static, params, state, smstep, step, update):
     """Run to the end time with a kernel update after every ``smstep`` steps: the schedule of
     ``integrate.run_chunk`` (a scan of SMSTEP steps, then ``update_kernel``), driven from Python so
     that one compiled step and update serve every SMSTEP (run_chunk compiles once per SMSTEP:
-    ~10 s each on the 2-core CPU). step(ctx, state) -> (state, record); update(ctx, state) -> state.
+    ~10 s each on the 2-core CPU). step(static, params, state) -> (state, record);
+    update(static, params, state) -> state.
     Returns (force curve, final state)."""
     times, forces = [], []
-    end = float(ctx.end_time)
+    end = float(static.end_time)
     while float(state.time) < end * (1 - 1e-12):
         for _ in range(smstep):
             t_before = float(state.time)
-            state, rec = step(ctx, state)
+            state, rec = step(static, params, state)
             if float(rec["time_s"]) > t_before:  # steps past the end time do nothing
                 times.append(float(rec["time_s"]))
                 forces.append(float(rec["platen_force_N"]))
-        state = update(ctx, state)
+        state = update(static, params, state)
     return force_curve(times, forces), state
 
 
@@ -145,13 +146,13 @@ def test_smstep_1_and_15_agree_at_small_strain():
     """
     size, strain, ramp = 4.0e-3, 0.05, 5.0e-6
     problem = setup(compression(size, 1.0e-3, strain, ramp, {"KERNEL": 0, "SMSTEP": 1}))
-    params = material_params(problem.scene, problem.dtype)
-    ctx = make_context(problem, params)
-    state0 = initial_state(problem, params, initial_velocity(problem))
+    static, params = make_static(problem), run_params(problem)
+    state0 = initial_state(problem, params)
     model = problem.model  # make_step and update_kernel do not read model.kernel.smstep
-    step = jax.jit(make_step(model)).lower(ctx, state0).compile(compiler_options=FAST_COMPILE)
-    update = jax.jit(update_kernel, static_argnums=0).lower(model, ctx, state0).compile(compiler_options=FAST_COMPILE)
-    (c1, s1), (c15, s15) = (drive(ctx, state0, m, step, update) for m in (1, 15))
+    step = jax.jit(make_step(model)).lower(static, params, state0).compile(compiler_options=FAST_COMPILE)
+    update = jax.jit(update_kernel, static_argnums=0).lower(model, static, params, state0).compile(
+        compiler_options=FAST_COMPILE)
+    (c1, s1), (c15, s15) = (drive(static, params, state0, m, step, update) for m in (1, 15))
     for s in (s1, s15):
         assert int(s.status) == 0
         assert np.all(np.isfinite(np.asarray(s.x)))

@@ -13,7 +13,8 @@ from spg_jax.integrate import make_step, update_kernel
 from spg_jax.kernel_update import damage
 from spg_jax.scene import SceneError, load_scene
 from spg_fixtures import with_sections
-from spg_jax.problem import initial_state, make_context, material_params, setup
+from spg_jax.integrate import masses
+from spg_jax.problem import initial_state, make_static, run_params, setup
 from spg_jax.runner import run, simulate
 
 H = 1.0e-3  # m, lattice spacing
@@ -44,7 +45,7 @@ def pairs(idx, alive):
 def free_run():
     """A free block pulled apart along x (and spinning and drifting) until bonds break."""
     problem = setup(block())
-    params = material_params(problem.scene, problem.dtype)
+    params = run_params(problem)
     X = problem.particles.X
     c = X.mean(0)
     rate = np.diag([2.0e4, -1.0e4, -1.0e4])  # 1/s, isochoric stretching along x
@@ -58,9 +59,8 @@ def test_free_run_with_failure_conserves_mass_and_momenta():
     problem, params, v0, state, rec = free_run()
     assert rec["broken_bonds"][-1] > 0  # the run does break bonds
     assert np.all(np.diff(np.asarray(rec["broken_bonds"])) >= 0)  # and never heals one
-    ctx = make_context(problem, params)
-    m = np.asarray(ctx.mass)
-    # mass is a constant of the context: no particle is removed or changed
+    m = np.asarray(masses(make_static(problem), params))
+    # mass is a constant of the run: no particle is removed or changed
     assert state.x.shape[0] == problem.n and np.all(np.isfinite(np.asarray(state.x)))
     assert m.sum() == pytest.approx(problem.base_mass.sum(), rel=1e-15)
     p0, p1 = ((m[:, None] * np.asarray(v)).sum(0) for v in (v0, state.v))
@@ -82,8 +82,8 @@ def test_angular_momentum_changes_only_by_the_carried_stabilization_torque():
     """
     problem, params, v0, _, _ = free_run()
     model = problem.model
-    ctx = make_context(problem, params)
-    m = np.asarray(ctx.mass)
+    static = make_static(problem)
+    m = np.asarray(masses(static, params))
     step = jax.jit(make_step(model))
     update = jax.jit(update_kernel, static_argnums=0)
     s = initial_state(problem, params, v0)
@@ -100,7 +100,7 @@ def test_angular_momentum_changes_only_by_the_carried_stabilization_torque():
         x, q = np.asarray(s.x), np.asarray(s.q)
         residual = x - np.asarray(ops.P.apply(ops.P.apply(s.x)))  # x - A x
         torque = -np.sum(np.cross(residual, q), 0)
-        new, _ = step(ctx, s)
+        new, _ = step(static, params, s)
         dt_v = 0.5 * (float(new.time - s.time) + (float(s.dt_prev) if n else float(new.time - s.time)))
         L_n = angular(s, new.v)  # sum m x^n x v^(n+1/2)
         if L_prev is not None:
@@ -111,7 +111,7 @@ def test_angular_momentum_changes_only_by_the_carried_stabilization_torque():
             carried = max(carried, np.abs(torque).max() * dt_v / scale)
         L_prev, s = L_n, new
         if (n + 1) % smstep == 0:
-            s = update(model, ctx, s)
+            s = update(model, static, params, s)
     assert carried > 0  # the carried force does act (bonds broke, the block deforms)
     print(f"\n[kernel] carried stabilization torque: up to {carried:.2e} of sum m r |v| per step")
 
@@ -142,15 +142,15 @@ def test_reproduction_holds_for_particles_that_lost_bonds():
 def test_broken_pairs_stay_broken_through_updates_and_recontact(kernel):
     spg = {"KERNEL": 0, "total_lagrangian": True} if kernel == "total" else {"KERNEL": kernel}
     problem = setup(block(spg={**spg, "FS": 0.0, "STRETCH": 1.0}))
-    params = material_params(problem.scene, problem.dtype)
-    ctx = make_context(problem, params)
+    params = run_params(problem)
+    static = make_static(problem)
     s = initial_state(problem, params, jnp.zeros((problem.n, 3)))
     X = jnp.asarray(problem.particles.X)
     right = X[:, 0] > 0.5 * L
     s = s.__class__(**{**s.__dict__, "history": {"eps_p": jnp.ones(problem.n)}})
     # open a gap of half a spacing between the halves: pairs across it are stretched
     opened = X + jnp.where(right[:, None], jnp.array([0.5 * H, 0.0, 0.0]), 0.0)
-    s = update_kernel(problem.model, ctx, s.__class__(**{**s.__dict__, "x": opened}))
+    s = update_kernel(problem.model, static, params, s.__class__(**{**s.__dict__, "x": opened}))
     before = pairs(problem.kernel_build.idx, problem.kernel_build.mask)
     cut = before - pairs(s.kernel.idx, s.kernel.alive)
     r = np.asarray(right)
@@ -158,7 +158,7 @@ def test_broken_pairs_stay_broken_through_updates_and_recontact(kernel):
     # push the halves back together (the pairs are inside each other's support again)
     s = s.__class__(**{**s.__dict__, "x": X})
     for _ in range(3):
-        s = update_kernel(problem.model, ctx, s)
+        s = update_kernel(problem.model, static, params, s)
         alive = pairs(s.kernel.idx, s.kernel.alive)
         assert not cut & alive
         # everything else is connected again (the pairs at rest length do not break: STRETCH 1 is strict)
@@ -208,8 +208,7 @@ def test_many_broken_bonds_and_fallback_particles_stay_finite():
     assert res.summary["status"] == "completed"
     assert res.summary["broken_fraction"] > 0.5
     assert np.all(np.isfinite(np.asarray(res.state.x))) and np.all(np.isfinite(np.asarray(res.state.sigma)))
-    kp = make_context(problem, material_params(problem.scene, problem.dtype)).kernel_params
-    dmg = np.asarray(damage(kp, res.state.kernel))
+    dmg = np.asarray(damage(make_static(problem).kernel_geometry, res.state.kernel))
     assert 0.0 <= dmg.min() and dmg.max() <= 1.0
     assert int((res.state.kernel.ops.weight == 0).sum()) > 0  # some particles became inactive
 
@@ -244,7 +243,7 @@ def test_a_narrow_failure_band_reproduces_the_sharp_rule():
     problem, params, v0, state, rec = free_run()
     graded = setup(block(spg={**BLOCK["spg"], "failure_band": 1e-9}))
     assert graded.model.kernel.graded
-    s2, rec2 = simulate(graded, params, v0, n_steps=60)
+    s2, rec2 = simulate(graded, run_params(graded), v0, n_steps=60)
     np.testing.assert_array_equal(np.asarray(rec2["broken_bonds"]), np.asarray(rec["broken_bonds"]))
     np.testing.assert_allclose(np.asarray(s2.x), np.asarray(state.x), rtol=0, atol=1e-12 * L)
 
@@ -255,13 +254,13 @@ def test_graded_failure_fades_bonds_irreversibly_and_conserves_mass_and_momentum
     break completely, and mass and linear momentum are conserved as with the sharp rule."""
     problem, params, v0, _, _ = free_run()
     graded = setup(block(spg={**BLOCK["spg"], "failure_band": 1.0}))
-    ctx = make_context(graded, params)
+    static, params = make_static(graded), run_params(graded)
     s = initial_state(graded, params, v0)
     bond_prev = {}
     seen_fading = False
     from spg_jax.integrate import run_chunk
     for _ in range(12):  # 12 intervals of SMSTEP 5 steps, a check at the end of each
-        s, rec = run_chunk(graded.model, ctx, s, 5)
+        s, rec = run_chunk(graded.model, static, params, s, 5)
         ks = s.kernel
         # weights are inherited through each re-search: compare them per (row, partner) pair that
         # stayed in the list (a pair that left the support and comes back is a new pair)
@@ -271,9 +270,9 @@ def test_graded_failure_fades_bonds_irreversibly_and_conserves_mass_and_momentum
         bond_prev = now
         seen_fading |= any(0.0 < w < 1.0 for w in now.values())
     assert seen_fading and int(np.sum(np.asarray(ks.n_broken))) > 0
-    dmg = np.asarray(damage(ctx.kernel_params, ks))
+    dmg = np.asarray(damage(static.kernel_geometry, ks))
     assert np.all((dmg >= 0) & (dmg <= 1)) and np.any((dmg > 0) & (ks.n_broken == 0))
-    m = np.asarray(ctx.mass)
+    m = np.asarray(masses(static, params))
     assert m.sum() == pytest.approx(graded.base_mass.sum(), rel=1e-15)
     p0, p1 = ((m[:, None] * np.asarray(v)).sum(0) for v in (v0, s.v))
     assert np.abs(p1 - p0).max() < 1e-12 * np.sum(m * np.linalg.norm(np.asarray(s.v), axis=1))
@@ -319,7 +318,7 @@ def test_kernel_updates_do_not_create_energy_in_a_rough_block(material, kernel, 
            "material": mat, "spg": spg, "time": {"end_time": 1.0e-3},
            "output": {"frames": 0}}
     problem = setup(load_scene(raw))
-    params = material_params(problem.scene, problem.dtype)
+    params = run_params(problem)
     X = problem.particles.X
     c = X.mean(0)
     v0 = rms * np.random.default_rng(0).standard_normal(X.shape)
@@ -355,17 +354,16 @@ def test_the_rebuilt_step_falls_at_once_and_rises_by_at_most_the_growth_cap():
     """
     from spg_jax.integrate import KERNEL_OMEGA_MARGIN, KERNEL_STEP_GROWTH
     problem = setup(block(spg={"KERNEL": 1, "FS": 0.0}))
-    params = material_params(problem.scene, problem.dtype)
-    ctx = make_context(problem, params)
+    static, params = make_static(problem), run_params(problem)
     update = jax.jit(update_kernel, static_argnums=0)
     s = initial_state(problem, params, jnp.zeros((problem.n, 3)))
     target = KERNEL_OMEGA_MARGIN ** -0.5
-    fell = float(update(problem.model, ctx, s).kernel.step_factor)
+    fell = float(update(problem.model, static, params, s).kernel.step_factor)
     assert fell == pytest.approx(target, rel=0.01)
     s = dataclasses.replace(s, kernel=dataclasses.replace(s.kernel, step_factor=jnp.asarray(0.5)))
     factors = []
     for _ in range(16):
-        s = update(problem.model, ctx, s)
+        s = update(problem.model, static, params, s)
         factors.append(float(s.kernel.step_factor))
     grown = 0.5 * KERNEL_STEP_GROWTH ** np.arange(1, 17)
     rising = grown < fell - 0.01

@@ -17,7 +17,7 @@ from spg_jax.fracture import (SEPARATION_FRACTION, bond_graph, notched_tension_s
                               pieces)
 from spg_jax.particles import read_mesh
 from spg_jax.integrate import run_chunk
-from spg_jax.problem import initial_state, initial_velocity, make_context, material_params, setup
+from spg_jax.problem import initial_state, make_static, run_params, setup
 from spg_jax.runner import run
 
 
@@ -250,14 +250,13 @@ def test_crack_grows_from_the_notch_root_to_the_back_face(scene_run):
     (the row y = 1.5 mm), and the crack front (the largest y of a particle that lost bonds) then
     only advances, across the ligament to the back face y = 4 mm."""
     problem, _ = scene_run
-    params = material_params(problem.scene, problem.dtype)
-    ctx = make_context(problem, params)
-    state = initial_state(problem, params, initial_velocity(problem))
+    static, params = make_static(problem), run_params(problem)
+    state = initial_state(problem, params)
     y = problem.particles.X[:, 1]
     root, back = 1.5e-3, y.max()  # m: notch depth, back face
     fronts = []
     while float(state.time) < problem.end_time * (1 - 1e-9):
-        state, _ = run_chunk(problem.model, ctx, state, problem.chunk_steps)
+        state, _ = run_chunk(problem.model, static, params, state, problem.chunk_steps)
         lost = np.asarray(state.kernel.n_broken) > 0
         if lost.any():
             if not fronts:  # the first failures: at the notch root only (lattice round-off 1e-9 m)

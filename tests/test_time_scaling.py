@@ -10,7 +10,8 @@ import pytest
 from spg_jax.integrate import make_step
 from spg_jax.scene import SceneError
 from spg_jax.summary import EnergyWarning, OutputWarning, ScalingWarning, run_warnings, summarize
-from spg_jax.problem import make_context, material_params, setup
+from spg_jax.integrate import prescribed_velocity, tool_motion
+from spg_jax.problem import make_static, run_params, setup
 from spg_jax.runner import run
 from test_tool_step import plate
 
@@ -57,8 +58,7 @@ def test_time_scaling_is_the_sped_up_process_reported_in_physical_time():
 def test_the_rate_term_sees_the_physical_rate_unless_asked_otherwise():
     for physical, expected in ((True, SCALE), (False, 1.0)):
         problem = setup(scaled_plate(SCALE, FEED, RPM, END, rate_physical=physical))
-        ctx = make_context(problem, material_params(problem.scene, problem.dtype))
-        assert float(ctx.rate_scale) == expected
+        assert float(make_static(problem).rate_scale) == expected
 
 
 def test_prescribed_velocities_and_times_are_scaled():
@@ -68,13 +68,17 @@ def test_prescribed_velocities_and_times_are_scaled():
     scene["initial"] = {"velocity": [0.0, 0.0, -0.1]}
     problem = setup(scene)
     a = problem.ctx_arrays
-    pulled = a["bc_mask"][:, 0] & (a["bc_velocity"][:, 0] != 0)
+    static, params = make_static(problem), run_params(problem)
+    v = np.asarray(prescribed_velocity(static, params, 2e-4 / SCALE))  # model time past the ramp, before the stop
+    pulled = a["bc_mask"][:, 0] & (v[:, 0] != 0)
     assert pulled.any()
-    np.testing.assert_allclose(a["bc_velocity"][pulled, 0], 0.5 * SCALE)
+    np.testing.assert_allclose(v[pulled, 0], 0.5 * SCALE)
     np.testing.assert_allclose(a["bc_ramp_s"][pulled, 0], 1e-4 / SCALE)
     np.testing.assert_allclose(a["bc_stop_s"][pulled, 0], 3e-4 / SCALE)
-    ctx = make_context(problem, material_params(problem.scene, problem.dtype))
-    assert float(np.ravel(ctx.tool_motion.feed)[0]) == pytest.approx(FEED * SCALE)
+    assert float(np.ravel(tool_motion(static, params).feed)[0]) == pytest.approx(FEED * SCALE)
+    from spg_jax.problem import initial_state
+    np.testing.assert_allclose(np.asarray(initial_state(problem, params).v), np.broadcast_to([0.0, 0.0, -0.1 * SCALE],
+                                                                                              (problem.n, 3)))
     assert problem.n_steps * problem.dt == pytest.approx(END / SCALE, rel=1e-12)
 
 
@@ -149,15 +153,14 @@ def test_the_last_short_step_does_not_stiffen_the_tool_contact():
     """A step cut short to land on the end time keeps the penalty stiffness of the stable step:
     alpha m / dt^2 with the cut step would multiply the contact force by (dt / dt_cut)^2."""
     problem = setup(scaled_plate(1.0, FEED * SCALE, RPM * SCALE, END / SCALE, adaptive=True))
-    params = material_params(problem.scene, problem.dtype)
     res = run(problem, progress=False, write_frames=False)
     assert res.history["thrust_N"][-1] > 0
-    ctx = make_context(problem, params)
+    static, params = make_static(problem), run_params(problem)
     step = make_step(problem.model)
     s = res.state
     thrust = {}
     for left in (10.0, 1e-3):  # steps left to the end time: a full step, a 1/1000 step
-        c = dataclasses.replace(ctx, end_time=s.time + left * ctx.dt)
-        thrust[left] = float(step(c, s)[1]["thrust_N"])
+        c = dataclasses.replace(static, end_time=s.time + left * static.dt)
+        thrust[left] = float(step(c, params, s)[1]["thrust_N"])
     assert thrust[10.0] > 0
     assert thrust[1e-3] == pytest.approx(thrust[10.0], rel=1e-12)

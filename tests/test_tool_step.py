@@ -70,19 +70,19 @@ def test_a_fall_of_the_adaptive_step_leaves_the_contact_force_unchanged():
     import jax.numpy as jnp
 
     from spg_jax.integrate import make_step, stable_step
-    from spg_jax.problem import make_context, material_params
+    from spg_jax.problem import make_static, run_params
 
     problem, res = pressed(0.0)
-    ctx = make_context(problem, material_params(problem.scene, problem.dtype))
+    static, params = make_static(problem), run_params(problem)
     # the last state with F reset to I (the contact force only sees positions and velocities)
     s = dataclasses.replace(res.state, F=jnp.broadcast_to(jnp.eye(3), res.state.F.shape))
     far = int(np.argmin(np.asarray(s.x)[:, 2]))  # on the clamped base, 1 mm below the tip
     squeezed = dataclasses.replace(s, F=s.F.at[far].set(0.5 * jnp.eye(3)))
-    assert float(stable_step(ctx, squeezed)) == pytest.approx(0.5 * float(stable_step(ctx, s)), rel=1e-12)
+    assert float(stable_step(static, squeezed)) == pytest.approx(0.5 * float(stable_step(static, s)), rel=1e-12)
     step = jax.jit(make_step(problem.model))
-    thrust = float(step(ctx, s)[1]["thrust_N"])
+    thrust = float(step(static, params, s)[1]["thrust_N"])
     assert thrust > 0  # the tool is pressed in
-    assert float(step(ctx, squeezed)[1]["thrust_N"]) == thrust
+    assert float(step(static, params, squeezed)[1]["thrust_N"]) == thrust
 
 
 def test_tool_fields_are_validated():

@@ -52,13 +52,15 @@ derivative describes the response, and a fit should use shorter or smoother runs
 **Parameters** (``fittable_fields``): every numeric field of the scene's material model
 (``material.A``, ``material.B``, ``material.n``, ``material.C``, ``material.E``, ... -> the
 ``JohnsonCookParams`` / ``ElasticParams`` field; the shear modulus, Lamé constant, stabilization
-stiffness and particle masses follow them inside the forward, as in ``make_context``), the
-tool's contact parameters ``tool.FS``, ``tool.FD``, ``tool.DC``, ``tool.alpha``,
-``tool.damping``, ``tool.v_eps`` (-> ``ContactParams``), the alias ``tool.COF`` (one Coulomb
-coefficient: sets FS = FD together; with the default DC = 0 the friction law is mu = FS, so FD
-alone has no effect and FS alone is the same as COF), the penalty wall's ``wall.alpha`` and
-``wall.damping`` (-> ``WallParams``), and the bond-failure thresholds
-``spg.FS`` and ``spg.STRETCH`` (-> ``KernelParams``; a bond breaks when a threshold is crossed,
+stiffness and particle masses follow them inside the step), the tool's contact parameters
+``tool.FS``, ``tool.FD``, ``tool.DC``, ``tool.alpha``, ``tool.damping``, ``tool.v_eps`` (->
+``ContactParams``), the alias ``tool.COF`` (one Coulomb coefficient: sets FS = FD together; with
+the default DC = 0 the friction law is mu = FS, so FD alone has no effect and FS alone is the
+same as COF), the tool's ``tool.rpm`` and ``tool.feed``, the initial velocity's components
+``initial.velocity.x|y|z`` and the prescribed components of each bc entry ``bc.I.velocity.x|y|z``
+(-> ``MotionParams``), the penalty wall's ``wall.alpha`` and ``wall.damping`` (->
+``WallParams``), and the bond-failure thresholds ``spg.FS`` and ``spg.STRETCH`` (->
+``FailureParams``; a bond breaks when a threshold is crossed,
 a discrete event, so their gradient is zero almost everywhere: fit them by a parameter sweep,
 not by gradients; a warning says so). Fields that change shapes or the host set-up (geometry,
 spacing, DX, SMSTEP, KERNEL, time, tool geometry and motion, ...) are refused with a JobError
@@ -85,33 +87,29 @@ from ..contact.tool import ContactParams
 from ..contact.wall import WallParams
 from ..fields import declared
 from ..integrate import end_reached, run_chunk
-from ..kernel_update import NO_FAILURE_FS, KernelParams, pad_kernel
+from ..kernel_update import NO_FAILURE_FS, FailureParams, pad_kernel
 from ..materials.library import MATERIAL_CLASSES
-from ..problem import initial_state, initial_velocity, make_context, material_params, setup, time_scale
+from ..parameters import AXES, locate, scalar_names, with_values
+from ..problem import initial_state, make_static, run_params, setup, time_scale
 from ..runner import SimulationError, batch_model, check_status, regrow, slotless_model, with_contact_capacity
 from ..scene import SECTIONS, SceneError, flatten_keys, load_scene
 from .gradients import checkpointed_scan
-from .job import PARAMETER_ALIASES, Job, JobError, schema_field
+from .job import PARAMETER_ALIASES, Job, JobError
 
 __all__ = ["make_forward", "make_scene_forward", "SimulatorForward", "JointForward", "fittable_fields", "forward_curves",
-           "CONTACT_FIELDS", "KERNEL_FIELDS", "WALL_FIELDS", "COF_ALIAS", "ForwardCheckError"]
+           "CONTACT_FIELDS", "KERNEL_FIELDS", "WALL_FIELDS", "MOTION_FIELDS", "COF_ALIAS", "ForwardCheckError"]
 
-# scene field -> ContactParams fields it sets (declared on ContactParams), and the alias tool.COF
-COF_ALIAS = "tool.COF"
+# the scene names of each group of run parameters (``parameters``: declared once on the pytrees)
+COF_ALIAS = "tool.COF"  # one Coulomb coefficient: FS = FD
 assert COF_ALIAS in PARAMETER_ALIASES  # load_job accepts it (job.PARAMETER_ALIASES)
-CONTACT_FIELDS = {f"tool.{key}": (name,) for key, (name, _) in declared(ContactParams).items()}
-CONTACT_FIELDS[COF_ALIAS] = (CONTACT_FIELDS["tool.FS"][0], CONTACT_FIELDS["tool.FD"][0])
-# scene field -> KernelParams field (gradient zero almost everywhere: discrete bond failure);
-# spg.failure_band is declared there too but switches the graded rule on, a static setting
-KERNEL_FIELDS = {f"spg.{key}": name for key, (name, _) in declared(KernelParams).items() if key != "failure_band"}
-# scene field -> WallParams field (the penalty wall; the kinematic wall has no parameters)
-WALL_FIELDS = {f"wall.{key}": (name,) for key, (name, _) in declared(WallParams).items()}
-# where each group of fitted values goes in the run's context (the material enters make_context)
-CONTEXT_GROUPS = {"tool_params": CONTACT_FIELDS, "kernel_params": {k: (v,) for k, v in KERNEL_FIELDS.items()},
-                  "wall_params": WALL_FIELDS}
-# scene field -> material pytree field, per material model
-MATERIAL_FIELDS_OF = {model: {f"material.{key}": name for key, (name, _) in declared(cls).items()}
-                      for model, cls in MATERIAL_CLASSES.items()}
+CONTACT_FIELDS = [f"tool.{key}" for key in declared(ContactParams)] + [COF_ALIAS]
+# gradient zero almost everywhere (discrete bond failure); spg.failure_band is declared there
+# too but switches the graded rule on, a static setting
+KERNEL_FIELDS = [f"spg.{key}" for key in declared(FailureParams) if key != "failure_band"]
+WALL_FIELDS = [f"wall.{key}" for key in declared(WallParams)]  # the penalty wall (the kinematic one has none)
+TOOL_MOTION_FIELDS = ["tool.rpm", "tool.feed"]
+MOTION_FIELDS = TOOL_MOTION_FIELDS + [f"initial.velocity.{a}" for a in AXES]  # and bc.I.velocity.x|y|z
+MATERIAL_FIELDS_OF = {model: [f"material.{key}" for key in declared(cls)] for model, cls in MATERIAL_CLASSES.items()}
 _RECORDS = {"thrust": "thrust_N", "torque": "torque_Nm"}  # curve -> record of integrate.make_step
 # scan units beyond those the start run needed: other parameters may take smaller steps (an
 # evaluation that needs more is repeated with more, ``SimulatorForward.recover``)
@@ -127,10 +125,12 @@ def fittable_fields(scene: dict) -> list[str]:
     """Sorted parameter names the forward can fit for a validated scene dict."""
     out = list(MATERIAL_FIELDS_OF[scene["material"]["model"]])
     if scene["tool"]["enabled"]:
-        out += list(CONTACT_FIELDS)
+        out += CONTACT_FIELDS + TOOL_MOTION_FIELDS
     if scene["wall"]["enabled"] and scene["wall"]["method"] == "penalty":
-        out += list(WALL_FIELDS)
-    out += list(KERNEL_FIELDS)
+        out += WALL_FIELDS
+    out += KERNEL_FIELDS
+    model = scene["material"]["model"]
+    out += [n for n in scalar_names(scene) if locate(n, model)[0] == "motion" and n not in TOOL_MOTION_FIELDS]
     return sorted(out)
 
 
@@ -143,12 +143,20 @@ def _p_wave_modulus(E, nu):
     return E * (1 - nu) / ((1 + nu) * (1 - 2 * nu))
 
 
-def _setup_values(parameters) -> dict:
+def _setup_values(parameters, scene: dict) -> dict:
     """Scene overrides of the host set-up for the fitted parameters (module docstring): the
-    start values, the stiffest bound for the wave-speed fields, tool.COF as FS = FD."""
+    start values, the stiffest bound for the wave-speed fields, tool.COF as FS = FD, a vector
+    component as its vector with that component set (scene: the validated scene)."""
     vals = {}
     for p in parameters:
-        if p.name == COF_ALIAS:
+        group, _, index, _ = locate(PARAMETER_ALIASES.get(p.name, p.name), scene["material"]["model"])
+        if index:  # initial.velocity.z -> initial.velocity; bc.0.velocity.z -> bc.0.velocity
+            key = p.name.rpartition(".")[0]
+            vec = list(vals.get(key) or (scene["bc"][index[0]]["velocity"] if len(index) == 2
+                                         else scene["initial"]["velocity"]))
+            vec[index[-1]] = p.start
+            vals[key] = vec
+        elif p.name == COF_ALIAS:
             vals["tool.FS"] = vals["tool.FD"] = p.start
         elif p.name == "material.E":
             vals[p.name] = p.upper
@@ -166,7 +174,7 @@ def _check_parameters(parameters, scene: dict) -> None:
     allowed = fittable_fields(scene)
     for p in parameters:
         if p.name in allowed:
-            field = schema_field(p.name)
+            field = locate(PARAMETER_ALIASES.get(p.name, p.name), scene["material"]["model"])[3]
             if p.unit != field.unit:
                 raise JobError(f"parameter {p.name!r}: unit {p.unit!r}, but the scene declares it in {field.unit!r}: "
                                f"give start, lower and upper in {field.unit!r} (or leave unit out)")
@@ -177,8 +185,11 @@ def _check_parameters(parameters, scene: dict) -> None:
                                    f"the fit would try values the scene refuses")
             continue
         sec, _, key = p.name.partition(".")
-        if p.name in CONTACT_FIELDS:
+        if p.name in CONTACT_FIELDS or p.name in TOOL_MOTION_FIELDS:
             why = "the scene has no tool (tool.enabled = false)"
+        elif sec == "bc":
+            why = ("the scene's bc entries prescribe no such component (a free component is no parameter; "
+                   "name a prescribed one as bc.ENTRY.velocity.x|y|z)")
         elif p.name in WALL_FIELDS:
             why = "the scene has no penalty wall (wall.enabled = false, or wall.method = 'kinematic', which has no parameters)"
         elif sec == "material" and key in SECTIONS["material"]:
@@ -212,7 +223,8 @@ def _load(scene, overrides: dict, preset: str):
 
 
 def _set_up(scene, overrides: dict, preset: str, parameters):
-    ov = {**overrides, **_setup_values(parameters), "output.frames": 0, "output.chunk_steps": 0}
+    ov = {**overrides, **_setup_values(parameters, _load(scene, overrides, preset)), "output.frames": 0,
+          "output.chunk_steps": 0}
     try:
         return setup(scene, ov, preset or None)
     except SceneError as e:
@@ -256,8 +268,8 @@ class SimulatorForward:
         self.segment_steps = segment_steps
         self.segment = (None if not segment_steps
                         else max(1, min(self.n_units, round(segment_steps / self.unit_steps))))
-        self._base = material_params(problem.scene, problem.dtype)
-        self._v0 = initial_velocity(problem)
+        self._base = run_params(problem)
+        self._static = make_static(problem)
 
     def __repr__(self):
         kind = "adaptive" if self.model.adaptive_dt else "fixed"
@@ -275,41 +287,42 @@ class SimulatorForward:
                                 self.curves, self.segment_steps, initial_problem=self._initial_problem,
                                 n_units=n_units or self.n_units)
 
-    def contexts(self, theta: dict):
-        """(StepContext, initial State) at parameters theta {name: scalar} (traced)."""
-        d = self.problem.dtype
-        cast = lambda v: jnp.asarray(v, d)
-        material = MATERIAL_FIELDS_OF[self.problem.scene["material"]["model"]]
-        mat = dataclasses.replace(self._base, **{material[n]: cast(theta[n]) for n in self.names if n in material})
-        ctx = make_context(self.problem, mat)  # masses and stabilization stiffness follow mat
-        for attr, fields in CONTEXT_GROUPS.items():
-            values = {f: cast(theta[n]) for n in self.names if n in fields for f in fields[n]}
-            if values:
-                ctx = dataclasses.replace(ctx, **{attr: dataclasses.replace(getattr(ctx, attr), **values)})
-        s0 = initial_state(self._initial_problem, mat, self._v0)
+    def params(self, theta: dict):
+        """The run's ``RunParams`` at theta {name: scalar} (traced): the scene's, the fitted ones set."""
+        values = {}
+        for n in self.names:
+            for target in (("tool.FS", "tool.FD") if n == COF_ALIAS else (n,)):
+                values[target] = theta[n]
+        return with_values(self._base, values, self.problem.scene["material"]["model"])
+
+    def inputs(self, theta: dict):
+        """(Static, RunParams, initial State) of the run at theta {name: scalar} (traced)."""
+        params = self.params(theta)
+        s0 = initial_state(self._initial_problem, params)
         old, new = self._initial_problem.model.kernel, self.problem.model.kernel
         if old != new:
             s0 = dataclasses.replace(s0, kernel=pad_kernel(s0.kernel, old, new))
-        return ctx, s0
+        return self._static, params, s0
 
     def run(self, theta: dict):
         """(final State, records [n_steps] of ``integrate.make_step``) at theta: the records of
         ``runner.run``'s history, before its conversion to physical time; steps past the end
         time have a non-increasing ``time_s`` (``genuine``)."""
-        return self.run_from(*self.contexts(theta))
+        return self.run_from(*self.inputs(theta))
 
-    def run_from(self, ctx, s0):
-        """``run`` from a context and initial state (``contexts``); vmappable over both."""
+    def run_from(self, static, params, s0):
+        """``run`` from its static arrays, parameters and initial state (``inputs``); vmappable
+        over all three."""
         model, unit_steps = self.model, self.unit_steps
 
         def advance(s):
-            return run_chunk(model, ctx, s, unit_steps)
+            return run_chunk(model, static, params, s, unit_steps)
 
         if model.adaptive_dt:
             idle = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(advance, s0)[1])
 
             def unit(s):  # past the end time a unit does nothing (its records are zeros)
-                done = end_reached(s.time, ctx.end_time, self.problem.dtype)
+                done = end_reached(s.time, static.end_time, self.problem.dtype)
                 return jax.lax.cond(done, lambda c: (c, idle), advance, s)
         else:
             unit = advance
@@ -318,8 +331,8 @@ class SimulatorForward:
 
     def batch_key(self, theta: dict):
         """What must match for two forwards to run as one vmapped batch: the static model and
-        scan, and the structure and shapes of their contexts and states at theta."""
-        shapes = jax.eval_shape(self.contexts, theta)
+        scan, and the structure and shapes of their inputs at theta."""
+        shapes = jax.eval_shape(self.inputs, theta)
         return (self.model, self.n_units, self.unit_steps, self.segment, self.problem.dtype,
                 jax.tree_util.tree_structure(shapes), tuple((a.shape, a.dtype) for a in jax.tree_util.tree_leaves(shapes)))
 
@@ -383,7 +396,7 @@ class SimulatorForward:
             raise SimulationError(f"time step collapsed: t = {float(state.time):.4g} s of {problem.end_time:.4g} s "
                                   f"after {steps} steps (the current configuration is compressed or inverted)")
 
-        s0 = fwd.contexts({n: jnp.asarray(v) for n, v in theta.items()})[1]
+        s0 = fwd.inputs({n: jnp.asarray(v) for n, v in theta.items()})[2]
         try:
             problem, _, state, steps = regrow(fwd.problem, s0, attempt)
             check_status(state, problem)
@@ -472,9 +485,9 @@ class JointForward:
             if len(group) == 1:
                 runs = [group[0][1].run(theta)]
             else:  # one vmapped run of every condition in the group
-                ctxs, s0s = zip(*(f.contexts(theta) for _, f in group))
+                statics, params, s0s = zip(*(f.inputs(theta) for _, f in group))
                 stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
-                states, recs = jax.vmap(group[0][1].run_from)(stack(ctxs), stack(s0s))
+                states, recs = jax.vmap(group[0][1].run_from)(stack(statics), stack(params), stack(s0s))
                 member = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
                 runs = [(member(states, i), member(recs, i)) for i in range(len(group))]
             for (prefix, f), (state, rec) in zip(group, runs):

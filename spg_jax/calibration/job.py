@@ -375,8 +375,13 @@ PARAMETER_ALIASES = {"tool.COF": "tool.FS"}
 def schema_field(name: str):
     """The scene schema's ``Field`` of a parameter (an alias: of the field it stands for); None
     when the section is not in the schema. Raises JobError for an unknown key of a known section."""
+    from ..parameters import locate
     from ..scene import SECTIONS
 
+    try:  # a run parameter (a vector's component included); the material superset
+        return locate(PARAMETER_ALIASES.get(name, name), "johnson_cook")[3]
+    except KeyError:
+        pass
     sec, _, key = PARAMETER_ALIASES.get(name, name).partition(".")
     if sec not in SECTIONS:
         return None
