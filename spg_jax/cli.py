@@ -187,7 +187,8 @@ def _study(args) -> int:
         varies = parse_vary(args.vary)
         out = Path(args.out or Path("runs") / "study" / Path(args.scene).stem)
         study = run_study(args.scene, varies, preset=args.preset, overrides=args.set, precision=args.precision,
-                          out_dir=out, progress=not args.quiet, batch=not args.no_batch, overwrite=args.overwrite)
+                          out_dir=out, progress=not args.quiet, batch=not args.no_batch, overwrite=args.overwrite,
+                          devices=args.devices)
     except (SceneError, RunFolderError) as e:
         print(f"spg-jax: error: {e}", file=sys.stderr)
         return 2
@@ -254,6 +255,9 @@ def main(argv=None) -> int:
     st.add_argument("--overwrite", action="store_true", help="clear the output folder of an earlier study first")
     st.add_argument("--no-batch", action="store_true", help="run the combinations one by one even where they could be vmapped together")
     st.add_argument("--quiet", action="store_true", help="no per-run lines")
+    st.add_argument("--devices", type=int, metavar="N",
+                    help="split a batch over N of the visible devices (default: all; GPUs, or a CPU split with "
+                         "XLA_FLAGS=--xla_force_host_platform_device_count=N)")
     st.set_defaults(func=_study)
     b = sub.add_parser("bench", help="benchmarks: the speed-accuracy map")
     bsub = b.add_subparsers(dest="bench", required=True)

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import output, run_folder
+from .devices import batch_devices, padded, place
 from .integrate import State, end_reached, masses, run_chunk, voigt_stress
 from .kernel_update import damage as kernel_damage, pad_kernel
 from .neighbors import GridSpec
@@ -524,7 +525,7 @@ def batchable(problems) -> str | None:
     return None
 
 
-def run_batch(problems, out_dirs=None) -> list:
+def run_batch(problems, out_dirs=None, devices: int | None = None) -> list:
     """Run problems that differ only in values (their run parameters, ``parameters.RunParams``,
     and the values of their static arrays) as one ``vmap``-ed batch: one compile, every chunk advances all members. Each
     member is checked as in ``run``; a member that fails is reported (its result is the
@@ -535,11 +536,14 @@ def run_batch(problems, out_dirs=None) -> list:
     which regrows capacities). out_dirs: each member's folder (new or empty; it gets the
     history and a running summary after every chunk, and a run.json). SIGINT / SIGTERM stop the
     batch at the next chunk boundary; the members not done end ``interrupted`` (a batch is not
-    resumable: run it again).
+    resumable: run it again). devices: how many of the visible devices share the batch (None:
+    all; ``devices.batch_devices``): the batch axis is split over them, padded with copies of
+    the first member; each member's summary records ``batch_devices``.
     """
     reason = batchable(problems)
     if reason:
         raise BatchUnavailable(reason)
+    devs = batch_devices(len(problems), devices)
     provenance = {}
     for i, d in enumerate(out_dirs or ()):
         if d is not None:
@@ -549,8 +553,8 @@ def run_batch(problems, out_dirs=None) -> list:
     statics = [make_static(p) for p in problems]
     states = [initial_state(p, prm) for p, prm in zip(problems, params)]
     monitors = [RunMonitor(p, masses(c, prm), s) for p, c, prm, s in zip(problems, statics, params, states)]
-    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
-    static, param, state = stack(statics), stack(params), stack(states)
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *padded(xs, devs))
+    static, param, state = place((stack(statics), stack(params), stack(states)), devs)
     t0 = time.perf_counter()
     model = batch_model(problems)
     step = jax.jit(jax.vmap(lambda c, prm, s: run_chunk(model, c, prm, s, n_steps=p0.chunk_steps)))
@@ -595,6 +599,7 @@ def run_batch(problems, out_dirs=None) -> list:
         # the batch's wall time is shared: each member is charged its share
         summary, hist = monitors[i].finish(s_i, wall / len(problems), compile_s, status, msg)
         summary["batch_size"] = len(problems)
+        summary["batch_devices"] = len(devs)
         _write_outputs(outs[i], summary, hist)
         if outs[i] is not None:
             run_folder.finish_provenance(outs[i], provenance[i], status)

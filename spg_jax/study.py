@@ -110,17 +110,20 @@ def _label(values: dict) -> str:
 
 
 def run_study(scene, varies, preset=None, overrides=None, precision=None, out_dir=None, progress=False,
-              batch=True, overwrite=False, command=None) -> Study:
+              batch=True, overwrite=False, command=None, devices: int | None = None) -> Study:
     """Run every combination of ``varies`` ([(field, [values])], see ``parse_vary``) on ``scene``
     (name, path or dict) with ``preset`` and ``overrides`` (--set items) applied first.
 
     batch: run the combinations as one ``vmap``-ed batch when they differ only in values (same
     particles, kernel capacities and static settings: ``runner.batchable``), else one by one.
+    devices: how many of the visible devices share a batch (None: all; ``devices``): its
+    members are split over them; one-by-one runs use the default device.
     A batch whose capacity (kernel or contact) overflows is rerun one by one (``run`` regrows capacities).
     out_dir: must be new or empty, or an earlier study's folder with ``overwrite`` (cleared);
     it gets a ``run.json`` (command, versions, device, times) like a run's folder. A run that is
     interrupted (SIGINT / SIGTERM) ends the study: the runs not started are reported as such."""
     from .analysis import HEADLINE
+    from .devices import batch_devices
     from .output import device_description, write_summary
     from .run_folder import claim, finish_provenance, start_provenance
     from .runner import BatchUnavailable, RunResult, SimulationError, batchable, run, run_batch
@@ -133,6 +136,10 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
     combos = combinations(varies)
     for values in combos:  # every combination must be a valid scene before anything runs
         _check(scene, preset, overrides, values)
+    try:
+        batch_devices(len(combos), devices)
+    except ValueError as e:
+        raise SceneError(f"study: {e}") from None
     out = claim(out_dir, "overwrite" if overwrite else "new") if out_dir is not None else None
     provenance = start_provenance(out, device_description(), command, resumed=False) if out is not None else None
     problems = [setup(scene, overrides=list(overrides or []) + _sets(v), preset=preset, precision=precision) for v in combos]
@@ -143,7 +150,7 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
     if batch and len(problems) > 1 and batchable(problems) is None:
         t0 = time.perf_counter()
         try:
-            results = run_batch(problems, run_dirs)
+            results = run_batch(problems, run_dirs, devices=devices)
             batched = True
             walls = [(time.perf_counter() - t0) / len(problems)] * len(problems)
         except BatchUnavailable as e:  # a capacity overflow: one by one, with regrowth

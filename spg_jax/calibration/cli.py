@@ -26,8 +26,8 @@ class ForwardNotAvailable(NotImplementedError):
     """The job's scene has no calibration forward model (yet)."""
 
 
-def default_make_forward(job):
-    """The forward model of ``job``: ``calibration.forward.make_forward(job)``.
+def default_make_forward(job, devices: int | None = None):
+    """The forward model of ``job``: ``calibration.forward.make_forward(job, devices=devices)``.
     ForwardNotAvailable when the job's scene is no spg-jax scene (neither a built-in scene name
     nor a scene file); JobError for a job the forward cannot run."""
     from ..scene import SceneError, load_raw
@@ -44,7 +44,7 @@ def default_make_forward(job):
         ) from None
     from .forward import make_forward
 
-    return make_forward(job)
+    return make_forward(job, devices=devices)
 
 
 def add_parser(subparsers):
@@ -59,13 +59,16 @@ def add_parser(subparsers):
     p.add_argument("--max-iter", type=int, help="override optimizer.max_iter")
     p.add_argument("--gradient", choices=["auto", "forward", "reverse"], help="override gradient.mode")
     p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
+    p.add_argument("--devices", type=int, metavar="N",
+                   help="split the batches of process conditions over N of the visible devices (default: all)")
     p.set_defaults(func=main)
     return p
 
 
 def main(args, make_forward=None) -> int:
     """Run the ``calibrate`` subcommand; ``make_forward(job) -> forward`` (default:
-    ``default_make_forward``). Returns the exit code."""
+    ``default_make_forward``; called with ``devices=N`` when --devices is given). Returns the
+    exit code."""
     from .job import JobError, load_job
     from .optimize import CalibrationError, calibrate, check_out_dir
 
@@ -79,7 +82,8 @@ def main(args, make_forward=None) -> int:
         job = job.replace(**changes)
         out = Path(args.out or Path("runs") / "calibrate" / job.name)
         check_out_dir(out, job, resume=not args.restart)  # before the forward's set-up, which can take minutes
-        forward = (make_forward or default_make_forward)(job)
+        split = {} if args.devices is None else {"devices": args.devices}
+        forward = (make_forward or default_make_forward)(job, **split)
     except (JobError, ForwardNotAvailable, CalibrationError) as e:
         print(f"spg-jax calibrate: error: {e}", file=sys.stderr)
         return 2

@@ -84,6 +84,7 @@ import jax
 import jax.numpy as jnp
 
 from ..contact.tool import ContactParams
+from ..devices import batch_devices, constrain, padded
 from ..contact.wall import WallParams
 from ..fields import declared
 from ..integrate import end_reached, run_chunk
@@ -455,9 +456,12 @@ class JointForward:
     their own ``overrides``): one ``SimulatorForward`` per condition on the same parameters;
     conditions whose shapes and static settings match run as one vmapped batch (``batches``).
     Curves: {prefix + curve}, prefix "" for the job's own condition and "TARGET/" for a target
-    with overrides (``TargetSpec.forward_curve``). Hashable by identity."""
+    with overrides (``TargetSpec.forward_curve``). devices: how many of the visible devices
+    share a batch of conditions (None: all; ``devices.batch_devices``). Hashable by identity."""
 
-    def __init__(self, forwards: dict):
+    def __init__(self, forwards: dict, devices: int | None = None):
+        self.devices = devices
+        batch_devices(len(forwards), devices)  # a count the machine does not have is refused here
         # {prefix: SimulatorForward}; conditions of one model take the same contact slots (other
         # feeds sweep other counts: ``runner.batch_model``) and scan the same number of units (the
         # most any of them needs), so that they can batch
@@ -485,9 +489,11 @@ class JointForward:
             if len(group) == 1:
                 runs = [group[0][1].run(theta)]
             else:  # one vmapped run of every condition in the group
+                devs = batch_devices(len(group), self.devices)
                 statics, params, s0s = zip(*(f.inputs(theta) for _, f in group))
-                stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
-                states, recs = jax.vmap(group[0][1].run_from)(stack(statics), stack(params), stack(s0s))
+                stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *padded(xs, devs))
+                inputs = constrain((stack(statics), stack(params), stack(s0s)), devs)
+                states, recs = jax.vmap(group[0][1].run_from)(*inputs)
                 member = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
                 runs = [(member(states, i), member(recs, i)) for i in range(len(group))]
             for (prefix, f), (state, rec) in zip(group, runs):
@@ -509,16 +515,21 @@ class JointForward:
         new = {p: f.recover(theta) for p, f in self.forwards.items()}
         if all(f is None for f in new.values()):
             return None
-        return JointForward({p: new[p] or f for p, f in self.forwards.items()})
+        return JointForward({p: new[p] or f for p, f in self.forwards.items()}, self.devices)
 
 
-def make_forward(job: Job, check: bool = True) -> SimulatorForward | JointForward:
+def make_forward(job: Job, check: bool = True, devices: int | None = None) -> SimulatorForward | JointForward:
     """The forward model of a calibration job (module docstring): its scene, preset and
     overrides, its parameters, the curves its targets name against their abscissa kind, and
     ``job.gradient.segment``; a ``JointForward`` when targets carry process conditions of their
-    own (``overrides``). ``check``: run the start once (``SimulatorForward.check``).
+    own (``overrides``), its batches split over ``devices`` of the visible devices (None: all).
+    ``check``: run the start once (``SimulatorForward.check``).
     Raises JobError (unfittable parameter, unknown curve, mixed abscissas, unusable start)."""
     kind = _abscissa_kind(job)
+    try:
+        batch_devices(len(job.targets), devices)
+    except ValueError as e:
+        raise JobError(str(e)) from None
     plain = [t for t in job.targets if not t.overrides]
     forwards = {}
     if plain:
@@ -533,4 +544,4 @@ def make_forward(job: Job, check: bool = True) -> SimulatorForward | JointForwar
                     job.gradient.segment, check)
             except JobError as e:
                 raise JobError(f"target {t.name!r} (overrides {t.overrides}): {e}") from None
-    return forwards[""] if list(forwards) == [""] else JointForward(forwards)
+    return forwards[""] if list(forwards) == [""] else JointForward(forwards, devices)

@@ -1,0 +1,55 @@
+"""Batches across devices: a vmapped batch (study members, calibration conditions) split along
+its batch axis over a one-dimensional ``jax.sharding.Mesh`` of the visible devices.
+
+Each device advances its share of the members; the members do not interact, so the compiled
+program needs no communication beyond gathering results on the host. A batch is padded to a
+multiple of the device count with copies of its first member (``padded``), whose results are
+dropped. On a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before JAX
+starts) splits the host into N devices.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+BATCH_AXIS = "batch"
+
+
+def batch_devices(size: int, devices: int | None = None) -> list:
+    """The devices a batch of ``size`` members runs on: the first ``devices`` visible ones (None:
+    all), at most one per member. Raises ValueError for a count the machine does not have."""
+    visible = jax.devices()
+    count = len(visible) if devices is None else devices
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= len(visible):
+        raise ValueError(f"devices = {devices!r}: this process sees {len(visible)} {visible[0].platform} device(s); "
+                         f"give 1 to {len(visible)} (on a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N "
+                         f"before starting splits the host into N)")
+    return visible[:max(1, min(count, size))]
+
+
+def padded(members: list, devices: list) -> list:
+    """``members`` padded with copies of the first to a multiple of the device count."""
+    return list(members) + [members[0]] * (math.ceil(len(members) / len(devices)) * len(devices) - len(members))
+
+
+def batch_sharding(devices: list) -> NamedSharding | None:
+    """The sharding that splits a leading batch axis over ``devices`` (None for one device)."""
+    if len(devices) == 1:
+        return None
+    return NamedSharding(Mesh(np.array(devices), (BATCH_AXIS,)), PartitionSpec(BATCH_AXIS))
+
+
+def place(tree, devices: list):
+    """Put a stacked pytree (every leaf with a leading batch axis, a multiple of the device
+    count) on ``devices``, split along the batch axis (host side)."""
+    sharding = batch_sharding(devices)
+    return tree if sharding is None else jax.device_put(tree, sharding)
+
+
+def constrain(tree, devices: list):
+    """Inside a traced function: split a stacked pytree's batch axis over ``devices``."""
+    sharding = batch_sharding(devices)
+    return tree if sharding is None else jax.lax.with_sharding_constraint(tree, sharding)

@@ -1,0 +1,90 @@
+"""Batches across devices (``spg_jax.devices``): a study's vmapped batch and a calibration job's
+batch of process conditions split over several devices give what one device gives.
+
+The two-device runs use a CPU split into two host devices
+(``XLA_FLAGS=--xla_force_host_platform_device_count=2``), which must be set before JAX starts:
+they run in a subprocess."""
+import csv
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from spg_jax.devices import batch_devices, padded
+from spg_jax.scene import SceneError
+from spg_jax.study import parse_vary, run_study
+
+REPO = Path(__file__).resolve().parents[1]
+TIMES = {"wall_s", "compile_s"}  # measured, not computed
+
+
+def two_devices(code: str, timeout: int = 900) -> str:
+    """Run ``code`` in a fresh Python whose CPU is split into two devices; returns its stdout."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu",
+           "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests"), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_device_counts_are_checked_and_batches_padded():
+    import jax
+
+    n = len(jax.devices())
+    assert len(batch_devices(5)) == min(n, 5) and len(batch_devices(5, 1)) == 1
+    for bad in (0, n + 1, 1.5, True):
+        with pytest.raises(ValueError, match="device"):
+            batch_devices(4, bad)
+    assert padded([1, 2, 3], [0, 1]) == [1, 2, 3, 1] and padded([1, 2], [0, 1]) == [1, 2]
+    with pytest.raises(SceneError, match="devices"):  # before anything runs
+        run_study("bar_wave", parse_vary(["material.E=2e11,2.1e11"]), devices=n + 1)
+
+
+def test_a_study_split_over_two_devices_gives_the_one_device_table(tmp_path):
+    """bar_wave at four piston speeds (``bc.0.velocity``, a run parameter: one batch): the
+    study on two devices writes the study.csv of the study on one, every computed column equal
+    (the members are independent and each device runs the same program on its share; measured
+    bit-identical), and each summary records the devices its batch used."""
+    two_devices(f"""
+        from spg_jax.study import parse_vary, run_study
+        vary = parse_vary(['bc.0.velocity=[0.5,"free","free"],[1.0,"free","free"],[1.5,"free","free"],[2.0,"free","free"]'])
+        for n in (1, 2):
+            run_study("bar_wave", vary, out_dir=r"{tmp_path}/d" + str(n), devices=n)
+    """)
+    one, two = (list(csv.DictReader(open(tmp_path / f"d{n}" / "study.csv"))) for n in (1, 2))
+    assert len(one) == len(two) == 4 and all(r["batched"] == "True" for r in one + two)
+    for a, b in zip(one, two):
+        assert {k: v for k, v in a.items() if k not in TIMES} == {k: v for k, v in b.items() if k not in TIMES}
+    peaks = [float(r["peak_v_x_at_40mm_m_s"]) for r in one]
+    assert peaks == sorted(peaks) and peaks[0] > 0  # the members are the four speeds, in order
+    for n in (1, 2):
+        runs = json.loads((tmp_path / f"d{n}" / "study.json").read_text())["runs"]
+        assert {r["summary"]["batch_devices"] for r in runs} == {n}
+
+
+@pytest.mark.slow  # about 3 min: two set-ups of the small plate's forward and four compiles
+def test_process_conditions_split_over_two_devices_give_the_one_device_curves(tmp_path):
+    """The small plate at its scene's rpm and at 2000 rpm (one batch of two conditions) through
+    ``JointForward`` on two devices and on one: the same curves to 1e-12 (float64)."""
+    out = two_devices(f"""
+        import jax, numpy as np
+        from pathlib import Path
+        from test_calibration_forward import PLATE_TOML, TRUE, specs, theta
+        from spg_jax.calibration.forward import JointForward, make_scene_forward
+        scene = Path(r"{tmp_path}") / "plate.toml"
+        scene.write_text(PLATE_TOML)
+        make = lambda **ov: make_scene_forward(str(scene), specs(TRUE), ["thrust", "torque"], "travel", overrides=ov,
+                                               check=False)
+        forwards = {{"": make(), "slow/": make(**{{"tool.rpm": 2000.0}})}}
+        curves = {{n: jax.jit(JointForward(forwards, devices=n))(theta(TRUE)) for n in (1, 2)}}
+        worst = max(float(np.max(np.abs(np.asarray(curves[1][k][1]) - np.asarray(curves[2][k][1])))
+                          / np.max(np.abs(np.asarray(curves[1][k][1])))) for k in curves[1])
+        print("WORST", worst, sorted(curves[1]))
+    """)
+    worst = float(out.split("WORST")[1].split()[0])
+    assert worst < 1e-12 and "slow/thrust" in out
