@@ -21,6 +21,12 @@ def _run(args) -> int:
     from .runner import SimulationError, run
     from .scene import SceneError, load_scene
 
+    import jax
+
+    if jax.process_count() > 1:
+        print("spg-jax: error: one run is not split across processes; --coordinator is for studies (their batches)",
+              file=sys.stderr)
+        return 2
     if args.resume is not None:
         if args.scene is not None or args.set or args.preset or args.precision or args.out or args.overwrite:
             print("spg-jax: error: --resume DIR continues the run in DIR with its own scene.toml: give no scene, "
@@ -192,6 +198,10 @@ def _study(args) -> int:
     except (SceneError, RunFolderError) as e:
         print(f"spg-jax: error: {e}", file=sys.stderr)
         return 2
+    import jax
+
+    if jax.process_index() != 0:  # process 0 reports and writes
+        return 0 if all(r["status"] == "completed" for r in study.rows) else 3
     cols = [k for k, _ in varies] + ["status"] + [f"peak_{o}" for o in study.outputs] + ["wall_s"]
     print("  ".join(f"{c:>22s}" for c in cols))
     for r in study.rows:
@@ -219,6 +229,10 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(prog="spg-jax", description="Smoothed Particle Galerkin simulations on JAX")
     parser.add_argument("--version", action="version", version=f"spg-jax {__version__}")
+    parser.add_argument("--coordinator", metavar="HOST:PORT",
+                        help="several processes (hosts) share a study's batches: the address of process 0")
+    parser.add_argument("--num-processes", type=int, metavar="N", help="with --coordinator: how many processes")
+    parser.add_argument("--process-id", type=int, metavar="I", help="with --coordinator: this process, 0 .. N-1")
     sub = parser.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run a scene (built-in name or .toml file)",
                        description="Run a scene. Exit codes: 0 completed, 2 bad input or output folder, "
@@ -271,6 +285,18 @@ def main(argv=None) -> int:
     from .calibration.cli import add_parser as add_calibrate
     add_calibrate(sub)
     args = parser.parse_args(argv)
+    if args.coordinator is not None or args.num_processes is not None or args.process_id is not None:
+        if None in (args.coordinator, args.num_processes, args.process_id):
+            print("spg-jax: error: a multi-process run needs --coordinator, --num-processes and --process-id",
+                  file=sys.stderr)
+            return 2
+        from .devices import initialize_processes
+
+        try:
+            initialize_processes(args.coordinator, args.num_processes, args.process_id)
+        except (ValueError, RuntimeError) as e:
+            print(f"spg-jax: error: joining the processes at {args.coordinator}: {e}", file=sys.stderr)
+            return 2
     try:
         return args.func(args)
     except KeyboardInterrupt:  # a second Ctrl-C during a run, or one outside the time loop

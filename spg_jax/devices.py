@@ -6,6 +6,11 @@ program needs no communication beyond gathering results on the host. A batch is 
 multiple of the device count with copies of its first member (``padded``), whose results are
 dropped. On a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before JAX
 starts) splits the host into N devices.
+
+Several processes (hosts) share one batch after ``initialize_processes`` (``jax.distributed``):
+every process sets up the same batch, the mesh spans the devices of all of them, each process
+feeds the members on its own devices (``place``) and every process gets every member's results
+(``fetch``), so the host checks run alike everywhere.
 """
 from __future__ import annotations
 
@@ -13,9 +18,20 @@ import math
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 BATCH_AXIS = "batch"
+
+
+def initialize_processes(coordinator: str, num_processes: int, process_id: int) -> None:
+    """Join a run of ``num_processes`` processes (``jax.distributed.initialize``): coordinator
+    "host:port" of process 0, this process's id 0 .. num_processes - 1. Call it before any JAX
+    computation. CPU processes exchange data through gloo."""
+    if not (isinstance(num_processes, int) and num_processes >= 1 and 0 <= process_id < num_processes):
+        raise ValueError(f"process id {process_id!r} of {num_processes!r} processes: give 0 <= id < processes")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id)
 
 
 def batch_devices(size: int, devices: int | None = None) -> list:
@@ -27,6 +43,11 @@ def batch_devices(size: int, devices: int | None = None) -> list:
         raise ValueError(f"devices = {devices!r}: this process sees {len(visible)} {visible[0].platform} device(s); "
                          f"give 1 to {len(visible)} (on a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N "
                          f"before starting splits the host into N)")
+    if jax.process_count() > 1:  # every process takes part in every batch: all devices, the batch padded
+        if count != len(visible):
+            raise ValueError(f"devices = {devices!r}: with {jax.process_count()} processes a batch spans all "
+                             f"{len(visible)} devices (leave the count out)")
+        return visible
     return visible[:max(1, min(count, size))]
 
 
@@ -46,7 +67,19 @@ def place(tree, devices: list):
     """Put a stacked pytree (every leaf with a leading batch axis, a multiple of the device
     count) on ``devices``, split along the batch axis (host side)."""
     sharding = batch_sharding(devices)
-    return tree if sharding is None else jax.device_put(tree, sharding)
+    if sharding is None:
+        return tree
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+    # every process holds the whole batch on its host and feeds the members of its own devices
+    return jax.tree_util.tree_map(
+        lambda a: jax.make_array_from_callback(np.shape(a), sharding, lambda index: np.asarray(a)[index]), tree)
+
+
+def fetch(tree):
+    """Every member's values of a batch's results, on this process's host (with several
+    processes, gathered from all of them)."""
+    return tree if jax.process_count() == 1 else multihost_utils.process_allgather(tree, tiled=True)
 
 
 def constrain(tree, devices: list):

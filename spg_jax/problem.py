@@ -420,7 +420,7 @@ def available_memory() -> tuple[float, str]:
             raise SceneError(f"{MEMORY_LIMIT_ENV} = {text!r} must be a positive number of GiB")
         return limit * GIB, f"{MEMORY_LIMIT_ENV}"
     try:
-        dev = jax.devices()[0]
+        dev = jax.local_devices()[0]
         if dev.platform != "cpu":
             stats = dev.memory_stats() or {}
             if "bytes_limit" in stats:

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import output, run_folder
-from .devices import batch_devices, padded, place
+from .devices import batch_devices, fetch, padded, place
 from .integrate import State, end_reached, masses, run_chunk, voigt_stress
 from .kernel_update import damage as kernel_damage, pad_kernel
 from .neighbors import GridSpec
@@ -568,10 +568,11 @@ def run_batch(problems, out_dirs=None, devices: int | None = None) -> list:
     with StopRequest() as stop:
         for chunk in range(max(_max_chunks(p) for p in problems)):
             state, rec = compiled(static, param, state)
+            seen, rec = fetch((state, rec))  # every member on this host (from every process)
             for i, p in enumerate(problems):
                 if failed[i] is not None or done[i]:
                     continue
-                s_i = member(state, i)
+                s_i = member(seen, i)
                 if int(s_i.status) & CAPACITY:
                     raise BatchUnavailable(f"member {i}: capacity overflow (run it alone to regrow)")
                 try:
@@ -587,7 +588,7 @@ def run_batch(problems, out_dirs=None, devices: int | None = None) -> list:
     wall = time.perf_counter() - t_run
     results = []
     for i, p in enumerate(problems):
-        s_i = member(state, i)
+        s_i = member(seen, i)
         status, msg = "completed", None
         if failed[i] is None and not done[i]:
             if stop.signal_name is not None:

@@ -168,7 +168,7 @@ def interior_second_moment(dilation: tuple, ispline: int) -> tuple:
     d = X[rows][:, None, :] - X[None, :, :]
     mask = np.all(np.abs(d) < dil, axis=-1)  # box gather list (contains the spherical one)
     # NumPy RK evaluation (no XLA compile for this one-off host computation)
-    with jax.default_device(jax.devices("cpu")[0]):
+    with jax.default_device(jax.local_devices(backend="cpu")[0]):
         w = np.asarray(jax.jit(window, static_argnums=2)(d, dil, ispline)) * mask
     H = np.concatenate([np.ones(d.shape[:2] + (1,)), d / dil], axis=-1)
     M = np.einsum("rj,rja,rjb->rab", w, H, H)

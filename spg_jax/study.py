@@ -117,7 +117,9 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
     batch: run the combinations as one ``vmap``-ed batch when they differ only in values (same
     particles, kernel capacities and static settings: ``runner.batchable``), else one by one.
     devices: how many of the visible devices share a batch (None: all; ``devices``): its
-    members are split over them; one-by-one runs use the default device.
+    members are split over them; one-by-one runs use the default device. Under several
+    processes (``devices.initialize_processes``) every process runs the study, the batches span
+    the devices of all of them, and only process 0 writes ``out_dir``.
     A batch whose capacity (kernel or contact) overflows is rerun one by one (``run`` regrows capacities).
     out_dir: must be new or empty, or an earlier study's folder with ``overwrite`` (cleared);
     it gets a ``run.json`` (command, versions, device, times) like a run's folder. A run that is
@@ -132,6 +134,10 @@ def run_study(scene, varies, preset=None, overrides=None, precision=None, out_di
 
     if not varies:
         raise SceneError("a study needs at least one --vary FIELD=V1,V2,...")
+    import jax
+
+    if jax.process_index() != 0:  # several processes share the batches: the first one writes
+        out_dir, progress = None, False
     raw = scene if isinstance(scene, dict) else load_raw(scene)[0]
     combos = combinations(varies)
     for values in combos:  # every combination must be a valid scene before anything runs

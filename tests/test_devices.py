@@ -67,7 +67,7 @@ def test_a_study_split_over_two_devices_gives_the_one_device_table(tmp_path):
         assert {r["summary"]["batch_devices"] for r in runs} == {n}
 
 
-@pytest.mark.slow  # about 3 min: two set-ups of the small plate's forward and four compiles
+@pytest.mark.slow  # about 30 s: two set-ups of the small plate's forward and two compiles
 def test_process_conditions_split_over_two_devices_give_the_one_device_curves(tmp_path):
     """The small plate at its scene's rpm and at 2000 rpm (one batch of two conditions) through
     ``JointForward`` on two devices and on one: the same curves to 1e-12 (float64)."""
@@ -88,3 +88,51 @@ def test_process_conditions_split_over_two_devices_give_the_one_device_curves(tm
     """)
     worst = float(out.split("WORST")[1].split()[0])
     assert worst < 1e-12 and "slow/thrust" in out
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def same_table(one: list, other: list, rtol: float) -> None:
+    """Every computed column of two study tables equal to rtol (the energy error, a round-off
+    quantity itself, to 1e-13 absolute)."""
+    assert len(one) == len(other)
+    for a, b in zip(one, other):
+        assert a.keys() == b.keys()
+        for k in a.keys() - TIMES:
+            try:
+                x, y = float(a[k]), float(b[k])
+            except ValueError:
+                assert a[k] == b[k], k
+                continue
+            assert abs(x - y) <= (1e-13 if k == "energy_error" else rtol * max(abs(x), abs(y))), (k, x, y)
+
+
+@pytest.mark.slow  # about 1 min: two processes start JAX, set up and compile the batch
+def test_a_study_shared_by_two_processes_gives_the_one_process_table(tmp_path):
+    """Two processes on this machine (``spg-jax --coordinator ... study``, localhost, two host
+    devices each: one member per device) run the bar_wave study of the one-process test; process
+    0 writes the table, equal to the one-process table to 1e-12 (a batch of one member per
+    device is compiled apart from a batch of four: round-off, 1e-16 measured)."""
+    vary = '--vary=bc.0.velocity=[0.5,"free","free"],[1.0,"free","free"],[1.5,"free","free"],[2.0,"free","free"]'
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    port = free_port()
+    cmd = lambda i, out: [sys.executable, "-m", "spg_jax", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                          "--process-id", str(i), "study", "bar_wave", vary, "--out", str(out), "--quiet"]
+    procs = [subprocess.Popen(cmd(i, tmp_path / f"p{i}"), env=env, cwd=REPO, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    assert not (tmp_path / "p1").exists()  # process 0 writes
+    single = subprocess.run([sys.executable, "-m", "spg_jax", "study", "bar_wave", vary, "--out", str(tmp_path / "one"),
+                             "--quiet", "--devices", "1"], env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert single.returncode == 0, single.stderr[-2000:]
+    shared, one = (list(csv.DictReader(open(tmp_path / d / "study.csv"))) for d in ("p0", "one"))
+    same_table(shared, one, 1e-12)
+    runs = json.loads((tmp_path / "p0" / "study.json").read_text())["runs"]
+    assert {r["summary"]["batch_devices"] for r in runs} == {4}

@@ -72,6 +72,12 @@ def main(args, make_forward=None) -> int:
     from .job import JobError, load_job
     from .optimize import CalibrationError, calibrate, check_out_dir
 
+    import jax
+
+    if jax.process_count() > 1:
+        print("spg-jax calibrate: error: a fit runs in one process (several devices: --devices); "
+              "--coordinator is for studies", file=sys.stderr)
+        return 2
     try:
         job = load_job(args.job)
         changes = {}
