@@ -118,8 +118,8 @@ def test_gradients_with_respect_to_the_tool_spin_and_feed_match_finite_differenc
         return jnp.sum(rec["torque_Nm"]), jnp.sum(rec["thrust_N"])
 
     rpm, feed = jnp.asarray(30000.0), jnp.asarray(5.0)
-    g_rpm = jax.jvp(lambda r: sums(r, feed)[0], (rpm,), (jnp.ones_like(rpm),))[1]
-    g_feed = jax.jvp(lambda f: sums(rpm, f)[1], (feed,), (jnp.ones_like(feed),))[1]
+    jac = jax.jacfwd(lambda p: jnp.stack(sums(p[0], p[1])))(jnp.stack([rpm, feed]))  # one compile, two tangents
+    g_rpm, g_feed = jac[0, 0], jac[1, 1]
     fd_rpm = (sums(rpm * (1 + 1e-6), feed)[0] - sums(rpm * (1 - 1e-6), feed)[0]) / (2e-6 * rpm)
     fd_feed = (sums(rpm, feed * (1 + 1e-6))[1] - sums(rpm, feed * (1 - 1e-6))[1]) / (2e-6 * feed)
     assert float(fd_rpm) != 0.0 and float(fd_feed) > 0  # a faster plunge presses harder
