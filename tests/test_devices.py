@@ -45,6 +45,7 @@ def test_device_counts_are_checked_and_batches_padded():
         run_study("bar_wave", parse_vary(["material.E=2e11,2.1e11"]), devices=n + 1)
 
 
+@pytest.mark.slow  # about 30 s (a subprocess starts JAX and runs two studies): default-suite time
 def test_a_study_split_over_two_devices_gives_the_one_device_table(tmp_path):
     """bar_wave at four piston speeds (``bc.0.velocity``, a run parameter: one batch): the
     study on two devices writes the study.csv of the study on one, every computed column equal
