@@ -90,7 +90,7 @@ from ..fields import declared
 from ..integrate import end_reached, run_chunk
 from ..kernel_update import NO_FAILURE_FS, FailureParams, pad_kernel
 from ..materials.library import MATERIAL_CLASSES
-from ..parameters import AXES, locate, scalar_names, with_values
+from ..parameters import locate, scalar_names, with_values
 from ..problem import initial_state, make_static, run_params, setup, time_scale
 from ..runner import SimulationError, batch_model, check_status, regrow, slotless_model, with_contact_capacity
 from ..scene import SECTIONS, SceneError, flatten_keys, load_scene
@@ -98,7 +98,7 @@ from .gradients import checkpointed_scan
 from .job import PARAMETER_ALIASES, Job, JobError
 
 __all__ = ["make_forward", "make_scene_forward", "SimulatorForward", "JointForward", "fittable_fields", "forward_curves",
-           "CONTACT_FIELDS", "KERNEL_FIELDS", "WALL_FIELDS", "MOTION_FIELDS", "COF_ALIAS", "ForwardCheckError"]
+           "CONTACT_FIELDS", "KERNEL_FIELDS", "WALL_FIELDS", "COF_ALIAS", "ForwardCheckError"]
 
 # the scene names of each group of run parameters (``parameters``: declared once on the pytrees)
 COF_ALIAS = "tool.COF"  # one Coulomb coefficient: FS = FD
@@ -108,8 +108,7 @@ CONTACT_FIELDS = [f"tool.{key}" for key in declared(ContactParams)] + [COF_ALIAS
 # too but switches the graded rule on, a static setting
 KERNEL_FIELDS = [f"spg.{key}" for key in declared(FailureParams) if key != "failure_band"]
 WALL_FIELDS = [f"wall.{key}" for key in declared(WallParams)]  # the penalty wall (the kinematic one has none)
-TOOL_MOTION_FIELDS = ["tool.rpm", "tool.feed"]
-MOTION_FIELDS = TOOL_MOTION_FIELDS + [f"initial.velocity.{a}" for a in AXES]  # and bc.I.velocity.x|y|z
+TOOL_MOTION_FIELDS = ["tool.rpm", "tool.feed"]  # the other motion parameters: scalar_names of the scene
 MATERIAL_FIELDS_OF = {model: [f"material.{key}" for key in declared(cls)] for model, cls in MATERIAL_CLASSES.items()}
 _RECORDS = {"thrust": "thrust_N", "torque": "torque_Nm"}  # curve -> record of integrate.make_step
 # scan units beyond those the start run needed: other parameters may take smaller steps (an
@@ -223,9 +222,9 @@ def _load(scene, overrides: dict, preset: str):
         raise JobError(f"scene {scene if isinstance(scene, str) else scene.get('name')!r}: {e}") from None
 
 
-def _set_up(scene, overrides: dict, preset: str, parameters):
-    ov = {**overrides, **_setup_values(parameters, _load(scene, overrides, preset)), "output.frames": 0,
-          "output.chunk_steps": 0}
+def _set_up(scene, overrides: dict, preset: str, parameters, loaded: dict):
+    """The host set-up for the fitted parameters; loaded: the scene as ``_load`` validated it."""
+    ov = {**overrides, **_setup_values(parameters, loaded), "output.frames": 0, "output.chunk_steps": 0}
     try:
         return setup(scene, ov, preset or None)
     except SceneError as e:
@@ -434,7 +433,7 @@ def make_scene_forward(scene, parameters, curves, abscissa: str = "travel", pres
         raise JobError(f"abscissa {abscissa!r} is not one of ['travel', 'time']")
     if abscissa == "travel" and not sc["tool"]["enabled"]:
         raise JobError(f"scene {sc['name']!r} has no tool, so no tool travel: give the targets a time abscissa")
-    fwd = SimulatorForward(_set_up(scene, overrides, preset, parameters), parameters, abscissa,
+    fwd = SimulatorForward(_set_up(scene, overrides, preset, parameters, sc), parameters, abscissa,
                            tuple(sorted(set(curves))), segment_steps)
     return fwd.check() if check else fwd
 
