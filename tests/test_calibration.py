@@ -263,7 +263,110 @@ def test_recovery_from_noisy_curves(folder, method):
     assert all(abs(e) < 0.05 for e in errors(res.params).values()), errors(res.params)
 
 
+def test_levenberg_marquardt_steps_on_textbook_problems():
+    """The module alone. A linear least-squares problem: with vanishing damping the first step
+    is the exact solution (the normal equations) and is accepted with gain ratio 1. Rosenbrock's
+    function as residuals r = (10 (y - x²), 1 - x) from (-1.2, 1): the minimum (1, 1) to 1e-10
+    within 30 evaluations; a step that raises the loss is rejected and the damping doubles."""
+    from spg_jax.calibration import levenberg_marquardt as lm
+
+    rng = np.random.default_rng(3)
+    a, b = rng.standard_normal((20, 3)), rng.standard_normal(20)
+    x0 = np.zeros(3)
+    st = lm.init(x0, a @ x0 - b, a, 1e-14)
+    step = lm.propose(st)
+    np.testing.assert_allclose(x0 + step, np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-10)
+    st2, accepted, rho = lm.update(st, step, a @ (x0 + step) - b, a)
+    assert accepted and rho == pytest.approx(1.0, rel=1e-10) and float(st2.damping) < float(st.damping)
+
+    def rosen(v):
+        return np.array([10.0 * (v[1] - v[0] ** 2), 1.0 - v[0]]), np.array([[-20.0 * v[0], 10.0], [-1.0, 0.0]])
+
+    st = lm.init(np.array([-1.2, 1.0]), *rosen(np.array([-1.2, 1.0])), 1e-3)
+    rejected = 0
+    for _ in range(30):
+        step = lm.propose(st)
+        before = float(st.damping)
+        st, accepted, _ = lm.update(st, step, *rosen(st.x + step))
+        if not accepted:
+            rejected += 1
+            assert float(st.damping) > before
+        if float(st.residual @ st.residual) < 1e-24:
+            break
+    np.testing.assert_allclose(st.x, [1.0, 1.0], atol=1e-10)
+    assert rejected < 30
+    bad = lm.init(np.zeros(2), np.ones(2), np.eye(2), 1e-3)
+    kept, accepted, rho = lm.update(bad, np.ones(2), np.full(2, 5.0), np.eye(2))
+    assert not accepted and rho < 0 and float(kept.damping) == pytest.approx(2e-3) and float(kept.growth) == 4.0
+    np.testing.assert_array_equal(kept.x, bad.x)
+
+
+@pytest.fixture(scope="module")
+def marquardt_fit(folder):
+    """The uninterrupted Levenberg–Marquardt fit of the noise-free target, with outputs."""
+    return calibrate(load_job(toy_job(folder, method="levenberg_marquardt"), folder=folder), toy_forward,
+                     folder / "marquardt", progress=False)
+
+
+def test_levenberg_marquardt_recovers_the_parameters_in_few_evaluations(marquardt_fit, folder, lbfgs_fit):
+    """Every iteration is one Jacobian evaluation (no line search). Its identifiability report
+    comes from the Jacobian of its own best iterate and equals the one evaluated afresh."""
+    res = marquardt_fit
+    assert res.converged and res.iterations <= 8, (res.status, res.reason, res.iterations)  # L-BFGS: 13 + searches
+    # the minimum L-BFGS finds (5e-5 off in E: the target's every-2nd-step sampling, resampled linearly)
+    for n in TRUE:
+        assert res.params[n] == pytest.approx(lbfgs_fit.params[n], rel=1e-6)
+    assert all(abs(e) < 1e-4 for e in errors(res.params).values()), errors(res.params)
+    assert all(abs(e) > 0.29 for e in errors(res.start).values())
+    assert res.loss < 1e-8 * res.initial_loss
+    log = read_log(folder / "marquardt" / "log.jsonl")
+    assert log[0]["accepted"] and all({"accepted", "gain_ratio", "damping"} <= set(r) for r in log[1:])
+    accepted = [r["loss"] for r in log if r["accepted"]]
+    assert accepted == sorted(accepted, reverse=True)  # an accepted step never raises the loss
+    obj, data = make_objective(load_job(toy_job(folder, method="levenberg_marquardt"), folder=folder), toy_forward)
+    fresh = identifiability.report(obj, data, np.array([res.params[n] for n in TRUE]))
+    for n in TRUE:
+        assert res.identifiability["sensitivity"][n] == pytest.approx(fresh["sensitivity"][n], rel=1e-8)
+    fit = json.loads((folder / "marquardt" / "fit.json").read_text())
+    assert fit["optimizer"]["method"] == "levenberg_marquardt" and fit["gradient_mode"] == "forward"
+
+
+def test_levenberg_marquardt_noisy_fit_covers_the_truth_within_its_standard_errors(folder):
+    job = load_job(toy_job(folder, method="levenberg_marquardt", target="noisy.csv"), folder=folder)
+    res = calibrate(job, toy_forward, progress=False)
+    assert res.iterations <= 30
+    assert all(abs(e) < 0.05 for e in errors(res.params).values()), errors(res.params)
+    se = res.identifiability["standard_error"]
+    assert all(abs(res.params[n] - TRUE[n]) < 3 * se[n] for n in TRUE), (errors(res.params), se)
+
+
+def test_levenberg_marquardt_needs_the_mse_loss_and_forward_mode(folder):
+    with pytest.raises(JobError, match="needs loss.metric = 'mse', got 'shape'"):
+        load_job(toy_job(folder, method="levenberg_marquardt", metric="shape"), folder=folder)
+    with pytest.raises(JobError, match="gradient.mode must be 'auto' or 'forward', got 'reverse'"):
+        load_job(toy_job(folder, method="levenberg_marquardt", mode="reverse"), folder=folder)
+    job = load_job(toy_job(folder, method="levenberg_marquardt"), folder=folder)
+    with pytest.raises(JobError, match="gradient.mode must be"):
+        job.replace(gradient={"mode": "reverse"})
+
+
 # ----------------------------------------------------------------------------- resume
+
+
+def test_interrupted_levenberg_marquardt_fit_resumes_on_its_trajectory(folder, marquardt_fit):
+    """Stopped after 3 evaluations and resumed: the saved damping and Jacobian make it the
+    uninterrupted trajectory (same trials, same accept / reject decisions)."""
+    out = folder / "marquardt_resume"
+    job = load_job(toy_job(folder, method="levenberg_marquardt", max_iter=3), folder=folder)
+    first = calibrate(job, toy_forward, out, progress=False, report_identifiability=False)
+    assert first.status == "max_iter" and first.iterations == 3
+    res = calibrate(job.replace(optimizer={"max_iter": 30}), toy_forward, out, progress=False,
+                    report_identifiability=False)
+    log = read_log(out / "log.jsonl")
+    assert len(log) == len(marquardt_fit.history) and res.iterations == marquardt_fit.iterations
+    for a, b in zip(log, marquardt_fit.history):
+        np.testing.assert_allclose(a["scaled"], b["scaled"], rtol=1e-10, atol=1e-12)
+        assert a["accepted"] == b["accepted"]
 
 
 def test_interrupted_fit_resumes_from_the_logged_iterate(folder, lbfgs_fit):
@@ -434,7 +537,9 @@ def _bad(job, path, value):
 
 
 @pytest.mark.parametrize("path, value, message", [
-    ("optimizer.method", "sgd", r"optimizer.method = 'sgd' is not one of the allowed values \['adam', 'lbfgs'\]"),
+    ("optimizer.method", "sgd",
+     r"optimizer.method = 'sgd' is not one of the allowed values \['adam', 'lbfgs', 'levenberg_marquardt'\]"),
+    ("optimizer.damping", 0.0, r"optimizer.damping = 0.0 is outside the allowed range \(0"),
     ("optimizer.max_iter", -1, r"optimizer.max_iter = -1 is outside the allowed range"),
     ("optimizer.learning_rat", 0.1, r"unknown key optimizer.learning_rat; allowed keys"),
     ("gradient.mode", "adjoint", r"gradient.mode = 'adjoint' is not one of the allowed values"),

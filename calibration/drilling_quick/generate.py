@@ -91,7 +91,7 @@ def job_text(overrides: dict, range_m: tuple, second: tuple | None = None) -> st
         'mode = "auto"       # 2 parameters: forward mode',
         "",
         "[optimizer]",
-        'method = "lbfgs"',
+        'method = "levenberg_marquardt"   # one residual Jacobian per iteration, no line search',
         "max_iter = 30",
         "ftol = 1e-4        # relative loss change that ends the fit (the default 1e-10 chases the forward's small jumps)",
         "",

@@ -230,15 +230,18 @@ def _jacobian_and_residuals(obj, mode: str, data, z):
     return jacobian(f, mode, has_aux=True)(z)
 
 
-def report(objective, data, theta, mode: str = "forward") -> dict:
+def report(objective, data, theta, mode: str = "forward", evaluated=None) -> dict:
     """``analyze`` at physical parameters theta [P] of an ``optimize.Objective`` with its target
     data; J by ``gradients.jacobian`` in ``mode`` (forward: P tangents, the cheap choice while
-    P < M; reverse: M cotangents). The blocks are the objective's terms (``points`` residuals
-    each, in order), their least lag windows the filters' reach. Adds relative standard errors
-    (SE / |θ|)."""
+    P < M; reverse: M cotangents), or ``evaluated`` = (J [M, P] w.r.t. the bound fractions z,
+    r [M]) where the caller has them at theta already. The blocks are the objective's terms
+    (``points`` residuals each, in order), their least lag windows the filters' reach. Adds
+    relative standard errors (SE / |θ|)."""
     space = objective.space
-    z = jnp.asarray(space.fraction(theta))
-    jac, res = _jacobian_and_residuals(objective, mode, data, z)
+    if evaluated is None:
+        jac, res = _jacobian_and_residuals(objective, mode, data, jnp.asarray(space.fraction(theta)))
+    else:
+        jac, res = evaluated
     terms = objective.terms
     out = analyze(jac, res, space.names, space.lower, space.upper,
                   blocks=[t.points for t in terms], min_lags=[filter_reach(t) for t in terms])

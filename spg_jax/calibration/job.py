@@ -13,8 +13,8 @@ A job file::
     segment = 0         # reverse mode: steps per checkpointed segment (0 = ceil(sqrt(n_steps)))
 
     [optimizer]
-    method = "lbfgs"    # adam | lbfgs
-    max_iter = 50       # optimizer updates
+    method = "lbfgs"    # adam | lbfgs | levenberg_marquardt (mse loss, forward-mode Jacobian)
+    max_iter = 50       # optimizer updates (levenberg_marquardt: trial evaluations, rejected ones included)
     learning_rate = 0.1    # adam: step size in the scaled parameter space
     schedule = "constant"  # adam: constant | cosine (decays to 1 % at max_iter)
     beta1 = 0.5         # adam: decay of the first moment (optax default 0.9)
@@ -23,6 +23,7 @@ A job file::
     ftol = 1e-10        # stop when the relative loss change of one iteration falls below
     memory = 10         # lbfgs: number of stored update pairs
     linesearch_steps = 20  # lbfgs: zoom line-search evaluations per iteration
+    damping = 1e-3      # levenberg_marquardt: first damping, relative to the largest diagonal of JᵀJ
 
     [loss]
     metric = "mse"      # mse | shape (soft-DTW divergence, tolerant to shifts along the abscissa)
@@ -85,6 +86,9 @@ __all__ = [
 
 class JobError(ValueError):
     """A calibration job that cannot run: the message names the field, the value and what is allowed."""
+
+
+METHODS = ("adam", "lbfgs", "levenberg_marquardt")
 
 
 # unit text -> (factor to SI, SI unit)
@@ -232,7 +236,8 @@ class LossSpec:
 
 @dataclasses.dataclass(frozen=True)
 class OptimizerSpec:
-    """Optimizer settings (see the module docstring for each field). The Adam defaults (constant
+    """Optimizer settings (see the module docstring for each field; ``levenberg_marquardt``: the
+    module of that name). The Adam defaults (constant
     step 0.1 in the scaled space, beta1 0.5, beta2 0.9) suit deterministic few-parameter fits:
     there is no minibatch noise for long moment averages to smooth, and heavy momentum only
     overshoots (measured on the toy model of the tests: 0.1 % vs 2.5 % error after 30 steps)."""
@@ -247,6 +252,7 @@ class OptimizerSpec:
     ftol: float = 1e-10
     memory: int = 10
     linesearch_steps: int = 20
+    damping: float = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,6 +277,15 @@ class Job:
     optimizer: OptimizerSpec
     gradient: GradientSpec
     folder: Path | None
+
+    def __post_init__(self):
+        if self.optimizer.method == "levenberg_marquardt":
+            if self.loss.metric != "mse":
+                raise JobError(f"optimizer.method = 'levenberg_marquardt' fits a sum of squares: it needs loss.metric "
+                               f"= 'mse', got {self.loss.metric!r} (use lbfgs or adam for the shape metric)")
+            if self.gradient.mode == "reverse":
+                raise JobError("optimizer.method = 'levenberg_marquardt' takes the Jacobian of the residuals in forward "
+                               "mode (one tangent per parameter): gradient.mode must be 'auto' or 'forward', got 'reverse'")
 
     def replace(self, **sections) -> Job:
         """Copy with fields of the sections changed, e.g. ``job.replace(optimizer={"max_iter": 5})``."""
@@ -339,7 +354,7 @@ def _parse_optimizer(raw: dict, where: str) -> OptimizerSpec:
     d = OptimizerSpec()
     g = lambda k: raw.get(k, getattr(d, k))
     return OptimizerSpec(
-        method=_choice(f"{where}.method", g("method"), ("adam", "lbfgs")),
+        method=_choice(f"{where}.method", g("method"), METHODS),
         max_iter=_number(f"{where}.max_iter", g("max_iter"), lo=0, integer=True),
         learning_rate=_number(f"{where}.learning_rate", g("learning_rate"), lo=0, lo_open=True),
         schedule=_choice(f"{where}.schedule", g("schedule"), ("constant", "cosine")),
@@ -349,6 +364,7 @@ def _parse_optimizer(raw: dict, where: str) -> OptimizerSpec:
         ftol=_number(f"{where}.ftol", g("ftol"), lo=0),
         memory=_number(f"{where}.memory", g("memory"), lo=1, integer=True),
         linesearch_steps=_number(f"{where}.linesearch_steps", g("linesearch_steps"), lo=1, integer=True),
+        damping=_number(f"{where}.damping", g("damping"), lo=0, lo_open=True),
     )
 
 

@@ -12,6 +12,14 @@ there stalls (its gradient in u vanishes) — widen bounds the fit runs into.
 |L_k - L_{k-1}| <= ``ftol`` · |L_{k-1}|, at ``max_iter`` updates, or on a non-finite loss. The
 fitted parameters are those of the lowest logged loss (the last iterate for L-BFGS).
 
+**Levenberg–Marquardt** (``levenberg_marquardt``, for the mse loss): each iteration evaluates the
+residuals and their forward-mode Jacobian at one trial point (no line search); a trial that does
+not lower the loss is logged with ``"accepted": false`` and raises the damping. It stops when
+|∇_u L| <= ``gtol`` at the accepted iterate, when an accepted step changes the loss by at most
+``ftol`` (relative), when the linearized residuals promise less than ``ftol`` (relative), or at
+``max_iter`` trials; a non-finite trial is rejected, not fatal. Its identifiability report uses
+the Jacobian of the best iterate, evaluated already.
+
 **Log and resume.** ``DIR/log.jsonl`` gets one JSON line per iteration (iteration, loss, grad
 norm, physical and scaled parameters, cumulative wall time), flushed and fsynced as it is
 written. ``DIR/state.npz`` holds the full optax state of the last logged iterate (Adam: step
@@ -51,7 +59,8 @@ import optax
 
 from ..output import device_description, format_si, write_summary
 from . import identifiability
-from .gradients import choose_mode, value_and_grad, with_mode
+from . import levenberg_marquardt as lm
+from .gradients import choose_mode, jacobian, value_and_grad, with_mode
 from .job import Job, JobError, load_job, parse_unit
 from .loss import build_terms, make_loss, processed, residuals
 
@@ -144,6 +153,10 @@ class Objective:
         """{term: simulated curve [G] on the term's grid, filtered}."""
         return processed(self.terms, self.curves(u))
 
+    def residuals(self, u, data):
+        """Normalized residuals [M] (``loss.residuals``; Σ r² = the mse loss) at u [P]."""
+        return residuals(self.terms, self.curves(u), data)
+
     def residuals_fraction(self, z, data):
         """Normalized residuals [M] (``loss.residuals``) at bound fractions z [P]."""
         theta = self.space.from_fraction(z)
@@ -220,7 +233,8 @@ def _update_key(spec):
 
 def build_optimizer(spec) -> optax.GradientTransformation:
     """optax optimizer of an ``OptimizerSpec``: adam (constant or cosine-decayed learning rate,
-    decaying to 1 % at max_iter; moments beta1, beta2) or lbfgs with a zoom line search."""
+    decaying to 1 % at max_iter; moments beta1, beta2) or lbfgs with a zoom line search
+    (levenberg_marquardt is no optax transformation: ``levenberg_marquardt``)."""
     if spec.method == "adam":
         lr = spec.learning_rate
         if spec.schedule == "cosine":
@@ -229,7 +243,7 @@ def build_optimizer(spec) -> optax.GradientTransformation:
     if spec.method == "lbfgs":
         return optax.lbfgs(memory_size=spec.memory, linesearch=optax.scale_by_zoom_linesearch(
             max_linesearch_steps=spec.linesearch_steps, initial_guess_strategy="one"))
-    raise ValueError(f"optimizer.method {spec.method!r} is not one of ['adam', 'lbfgs']")
+    raise ValueError(f"optimizer.method {spec.method!r} has no optax optimizer (adam and lbfgs have)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -493,6 +507,24 @@ def _stop_reason(spec, k: int, value: float, gnorm: float, losses: list):
     return None
 
 
+def _lm_stop_reason(spec, k: int, accepted_losses: list, gnorm: float, just_accepted: bool, predicted: float):
+    """(status, reason) of a Levenberg–Marquardt fit after logging iteration k (accepted_losses:
+    the loss of each accepted iterate, the start first; gnorm: |∇L| there; predicted: the relative
+    decrease the next step promises), or None to continue."""
+    if gnorm <= spec.gtol:
+        return "converged", f"gradient norm {gnorm:.3g} <= optimizer.gtol = {spec.gtol:g}"
+    if just_accepted and len(accepted_losses) >= 2:
+        rel = abs(accepted_losses[-1] - accepted_losses[-2]) / max(abs(accepted_losses[-2]), np.finfo(float).tiny)
+        if rel <= spec.ftol:
+            return "converged", f"relative loss change {rel:.3g} <= optimizer.ftol = {spec.ftol:g}"
+    if not predicted > spec.ftol:
+        return "converged", (f"the linearized residuals promise a relative loss decrease of {predicted:.3g} "
+                             f"<= optimizer.ftol = {spec.ftol:g}")
+    if k >= spec.max_iter:
+        return "max_iter", f"reached optimizer.max_iter = {spec.max_iter}"
+    return None
+
+
 # Compiled once per (objective, mode, optimizer settings); target data are traced arguments.
 
 @partial(jax.jit, static_argnums=0)
@@ -504,6 +536,13 @@ def _evaluate_all(obj: Objective, data, u):
 @partial(jax.jit, static_argnums=(0, 1))
 def _value_and_grad(obj: Objective, mode: str, data, u):
     return value_and_grad(lambda v: obj.loss(v, data), mode)(u)
+
+
+@partial(jax.jit, static_argnums=0)
+def _residuals_and_jacobian(obj: Objective, data, u):
+    """(r [M], dr/du [M, P]) at u, the Jacobian in forward mode (the P tangents at once)."""
+    jac, res = jacobian(lambda v: (lambda r: (r, r))(obj.residuals(v, data)), "forward", has_aux=True)(u)
+    return res, jac
 
 
 @partial(jax.jit, static_argnums=(0, 1, 2))
@@ -539,7 +578,8 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
     out_dir: folder for log.jsonl, state.npz, job.json, fit.json and fit.png (None: nothing
     written, no resume); resume: continue a run of the same job logged in out_dir (False: remove
     the fit's files there and start over; see ``check_out_dir`` for what out_dir may hold);
-    report_identifiability: False skips the sensitivity analysis (P extra tangent runs).
+    report_identifiability: False skips the sensitivity analysis (P extra tangent runs, none
+    for levenberg_marquardt, which has the Jacobian at its best iterate).
     """
     if not isinstance(job, Job):
         job = load_job(job)
@@ -547,20 +587,25 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
     obj, data = make_objective(job, forward)
     space = obj.space
     mode = choose_mode(job.gradient.mode, len(space.names))
+    marquardt = spec.method == "levenberg_marquardt"
+    if marquardt:
+        mode = "forward"
     out = Path(out_dir) if out_dir is not None else None
     records = _prepare_dir(out, job, resume, data) if out is not None else []
     u_start = jnp.asarray(space.scaled([p.start for p in job.parameters]))
     precision = check_forward(obj, u_start, f"the start ({space.describe(space.physical(u_start))})")
-    opt = build_optimizer(spec)
-    update_key = _update_key(spec)
 
-    def evaluate(x, state):
+    def say(text):
+        if progress:
+            print(text, file=sys.stderr, flush=True)
+
+    def recovering(fn, x):
+        """fn(obj, x), evaluated again with grown capacities when the forward can regrow them and
+        the first output holds a non-finite value."""
         nonlocal obj
-        if spec.method == "lbfgs" and math.isfinite(float(optax.tree_utils.tree_get(state, "value"))):
-            return _lbfgs_value_and_grad(state)
-        value, grad = _value_and_grad(obj, mode, data, x)
+        result = fn(obj, x)
         recover = getattr(obj.forward, "recover", None)  # a forward that can regrow its capacities
-        if not math.isfinite(float(value)) and recover is not None:
+        if not bool(np.all(np.isfinite(np.asarray(result[0])))) and recover is not None:
             theta = space.physical(x)
             try:
                 fitted = recover({n: theta[i] for i, n in enumerate(space.names)})
@@ -570,32 +615,67 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
             if fitted is not None:
                 say(f"the run at {space.describe(theta)} needed more capacity: {fitted}; evaluated again")
                 obj = dataclasses.replace(obj, forward=fitted)
-                value, grad = _value_and_grad(obj, mode, data, x)
-        return value, grad
-
-    def say(text):
-        if progress:
-            print(text, file=sys.stderr, flush=True)
+                result = fn(obj, x)
+        return result
 
     t0 = time.perf_counter()
     wall_before = records[-1]["wall_s"] if records else 0.0
     history = list(records)
 
-    def log(k, x, value, grad, state):
+    def log(k, x, value, grad, state, extra=None):
         theta = space.physical(x)
         rec = {
             "iteration": k, "loss": float(value), "grad_norm": float(jnp.linalg.norm(grad)),
             "params": space.as_dict(theta), "scaled": [float(v) for v in np.asarray(x)],
-            "wall_s": wall_before + time.perf_counter() - t0,
+            "wall_s": wall_before + time.perf_counter() - t0, **(extra or {}),
         }
         history.append(rec)
         if out is not None:
             _append(out / LOG_NAME, rec)
             _save_state(out / STATE_NAME, k, x, value, grad, state)
-        say(f"iter {k:4d}  loss {rec['loss']:.6e}  |grad| {rec['grad_norm']:.3e}  {space.describe(theta)}")
+        note = "" if rec.get("accepted", True) else "  (rejected)"
+        say(f"iter {k:4d}  loss {rec['loss']:.6e}  |grad| {rec['grad_norm']:.3e}  {space.describe(theta)}{note}")
 
     say(f"calibrate {job.name}: {len(space.names)} parameters, {len(obj.terms)} curve terms, "
         f"{spec.method}, {mode}-mode gradients, {precision}" + (f" -> {out}" if out is not None else ""))
+    fit = _fit_marquardt if marquardt else _fit_optax
+    k, stop, resumed_from, evaluated = fit(obj, data, spec, mode, u_start, records, out, recovering, log, say)
+    status, reason = stop
+    say(f"stop: {reason}")
+    best = min((r for r in history if math.isfinite(r["loss"])), key=lambda r: r["loss"])
+    theta_best = np.array([best["params"][n] for n in space.names])
+    ident = {}
+    if report_identifiability:
+        at_best = evaluated.get(best["iteration"]) if evaluated else None
+        ident = identifiability.report(obj, data, theta_best, "forward", evaluated=at_best)
+    result = FitResult(
+        params=dict(best["params"]), start=dict(history[0]["params"]), loss=best["loss"],
+        initial_loss=history[0]["loss"], iterations=k, best_iteration=best["iteration"], status=status,
+        reason=reason, wall_s=wall_before + time.perf_counter() - t0, gradient_mode=mode,
+        identifiability=ident, history=tuple(history), out_dir=out,
+    )
+    if out is not None:
+        start_eval = _evaluate_all(obj, data, jnp.asarray(history[0]["scaled"]))
+        final_eval = _evaluate_all(obj, data, jnp.asarray(best["scaled"]))
+        _write_outputs(out, job, obj, data, result, start_eval, final_eval, precision, resumed_from)
+    for flag, items in ident.get("flags", {}).items():
+        if items:
+            say(f"identifiability: {flag}: {items}")
+    return result
+
+
+def _fit_optax(obj, data, spec, mode, u_start, records, out, recovering, log, say):
+    """The adam / lbfgs loop -> (iterations, (status, reason), resumed_from, {})."""
+    opt = build_optimizer(spec)
+    update_key = _update_key(spec)
+    space = obj.space
+
+    def evaluate(x, state):
+        if spec.method == "lbfgs" and math.isfinite(float(optax.tree_utils.tree_get(state, "value"))):
+            return _lbfgs_value_and_grad(state)
+        return recovering(lambda o, v: _value_and_grad(o, mode, data, v), x)
+
+    losses = [r["loss"] for r in records]
     resumed_from = None
     if records:
         k = resumed_from = len(records) - 1
@@ -615,33 +695,82 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
         if not math.isfinite(float(value)):
             raise CalibrationError(f"the loss is not finite at the start ({space.describe(space.physical(x))})")
         log(0, x, value, grad, state)
+        losses.append(float(value))
     while True:
-        stop = _stop_reason(spec, k, float(value), float(jnp.linalg.norm(grad)), [r["loss"] for r in history])
+        stop = _stop_reason(spec, k, float(value), float(jnp.linalg.norm(grad)), losses)
         if stop is not None:
-            break
+            return k, stop, resumed_from, {}
         x, state = _update(obj, mode, update_key, data, grad, state, x, value)
         k += 1
         value, grad = evaluate(x, state)
         log(k, x, value, grad, state)
-    status, reason = stop
-    say(f"stop: {reason}")
-    best = min((r for r in history if math.isfinite(r["loss"])), key=lambda r: r["loss"])
-    theta_best = np.array([best["params"][n] for n in space.names])
-    ident = identifiability.report(obj, data, theta_best, "forward") if report_identifiability else {}
-    result = FitResult(
-        params=dict(best["params"]), start=dict(history[0]["params"]), loss=best["loss"],
-        initial_loss=history[0]["loss"], iterations=k, best_iteration=best["iteration"], status=status,
-        reason=reason, wall_s=wall_before + time.perf_counter() - t0, gradient_mode=mode,
-        identifiability=ident, history=tuple(history), out_dir=out,
-    )
-    if out is not None:
-        start_eval = _evaluate_all(obj, data, jnp.asarray(history[0]["scaled"]))
-        final_eval = _evaluate_all(obj, data, jnp.asarray(best["scaled"]))
-        _write_outputs(out, job, obj, data, result, start_eval, final_eval, precision, resumed_from)
-    for flag, items in ident.get("flags", {}).items():
-        if items:
-            say(f"identifiability: {flag}: {items}")
-    return result
+        losses.append(float(value))
+
+
+def _fit_marquardt(obj, data, spec, mode, u_start, records, out, recovering, log, say):
+    """The Levenberg–Marquardt loop (``levenberg_marquardt``): one residual Jacobian per
+    iteration, each trial logged with ``accepted``, ``gain_ratio`` and ``damping`` ->
+    (iterations, (status, reason), resumed_from, {iteration: (J w.r.t. z, r)} of the accepted
+    iterates evaluated in this session)."""
+    space = obj.space
+    evaluated = {}
+
+    def evaluate(k, x):
+        res, jac = recovering(lambda o, v: _residuals_and_jacobian(o, data, v), jnp.asarray(x))
+        res, jac = np.asarray(res, float), np.asarray(jac, float)
+        z = np.asarray(jax.nn.sigmoid(jnp.asarray(x)), float)
+        evaluated[k] = (jnp.asarray(jac / (z * (1.0 - z))), jnp.asarray(res))  # dr/dz = dr/du / z (1 - z)
+        return res, jac
+
+    def template():
+        m = sum(t.points for t in obj.terms)
+        p = len(space.names)
+        return lm.LMState(np.zeros(p), np.zeros(m), np.zeros((m, p)), np.zeros(()), np.zeros(()), np.zeros(p))
+
+    accepted_losses = [r["loss"] for r in records if r.get("accepted", True)]
+    resumed_from = None
+    if records:
+        k = resumed_from = len(records) - 1
+        restored = _load_state(out / STATE_NAME, k, template())
+        if restored is not None:
+            state = lm.LMState(*(np.asarray(a, float) for a in restored[3]))
+            say(f"resuming after iteration {k} with the saved damping and Jacobian")
+        else:
+            best = min((r for r in records if r.get("accepted", True)), key=lambda r: r["loss"])
+            res, jac = evaluate(best["iteration"], best["scaled"])
+            state = lm.init(best["scaled"], res, jac, spec.damping)
+            say(f"resuming after iteration {k}: no matching {STATE_NAME}, damping restarted at iteration "
+                f"{best['iteration']}'s parameters")
+    else:
+        k = 0
+        res, jac = evaluate(0, u_start)
+        if not np.all(np.isfinite(res)):
+            raise CalibrationError(f"the loss is not finite at the start ({space.describe(space.physical(u_start))})")
+        state = lm.init(u_start, res, jac, spec.damping)
+        log(0, state.x, float(res @ res), lm.loss_gradient(res, jac), state,
+            {"accepted": True, "damping": float(state.damping)})
+        accepted_losses.append(float(res @ res))
+    just_accepted = bool(records[-1].get("accepted", True)) if records else True
+    while True:
+        step = lm.propose(state)
+        loss_now = float(state.residual @ state.residual)
+        predicted = lm.predicted_decrease(state, step) / max(loss_now, np.finfo(float).tiny)
+        gnorm = float(np.linalg.norm(lm.loss_gradient(state.residual, state.jacobian)))
+        stop = _lm_stop_reason(spec, k, accepted_losses, gnorm, just_accepted, predicted)
+        if stop is not None:
+            return k, stop, resumed_from, evaluated
+        k += 1
+        x_trial = state.x + step
+        res, jac = evaluate(k, x_trial)
+        state, just_accepted, rho = lm.update(state, step, res, jac)
+        value = float(res @ res) if np.all(np.isfinite(res)) else float("nan")
+        grad = lm.loss_gradient(res, jac)
+        log(k, x_trial, value, grad, state,
+            {"accepted": just_accepted, "gain_ratio": float(rho), "damping": float(state.damping)})
+        if just_accepted:
+            accepted_losses.append(value)
+        else:
+            evaluated.pop(k, None)
 
 
 def _write_outputs(out: Path, job: Job, obj: Objective, data, res: FitResult, start, final, precision, resumed_from):
