@@ -7,6 +7,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from .keyword_deck import DeckError, is_deck
 from .summary import RunWarning
 
 
@@ -39,13 +40,20 @@ def _run(args) -> int:
     else:
         out = Path(args.out) if args.out else None
         mode = "overwrite" if args.overwrite else "new"
+    if (args.units or args.strict) and not (args.scene and is_deck(args.scene)):
+        print("spg-jax: error: --units and --strict are for LS-DYNA keyword decks (.k, .key, .dyn, .kw)", file=sys.stderr)
+        return 2
     try:
         scene = out / SCENE_NAME if mode == "resume" else args.scene
+        if mode != "resume" and is_deck(scene):
+            out = out or Path("runs") / Path(scene).stem
+            scene = _import_into(Path(scene), out, mode, args)
+            mode = "new"  # the folder is claimed, holding only the imported scene
         if out is None:
             out = Path("runs") / load_scene(scene, args.set, args.preset)["name"]
         claim(out, mode, create=False)  # before the set-up: a folder that cannot be used fails now
         problem = setup(scene, overrides=args.set, preset=args.preset, precision=args.precision)
-    except (SceneError, RunFolderError) as e:
+    except (SceneError, RunFolderError, DeckError) as e:
         print(f"spg-jax: error: {e}", file=sys.stderr)
         return 2
     print(f"spg-jax: {problem.scene['name']}: {problem.n} particles, {_steps_line(problem)}, "
@@ -73,6 +81,54 @@ def _run(args) -> int:
         return INTERRUPTED
     frames = "" if args.no_frames else ", particles.pvd (open in ParaView)"
     print(f"spg-jax: wrote {out}/summary.json, history.csv, history.png, scene.toml, run.json{frames}")
+    return 0
+
+
+def _import_into(deck: Path, out: Path, mode: str, args) -> Path:
+    """Import the keyword deck into ``out/imported/`` (the run folder claimed for ``mode``;
+    nothing is left there when the deck is refused) and return the imported scene's path."""
+    import shutil
+
+    from .keyword_deck import import_deck, write_scene
+    from .run_folder import IMPORTED_NAME, claim
+
+    claim(out, mode, create=False)
+    imported = import_deck(deck, units=args.units, strict=args.strict)
+    created = not out.exists()
+    claim(out, mode)
+    target = out / IMPORTED_NAME
+    if target.exists():
+        shutil.rmtree(target)
+    try:
+        path = write_scene(imported, target / "scene.toml")[0]
+    except OSError:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+    print(imported.report(), file=sys.stderr)
+    print(f"spg-jax: imported {deck} -> {path}", file=sys.stderr)
+    return path
+
+
+def _import(args) -> int:
+    from .keyword_deck import import_deck, write_scene
+
+    out = Path(args.out)
+    if out.suffix != ".toml":
+        print(f"spg-jax: error: --out {out}: give the scene file to write (a .toml path); its mesh is written "
+              f"beside it", file=sys.stderr)
+        return 2
+    if out.exists() and not args.overwrite:
+        print(f"spg-jax: error: {out} exists: use --overwrite to replace it", file=sys.stderr)
+        return 2
+    try:
+        imported = import_deck(args.deck, units=args.units, strict=args.strict)
+    except DeckError as e:
+        print(f"spg-jax: error: {e}", file=sys.stderr)
+        return 2
+    paths = write_scene(imported, out)
+    print(imported.report())
+    print("spg-jax: wrote " + ", ".join(str(p) for p in paths) + f"; run it with: spg-jax run {paths[0]}")
     return 0
 
 
@@ -237,7 +293,11 @@ def main(argv=None) -> int:
     r = sub.add_parser("run", help="run a scene (built-in name or .toml file)",
                        description="Run a scene. Exit codes: 0 completed, 2 bad input or output folder, "
                                    "3 stopped by a check (the summary says why), 130 interrupted (resumable).")
-    r.add_argument("scene", nargs="?", help="built-in scene name or .toml file (not with --resume)")
+    r.add_argument("scene", nargs="?", help="built-in scene name, .toml file or LS-DYNA keyword deck (.k, .key, .dyn; "
+                                            "imported into OUT/imported/ first); not with --resume")
+    r.add_argument("--units", help="a deck's unit system LENGTH-TIME-MASS[-TEMP], e.g. mm-ms-kg (unless the deck has "
+                                   "*CONTROL_UNITS)")
+    r.add_argument("--strict", action="store_true", help="a deck keyword spg-jax does not understand is an error")
     r.add_argument("--out", help="output folder (default runs/SCENE); must be empty or new unless --overwrite")
     r.add_argument("--overwrite", action="store_true",
                    help="clear the output folder first (only a folder that holds an earlier spg-jax run)")
@@ -249,6 +309,17 @@ def main(argv=None) -> int:
     r.add_argument("--no-frames", action="store_true", help="skip the ParaView frames")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_run)
+    im = sub.add_parser("import", help="turn an LS-DYNA keyword deck into a scene (TOML and mesh)",
+                        description="Import an LS-DYNA keyword deck: writes the scene (TOML) and its mesh (VTU, with "
+                                    "the deck's node sets and parts) and reports what was understood. Needs "
+                                    "pip install \"spg-jax[lsdyna]\".")
+    im.add_argument("deck", help="the keyword file (*INCLUDE files are read from its folder)")
+    im.add_argument("--out", required=True, help="scene file to write (.toml); the mesh goes beside it")
+    im.add_argument("--units", help="the deck's unit system LENGTH-TIME-MASS[-TEMP], e.g. mm-ms-kg, m-s-kg (unless "
+                                    "the deck has *CONTROL_UNITS)")
+    im.add_argument("--strict", action="store_true", help="a keyword spg-jax does not understand is an error")
+    im.add_argument("--overwrite", action="store_true", help="replace an existing scene file")
+    im.set_defaults(func=_import)
     s = sub.add_parser("scenes", help="list the built-in scenes, or print one scene's resolved fields")
     s.add_argument("name", nargs="?", help="print this scene's resolved fields as TOML (built-in name or .toml file)")
     s.add_argument("--preset", help="with NAME: apply this preset")

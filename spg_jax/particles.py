@@ -54,12 +54,16 @@ class ParticleSet:
         volume: [N] float64 nodal volumes (m^3).
         spacing: [N, 3] float64 nodal spacing c_J per axis x, y, z (m).
         part: [N] int32 part id of each particle.
+        sets: named particle sets {name: sorted int64 indices}, from the mesh file's point
+            data (``read_mesh_sets``): ``node_set:NAME`` and ``part:ID``; what the
+            ``node_set`` and ``part`` selectors of ``select`` look up.
     """
 
     X: np.ndarray
     volume: np.ndarray
     spacing: np.ndarray
     part: np.ndarray
+    sets: Mapping = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         n = np.shape(self.X)[0] if np.ndim(self.X) else 0
@@ -73,6 +77,13 @@ class ParticleSet:
                     f"got {list(value.shape)}"
                 )
             object.__setattr__(self, name, value)
+        named = {}
+        for key, idx in dict(self.sets).items():
+            idx = np.unique(np.asarray(idx, dtype=np.int64))
+            if idx.size and (idx[0] < 0 or idx[-1] >= n):
+                raise ValueError(f"ParticleSet: set {key!r} holds indices outside [0, {n})")
+            named[key] = idx
+        object.__setattr__(self, "sets", named)
 
     @property
     def n(self) -> int:
@@ -98,11 +109,17 @@ def concatenate(sets: list[ParticleSet]) -> ParticleSet:
     """Stack particle sets (e.g. several parts) in order; nodes are not merged."""
     if not sets:
         raise ValueError("concatenate: need at least one ParticleSet")
+    offsets = np.cumsum([0] + [s.n for s in sets[:-1]])
+    named: dict = {}
+    for s, off in zip(sets, offsets):
+        for key, idx in s.sets.items():
+            named.setdefault(key, []).append(idx + off)
     return ParticleSet(
         X=np.concatenate([s.X for s in sets]),
         volume=np.concatenate([s.volume for s in sets]),
         spacing=np.concatenate([s.spacing for s in sets]),
         part=np.concatenate([s.part for s in sets]),
+        sets={k: np.concatenate(v) for k, v in named.items()},
     )
 
 
@@ -362,6 +379,9 @@ def curved_rim_volumes(X, volume, radius, axis: str = "z", base=(0.0, 0.0, 0.0))
 # File meshes
 # --------------------------------------------------------------------------
 
+SET_PREFIXES = ("node_set:", "part:")
+
+
 def read_mesh(path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Read the volume cells of a mesh file with meshio.
 
@@ -371,6 +391,17 @@ def read_mesh(path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     Returns:
         points [P, 3] float64 (units of the file, expected m) and
         cells {type: int array [E, nodes_per_cell]}.
+    """
+    points, cells, _ = read_mesh_sets(path)
+    return points, cells
+
+
+def read_mesh_sets(path) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """``read_mesh`` and the mesh's named node sets: (points [P, 3], cells, {name: bool [P]}).
+
+    A set is a point-data array named ``node_set:NAME`` (an imported ``*SET_NODE``) or
+    ``part:ID`` (the nodes of a part's elements), non-zero at its members; other point data
+    are ignored. ``spg-jax import`` writes them; any mesh tool that writes point data can.
     """
     try:
         mesh = meshio.read(path)
@@ -391,7 +422,15 @@ def read_mesh(path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
             f"read_mesh: {path} has no volume cells (supported: {', '.join(SUPPORTED_CELLS)})"
         )
     points = np.asarray(mesh.points, dtype=np.float64)
-    return points, {t: np.concatenate(b) for t, b in blocks.items()}
+    named = {}
+    for key, values in mesh.point_data.items():
+        if key.startswith(SET_PREFIXES):
+            values = np.asarray(values)
+            if values.shape[0] != points.shape[0] or values.ndim != 1:
+                raise ValueError(f"read_mesh: {path}: point data {key!r} must be one value per point "
+                                 f"({points.shape[0]}), got shape {list(values.shape)}")
+            named[key] = values != 0
+    return points, {t: np.concatenate(b) for t, b in blocks.items()}, named
 
 
 # --------------------------------------------------------------------------
@@ -432,13 +471,16 @@ def _hex_volumes(x: np.ndarray) -> np.ndarray:
 _VOLUME = {"hexahedron": _hex_volumes, "tetra": _tet_volumes}
 
 
-def particles_from_mesh(points, cells: Mapping[str, np.ndarray], part: int = 0) -> ParticleSet:
+def particles_from_mesh(points, cells: Mapping[str, np.ndarray], part: int = 0,
+                        point_sets: Mapping[str, np.ndarray] | None = None) -> ParticleSet:
     """Particles at the nodes of a solid mesh.
 
     Args:
         points: [P, 3] node positions (m).
         cells: {"hexahedron": [E, 8], "tetra": [E, 4]} (either or both), VTK ordering.
         part: part id given to every particle.
+        point_sets: {name: bool [P]} named node sets (``read_mesh_sets``), kept as the
+            particle set's ``sets`` (restricted to the particles).
 
     Returns:
         ParticleSet of the N <= P nodes used by some cell (unused nodes are
@@ -512,11 +554,21 @@ def particles_from_mesh(points, cells: Mapping[str, np.ndarray], part: int = 0) 
             f"particles_from_mesh: node {node} has zero spacing along {axis} "
             f"(all its element edges are perpendicular to {axis})"
         )
+    position = np.full(n_points, -1, dtype=np.int64)
+    position[keep] = np.arange(keep.size)
+    named = {}
+    for key, members in (point_sets or {}).items():
+        members = np.asarray(members, dtype=bool)
+        if members.shape != (n_points,):
+            raise ValueError(f"particles_from_mesh: point set {key!r} must be a bool array [{n_points}], "
+                             f"got {list(members.shape)}")
+        named[key] = position[members & used]
     return ParticleSet(
         X=points[keep],
         volume=volume[keep],
         spacing=spacing[keep],
         part=np.full(keep.size, part, dtype=np.int32),
+        sets=named,
     )
 
 
@@ -524,7 +576,7 @@ def particles_from_mesh(points, cells: Mapping[str, np.ndarray], part: int = 0) 
 # Particle sets for boundary conditions
 # --------------------------------------------------------------------------
 
-_SELECTORS = ("all", "box", "plane", "cylinder", "indices")
+_SELECTORS = ("all", "box", "plane", "cylinder", "indices", "node_set", "part")
 
 
 def default_tol(X) -> float:
@@ -569,7 +621,7 @@ def _axis(value, spec) -> int:
     return _AXES[value]
 
 
-def select(X, spec: Mapping, tol: float | None = None) -> np.ndarray:
+def select(X, spec: Mapping, tol: float | None = None, sets: Mapping | None = None) -> np.ndarray:
     """Sorted indices of the particles X [N, 3] (m) matched by ``spec``.
 
     ``spec`` is a dict with exactly one key:
@@ -583,6 +635,8 @@ def select(X, spec: Mapping, tol: float | None = None) -> np.ndarray:
       x, y, z order (axis "y": center = [cx, cz]). ``r_min`` defaults to 0,
       ``r_max`` to infinity.
     * ``{"indices": [i0, i1, ...]}``: explicit indices in [0, N).
+    * ``{"node_set": "NAME"}``, ``{"part": ID}``: a named set of the mesh file
+      (``sets``, a ParticleSet's ``sets``: keys ``node_set:NAME``, ``part:ID``).
 
     ``tol`` (m) defaults to 1e-6 * bounding-box diagonal of X.
 
@@ -630,6 +684,19 @@ def select(X, spec: Mapping, tol: float | None = None) -> np.ndarray:
         others = [a for a in range(3) if a != c]
         r = np.linalg.norm(X[:, others] - center, axis=1)
         mask = (r >= r_min - tol) & (r <= r_max + tol)
+    elif key in ("node_set", "part"):
+        ok = isinstance(value, str) if key == "node_set" else (
+            isinstance(value, numbers.Integral) and not isinstance(value, bool))
+        if not ok:
+            raise ValueError(f"select: {key!r} must be {'a set name' if key == 'node_set' else 'an integer part id'}, "
+                             f"got {value!r} in {spec!r}")
+        sets = sets or {}
+        name = f"{key}:{value}"
+        if name not in sets:
+            known = sorted(sets) or ["none: the geometry is no mesh file with node_set:NAME / part:ID point data"]
+            raise ValueError(f"select: the mesh has no {key} {value!r} in {spec!r}; its sets: {known}")
+        mask = np.zeros(X.shape[0], dtype=bool)
+        mask[np.asarray(sets[name], dtype=np.int64)] = True
     else:  # indices
         if not _is_list(value) or not all(
             isinstance(i, numbers.Integral) and not isinstance(i, bool) for i in value

@@ -91,6 +91,7 @@ def jc_options(scene: dict):
 def build_particles(scene: dict):
     """ParticleSet of the scene geometry (host arrays)."""
     g = scene["geometry"]
+    point_sets = None  # named node sets: mesh files only
     try:
         if g["shape"] == "box":
             pts, cells = particles_mod.box_mesh(g["lo"], g["hi"], g["spacing"])
@@ -98,9 +99,9 @@ def build_particles(scene: dict):
             pts, cells = particles_mod.cylinder_mesh(g["radius"], g["length"], g["spacing"], g["axis"], g["base"],
                                                      fine_radius=g["fine_radius"] or None, axis_node=g["axis_node"])
         else:
-            pts, cells = particles_mod.read_mesh(g["path"])
+            pts, cells, point_sets = particles_mod.read_mesh_sets(g["path"])
             pts = pts * g["scale"]
-        ps = particles_mod.particles_from_mesh(pts, cells)
+        ps = particles_mod.particles_from_mesh(pts, cells, point_sets=point_sets)
         if g["shape"] == "cylinder" and g["curved_volume"]:
             vol = particles_mod.curved_rim_volumes(ps.X, ps.volume, g["radius"], g["axis"], g["base"])
             ps = dataclasses.replace(ps, volume=vol)
@@ -264,7 +265,7 @@ def kernel_operators(X, spacing, volume, spg: dict, dtype):
     return kb.ops, kb.capacity
 
 
-def _bc_arrays(scene, X, n):
+def _bc_arrays(scene, X, n, sets=None):
     """BC arrays of the model: mask, the entry each prescribed component follows (-1: held at
     zero; a later entry overrides an earlier one), ramp/stop times / time_scale (model time)."""
     ts = scene["time"]["time_scale"]
@@ -275,7 +276,7 @@ def _bc_arrays(scene, X, n):
     members = {}
     for i, bc in enumerate(scene["bc"]):
         try:
-            idx = particles_mod.select(X, bc["set"])
+            idx = particles_mod.select(X, bc["set"], sets=sets)
         except ValueError as e:
             raise SceneError(f"bc.{i} ({bc['name']}).set: {e}") from None
         members[bc["name"]] = idx
@@ -289,13 +290,13 @@ def _bc_arrays(scene, X, n):
     return dict(bc_mask=mask, bc_entry=entry, bc_ramp_s=ramp, bc_stop_s=stop), members
 
 
-def _probe_arrays(scene, X, n):
+def _probe_arrays(scene, X, n, sets=None):
     specs, weights = [], []
     for i, p in enumerate(scene["probe"]):
         if p["quantity"] == "reaction_force" and not p["set"]:
             raise SceneError(f"probe.{i}: reaction_force needs a set (e.g. the bc's set)")
         try:
-            idx = particles_mod.select(X, p["set"])
+            idx = particles_mod.select(X, p["set"], sets=sets)
         except ValueError as e:
             raise SceneError(f"probe.{i} ({p['name']}).set: {e}") from None
         w = np.zeros(n, bool)
@@ -535,8 +536,8 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         )
     params = material_params(scene, dtype)
     base_mass = ps.volume * scene["material"]["density"]
-    bc, members = _bc_arrays(scene, ps.X, n)
-    probes, probe_w = _probe_arrays(scene, ps.X, n)
+    bc, members = _bc_arrays(scene, ps.X, n, ps.sets)
+    probes, probe_w = _probe_arrays(scene, ps.X, n, ps.sets)
     lam, mu = float(params.lame_lambda), float(params.shear_modulus)
     kappa = ops.kappa_geo * mu
     t = scene["time"]

@@ -35,6 +35,9 @@ PROVENANCE_NAME = "run.json"
 SCENE_NAME = "scene.toml"
 CHECKPOINT_NAME = "checkpoint.npz"
 MODES = ("new", "overwrite", "resume")
+# the inputs a run folder may hold before its run: the scene and mesh `spg-jax run DECK.k`
+# imported from an LS-DYNA deck (the run's scene.toml names that mesh)
+IMPORTED_NAME = "imported"
 
 
 class RunFolderError(RuntimeError):
@@ -56,12 +59,12 @@ def claim(out: str | Path, mode: str = "new", create: bool = True) -> Path:
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"output folder {str(out)!r} exists and is not a folder")
     held = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
-    if mode == "new" and held:
+    if mode == "new" and [h for h in held if h != IMPORTED_NAME]:
         raise RunFolderError(
             f"output folder {str(out)!r} is not empty ({_listing(held)}): use --overwrite to clear an "
             f"earlier run there, --resume to continue an interrupted one, or another --out")
     if mode == "overwrite" and held:
-        if PROVENANCE_NAME not in held:
+        if PROVENANCE_NAME not in held and held != [IMPORTED_NAME]:
             raise RunFolderError(
                 f"output folder {str(out)!r} holds {_listing(held)} but no {PROVENANCE_NAME}: it is not an "
                 f"spg-jax run folder, so --overwrite does not clear it; remove it yourself or choose another --out")

@@ -99,7 +99,7 @@ INITIAL = {
 
 BC = {
     "name": Field("bc", "-", "label used in messages and probes", str),
-    "set": Field({}, "-", "particle set: {all=true} | {box=[[x0,y0,z0],[x1,y1,z1]]} | {plane={axis, value}} | {cylinder={axis, center, r_min, r_max}} | {indices=[...]}", dict),
+    "set": Field({}, "-", "particle set: {all=true} | {box=[[x0,y0,z0],[x1,y1,z1]]} | {plane={axis, value}} | {cylinder={axis, center, r_min, r_max}} | {indices=[...]} | {node_set=\"NAME\"} | {part=ID} (the last two: sets of a mesh file, point data node_set:NAME / part:ID, as spg-jax import writes them)", dict),
     "velocity": declared(MotionParams)["bc.velocity"][1],
     "fixed": Field([], "-", 'components held at zero velocity, e.g. ["x", "z"]', list),
     "ramp": Field(0.0, "s", "linear ramp time of the prescribed velocity (0 = step)", float, non_negative),

@@ -264,41 +264,40 @@ def test_recovery_from_noisy_curves(folder, method):
 
 
 def test_levenberg_marquardt_steps_on_textbook_problems():
-    """The module alone. A linear least-squares problem: with vanishing damping the first step
-    is the exact solution (the normal equations) and is accepted with gain ratio 1. Rosenbrock's
-    function as residuals r = (10 (y - x²), 1 - x) from (-1.2, 1): the minimum (1, 1) to 1e-10
-    within 30 evaluations; a step that raises the loss is rejected and the damping doubles."""
+    """The module alone. A linear least-squares problem: the first step is the exact solution
+    (the normal equations), accepted with gain ratio 1. Rosenbrock's function as residuals
+    r = (10 (y - x²), 1 - x) from (-1.2, 1): the minimum (1, 1) to 1e-10 within 30 evaluations.
+    A trial that raises the loss is rejected, the iterate kept and the next step four times
+    shorter (the trust radius), whatever its length was."""
     from spg_jax.calibration import levenberg_marquardt as lm
 
     rng = np.random.default_rng(3)
     a, b = rng.standard_normal((20, 3)), rng.standard_normal(20)
     x0 = np.zeros(3)
-    st = lm.init(x0, a @ x0 - b, a, 1e-14)
+    st = lm.init(x0, a @ x0 - b, a)
     step = lm.propose(st)
     np.testing.assert_allclose(x0 + step, np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-10)
-    st2, accepted, rho = lm.update(st, step, a @ (x0 + step) - b, a)
-    assert accepted and rho == pytest.approx(1.0, rel=1e-10) and float(st2.damping) < float(st.damping)
+    _, accepted, rho = lm.update(st, step, a @ (x0 + step) - b, a)
+    assert accepted and rho == pytest.approx(1.0, rel=1e-10)
 
     def rosen(v):
         return np.array([10.0 * (v[1] - v[0] ** 2), 1.0 - v[0]]), np.array([[-20.0 * v[0], 10.0], [-1.0, 0.0]])
 
-    st = lm.init(np.array([-1.2, 1.0]), *rosen(np.array([-1.2, 1.0])), 1e-3)
-    rejected = 0
-    for _ in range(30):
+    st = lm.init(np.array([-1.2, 1.0]), *rosen(np.array([-1.2, 1.0])))
+    for evaluations in range(1, 31):
         step = lm.propose(st)
-        before = float(st.damping)
         st, accepted, _ = lm.update(st, step, *rosen(st.x + step))
-        if not accepted:
-            rejected += 1
-            assert float(st.damping) > before
         if float(st.residual @ st.residual) < 1e-24:
             break
     np.testing.assert_allclose(st.x, [1.0, 1.0], atol=1e-10)
-    assert rejected < 30
-    bad = lm.init(np.zeros(2), np.ones(2), np.eye(2), 1e-3)
-    kept, accepted, rho = lm.update(bad, np.ones(2), np.full(2, 5.0), np.eye(2))
-    assert not accepted and rho < 0 and float(kept.damping) == pytest.approx(2e-3) and float(kept.growth) == 4.0
+    assert evaluations < 30
+    bad = lm.init(np.zeros(2), np.ones(2), np.eye(2))
+    step = lm.propose(bad)
+    kept, accepted, rho = lm.update(bad, step, np.full(2, 5.0), np.eye(2))
+    assert not accepted and rho < 0
     np.testing.assert_array_equal(kept.x, bad.x)
+    shorter = lm.propose(kept)
+    assert np.linalg.norm(kept.scale * shorter) == pytest.approx(0.25 * np.linalg.norm(bad.scale * step), rel=1e-9)
 
 
 @pytest.fixture(scope="module")
@@ -320,7 +319,7 @@ def test_levenberg_marquardt_recovers_the_parameters_in_few_evaluations(marquard
     assert all(abs(e) > 0.29 for e in errors(res.start).values())
     assert res.loss < 1e-8 * res.initial_loss
     log = read_log(folder / "marquardt" / "log.jsonl")
-    assert log[0]["accepted"] and all({"accepted", "gain_ratio", "damping"} <= set(r) for r in log[1:])
+    assert log[0]["accepted"] and all({"accepted", "gain_ratio", "radius"} <= set(r) for r in log[1:])
     accepted = [r["loss"] for r in log if r["accepted"]]
     assert accepted == sorted(accepted, reverse=True)  # an accepted step never raises the loss
     obj, data = make_objective(load_job(toy_job(folder, method="levenberg_marquardt"), folder=folder), toy_forward)
@@ -354,7 +353,7 @@ def test_levenberg_marquardt_needs_the_mse_loss_and_forward_mode(folder):
 
 
 def test_interrupted_levenberg_marquardt_fit_resumes_on_its_trajectory(folder, marquardt_fit):
-    """Stopped after 3 evaluations and resumed: the saved damping and Jacobian make it the
+    """Stopped after 3 evaluations and resumed: the saved trust region and Jacobian make it the
     uninterrupted trajectory (same trials, same accept / reject decisions)."""
     out = folder / "marquardt_resume"
     job = load_job(toy_job(folder, method="levenberg_marquardt", max_iter=3), folder=folder)
@@ -539,7 +538,7 @@ def _bad(job, path, value):
 @pytest.mark.parametrize("path, value, message", [
     ("optimizer.method", "sgd",
      r"optimizer.method = 'sgd' is not one of the allowed values \['adam', 'lbfgs', 'levenberg_marquardt'\]"),
-    ("optimizer.damping", 0.0, r"optimizer.damping = 0.0 is outside the allowed range \(0"),
+    ("optimizer.xtol", -1.0, r"optimizer.xtol = -1.0 is outside the allowed range \[0"),
     ("optimizer.max_iter", -1, r"optimizer.max_iter = -1 is outside the allowed range"),
     ("optimizer.learning_rat", 0.1, r"unknown key optimizer.learning_rat; allowed keys"),
     ("gradient.mode", "adjoint", r"gradient.mode = 'adjoint' is not one of the allowed values"),

@@ -47,16 +47,25 @@ SECOND = ("rpm2000", {"tool.rpm": 2000.0})
 FILTER_WINDOW = 1.0e-4      # m: moving average over 0.1 mm of travel (the scene's tool.filter_window)
 
 
+# modules that only consume what the forward computes (the fit and its report, the command
+# line, deck import): the targets do not depend on them
+NOT_FORWARD = ("cli.py", "keyword_deck.py", "calibration/cli.py", "calibration/optimize.py",
+               "calibration/levenberg_marquardt.py", "calibration/identifiability.py")
+
+
 def fingerprint(overrides: dict) -> dict:
-    """What the targets depend on: the validated scene and the package's source (sha256)."""
+    """What the targets depend on: the validated scene and the package's source (sha256 of every
+    module but ``NOT_FORWARD``)."""
     import hashlib
 
     import spg_jax
     from spg_jax.scene import load_scene
 
     src = hashlib.sha256()
-    for f in sorted(Path(spg_jax.__file__).parent.rglob("*.py")):
-        src.update(f.read_bytes())
+    package = Path(spg_jax.__file__).parent
+    for f in sorted(package.rglob("*.py")):
+        if f.relative_to(package).as_posix() not in NOT_FORWARD:
+            src.update(f.read_bytes())
     scene = {k: v for k, v in load_scene(SCENE, overrides, PRESET).items() if k != "preset"}
     return json.loads(json.dumps({"scene": scene, "source_sha256": src.hexdigest()}))
 
@@ -94,6 +103,7 @@ def job_text(overrides: dict, range_m: tuple, second: tuple | None = None) -> st
         'method = "levenberg_marquardt"   # one residual Jacobian per iteration, no line search',
         "max_iter = 30",
         "ftol = 1e-4        # relative loss change that ends the fit (the default 1e-10 chases the forward's small jumps)",
+        "xtol = 1e-3        # and a next step below 0.1 % of every parameter (the forward's loss jumps near the answer)",
         "",
         "[loss]",
         'metric = "mse"',

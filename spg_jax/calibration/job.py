@@ -23,7 +23,7 @@ A job file::
     ftol = 1e-10        # stop when the relative loss change of one iteration falls below
     memory = 10         # lbfgs: number of stored update pairs
     linesearch_steps = 20  # lbfgs: zoom line-search evaluations per iteration
-    damping = 1e-3      # levenberg_marquardt: first damping, relative to the largest diagonal of JᵀJ
+    xtol = 1e-6         # levenberg_marquardt: stop when the next step changes no parameter by more than this (relative)
 
     [loss]
     metric = "mse"      # mse | shape (soft-DTW divergence, tolerant to shifts along the abscissa)
@@ -252,7 +252,7 @@ class OptimizerSpec:
     ftol: float = 1e-10
     memory: int = 10
     linesearch_steps: int = 20
-    damping: float = 1e-3
+    xtol: float = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -364,7 +364,7 @@ def _parse_optimizer(raw: dict, where: str) -> OptimizerSpec:
         ftol=_number(f"{where}.ftol", g("ftol"), lo=0),
         memory=_number(f"{where}.memory", g("memory"), lo=1, integer=True),
         linesearch_steps=_number(f"{where}.linesearch_steps", g("linesearch_steps"), lo=1, integer=True),
-        damping=_number(f"{where}.damping", g("damping"), lo=0, lo_open=True),
+        xtol=_number(f"{where}.xtol", g("xtol"), lo=0),
     )
 
 

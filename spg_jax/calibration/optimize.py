@@ -14,9 +14,10 @@ fitted parameters are those of the lowest logged loss (the last iterate for L-BF
 
 **Levenberg–Marquardt** (``levenberg_marquardt``, for the mse loss): each iteration evaluates the
 residuals and their forward-mode Jacobian at one trial point (no line search); a trial that does
-not lower the loss is logged with ``"accepted": false`` and raises the damping. It stops when
-|∇_u L| <= ``gtol`` at the accepted iterate, when an accepted step changes the loss by at most
-``ftol`` (relative), when the linearized residuals promise less than ``ftol`` (relative), or at
+not lower the loss is logged with ``"accepted": false`` and shrinks the trust region. It stops
+when |∇_u L| <= ``gtol`` at the accepted iterate, when an accepted step changes the loss by at
+most ``ftol`` (relative), when the linearized residuals promise less than ``ftol`` (relative),
+when the next step would change no parameter by more than ``xtol`` (relative), or at
 ``max_iter`` trials; a non-finite trial is rejected, not fatal. Its identifiability report uses
 the Jacobian of the best iterate, evaluated already.
 
@@ -507,10 +508,12 @@ def _stop_reason(spec, k: int, value: float, gnorm: float, losses: list):
     return None
 
 
-def _lm_stop_reason(spec, k: int, accepted_losses: list, gnorm: float, just_accepted: bool, predicted: float):
+def _lm_stop_reason(spec, k: int, accepted_losses: list, gnorm: float, just_accepted: bool, predicted: float,
+                    change: float):
     """(status, reason) of a Levenberg–Marquardt fit after logging iteration k (accepted_losses:
     the loss of each accepted iterate, the start first; gnorm: |∇L| there; predicted: the relative
-    decrease the next step promises), or None to continue."""
+    decrease the next step promises; change: the largest relative change of a parameter it
+    makes), or None to continue."""
     if gnorm <= spec.gtol:
         return "converged", f"gradient norm {gnorm:.3g} <= optimizer.gtol = {spec.gtol:g}"
     if just_accepted and len(accepted_losses) >= 2:
@@ -520,6 +523,8 @@ def _lm_stop_reason(spec, k: int, accepted_losses: list, gnorm: float, just_acce
     if not predicted > spec.ftol:
         return "converged", (f"the linearized residuals promise a relative loss decrease of {predicted:.3g} "
                              f"<= optimizer.ftol = {spec.ftol:g}")
+    if change <= spec.xtol:
+        return "converged", f"the next step changes no parameter by more than {change:.3g} <= optimizer.xtol = {spec.xtol:g}"
     if k >= spec.max_iter:
         return "max_iter", f"reached optimizer.max_iter = {spec.max_iter}"
     return None
@@ -709,7 +714,7 @@ def _fit_optax(obj, data, spec, mode, u_start, records, out, recovering, log, sa
 
 def _fit_marquardt(obj, data, spec, mode, u_start, records, out, recovering, log, say):
     """The Levenberg–Marquardt loop (``levenberg_marquardt``): one residual Jacobian per
-    iteration, each trial logged with ``accepted``, ``gain_ratio`` and ``damping`` ->
+    iteration, each trial logged with ``accepted``, ``gain_ratio`` and the trust ``radius`` ->
     (iterations, (status, reason), resumed_from, {iteration: (J w.r.t. z, r)} of the accepted
     iterates evaluated in this session)."""
     space = obj.space
@@ -725,7 +730,12 @@ def _fit_marquardt(obj, data, spec, mode, u_start, records, out, recovering, log
     def template():
         m = sum(t.points for t in obj.terms)
         p = len(space.names)
-        return lm.LMState(np.zeros(p), np.zeros(m), np.zeros((m, p)), np.zeros(()), np.zeros(()), np.zeros(p))
+        return lm.LMState(np.zeros(p), np.zeros(m), np.zeros((m, p)), np.zeros(()), np.zeros(p))
+
+    def change(x, step):
+        """The largest relative change of a physical parameter the step makes."""
+        before, after = (np.asarray(space.physical(jnp.asarray(v)), float) for v in (x, x + step))
+        return float(np.max(np.abs(after - before) / np.maximum(np.abs(before), np.finfo(float).tiny)))
 
     accepted_losses = [r["loss"] for r in records if r.get("accepted", True)]
     resumed_from = None
@@ -734,21 +744,21 @@ def _fit_marquardt(obj, data, spec, mode, u_start, records, out, recovering, log
         restored = _load_state(out / STATE_NAME, k, template())
         if restored is not None:
             state = lm.LMState(*(np.asarray(a, float) for a in restored[3]))
-            say(f"resuming after iteration {k} with the saved damping and Jacobian")
+            say(f"resuming after iteration {k} with the saved trust region and Jacobian")
         else:
             best = min((r for r in records if r.get("accepted", True)), key=lambda r: r["loss"])
             res, jac = evaluate(best["iteration"], best["scaled"])
-            state = lm.init(best["scaled"], res, jac, spec.damping)
-            say(f"resuming after iteration {k}: no matching {STATE_NAME}, damping restarted at iteration "
+            state = lm.init(best["scaled"], res, jac)
+            say(f"resuming after iteration {k}: no matching {STATE_NAME}, trust region restarted at iteration "
                 f"{best['iteration']}'s parameters")
     else:
         k = 0
         res, jac = evaluate(0, u_start)
         if not np.all(np.isfinite(res)):
             raise CalibrationError(f"the loss is not finite at the start ({space.describe(space.physical(u_start))})")
-        state = lm.init(u_start, res, jac, spec.damping)
+        state = lm.init(u_start, res, jac)
         log(0, state.x, float(res @ res), lm.loss_gradient(res, jac), state,
-            {"accepted": True, "damping": float(state.damping)})
+            {"accepted": True, "radius": float(state.radius)})
         accepted_losses.append(float(res @ res))
     just_accepted = bool(records[-1].get("accepted", True)) if records else True
     while True:
@@ -756,7 +766,7 @@ def _fit_marquardt(obj, data, spec, mode, u_start, records, out, recovering, log
         loss_now = float(state.residual @ state.residual)
         predicted = lm.predicted_decrease(state, step) / max(loss_now, np.finfo(float).tiny)
         gnorm = float(np.linalg.norm(lm.loss_gradient(state.residual, state.jacobian)))
-        stop = _lm_stop_reason(spec, k, accepted_losses, gnorm, just_accepted, predicted)
+        stop = _lm_stop_reason(spec, k, accepted_losses, gnorm, just_accepted, predicted, change(state.x, step))
         if stop is not None:
             return k, stop, resumed_from, evaluated
         k += 1
@@ -766,7 +776,7 @@ def _fit_marquardt(obj, data, spec, mode, u_start, records, out, recovering, log
         value = float(res @ res) if np.all(np.isfinite(res)) else float("nan")
         grad = lm.loss_gradient(res, jac)
         log(k, x_trial, value, grad, state,
-            {"accepted": just_accepted, "gain_ratio": float(rho), "damping": float(state.damping)})
+            {"accepted": just_accepted, "gain_ratio": float(rho), "radius": float(state.radius)})
         if just_accepted:
             accepted_losses.append(value)
         else:

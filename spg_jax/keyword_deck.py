@@ -1,0 +1,839 @@
+"""LS-DYNA keyword decks as spg-jax scenes: ``spg-jax import DECK.k --out scene.toml`` and
+``spg-jax run DECK.k``.
+
+A deck is read with PyDYNA's keyword classes (``ansys-dyna-core``, the optional extra
+``pip install "spg-jax[lsdyna]"``), which expand ``*INCLUDE``, substitute ``*PARAMETER``
+(``&name``) and give every card field with LS-DYNA's defaults. ``import_deck`` maps what spg-jax
+has onto a scene (a TOML dict) and a mesh (the SPG parts' nodes and solid elements, with the
+deck's node sets and parts as point data ``node_set:SID`` / ``part:PID``, which the scene's
+``{node_set = "SID"}`` and ``{part = PID}`` selectors name), converted to SI from the deck's unit
+system. Everything else is reported: a keyword spg-jax does not understand is listed (with
+``strict`` it is an error), and a field spg-jax cannot honour is refused with its card and field
+named. What a mapping changes is stated in the report's notes.
+
+Keywords understood (others are listed as not understood):
+
+* ``*KEYWORD``, ``*TITLE``, ``*INCLUDE``, ``*PARAMETER``, ``*CONTROL_UNITS`` (or ``units``),
+  ``*END``;
+* ``*NODE``; ``*ELEMENT_SOLID`` (hexahedra; tetrahedra given as hexahedra whose nodes 4-8
+  coincide, or with only 4 distinct nodes; other degenerate hexahedra, such as wedges and
+  pyramids with repeated nodes, stay trilinear hexahedra, whose volume is exact);
+* ``*PART`` with ``*SECTION_SOLID_SPG`` (ELFORM 47) and ``*MAT_ELASTIC``,
+  ``*MAT_JOHNSON_COOK`` / ``*MAT_015`` (with ``*EOS_LINEAR_POLYNOMIAL``: bulk modulus C1),
+  ``*MAT_PLASTIC_KINEMATIC`` / ``*MAT_003`` (isotropic, BETA = 1: Johnson–Cook with n = 1);
+* ``*SET_NODE_LIST`` (and ``_GENERATE``), ``*SET_PART_LIST``;
+* ``*BOUNDARY_SPC_SET`` / ``_NODE``, ``*BOUNDARY_PRESCRIBED_MOTION_SET`` / ``_NODE``
+  (velocity, constant or ramped ``*DEFINE_CURVE``);
+* ``*INITIAL_VELOCITY``, ``*INITIAL_VELOCITY_GENERATION``, ``*INITIAL_VELOCITY_NODE`` (one
+  velocity for the whole body, the only initial state a scene has);
+* ``*RIGIDWALL_PLANAR`` (frictionless: the kinematic wall), ``*CONTROL_TERMINATION``,
+  ``*CONTROL_TIMESTEP`` (TSSFAC, DT2MS < 0 mass scaling), ``*DATABASE_BINARY_D3PLOT`` (DT: the
+  number of frames), ``*DEFINE_CURVE``.
+
+Finite-element parts (``*SECTION_SOLID`` with a deformable material) and rigid parts are
+refused, with the part named: spg-jax runs SPG parts.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import warnings
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["DeckError", "UnitSystem", "parse_units", "ImportedDeck", "import_deck", "inventory", "write_scene",
+           "is_deck", "DECK_SUFFIXES"]
+
+DECK_SUFFIXES = (".k", ".key", ".dyn", ".kw")
+
+# unit names -> factor to SI (LS-DYNA *CONTROL_UNITS names and common short forms)
+LENGTHS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "micron": 1e-6, "in": 0.0254, "ft": 0.3048}
+TIMES = {"s": 1.0, "sec": 1.0, "ms": 1e-3, "us": 1e-6, "micro_s": 1e-6, "min": 60.0}
+MASSES = {"kg": 1.0, "g": 1e-3, "mg": 1e-6, "t": 1e3, "ton": 1e3, "mtrc_ton": 1e3, "tonne": 1e3,
+          "lbf*s^2/in": 4.4482216152605 / 0.0254, "slug": 4.4482216152605 / 0.3048}
+TEMPERATURES = {"k": 0.0, "c": 273.15}  # offset to kelvin
+
+# the keywords this module reads (PyDYNA class names); others are "not understood"
+UNDERSTOOD = {
+    "Keyword", "Title", "Parameter", "ParameterExpression", "Include", "ControlUnits", "End",
+    "Node", "ElementSolid", "Part", "SectionSolidSpg", "SectionSolid",
+    "MatElastic", "MatJohnsonCook", "Mat015", "MatPlasticKinematic", "Mat003", "EosLinearPolynomial",
+    "SetNodeList", "SetNodeListGenerate", "SetPartList",
+    "BoundarySpcSet", "BoundarySpcNode", "BoundaryPrescribedMotionSet", "BoundaryPrescribedMotionNode",
+    "InitialVelocity", "InitialVelocityGeneration", "InitialVelocityNode",
+    "RigidwallPlanar", "ControlTermination", "ControlTimestep", "DatabaseBinaryD3Plot", "DefineCurve",
+}
+# LS-DYNA's support sizes when DX, DY, DZ are blank, by KERNEL
+DEFAULT_SUPPORT = {0: 1.6, 1: 1.8, 2: 1.5}
+
+
+class DeckError(ValueError):
+    """A deck spg-jax cannot run as it stands: the message names the keyword, card and field."""
+
+
+def is_deck(path) -> bool:
+    """Whether ``path`` names an LS-DYNA keyword file (by its suffix, ``DECK_SUFFIXES``)."""
+    return Path(str(path)).suffix.lower() in DECK_SUFFIXES
+
+
+@dataclasses.dataclass(frozen=True)
+class UnitSystem:
+    """A consistent unit system: length, time and mass factors to SI (m, s, kg), a temperature
+    offset to kelvin; every other unit is derived (force = mass length / time², ...)."""
+
+    name: str
+    length: float
+    time: float
+    mass: float
+    temperature_offset: float = 0.0
+
+    @property
+    def velocity(self) -> float:
+        return self.length / self.time
+
+    @property
+    def density(self) -> float:
+        return self.mass / self.length ** 3
+
+    @property
+    def stress(self) -> float:
+        return self.mass / (self.length * self.time ** 2)
+
+    @property
+    def specific_heat(self) -> float:  # energy / (mass K) = length² / time²
+        return (self.length / self.time) ** 2
+
+
+def parse_units(text: str) -> UnitSystem:
+    """'LENGTH-TIME-MASS[-TEMP]', e.g. 'm-s-kg' (SI), 'mm-s-t' (N, MPa), 'mm-ms-kg' (kN, GPa),
+    'mm-ms-g' (N, MPa), with temperature k (default) or c."""
+    parts = [p.strip().lower() for p in str(text).split("-")]
+    if len(parts) not in (3, 4):
+        raise DeckError(f"units {text!r}: give LENGTH-TIME-MASS[-TEMP], e.g. 'mm-ms-kg' or 'm-s-kg-k' "
+                        f"(lengths {sorted(LENGTHS)}, times {sorted(TIMES)}, masses {sorted(MASSES)}, "
+                        f"temperatures {sorted(TEMPERATURES)})")
+    tables = (("length", LENGTHS), ("time", TIMES), ("mass", MASSES), ("temperature", TEMPERATURES))
+    values = []
+    for p, (what, table) in zip(parts, tables):
+        if p not in table:
+            raise DeckError(f"units {text!r}: {what} {p!r} is not one of {sorted(table)}")
+        values.append(table[p])
+    return UnitSystem(str(text), *values)
+
+
+@dataclasses.dataclass(frozen=True)
+class ImportedDeck:
+    """A deck as a scene: ``scene`` (raw scene dict; ``geometry.path`` is filled by
+    ``write_scene``), ``mesh`` (meshio.Mesh of the SPG parts in SI, with point data
+    ``node_set:SID`` and ``part:PID``), ``units`` (the deck's), ``notes`` (what a mapping
+    changed or left out), ``not_understood`` ({keyword: count}), ``element_ids`` [E] and
+    ``node_ids`` [P] (the deck's ids of the mesh's cells and points, in order)."""
+
+    scene: dict
+    mesh: object
+    units: UnitSystem
+    notes: tuple
+    not_understood: dict
+    node_ids: np.ndarray
+    element_ids: np.ndarray
+
+    def report(self) -> str:
+        """What was understood, the notes and the keywords not understood, as text."""
+        g = self.mesh
+        n_cells = sum(len(c.data) for c in g.cells)
+        lines = [f"deck: {len(g.points)} nodes, {n_cells} solid elements ({', '.join(c.type for c in g.cells)}), "
+                 f"units {self.units.name} converted to SI",
+                 f"material {self.scene['material']['model']}, {len(self.scene.get('bc', []))} boundary conditions, "
+                 f"end time {self.scene['time']['end_time']:.6g} s"]
+        lines += [f"note: {n}" for n in self.notes]
+        if self.not_understood:
+            lines.append("not understood (ignored): " + ", ".join(
+                f"*{k}" + (f" x{c}" if c > 1 else "") for k, c in sorted(self.not_understood.items())))
+        return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def _library():
+    try:
+        from ansys.dyna.core import Deck
+    except ImportError:
+        raise DeckError("reading LS-DYNA decks needs PyDYNA's keyword classes: pip install \"spg-jax[lsdyna]\" "
+                        "(ansys-dyna-core)") from None
+    return Deck
+
+
+class _Dropped(logging.Handler):
+    """Collects the keyword reader's 'extra fields will be ignored' warnings."""
+
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.messages = []
+
+    def emit(self, record):
+        text = record.getMessage()
+        if "extra fields will be ignored" in text:
+            self.messages.append(text)
+
+
+def _blank(v) -> bool:
+    return v is None or (isinstance(v, float) and math.isnan(v))
+
+
+def _value(kw, field: str, default=None):
+    v = getattr(kw, field, None)
+    return default if _blank(v) else v
+
+
+def _keyword_name(kw) -> str:
+    sub = getattr(kw, "subkeyword", "")
+    return f"{kw.keyword}_{sub}" if sub and sub != kw.keyword else kw.keyword
+
+
+def _read(path: Path):
+    """(keywords, not understood {name: count}, title) of the deck with its includes expanded."""
+    Deck = _library()
+    deck = Deck()
+    # ansys-dyna-core 0.12 reads a comma-separated line of a list card (*SET_NODE_LIST's node
+    # lines) as if it held 2-3 fields and drops the rest, with only a logged warning: caught
+    # here and refused, never a set with members missing
+    line_log = logging.getLogger("ansys.dyna.core.lib.kwd_line_formatter")
+    dropped = _Dropped()
+    line_log.addHandler(dropped)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            deck.import_file(str(path))
+            flat = deck.expand(cwd=str(path.parent), recurse=True)
+        except FileNotFoundError as e:
+            raise DeckError(f"{path}: {e}") from None
+        except Exception as e:  # the library's parse errors name the card
+            raise DeckError(f"{path}: the deck could not be read: {type(e).__name__}: {e}") from None
+        finally:
+            line_log.removeHandler(dropped)
+    if dropped.messages:
+        raise DeckError(f"{path}: the keyword reader (ansys-dyna-core) drops fields of {len(dropped.messages)} "
+                        f"comma-separated lines ({dropped.messages[0]}): write list cards such as *SET_NODE_LIST "
+                        f"in LS-DYNA's fixed 10-column format")
+    keywords = list(flat.keywords)
+    unknown, unread = Counter(), []
+    understood = {n.lower() for n in UNDERSTOOD}
+    for text in flat.string_keywords:
+        first = text.strip().split("\n", 1)[0].strip()
+        head = first.upper().lstrip("*")
+        unknown[head] += 1
+        if head.replace("_", "").lower() in understood:
+            unread.append(first)
+    for kw in keywords:
+        if type(kw).__name__ not in UNDERSTOOD:
+            unknown[_keyword_name(kw)] += 1
+    return ([kw for kw in keywords if type(kw).__name__ in UNDERSTOOD], dict(unknown), str(deck.title or "").strip(),
+            unread)
+
+
+def _by_id(keywords, cls_names, field, what):
+    out = {}
+    for kw in keywords:
+        if type(kw).__name__ in cls_names:
+            key = int(_value(kw, field, 0))
+            if key in out:
+                raise DeckError(f"*{_keyword_name(kw)} {field.upper()} = {key}: {what} {key} is defined twice")
+            out[key] = kw
+    return out
+
+
+# ----------------------------------------------------------------------------- mesh
+
+
+def _nodes(keywords):
+    frames = [kw.nodes for kw in keywords if type(kw).__name__ == "Node"]
+    if not frames:
+        raise DeckError("the deck has no *NODE")
+    ids = np.concatenate([np.asarray(f["nid"], np.int64) for f in frames])
+    xyz = np.concatenate([np.asarray(f[["x", "y", "z"]], float) for f in frames])
+    uniq, counts = np.unique(ids, return_counts=True)
+    if np.any(counts > 1):
+        raise DeckError(f"*NODE: node {int(uniq[counts > 1][0])} is defined twice")
+    return ids, xyz
+
+
+def _solids(keywords):
+    frames = [kw.elements for kw in keywords if type(kw).__name__ == "ElementSolid"]
+    if not frames:
+        raise DeckError("the deck has no *ELEMENT_SOLID")
+    eid = np.concatenate([np.asarray(f["eid"], np.int64) for f in frames])
+    pid = np.concatenate([np.asarray(f["pid"], np.int64) for f in frames])
+    conn = np.concatenate([np.asarray(f[[f"n{i}" for i in range(1, 9)]].fillna(0), np.int64) for f in frames])
+    uniq, counts = np.unique(eid, return_counts=True)
+    if np.any(counts > 1):
+        raise DeckError(f"*ELEMENT_SOLID: element {int(uniq[counts > 1][0])} is defined twice")
+    return eid, pid, conn
+
+
+def _tet_volume(x):
+    return np.linalg.det(x[1:] - x[:1]) / 6.0
+
+
+def _cells(eid, conn, position, xyz):
+    """VTK cells {hexahedron: [E, 8], tetra: [E, 4]} of deck connectivity (deck node ids) and
+    the deck element ids of each block, in order."""
+    hexes, tets, hex_ids, tet_ids = [], [], [], []
+    for e, row in zip(eid, conn):
+        nodes = [int(n) for n in row if n > 0]
+        missing = [n for n in nodes if n not in position]
+        if missing:
+            raise DeckError(f"*ELEMENT_SOLID element {int(e)}: node {missing[0]} is not defined by any *NODE")
+        distinct = list(dict.fromkeys(nodes))
+        if len(distinct) == 4:
+            idx = [position[n] for n in distinct]
+            if _tet_volume(xyz[idx]) < 0:
+                idx[1], idx[2] = idx[2], idx[1]
+            tets.append(idx)
+            tet_ids.append(e)
+        elif len(nodes) == 8 and len(distinct) >= 5:
+            hexes.append([position[n] for n in nodes])
+            hex_ids.append(e)
+        else:
+            raise DeckError(f"*ELEMENT_SOLID element {int(e)}: {len(distinct)} distinct nodes {distinct}: "
+                            f"neither a hexahedron (8 nodes, degenerate ones with 5-7 distinct) nor a tetrahedron (4)")
+    cells, ids = {}, []
+    if hexes:
+        cells["hexahedron"] = np.asarray(hexes, np.int64)
+        ids.append(np.asarray(hex_ids, np.int64))
+    if tets:
+        cells["tetra"] = np.asarray(tets, np.int64)
+        ids.append(np.asarray(tet_ids, np.int64))
+    return cells, np.concatenate(ids)
+
+
+def _node_sets(keywords):
+    """{sid: set of deck node ids}."""
+    out = {}
+    for kw in keywords:
+        name = type(kw).__name__
+        if name == "SetNodeList":
+            nodes = np.asarray(kw.nodes.data if hasattr(kw.nodes, "data") else list(kw.nodes), float)
+            members = {int(n) for n in nodes[~np.isnan(nodes)] if n > 0}
+        elif name == "SetNodeListGenerate":
+            members = set()
+            for b in range(1, 5):
+                lo, hi = _value(kw, f"b{b}beg", 0), _value(kw, f"b{b}end", 0)
+                if lo and hi:
+                    members |= set(range(int(lo), int(hi) + 1))
+        else:
+            continue
+        sid = int(kw.sid)
+        if sid in out:
+            raise DeckError(f"*SET_NODE: set {sid} is defined twice")
+        out[sid] = members
+    return out
+
+
+def _part_sets(keywords):
+    out = {}
+    for kw in keywords:
+        if type(kw).__name__ == "SetPartList":
+            parts = np.asarray(kw.parts.data if hasattr(kw.parts, "data") else list(kw.parts), float)
+            out[int(kw.sid)] = {int(p) for p in parts[~np.isnan(parts)] if p > 0}
+    return out
+
+
+# ----------------------------------------------------------------------------- cards
+
+
+def _parts(keywords):
+    """{pid: (secid, mid, eosid, heading)}."""
+    out = {}
+    for kw in keywords:
+        if type(kw).__name__ != "Part":
+            continue
+        for _, row in kw.parts.iterrows():
+            pid = int(row["pid"])
+            if pid in out:
+                raise DeckError(f"*PART {pid} is defined twice")
+            eos = row.get("eosid")
+            out[pid] = (int(row["secid"]), int(row["mid"]), 0 if _blank(eos) else int(eos),
+                        str(row.get("heading") or "").strip())
+    return out
+
+
+def _refuse_unless(cond: bool, card: str, field: str, value, why: str):
+    if not cond:
+        raise DeckError(f"*{card} {field} = {value!r}: {why}")
+
+
+def _section(sec, units: UnitSystem, notes: list) -> dict:
+    """spg.* of a *SECTION_SOLID_SPG."""
+    card = f"SECTION_SOLID_SPG {int(sec.secid)}"
+    elform = int(_value(sec, "elform", 47))
+    _refuse_unless(elform == 47, card, "ELFORM", elform, "spg-jax runs SPG (ELFORM 47) only")
+    for f in ("aet", "cohoff", "gaskeit", "boxid", "isc", "nip"):
+        v = _value(sec, f, 0)
+        _refuse_unless(v in (0, 0.0), card, f.upper(), v, "this option is not available in spg-jax (leave it blank or 0)")
+    kernel = int(_value(sec, "kernel", 0))
+    _refuse_unless(kernel in (0, 1, 2), card, "KERNEL", kernel, "spg-jax has KERNEL 0, 1 and 2")
+    itb = int(_value(sec, "itb", 0))
+    _refuse_unless(itb in (0, 1, 2), card, "ITB", itb,
+                   "MC-SPG (ITB 3) is not available: spg-jax has one stabilization of nodal integration")
+    if itb in (1, 2):
+        notes.append(f"{card} ITB = {itb}: spg-jax's own stabilization of nodal integration is used "
+                     f"(spg.plastic_stabilization = shared_yield), not LS-DYNA's fluid-particle approximation")
+    idam = int(_value(sec, "idam", 1))
+    _refuse_unless(idam in (1, 3), card, "IDAM", idam, "spg-jax's bond failure has IDAM 1 (effective plastic strain) "
+                   "and 3 (maximum shear strain)")
+    support = DEFAULT_SUPPORT[kernel]
+    out = {
+        "DX": float(_value(sec, "dx", support)), "DY": float(_value(sec, "dy", support)),
+        "DZ": float(_value(sec, "dz", support)),
+        "ISPLINE": int(_value(sec, "ispline", 0)), "KERNEL": kernel, "SMSTEP": int(_value(sec, "smstep", 0)),
+        "IDAM": idam, "FS": float(_value(sec, "fs", 1.0e11)), "STRETCH": float(_value(sec, "stretch", 1.0e10)),
+        "plastic_stabilization": "shared_yield",
+    }
+    return out
+
+
+def _poisson_and_young(card: str, g: float, bulk: float):
+    e = 9.0 * bulk * g / (3.0 * bulk + g)
+    nu = (3.0 * bulk - 2.0 * g) / (2.0 * (3.0 * bulk + g))
+    _refuse_unless(-1.0 < nu < 0.5, card, "G", g, f"with the bulk modulus {bulk:g} it gives Poisson's ratio {nu:g}")
+    return e, nu
+
+
+def _material(mat, eos, units: UnitSystem, notes: list) -> dict:
+    """material.* of the SPG parts' material (SI)."""
+    name = type(mat).__name__
+    mid = int(mat.mid)
+    rho = float(_value(mat, "ro", 0.0)) * units.density
+    if name == "MatElastic":
+        card = f"MAT_ELASTIC {mid}"
+        for f in ("da", "db"):
+            v = _value(mat, f, 0.0)
+            _refuse_unless(v == 0.0, card, f.upper(), v, "axial / bending damping is not available")
+        return {"model": "elastic", "density": rho, "E": float(mat.e) * units.stress, "nu": float(mat.pr)}
+    if name in ("MatPlasticKinematic", "Mat003"):
+        card = f"MAT_PLASTIC_KINEMATIC {mid}"
+        beta = float(_value(mat, "beta", 0.0))
+        _refuse_unless(beta == 1.0, card, "BETA", beta, "spg-jax has isotropic hardening only (BETA = 1)")
+        for f in ("src", "srp", "fs", "vp"):
+            v = _value(mat, f, 0.0)
+            _refuse_unless(v == 0.0, card, f.upper(), v, "strain-rate scaling, failure and viscoplasticity of "
+                           "*MAT_PLASTIC_KINEMATIC are not mapped")
+        e = float(mat.e) * units.stress
+        etan = float(_value(mat, "etan", 0.0)) * units.stress
+        _refuse_unless(0.0 <= etan < e, card, "ETAN", etan / units.stress, "the tangent modulus must lie in [0, E)")
+        notes.append(f"{card}: bilinear isotropic hardening as Johnson–Cook A = SIGY, B = E ETAN / (E - ETAN), "
+                     f"n = 1, C = 0, no thermal softening")
+        return {"model": "johnson_cook", "density": rho, "E": e, "nu": float(mat.pr),
+                "A": float(mat.sigy) * units.stress, "B": e * etan / (e - etan), "n": 1.0, "C": 0.0,
+                "heating": False, "return_mapping": "newton"}
+    card = f"MAT_JOHNSON_COOK {mid}"
+    g = float(_value(mat, "g", 0.0)) * units.stress
+    _refuse_unless(g > 0, card, "G", _value(mat, "g"), "the shear modulus must be positive")
+    if eos is not None:
+        ecard = f"EOS_LINEAR_POLYNOMIAL {int(eos.eosid)}"
+        for f in ("c0", "c2", "c3", "c4", "c5", "c6", "e0"):
+            v = _value(eos, f, 0.0)
+            _refuse_unless(v == 0.0, ecard, f.upper(), v, "spg-jax's pressure is linear in the volume strain: "
+                           "only C1 (the bulk modulus) may be non-zero")
+        bulk = float(eos.c1) * units.stress
+        e, nu = _poisson_and_young(card, g, bulk)
+    else:
+        e_card, pr = _value(mat, "e"), _value(mat, "pr")
+        _refuse_unless(e_card is not None and pr is not None, card, "E, PR", (e_card, pr),
+                       "without an *EOS_LINEAR_POLYNOMIAL the solid needs E and PR")
+        e, nu = float(e_card) * units.stress, float(pr)
+        g_from = e / (2.0 * (1.0 + nu))
+        _refuse_unless(abs(g_from - g) <= 1e-3 * g, card, "G", g / units.stress,
+                       f"E and PR give G = {g_from / units.stress:g}: the card disagrees with itself")
+    for f, default in (("vp", 0.0), ("dtf", 0.0), ("rateop", 0.0), ("numint", 0.0)):
+        v = _value(mat, f, default)
+        _refuse_unless(v == default, card, f.upper(), v, "this option is not available in spg-jax")
+    damage = [f for f in ("d1", "d2", "d3", "d4", "d5") if _value(mat, f, 0.0) != 0.0]
+    if damage:
+        notes.append(f"{card}: the Johnson–Cook damage constants {', '.join(d.upper() for d in damage)} are not used "
+                     f"(failure in spg-jax is the SPG bond failure of *SECTION_SOLID_SPG FS)")
+    it = int(_value(mat, "it", 0))
+    t_offset = units.temperature_offset
+    out = {"model": "johnson_cook", "density": rho, "E": e, "nu": nu,
+           "A": float(mat.a) * units.stress, "B": float(_value(mat, "b", 0.0)) * units.stress,
+           "n": float(_value(mat, "n", 1.0)), "C": float(_value(mat, "c", 0.0)), "m": float(_value(mat, "m", 1.0)),
+           "T_melt": float(mat.tm) + t_offset, "T_room": float(_value(mat, "tr", 0.0)) + t_offset,
+           "eps_dot0": float(_value(mat, "epso", 1.0)) / units.time,
+           "cp": float(_value(mat, "cp", 0.0)) * units.specific_heat,
+           "heating": False, "return_mapping": "newton" if it == 1 else "linearized"}
+    if out["cp"] <= 0:
+        del out["cp"]
+    return out
+
+
+def _constant_curve(curves, lcid: int, card: str, units: UnitSystem):
+    """(value, ramp time s) of a *DEFINE_CURVE that is constant, or rises linearly from 0 to a
+    constant; value in the curve's ordinate units x SFO."""
+    if lcid not in curves:
+        raise DeckError(f"*{card} LCID = {lcid}: no *DEFINE_CURVE {lcid}")
+    c = curves[lcid]
+    t = np.asarray(c.curves["a1"], float) * float(_value(c, "sfa", 1.0) or 1.0) + float(_value(c, "offa", 0.0))
+    v = np.asarray(c.curves["o1"], float) * float(_value(c, "sfo", 1.0) or 1.0) + float(_value(c, "offo", 0.0))
+    if v.size and np.allclose(v, v[-1], rtol=1e-12, atol=0.0):
+        return float(v[-1]), 0.0
+    if v.size >= 3 and v[0] == 0.0 and np.allclose(v[1:], v[-1], rtol=1e-12, atol=0.0) and t[0] <= 0.0:
+        return float(v[-1]), float(t[1]) * units.time
+    raise DeckError(f"*DEFINE_CURVE {lcid} (used by *{card}): spg-jax prescribes constant velocities, "
+                    f"optionally ramped linearly from 0 (points (0, 0), (t1, v), ... (t, v)); this curve is neither")
+
+
+def inventory(path) -> dict:
+    """What a deck holds, before any mapping: {"title", "nodes": P, "solid_elements": E,
+    "solid_parts": {pid: elements}, "keywords": {name: count} (understood), "not_understood":
+    {name: count}}."""
+    keywords, unknown, title, _ = _read(Path(path))
+    has = {type(kw).__name__ for kw in keywords}
+    nodes = _nodes(keywords)[0] if "Node" in has else np.zeros(0)
+    eid, pid, _ = _solids(keywords) if "ElementSolid" in has else (np.zeros(0), np.zeros(0, np.int64), None)
+    parts, counts = np.unique(pid, return_counts=True)
+    return {"title": title, "nodes": int(nodes.size), "solid_elements": int(eid.size),
+            "solid_parts": {int(p): int(c) for p, c in zip(parts, counts)},
+            "keywords": dict(Counter(_keyword_name(kw) for kw in keywords)), "not_understood": unknown}
+
+
+# ----------------------------------------------------------------------------- the scene
+
+
+def import_deck(path, units: str | None = None, strict: bool = False) -> ImportedDeck:
+    """Read the keyword deck ``path`` and map it onto a scene (``ImportedDeck``). ``units``:
+    the deck's unit system (``parse_units``; required unless the deck has ``*CONTROL_UNITS``);
+    ``strict``: a keyword spg-jax does not understand is an error instead of a listed item.
+    Raises DeckError naming the keyword, card and field of what cannot be run."""
+    import meshio
+
+    path = Path(path)
+    if not path.is_file():
+        raise DeckError(f"deck {path} not found")
+    keywords, unknown, title, unread = _read(path)
+    if unread:
+        raise DeckError(f"{path}: {unread[0]} could not be read by the keyword reader (ansys-dyna-core reads "
+                        f"upper-case keyword names and cards whose fields it can parse): check that card"
+                        + (f" ({len(unread)} such keywords)" if len(unread) > 1 else ""))
+    if strict and unknown:
+        raise DeckError(f"{path}: keywords spg-jax does not understand (strict): " +
+                        ", ".join(f"*{k}" for k in sorted(unknown)))
+    notes: list[str] = []
+    system = _units(keywords, units)
+
+    ids, xyz = _nodes(keywords)
+    eid, pid, conn = _solids(keywords)
+    parts = _parts(keywords)
+    sections = _by_id(keywords, ("SectionSolidSpg", "SectionSolid"), "secid", "section")
+    materials = _by_id(keywords, ("MatElastic", "MatJohnsonCook", "Mat015", "MatPlasticKinematic", "Mat003"),
+                       "mid", "material")
+    eoses = _by_id(keywords, ("EosLinearPolynomial",), "eosid", "equation of state")
+    curves = _by_id(keywords, ("DefineCurve",), "lcid", "curve")
+
+    used_parts = sorted(set(int(p) for p in pid))
+    spg_parts = []
+    for p in used_parts:
+        if p not in parts:
+            raise DeckError(f"*ELEMENT_SOLID elements of part {p}: no *PART {p}")
+        secid, mid, eosid, heading = parts[p]
+        if secid not in sections:
+            raise DeckError(f"*PART {p} ({heading or 'untitled'}): SECID = {secid} has no *SECTION_SOLID_SPG or *SECTION_SOLID")
+        if mid not in materials:
+            raise DeckError(f"*PART {p} ({heading or 'untitled'}): MID = {mid} is no material spg-jax reads "
+                            f"(*MAT_ELASTIC, *MAT_JOHNSON_COOK, *MAT_PLASTIC_KINEMATIC)")
+        if type(sections[secid]).__name__ != "SectionSolidSpg":
+            raise DeckError(f"*PART {p} ({heading or 'untitled'}): *SECTION_SOLID {secid} makes it a finite-element "
+                            f"part; spg-jax runs SPG parts (*SECTION_SOLID_SPG, ELFORM 47) only")
+        spg_parts.append(p)
+    first = parts[spg_parts[0]]
+    for p in spg_parts[1:]:
+        if parts[p][:3] != first[:3]:
+            raise DeckError(f"*PART {p} and *PART {spg_parts[0]}: different sections or materials; a scene has one "
+                            f"SPG body with one section and material (give the parts the same SECID, MID, EOSID)")
+    secid, mid, eosid, heading = first
+    section = _section(sections[secid], system, notes)
+    mat = materials[mid]
+    eos = eoses.get(eosid) if eosid else None
+    if eosid and eos is None:
+        raise DeckError(f"*PART {spg_parts[0]}: EOSID = {eosid} has no *EOS_LINEAR_POLYNOMIAL")
+    if type(mat).__name__ not in ("MatJohnsonCook", "Mat015") and eos is not None:
+        raise DeckError(f"*PART {spg_parts[0]}: EOSID = {eosid} with *{_keyword_name(mat)}: only *MAT_JOHNSON_COOK "
+                        f"takes an equation of state here")
+    material = _material(mat, eos, system, notes)
+
+    # mesh: the nodes the SPG elements use, in node-id order
+    position_all = {int(n): i for i, n in enumerate(ids)}
+    use = np.isin(pid, spg_parts)
+    used_nodes = np.unique(conn[use][conn[use] > 0])
+    missing = [int(n) for n in used_nodes if int(n) not in position_all]
+    if missing:
+        bad = int(eid[use][np.any(conn[use] == missing[0], axis=1)][0])
+        raise DeckError(f"*ELEMENT_SOLID element {bad}: node {missing[0]} is not defined by any *NODE")
+    node_ids = used_nodes
+    position = {int(n): i for i, n in enumerate(node_ids)}
+    points = xyz[[position_all[int(n)] for n in node_ids]] * system.length
+    cells, element_ids = _cells(eid[use], conn[use], position, points)
+    part_of = dict(zip(eid.tolist(), pid.tolist()))
+
+    scene = {"name": path.stem, "description": f"imported from the LS-DYNA deck {path.name}" + (f": {title}" if title else ""),
+             "geometry": {"shape": "mesh", "path": ""}, "material": material, "spg": section}
+    context = _Context(system, curves, _node_sets(keywords), _part_sets(keywords), set(spg_parts), node_ids, notes)
+    scene["time"] = _time(keywords, system, notes)
+    velocity = _initial_velocity(keywords, context)
+    if velocity is not None:
+        scene["initial"] = {"velocity": velocity}
+    scene["bc"] = _boundary_conditions(keywords, context)
+    wall = _wall(keywords, context)
+    if wall is not None:
+        scene["wall"] = wall
+    frames = _frames(keywords, system, scene["time"]["end_time"])
+    if frames is not None:
+        scene["output"] = {"frames": frames}
+
+    point_data = {f"part:{p}": np.isin(node_ids, conn[pid == p]).astype(np.uint8) for p in spg_parts}
+    for sid, members in context.node_sets.items():
+        point_data[f"node_set:{sid}"] = np.isin(node_ids, sorted(members)).astype(np.uint8)
+    mesh = meshio.Mesh(points, [(t, c) for t, c in cells.items()], point_data=point_data,
+                       cell_data={"part_id": [np.asarray([part_of[int(e)] for e in block], np.int32)
+                                              for block in _split(element_ids, cells)]})
+    return ImportedDeck(scene, mesh, system, tuple(notes), unknown, node_ids, element_ids)
+
+
+def _split(element_ids, cells):
+    out, start = [], 0
+    for c in cells.values():
+        out.append(element_ids[start:start + len(c)])
+        start += len(c)
+    return out
+
+
+def _units(keywords, units: str | None) -> UnitSystem:
+    declared = [kw for kw in keywords if type(kw).__name__ == "ControlUnits"]
+    if units is not None:
+        system = parse_units(units)
+        if declared:
+            raise DeckError(f"the deck declares its units by *CONTROL_UNITS; --units {units!r} would override them "
+                            f"(drop one of the two)")
+        return system
+    if not declared:
+        raise DeckError("the deck does not say its units (*CONTROL_UNITS): give them, e.g. --units mm-ms-kg "
+                        "(LENGTH-TIME-MASS: 'm-s-kg' is SI, 'mm-s-t' is N and MPa, 'mm-ms-kg' kN and GPa)")
+    kw = declared[0]
+    text = "-".join(str(_value(kw, f, d)).lower() for f, d in (("length", "m"), ("time", "sec"), ("mass", "kg"),
+                                                              ("temp", "k")))
+    return parse_units(text)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Context:
+    units: UnitSystem
+    curves: dict
+    node_sets: dict
+    part_sets: dict
+    spg_parts: set
+    node_ids: np.ndarray
+    notes: list
+
+    def node_set_name(self, sid: int, card: str) -> str:
+        if sid not in self.node_sets:
+            raise DeckError(f"*{card} NSID = {sid}: no *SET_NODE {sid}")
+        if not np.isin(self.node_ids, sorted(self.node_sets[sid])).any():
+            raise DeckError(f"*{card} NSID = {sid}: set {sid} holds no node of the SPG parts")
+        return str(sid)
+
+    def covers_body(self, members) -> bool:
+        return bool(np.isin(self.node_ids, sorted(members)).all())
+
+
+def _time(keywords, units: UnitSystem, notes: list) -> dict:
+    term = [kw for kw in keywords if type(kw).__name__ == "ControlTermination"]
+    if not term or not _value(term[0], "endtim", 0.0) > 0:
+        raise DeckError("*CONTROL_TERMINATION ENDTIM: the deck needs a positive termination time")
+    out = {"end_time": float(term[0].endtim) * units.time}
+    for kw in keywords:
+        if type(kw).__name__ != "ControlTimestep":
+            continue
+        tssfac = float(_value(kw, "tssfac", 0.0))
+        if tssfac > 0:
+            _refuse_unless(tssfac <= 1.0, "CONTROL_TIMESTEP", "TSSFAC", tssfac, "must lie in (0, 1]")
+            out["safety"] = tssfac
+        dt2ms = float(_value(kw, "dt2ms", 0.0))
+        _refuse_unless(dt2ms <= 0.0, "CONTROL_TIMESTEP", "DT2MS", dt2ms,
+                       "mass scaling of every particle to one step (DT2MS > 0) is not available; DT2MS < 0 adds mass "
+                       "only where the step is below TSSFAC x |DT2MS|")
+        if dt2ms < 0:
+            out["mass_scaling_dt"] = abs(dt2ms) * out.get("safety", 0.9) * units.time
+        if _value(kw, "dtinit", 0.0):
+            notes.append("*CONTROL_TIMESTEP DTINIT is not used: spg-jax starts at its own critical-step estimate")
+    return out
+
+
+def _initial_velocity(keywords, ctx: _Context):
+    found = []
+    for kw in keywords:
+        name = type(kw).__name__
+        if name == "InitialVelocityGeneration":
+            card = "INITIAL_VELOCITY_GENERATION"
+            omega = float(_value(kw, "omega", 0.0))
+            _refuse_unless(omega == 0.0, card, "OMEGA", omega, "a rotating initial velocity is not available")
+            styp, sid = int(_value(kw, "styp", 2)), int(_value(kw, "id", 0))
+            if styp == 2:
+                parts = {sid} if sid else set(ctx.spg_parts)
+            elif styp == 1:
+                if sid not in ctx.part_sets:
+                    raise DeckError(f"*{card} ID = {sid}: no *SET_PART {sid}")
+                parts = ctx.part_sets[sid]
+            else:
+                members = ctx.node_sets.get(sid, set()) if sid else set(ctx.node_ids.tolist())
+                parts = ctx.spg_parts if ctx.covers_body(members) else set()
+            _refuse_unless(ctx.spg_parts <= parts, card, "ID", sid,
+                           "the scene's initial velocity is one velocity for the whole SPG body: the set must hold "
+                           "every SPG part")
+            found.append([float(_value(kw, c, 0.0)) * ctx.units.velocity for c in ("vx", "vy", "vz")])
+        elif name == "InitialVelocity":
+            card = "INITIAL_VELOCITY"
+            for f in ("vxr", "vyr", "vzr", "nsidex", "boxid"):
+                v = _value(kw, f, 0.0)
+                _refuse_unless(v in (0, 0.0), card, f.upper(), v, "not available (one velocity for the whole body)")
+            nsid = int(_value(kw, "nsid", 0))
+            members = ctx.node_sets.get(nsid, set()) if nsid else set(ctx.node_ids.tolist())
+            _refuse_unless(ctx.covers_body(members), card, "NSID", nsid,
+                           "the set must hold every node of the SPG body (one initial velocity for the whole body)")
+            found.append([float(_value(kw, c, 0.0)) * ctx.units.velocity for c in ("vx", "vy", "vz")])
+        elif name == "InitialVelocityNode":
+            frame = kw.nodes if hasattr(kw, "nodes") else None
+            if frame is None:
+                continue
+            v = np.asarray(frame[["vx", "vy", "vz"]].fillna(0.0), float)
+            same = np.allclose(v, v[:1], rtol=1e-12, atol=0.0)
+            covered = ctx.covers_body(set(np.asarray(frame["nid"], np.int64).tolist()))
+            _refuse_unless(same and covered, "INITIAL_VELOCITY_NODE", "VX, VY, VZ", "per node",
+                           "the scene's initial velocity is one velocity for the whole SPG body")
+            found.append((v[0] * ctx.units.velocity).tolist())
+    if not found:
+        return None
+    if any(not np.allclose(f, found[0]) for f in found[1:]):
+        raise DeckError("*INITIAL_VELOCITY: several different initial velocities; the scene has one for the whole body")
+    return found[0]
+
+
+_DOFS = {1: "x", 2: "y", 3: "z"}
+
+
+def _boundary_conditions(keywords, ctx: _Context) -> list:
+    """The scene's bc list; node lists of *_NODE cards become node sets of ctx (named
+    spc_node_XYZ, motion_node_NID)."""
+    bcs = []
+    extra_sets = {}
+    for kw in keywords:
+        name = type(kw).__name__
+        if name == "BoundarySpcSet":
+            card = f"BOUNDARY_SPC_SET {int(kw.nsid)}"
+            cid = int(_value(kw, "cid", 0))
+            _refuse_unless(cid == 0, card, "CID", cid, "local coordinate systems are not available")
+            fixed = [c for c, f in (("x", "dofx"), ("y", "dofy"), ("z", "dofz")) if int(_value(kw, f, 0)) == 1]
+            if any(int(_value(kw, f, 0)) for f in ("dofrx", "dofry", "dofrz")):
+                ctx.notes.append(f"*{card}: rotational constraints have no meaning for SPG particles (no rotations)")
+            if fixed:
+                bcs.append({"name": f"spc_set_{int(kw.nsid)}",
+                            "set": {"node_set": ctx.node_set_name(int(kw.nsid), card)}, "fixed": fixed})
+        elif name == "BoundarySpcNode":
+            frame = kw.nodes
+            for _, row in frame.iterrows():
+                fixed = [c for c, f in (("x", "dofx"), ("y", "dofy"), ("z", "dofz")) if int(row.get(f) or 0) == 1]
+                if fixed and int(row.get("cid") or 0) == 0:
+                    key = "spc_node_" + "".join(fixed)
+                    extra_sets.setdefault(key, (fixed, set()))[1].add(int(row["nid"]))
+                elif int(row.get("cid") or 0):
+                    raise DeckError(f"*BOUNDARY_SPC_NODE node {int(row['nid'])} CID = {int(row['cid'])}: "
+                                    f"local coordinate systems are not available")
+        elif name in ("BoundaryPrescribedMotionSet", "BoundaryPrescribedMotionNode"):
+            is_set = name.endswith("Set")
+            target = int(kw.nsid if is_set else kw.nid)
+            card = f"BOUNDARY_PRESCRIBED_MOTION_{'SET' if is_set else 'NODE'} {target}"
+            dof, vad = int(_value(kw, "dof", 0)), int(_value(kw, "vad", 0))
+            _refuse_unless(dof in _DOFS, card, "DOF", dof, "spg-jax prescribes x, y or z translations (DOF 1, 2, 3)")
+            _refuse_unless(vad == 0, card, "VAD", vad, "spg-jax prescribes velocities (VAD 0)")
+            _refuse_unless(float(_value(kw, "birth", 0.0)) == 0.0, card, "BIRTH", _value(kw, "birth"),
+                           "prescribed motion starts at t = 0")
+            value, ramp = _constant_curve(ctx.curves, int(kw.lcid), card, ctx.units)
+            velocity = ["free", "free", "free"]
+            velocity[dof - 1] = value * float(_value(kw, "sf", 1.0)) * ctx.units.velocity
+            if is_set:
+                chosen = {"node_set": ctx.node_set_name(target, card)}
+            else:
+                key = f"motion_node_{target}"
+                extra_sets[key] = (None, {target})
+                chosen = {"node_set": key}
+            bc = {"name": f"motion_{'set' if is_set else 'node'}_{target}_{_DOFS[dof]}", "set": chosen,
+                  "velocity": velocity, "ramp": ramp}
+            death = float(_value(kw, "death", 1e28))
+            if death < 1e27:
+                bc["stop"] = death * ctx.units.time
+            bcs.append(bc)
+    for key, (fixed, members) in extra_sets.items():
+        ctx.node_sets[key] = members
+        if fixed is not None:
+            bcs.append({"name": key, "set": {"node_set": key}, "fixed": fixed})
+    return bcs
+
+
+def _wall(keywords, ctx: _Context):
+    walls = [kw for kw in keywords if type(kw).__name__ == "RigidwallPlanar"]
+    if not walls:
+        return None
+    if len(walls) > 1:
+        raise DeckError("*RIGIDWALL_PLANAR: the scene has one wall; the deck has several")
+    kw = walls[0]
+    card = "RIGIDWALL_PLANAR"
+    for f, ok in (("fric", 0.0), ("offset", 0.0), ("birth", 0.0), ("wvel", 0.0), ("nsidex", 0), ("boxid", 0)):
+        v = _value(kw, f, ok)
+        _refuse_unless(v == ok, card, f.upper(), v, "not available (spg-jax's wall is fixed and frictionless)")
+    death = float(_value(kw, "death", 1e20))
+    _refuse_unless(death >= 1e20, card, "DEATH", death, "the wall stays for the whole run")
+    nsid = int(_value(kw, "nsid", 0))
+    if nsid:
+        _refuse_unless(ctx.covers_body(ctx.node_sets.get(nsid, set())), card, "NSID", nsid,
+                       "the wall acts on every particle: leave NSID 0 (all nodes)")
+    tail = np.array([float(_value(kw, c, 0.0)) for c in ("xt", "yt", "zt")])
+    head = np.array([float(_value(kw, c, 0.0)) for c in ("xh", "yh", "zh")])
+    normal = head - tail
+    _refuse_unless(np.linalg.norm(normal) > 0, card, "XH, YH, ZH", head.tolist(), "the head must differ from the tail")
+    return {"enabled": True, "method": "kinematic", "point": (tail * ctx.units.length).tolist(),
+            "normal": (normal / np.linalg.norm(normal)).tolist()}
+
+
+def _frames(keywords, units: UnitSystem, end_time: float):
+    for kw in keywords:
+        if type(kw).__name__ == "DatabaseBinaryD3Plot":
+            dt = float(_value(kw, "dt", 0.0)) * units.time
+            if dt > 0:
+                return max(1, int(round(end_time / dt)))
+    return None
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def write_scene(imported: ImportedDeck, out_toml) -> list:
+    """Write the scene ``out_toml`` and its mesh ``<stem>_mesh.vtu`` beside it (the scene names
+    the mesh relative to itself); returns the paths written."""
+    import meshio
+    import tomli_w
+
+    out_toml = Path(out_toml)
+    out_toml.parent.mkdir(parents=True, exist_ok=True)
+    mesh_path = out_toml.with_name(out_toml.stem + "_mesh.vtu")
+    meshio.write(str(mesh_path), imported.mesh, binary=True)
+    scene = dict(imported.scene)
+    scene["geometry"] = dict(scene["geometry"], path=mesh_path.name)
+    header = ["# Imported by spg-jax from an LS-DYNA keyword deck; `spg-jax run` runs it.",
+              f"# Units: the deck's {imported.units.name}, converted to SI (m, s, kg, N, Pa)."]
+    header += [f"# note: {n}" for n in imported.notes]
+    if imported.not_understood:
+        header.append("# not understood (ignored): " + ", ".join(f"*{k}" for k in sorted(imported.not_understood)))
+    out_toml.write_text("\n".join(header) + "\n" + tomli_w.dumps(scene), encoding="utf-8")
+    return [out_toml, mesh_path]

@@ -1,0 +1,299 @@
+"""LS-DYNA keyword decks as scenes (``spg_jax.keyword_deck``, ``spg-jax import``, ``spg-jax run DECK.k``).
+
+* The Taylor bar deck ``decks/taylor_bar.k`` (written from the built-in scene by
+  ``decks/make_decks.py``, mm-ms-kg units) sets up the very problem of the built-in scene run
+  with what a deck says (LS-DYNA's updated-Lagrangian kernel, the hexahedra's nodal volumes):
+  particles, volumes, material, boundary arrays and time step equal to round-off; the slow test
+  runs both and compares the histories.
+* The public decks that ship with ``lsdyna-mesh-reader`` import: node and solid-element counts
+  equal that library's (an independent C++ reader), keywords not understood are listed, and a
+  solid part of one of them, given an SPG section and an elastic material, runs stably.
+* Bad decks get errors that name the card and field.
+"""
+import json
+import math
+from pathlib import Path
+
+import lsdyna_mesh_reader as mesh_reader  # the test extra: an independent reader of nodes and elements
+import numpy as np
+import pytest
+
+from spg_jax import cli
+from spg_jax.keyword_deck import DeckError, import_deck, inventory, parse_units, write_scene
+from spg_jax.problem import setup
+
+REPO = Path(__file__).resolve().parents[1]
+DECK = REPO / "decks" / "taylor_bar.k"
+# what the deck cannot say: spg-jax's total-Lagrangian kernel and the curved rim volumes
+AS_THE_DECK_SAYS = ["spg.total_lagrangian=false", "geometry.curved_volume=false"]
+
+
+@pytest.fixture(scope="module")
+def taylor_scene(tmp_path_factory):
+    imported = import_deck(DECK)
+    return imported, write_scene(imported, tmp_path_factory.mktemp("taylor") / "scene.toml")[0]
+
+
+def test_the_shipped_deck_is_what_make_decks_writes(tmp_path):
+    """decks/taylor_bar.k and its mesh are current: regenerated from the scene, byte for byte."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_decks", REPO / "decks" / "make_decks.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    for path in module.taylor_bar("quick", tmp_path):
+        assert path.read_text() == (REPO / "decks" / path.name).read_text(), f"{path.name} is stale: run decks/make_decks.py"
+
+
+def test_taylor_bar_deck_sets_up_the_scene_it_was_written_from(taylor_scene):
+    imported, toml = taylor_scene
+    end = ["time.end_time=2e-6"]
+    a = setup(str(toml), end)
+    b = setup("taylor_bar", end + AS_THE_DECK_SAYS, preset="quick")
+    assert a.n == b.n == 1271
+    np.testing.assert_allclose(a.particles.X, b.particles.X, rtol=0, atol=1e-18)       # m (mm in the deck)
+    np.testing.assert_allclose(a.particles.volume, b.particles.volume, rtol=1e-14)
+    np.testing.assert_allclose(a.base_mass, b.base_mass, rtol=1e-14)
+    for key in ("bc_mask", "bc_entry"):
+        np.testing.assert_array_equal(a.ctx_arrays[key], b.ctx_arrays[key])
+    # Johnson-Cook through G and the EOS's bulk modulus and back: round-off
+    for k in ("density", "E", "nu", "A", "B", "n", "C", "m", "T_melt", "T_room", "eps_dot0", "cp"):
+        assert a.scene["material"][k] == pytest.approx(b.scene["material"][k], rel=1e-14), k
+    for sec, keys in (("spg", ("DX", "DY", "DZ", "ISPLINE", "KERNEL", "SMSTEP", "IDAM", "plastic_stabilization")),
+                      ("wall", ("enabled", "method", "point", "normal")), ("initial", ("velocity",))):
+        for k in keys:
+            assert a.scene[sec][k] == b.scene[sec][k], (sec, k)
+    assert a.dt == pytest.approx(b.dt, rel=1e-12) and a.model.adaptive_dt and b.model.adaptive_dt
+    assert a.scene["time"]["safety"] == 0.9 and a.scene["output"]["frames"] == b.scene["output"]["frames"]
+    # the deck's *SET_NODE_LIST is the scene's plane selection
+    assert imported.mesh.point_data["node_set:1"].sum() == 41
+
+
+@pytest.mark.slow  # two Taylor-bar compiles, ~70 s
+def test_taylor_bar_deck_runs_the_histories_of_the_scene(taylor_scene):
+    from spg_jax.runner import run
+
+    _, toml = taylor_scene
+    end = ["time.end_time=4e-6"]
+    a = run(setup(str(toml), end), progress=False, write_frames=False)
+    b = run(setup("taylor_bar", end + AS_THE_DECK_SAYS, preset="quick"), progress=False, write_frames=False)
+    assert a.summary["n_steps"] == b.summary["n_steps"] > 20
+    for k in ("kinetic_energy_J", "internal_energy_J", "stabilization_energy_J", "wall_force_N", "time_s", "max_eps_p"):
+        x, y = np.asarray(a.history[k]), np.asarray(b.history[k])
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * np.abs(y).max(), err_msg=k)
+    np.testing.assert_allclose(np.asarray(a.state.x), np.asarray(b.state.x), rtol=0, atol=1e-15)
+
+
+def test_cli_runs_a_deck_into_its_run_folder(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli.main(["run", str(DECK), "--out", str(out), "--set", "time.end_time=1e-6", "--no-frames", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "1271 nodes, 960 solid elements" in err and "imported" in err
+    assert (out / "imported" / "scene.toml").is_file() and (out / "imported" / "scene_mesh.vtu").is_file()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and summary["n_particles"] == 1271
+    # the run's resolved scene names the imported mesh, so the folder resumes and reruns
+    assert str(out / "imported" / "scene_mesh.vtu") in (out / "scene.toml").read_text()
+    assert cli.main(["import", str(DECK), "--out", str(tmp_path / "scene.toml")]) == 0
+    assert cli.main(["import", str(DECK), "--out", str(tmp_path / "scene.toml")]) == 2  # exists, no --overwrite
+    assert cli.main(["run", "taylor_bar", "--units", "mm-ms-kg"]) == 2  # --units is for decks
+
+
+def test_units_convert_to_si():
+    u = parse_units("mm-ms-kg")
+    assert (u.length, u.time, u.mass) == (1e-3, 1e-3, 1.0)
+    assert u.stress == pytest.approx(1e9) and u.velocity == pytest.approx(1.0) and u.density == pytest.approx(1e9)
+    u = parse_units("mm-s-t")
+    assert u.stress == pytest.approx(1e6) and u.density == pytest.approx(1e12)
+    u = parse_units("in-s-lbf*s^2/in")
+    assert u.stress == pytest.approx(6894.757, rel=1e-6)  # psi
+    assert parse_units("m-s-kg-c").temperature_offset == 273.15
+    with pytest.raises(DeckError, match="length 'furlong' is not one of"):
+        parse_units("furlong-s-kg")
+    with pytest.raises(DeckError, match="give LENGTH-TIME-MASS"):
+        parse_units("mm")
+
+
+# ----------------------------------------------------------------------------- public decks
+
+@pytest.mark.parametrize("name", ["birdball", "joint_screw", "bracket", "wheel"])
+def test_public_decks_read_as_lsdyna_mesh_reader_reads_them(name):
+    from lsdyna_mesh_reader import examples
+
+    path = getattr(examples, name)
+    ref = mesh_reader.Deck(path)
+    got = inventory(path)
+    assert got["nodes"] == sum(len(s.nid) for s in ref.node_sections)
+    assert got["solid_elements"] == sum(len(s.eid) for s in ref.element_solid_sections)
+    assert got["not_understood"]  # each of them holds keywords spg-jax does not run (shells, contacts, ...)
+    assert all(n not in got["not_understood"] for n in ("NODE", "PART"))
+
+
+def _one_part_deck(tmp_path, part: int) -> Path:
+    """birdball's solid part ``part`` (inch, s, lbf s^2/in) with an SPG section and an elastic
+    material of its *MAT_PLASTIC_KINEMATIC's RO, E, PR, moving at 500 in/s onto a rigid wall
+    0.01 in below it: what a user switching a part to SPG writes."""
+    import warnings
+
+    from ansys.dyna.core import Deck
+    from lsdyna_mesh_reader import examples
+
+    deck = Deck()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        deck.import_file(examples.birdball)
+    nodes = next(k.nodes for k in deck.keywords if type(k).__name__ == "Node")
+    elements = next(k.elements for k in deck.keywords if type(k).__name__ == "ElementSolid")
+    mat = next(k for k in deck.keywords if type(k).__name__ == "MatPlasticKinematic" and int(k.mid) == 3)
+    mine = elements[elements["pid"] == part]
+    used = np.unique(mine[[f"n{i}" for i in range(1, 9)]].to_numpy())
+    xyz = nodes.set_index("nid").loc[used, ["x", "y", "z"]].to_numpy(float)
+    lines = ["*KEYWORD", "*CONTROL_TERMINATION", "1.0", "*PART", "ball", f"{part},1,1", "*SECTION_SOLID_SPG", "1,47",
+             "1.6,1.6,1.6", "*MAT_ELASTIC", f"1,{float(mat.ro)!r},{float(mat.e)!r},{float(mat.pr)!r}",
+             "*INITIAL_VELOCITY_GENERATION",
+             f"{part},2,0.0,0.0,0.0,-500.0", "0.0,0.0,0.0,0.0,0.0,0.0", "*RIGIDWALL_PLANAR", "0",
+             f"0.0,0.0,{float(xyz[:, 2].min()) - 0.01!r},0.0,0.0,1.0", "*NODE"]
+    lines += [f"{int(n)},{float(x)!r},{float(y)!r},{float(z)!r}" for n, (x, y, z) in zip(used, xyz)]
+    lines += ["*ELEMENT_SOLID"] + [",".join(str(int(v)) for v in row) for row in
+                                  mine[["eid", "pid"] + [f"n{i}" for i in range(1, 9)]].to_numpy()]
+    lines += ["*END", ""]
+    path = tmp_path / "ball.k"
+    path.write_text("\n".join(lines))
+    return path
+
+
+@pytest.mark.slow  # ~40 s: set-up and compile of an 800-particle elastic run
+def test_a_solid_part_of_a_public_deck_runs_stably_as_spg(tmp_path):
+    from spg_jax.runner import run
+
+    imported = import_deck(_one_part_deck(tmp_path, 3), units="in-s-lbf*s^2/in")
+    toml = write_scene(imported, tmp_path / "ball.toml")[0]
+    probe = setup(str(toml))
+    problem = setup(str(toml), [f"time.end_time={300 * probe.dt!r}"])
+    res = run(problem, progress=False, write_frames=False)
+    assert res.summary["status"] == "completed" and res.summary["n_steps"] >= 300
+    assert abs(res.summary["energy_error"]) < 0.01
+    assert math.isfinite(res.summary["energy"]["kinetic_energy_J"]) and np.all(np.isfinite(np.asarray(res.state.v)))
+    assert np.max(np.asarray(res.history["wall_force_N"])) > 0  # it reached the wall and bounced on it
+
+
+# ----------------------------------------------------------------------------- bad decks
+
+
+def _deck(tmp_path, text: str, name="bad.k") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+HEAD = "*KEYWORD\n*CONTROL_UNITS\nm,sec,kg,k\n*CONTROL_TERMINATION\n1e-5\n"
+MESH = ("*NODE\n" + "\n".join(f"{i + 1},{x},{y},{z}" for i, (z, y, x) in enumerate(np.ndindex(2, 2, 2))) +
+        "\n*ELEMENT_SOLID\n1,1,1,2,4,3,5,6,8,7\n")
+GOOD = ("*PART\nblock\n1,1,1\n*SECTION_SOLID_SPG\n1,47\n1.6,1.6,1.6\n*MAT_ELASTIC\n1,7800.0,2.0e11,0.3\n")
+
+
+@pytest.mark.parametrize("body, message", [
+    (MESH.replace("1,1,1,2,4,3,5,6,8,7", "1,1,1,2,4,3,5,6,8,9") + GOOD,
+     r"\*ELEMENT_SOLID element 1: node 9 is not defined by any \*NODE"),
+    (MESH + "*PART\nblock\n1,7,1\n*MAT_ELASTIC\n1,7800.0,2.0e11,0.3\n",
+     r"\*PART 1 \(block\): SECID = 7 has no \*SECTION_SOLID_SPG"),
+    (MESH + "*SECTION_SOLID_SPG\n1,47\n1.6,1.6,1.6\n*MAT_ELASTIC\n1,7800.0,2.0e11,0.3\n",
+     r"elements of part 1: no \*PART 1"),
+    (MESH + GOOD.replace("*MAT_ELASTIC\n1,7800.0,2.0e11,0.3\n",
+                         "*MAT_JOHNSON_COOK\n1,7800.0,8e10,2.08e11,0.3,,1.0\n3e8,0.0,1.0,0.0,1.0,1800.0,293.0,1.0\n"),
+     r"\*MAT_JOHNSON_COOK 1 VP = 1.0: this option is not available"),
+    (MESH + GOOD.replace("1.6,1.6,1.6\n", "1.6,1.6,1.6\n1,1e11,,3\n"),
+     r"\*SECTION_SOLID_SPG 1 ITB = 3: MC-SPG \(ITB 3\) is not available"),
+    (MESH + GOOD.replace("*SECTION_SOLID_SPG\n1,47\n1.6,1.6,1.6\n", "*SECTION_SOLID\n1,1\n"),
+     r"\*PART 1 \(block\): \*SECTION_SOLID 1 makes it a finite-element part"),
+    (MESH + GOOD + "*SET_NODE_LIST\n1\n1,2,3,4,5,6,7,8\n*BOUNDARY_SPC_SET\n1,0,1,1,1\n",
+     r"drops fields of 1 comma-separated lines .* fixed 10-column format"),
+    (MESH + GOOD + "*BOUNDARY_SPC_SET\n4,0,1,1,1\n", r"\*BOUNDARY_SPC_SET 4 NSID = 4: no \*SET_NODE 4"),
+    (MESH.replace("*NODE\n1,0,0,0", "*NODE\n1,zero,0,0") + GOOD, r"\*NODE could not be read by the keyword reader"),
+])
+def test_bad_decks_are_refused_naming_the_card_and_field(tmp_path, body, message):
+    with pytest.raises(DeckError, match=message):
+        import_deck(_deck(tmp_path, HEAD + body + "*END\n"))
+
+
+BC_DECK = """*KEYWORD
+*CONTROL_UNITS
+mm,ms,kg,k
+*CONTROL_TERMINATION
+0.01
+*CONTROL_TIMESTEP
+0.0,0.8,0,0.0,-1.0e-5
+*NODE
+1,0,0,0
+2,1,0,0
+3,0,1,0
+4,1,1,0
+5,0,0,1
+6,1,0,1
+7,0,1,1
+8,1,1,1
+*ELEMENT_SOLID
+1,1,1,2,4,3,5,6,8,7
+*PART
+block
+1,1,1
+*SECTION_SOLID_SPG
+1,47
+,,,0,1,,5
+*MAT_ELASTIC
+1,7.8e-6,200.0,0.3
+*SET_NODE_LIST_GENERATE
+2
+         5         8
+*BOUNDARY_SPC_NODE
+1,0,1,1,1
+2,0,0,1,1
+*BOUNDARY_PRESCRIBED_MOTION_SET
+2,3,0,7,2.0
+*DEFINE_CURVE
+7
+0.0,0.0
+0.001,1.0
+1.0,1.0
+*INITIAL_VELOCITY
+0
+1.0,0.0,0.0
+*END
+"""
+
+
+def test_constraints_motions_velocities_and_mass_scaling_map_onto_the_scene(tmp_path):
+    """A block in mm-ms-kg: SPC on two nodes (xyz, yz), the top face (a generated node set)
+    moved at 2 mm/ms x a curve ramped over 0.001 ms, an initial velocity of 1 mm/ms, DT2MS -1e-5
+    ms with TSSFAC 0.8, SPG blanks taking LS-DYNA's KERNEL 1 defaults (DX 1.8)."""
+    got = import_deck(_deck(tmp_path, BC_DECK))
+    bcs = {b["name"]: b for b in got.scene["bc"]}
+    assert bcs["motion_set_2_z"]["velocity"] == ["free", "free", pytest.approx(2.0)]      # m/s
+    assert bcs["motion_set_2_z"]["ramp"] == pytest.approx(1e-6)                            # s
+    assert bcs["spc_node_xyz"]["fixed"] == ["x", "y", "z"] and bcs["spc_node_yz"]["fixed"] == ["y", "z"]
+    assert got.mesh.point_data["node_set:2"].tolist() == [0, 0, 0, 0, 1, 1, 1, 1]
+    assert got.mesh.point_data["node_set:spc_node_yz"].tolist() == [0, 1, 0, 0, 0, 0, 0, 0]
+    assert got.scene["initial"]["velocity"] == [pytest.approx(1.0), 0.0, 0.0]
+    assert got.scene["time"] == {"end_time": pytest.approx(1e-5), "safety": 0.8, "mass_scaling_dt": pytest.approx(8e-9)}
+    assert (got.scene["spg"]["DX"], got.scene["spg"]["KERNEL"], got.scene["spg"]["SMSTEP"]) == (1.8, 1, 5)
+    assert got.scene["material"] == {"model": "elastic", "density": pytest.approx(7800.0), "E": pytest.approx(2e11),
+                                     "nu": 0.3}
+    problem = setup(str(write_scene(got, tmp_path / "bc.toml")[0]))  # the scene sets up: the sets resolve
+    mask = np.asarray(problem.ctx_arrays["bc_mask"])
+    assert mask[0].tolist() == [True, True, True] and mask[1].tolist() == [False, True, True]
+    assert mask[4:, 2].all() and not mask[4:, :2].any()
+
+
+def test_units_must_be_given_once_and_unknown_keywords_are_listed(tmp_path):
+    plain = _deck(tmp_path, "*KEYWORD\n*CONTROL_TERMINATION\n1e-5\n" + MESH + GOOD + "*END\n", "plain.k")
+    with pytest.raises(DeckError, match=r"does not say its units .* --units mm-ms-kg"):
+        import_deck(plain)
+    with pytest.raises(DeckError, match="declares its units by \\*CONTROL_UNITS"):
+        import_deck(_deck(tmp_path, HEAD + MESH + GOOD + "*END\n"), units="m-s-kg")
+    extra = _deck(tmp_path, HEAD + MESH + GOOD + "*CONTROL_HOURGLASS\n1,0.1\n*END\n", "extra.k")
+    got = import_deck(extra)
+    assert got.not_understood == {"CONTROL_HOURGLASS": 1} and "*CONTROL_HOURGLASS" in got.report()
+    with pytest.raises(DeckError, match=r"does not understand \(strict\): \*CONTROL_HOURGLASS"):
+        import_deck(extra, strict=True)
+    # the block: 1 m cube of steel, SI
+    assert got.mesh.points.shape == (8, 3) and got.scene["material"]["E"] == 2.0e11
