@@ -57,6 +57,8 @@ class ParticleSet:
         sets: named particle sets {name: sorted int64 indices}, from the mesh file's point
             data (``read_mesh_sets``): ``node_set:NAME`` and ``part:ID``; what the
             ``node_set`` and ``part`` selectors of ``select`` look up.
+        cells: the mesh's solid cells {"hexahedron": [E, 8], "tetra": [E, 4]} in particle
+            indices (VTK order), for outputs drawn as elements (d3plot); {} when unknown.
     """
 
     X: np.ndarray
@@ -64,6 +66,7 @@ class ParticleSet:
     spacing: np.ndarray
     part: np.ndarray
     sets: Mapping = dataclasses.field(default_factory=dict)
+    cells: Mapping = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         n = np.shape(self.X)[0] if np.ndim(self.X) else 0
@@ -84,6 +87,13 @@ class ParticleSet:
                 raise ValueError(f"ParticleSet: set {key!r} holds indices outside [0, {n})")
             named[key] = idx
         object.__setattr__(self, "sets", named)
+        cells = {}
+        for kind, conn in dict(self.cells).items():
+            conn = np.asarray(conn, dtype=np.int64)
+            if conn.size and (conn.min() < 0 or conn.max() >= n):
+                raise ValueError(f"ParticleSet: cells[{kind!r}] reference particles outside [0, {n})")
+            cells[kind] = conn
+        object.__setattr__(self, "cells", cells)
 
     @property
     def n(self) -> int:
@@ -111,15 +121,19 @@ def concatenate(sets: list[ParticleSet]) -> ParticleSet:
         raise ValueError("concatenate: need at least one ParticleSet")
     offsets = np.cumsum([0] + [s.n for s in sets[:-1]])
     named: dict = {}
+    cells: dict = {}
     for s, off in zip(sets, offsets):
         for key, idx in s.sets.items():
             named.setdefault(key, []).append(idx + off)
+        for kind, conn in s.cells.items():
+            cells.setdefault(kind, []).append(conn + off)
     return ParticleSet(
         X=np.concatenate([s.X for s in sets]),
         volume=np.concatenate([s.volume for s in sets]),
         spacing=np.concatenate([s.spacing for s in sets]),
         part=np.concatenate([s.part for s in sets]),
         sets={k: np.concatenate(v) for k, v in named.items()},
+        cells={k: np.concatenate(v) for k, v in cells.items()},
     )
 
 
@@ -569,6 +583,7 @@ def particles_from_mesh(points, cells: Mapping[str, np.ndarray], part: int = 0,
         spacing=spacing[keep],
         part=np.full(keep.size, part, dtype=np.int32),
         sets=named,
+        cells={kind: position[data] for kind, data in conn.items()},
     )
 
 

@@ -519,6 +519,13 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     kernel_cfg = kernel_config(scene)
     if scene["geometry"]["shape"] != "mesh":
         check_memory(scene)  # before any array is built
+    if scene["output"]["d3plot"]:
+        from .d3plot import require_library
+
+        try:
+            require_library()
+        except ImportError as e:
+            raise SceneError(f"output.d3plot = true: {e}") from None
     ps = build_particles(scene)
     n = ps.X.shape[0]
     if scene["geometry"]["shape"] == "mesh":

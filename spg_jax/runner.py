@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import output, run_folder
+from .d3plot import D3plotWriter
 from .devices import batch_devices, fetch, padded, place
 from .integrate import State, end_reached, masses, run_chunk, voigt_stress
 from .kernel_update import damage as kernel_damage, pad_kernel
@@ -384,7 +385,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     monitor = RunMonitor(problem, masses(make_static(problem), params), state)
     ts = time_scale(problem.scene)
     frame_interval = problem.end_time / max(1, problem.scene["output"]["frames"])  # model time (s)
-    next_frame, chunks_done, wall_before, frames = frame_interval, 0, 0.0, None
+    next_frame, chunks_done, wall_before, frames, d3plot = frame_interval, 0, 0.0, None, None
     if resume:
         arrays, meta = run_folder.load_checkpoint(out)
         if meta["scene_sha256"] != scene_digest(problem.scene):
@@ -406,6 +407,10 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
             frames = output.FrameWriter(out, "particles", previous=meta["frames"] if resume else ())
             if not resume:
                 frames.write(0.0, np.asarray(state.x, float), frame_fields(problem, state))
+            if problem.scene["output"]["d3plot"]:  # drawn from the frames (on resume: those written so far)
+                d3plot = D3plotWriter(out, problem.particles)
+                for t_frame, path in frames.frames:
+                    d3plot.add(t_frame, path)
         if resume:  # the history as checkpointed: rows past it (a hard kill) are computed again
             hist = monitor.history()
             (out / "history.csv").unlink(missing_ok=True)
@@ -452,7 +457,9 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
                     _write_chunk(out, problem, state, rows, chunks_done)
                 if _reached(problem, t) or t >= next_frame * (1 - 1e-9):
                     if frames is not None:
-                        frames.write(t * ts, np.asarray(state.x, float), frame_fields(problem, state))
+                        path = frames.write(t * ts, np.asarray(state.x, float), frame_fields(problem, state))
+                        if d3plot is not None:
+                            d3plot.add(t * ts, path)
                     next_frame = (math.floor(t / frame_interval * (1 + 1e-9)) + 1) * frame_interval
                 if _reached(problem, t):
                     break

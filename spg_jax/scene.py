@@ -154,6 +154,7 @@ OUTPUT = {
     "energy_tolerance": Field(0.05, "-", "stop when |energy balance error| exceeds this fraction of the energy scale", float, positive),
     "precision": Field("f64", "-", "f32 | f64", str, one_of("f32", "f64")),
     "checkpoint_chunks": Field(10, "-", "write a checkpoint of the state every this many chunks, so that `spg-jax run --resume DIR` can continue a run stopped hard (0 = only when interrupted by SIGINT / SIGTERM)", int, in_range(0)),
+    "d3plot": Field(False, "-", "also write LS-PrePost's d3plot at the frame times (the particles' mesh as solid elements; coordinates, velocities, element-mean stress and effective plastic strain, SI units; spg_jax.d3plot); needs lasso-python: pip install \"spg-jax[lsdyna]\"", bool),
     "kinetic_warning": Field(0.1, "-", "with time or mass scaling: warn when the kinetic energy exceeds this fraction of the internal energy (the run is no longer quasi-static: the scaling is too aggressive)", float, positive),
 }
 

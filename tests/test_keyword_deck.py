@@ -84,9 +84,16 @@ def test_taylor_bar_deck_runs_the_histories_of_the_scene(taylor_scene):
     np.testing.assert_allclose(np.asarray(a.state.x), np.asarray(b.state.x), rtol=0, atol=1e-15)
 
 
-def test_cli_runs_a_deck_into_its_run_folder(tmp_path, capsys):
+def test_cli_runs_a_deck_into_its_run_folder_with_a_d3plot(tmp_path, capsys):
+    """spg-jax run DECK.k: the imported scene in the run folder, and (output.d3plot) a d3plot
+    that lasso-python reads back with the VTU frames' fields: coordinates, velocities, and the
+    element means of stress and effective plastic strain, to single precision."""
+    import meshio
+    from lasso.dyna import ArrayType, D3plot
+
     out = tmp_path / "run"
-    assert cli.main(["run", str(DECK), "--out", str(out), "--set", "time.end_time=1e-6", "--no-frames", "--quiet"]) == 0
+    assert cli.main(["run", str(DECK), "--out", str(out), "--set", "time.end_time=1e-6", "--set", "output.frames=2",
+                     "--set", "output.d3plot=true", "--quiet"]) == 0
     err = capsys.readouterr().err
     assert "1271 nodes, 960 solid elements" in err and "imported" in err
     assert (out / "imported" / "scene.toml").is_file() and (out / "imported" / "scene_mesh.vtu").is_file()
@@ -94,6 +101,26 @@ def test_cli_runs_a_deck_into_its_run_folder(tmp_path, capsys):
     assert summary["status"] == "completed" and summary["n_particles"] == 1271
     # the run's resolved scene names the imported mesh, so the folder resumes and reruns
     assert str(out / "imported" / "scene_mesh.vtu") in (out / "scene.toml").read_text()
+    d3 = D3plot(str(out / "d3plot"))
+    frames = sorted((out / "frames").glob("*.vtu"))
+    assert len(frames) >= 2 and d3.arrays[ArrayType.global_timesteps].size == len(frames)  # one state per frame
+    last = meshio.read(frames[-1])
+    hexes = meshio.read(out / "imported" / "scene_mesh.vtu").cells_dict["hexahedron"]
+    assert d3.arrays[ArrayType.element_solid_node_indexes].shape == (960, 8)
+    np.testing.assert_array_equal(d3.arrays[ArrayType.element_solid_node_indexes], hexes)
+    np.testing.assert_allclose(d3.arrays[ArrayType.global_timesteps][-1], 1e-6, rtol=1e-6)
+    x = d3.arrays[ArrayType.node_displacement][-1]   # d3plot's "displacement": current coordinates
+    np.testing.assert_allclose(x, last.points, rtol=0, atol=1e-7 * np.abs(last.points).max())
+    v = np.asarray(last.point_data["velocity_m_s"])
+    np.testing.assert_allclose(d3.arrays[ArrayType.node_velocity][-1], v, rtol=0, atol=1e-6 * np.abs(v).max())
+    sigma = np.asarray(last.point_data["stress_Pa"]).reshape(-1, 3, 3)
+    voigt = np.stack([sigma[:, i, j] for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0))], axis=1)
+    expected = voigt[hexes].mean(axis=1)
+    got = d3.arrays[ArrayType.element_solid_stress][-1][:, 0, :]
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6 * np.abs(expected).max())
+    eps = np.asarray(last.point_data["effective_plastic_strain"])[hexes].mean(axis=1)
+    np.testing.assert_allclose(d3.arrays[ArrayType.element_solid_effective_plastic_strain][-1][:, 0], eps,
+                               rtol=1e-6, atol=1e-9)
     assert cli.main(["import", str(DECK), "--out", str(tmp_path / "scene.toml")]) == 0
     assert cli.main(["import", str(DECK), "--out", str(tmp_path / "scene.toml")]) == 2  # exists, no --overwrite
     assert cli.main(["run", "taylor_bar", "--units", "mm-ms-kg"]) == 2  # --units is for decks
