@@ -30,8 +30,12 @@ Keywords understood (others are listed as not understood):
   ``*CONTROL_TIMESTEP`` (TSSFAC, DT2MS < 0 mass scaling), ``*DATABASE_BINARY_D3PLOT`` (DT: the
   number of frames), ``*DEFINE_CURVE``.
 
-Finite-element parts (``*SECTION_SOLID`` with a deformable material) and rigid parts are
-refused, with the part named: spg-jax runs SPG parts.
+* one rigid part (``*MAT_RIGID``, solid elements) as the tool: its boundary surface, the feed
+  along -z and the spin about z of ``*BOUNDARY_PRESCRIBED_MOTION_RIGID`` (DOF 3 and 7,
+  constant curves), and the friction FS, FD, DC of one ``*CONTACT_...`` card.
+
+Finite-element parts (``*SECTION_SOLID`` with a deformable material) are refused, with the part
+named: spg-jax runs SPG parts and a rigid tool.
 """
 from __future__ import annotations
 
@@ -65,7 +69,14 @@ UNDERSTOOD = {
     "BoundarySpcSet", "BoundarySpcNode", "BoundaryPrescribedMotionSet", "BoundaryPrescribedMotionNode",
     "InitialVelocity", "InitialVelocityGeneration", "InitialVelocityNode",
     "RigidwallPlanar", "ControlTermination", "ControlTimestep", "DatabaseBinaryD3Plot", "DefineCurve",
+    "MatRigid", "BoundaryPrescribedMotionRigid",
 }
+# contacts whose friction (FS, FD, DC) spg-jax's tool contact takes (its own penalty contact)
+CONTACTS = {"ContactAutomaticNodesToSurface", "ContactAutomaticSurfaceToSurface", "ContactNodesToSurface",
+            "ContactSurfaceToSurface", "ContactErodingNodesToSurface", "ContactErodingSurfaceToSurface",
+            "ContactFormingNodesToSurface", "ContactFormingSurfaceToSurface", "ContactAutomaticOneWaySurfaceToSurface",
+            "ContactSpg"}
+UNDERSTOOD |= CONTACTS
 # LS-DYNA's support sizes when DX, DY, DZ are blank, by KERNEL
 DEFAULT_SUPPORT = {0: 1.6, 1: 1.8, 2: 1.5}
 
@@ -130,7 +141,8 @@ class ImportedDeck:
     ``write_scene``), ``mesh`` (meshio.Mesh of the SPG parts in SI, with point data
     ``node_set:SID`` and ``part:PID``), ``units`` (the deck's), ``notes`` (what a mapping
     changed or left out), ``not_understood`` ({keyword: count}), ``element_ids`` [E] and
-    ``node_ids`` [P] (the deck's ids of the mesh's cells and points, in order)."""
+    ``node_ids`` [P] (the deck's ids of the mesh's cells and points, in order), ``tool_mesh``
+    (the rigid tool's boundary triangles in the tool frame, SI; None without a tool)."""
 
     scene: dict
     mesh: object
@@ -139,6 +151,7 @@ class ImportedDeck:
     not_understood: dict
     node_ids: np.ndarray
     element_ids: np.ndarray
+    tool_mesh: object = None
 
     def report(self) -> str:
         """What was understood, the notes and the keywords not understood, as text."""
@@ -528,13 +541,13 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
     eid, pid, conn = _solids(keywords)
     parts = _parts(keywords)
     sections = _by_id(keywords, ("SectionSolidSpg", "SectionSolid"), "secid", "section")
-    materials = _by_id(keywords, ("MatElastic", "MatJohnsonCook", "Mat015", "MatPlasticKinematic", "Mat003"),
-                       "mid", "material")
+    materials = _by_id(keywords, ("MatElastic", "MatJohnsonCook", "Mat015", "MatPlasticKinematic", "Mat003",
+                                  "MatRigid"), "mid", "material")
     eoses = _by_id(keywords, ("EosLinearPolynomial",), "eosid", "equation of state")
     curves = _by_id(keywords, ("DefineCurve",), "lcid", "curve")
 
     used_parts = sorted(set(int(p) for p in pid))
-    spg_parts = []
+    spg_parts, rigid_parts = [], []
     for p in used_parts:
         if p not in parts:
             raise DeckError(f"*ELEMENT_SOLID elements of part {p}: no *PART {p}")
@@ -544,10 +557,17 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
         if mid not in materials:
             raise DeckError(f"*PART {p} ({heading or 'untitled'}): MID = {mid} is no material spg-jax reads "
                             f"(*MAT_ELASTIC, *MAT_JOHNSON_COOK, *MAT_PLASTIC_KINEMATIC)")
+        if type(materials[mid]).__name__ == "MatRigid":
+            rigid_parts.append(p)
+            continue
         if type(sections[secid]).__name__ != "SectionSolidSpg":
             raise DeckError(f"*PART {p} ({heading or 'untitled'}): *SECTION_SOLID {secid} makes it a finite-element "
-                            f"part; spg-jax runs SPG parts (*SECTION_SOLID_SPG, ELFORM 47) only")
+                            f"part; spg-jax runs SPG parts (*SECTION_SOLID_SPG, ELFORM 47) and rigid tools only")
         spg_parts.append(p)
+    if not spg_parts:
+        raise DeckError("the deck has no SPG part (*PART with a *SECTION_SOLID_SPG section)")
+    if len(rigid_parts) > 1:
+        raise DeckError(f"*PART {rigid_parts[0]} and {rigid_parts[1]}: several rigid parts; spg-jax has one tool")
     first = parts[spg_parts[0]]
     for p in spg_parts[1:]:
         if parts[p][:3] != first[:3]:
@@ -592,6 +612,11 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
     frames = _frames(keywords, system, scene["time"]["end_time"])
     if frames is not None:
         scene["output"] = {"frames": frames}
+    tool_mesh = None
+    if rigid_parts:
+        scene["tool"], tool_mesh = _tool(keywords, rigid_parts[0], ids, xyz, eid, pid, conn, context)
+    elif any(type(kw).__name__ in CONTACTS for kw in keywords):
+        notes.append("the *CONTACT cards have no rigid tool to act with: not used")
 
     point_data = {f"part:{p}": np.isin(node_ids, conn[pid == p]).astype(np.uint8) for p in spg_parts}
     for sid, members in context.node_sets.items():
@@ -599,7 +624,7 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
     mesh = meshio.Mesh(points, [(t, c) for t, c in cells.items()], point_data=point_data,
                        cell_data={"part_id": [np.asarray([part_of[int(e)] for e in block], np.int32)
                                               for block in _split(element_ids, cells)]})
-    return ImportedDeck(scene, mesh, system, tuple(notes), unknown, node_ids, element_ids)
+    return ImportedDeck(scene, mesh, system, tuple(notes), unknown, node_ids, element_ids, tool_mesh)
 
 
 def _split(element_ids, cells):
@@ -806,6 +831,86 @@ def _wall(keywords, ctx: _Context):
             "normal": (normal / np.linalg.norm(normal)).tolist()}
 
 
+# outward faces of a positively oriented tetrahedron and of a VTK hexahedron (as two triangles each)
+_TET_FACES = ((0, 2, 1), (0, 1, 3), (0, 3, 2), (1, 2, 3))
+_HEX_FACES = ((0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7))
+
+
+def _boundary_triangles(cells) -> np.ndarray:
+    """[T, 3] outward triangles (point indices) of the faces used by one cell only."""
+    faces = []
+    for kind, conn in cells.items():
+        for row in conn:
+            if kind == "tetra":
+                faces += [tuple(row[list(f)]) for f in _TET_FACES]
+            else:
+                for a, b, c, d in _HEX_FACES:
+                    quad = row[[a, b, c, d]]
+                    if len(set(quad.tolist())) == 4:
+                        faces += [(quad[0], quad[1], quad[2]), (quad[0], quad[2], quad[3])]
+    count = Counter(tuple(sorted(f)) for f in faces)
+    return np.asarray([f for f in faces if count[tuple(sorted(f))] == 1], np.int64)
+
+
+def _tool(keywords, part: int, ids, xyz, eid, pid, conn, ctx: _Context):
+    """(scene tool table, meshio triangle mesh in the tool frame) of the rigid part ``part``:
+    its boundary surface, its prescribed feed along -z and spin about z
+    (*BOUNDARY_PRESCRIBED_MOTION_RIGID DOF 3 and 7, constant curves) and the friction of the
+    deck's contact card."""
+    import meshio
+
+    card = f"PART {part}"
+    mine = pid == part
+    nodes = np.unique(conn[mine][conn[mine] > 0])
+    position_all = {int(n): i for i, n in enumerate(ids)}
+    position = {int(n): i for i, n in enumerate(nodes)}
+    points = xyz[[position_all[int(n)] for n in nodes]] * ctx.units.length
+    cells, _ = _cells(eid[mine], conn[mine], position, points)
+    tris = _boundary_triangles(cells)
+    if tris.size == 0:
+        raise DeckError(f"*{card}: the rigid part's solid elements have no boundary surface")
+    feed, omega = None, None
+    for kw in keywords:
+        if type(kw).__name__ != "BoundaryPrescribedMotionRigid" or int(_value(kw, "pid", 0)) != part:
+            continue
+        bcard = f"BOUNDARY_PRESCRIBED_MOTION_RIGID {part}"
+        dof, vad = int(_value(kw, "dof", 0)), int(_value(kw, "vad", 0))
+        _refuse_unless(vad == 0, bcard, "VAD", vad, "the tool's motion is prescribed as velocities (VAD 0)")
+        _refuse_unless(dof in (3, 7), bcard, "DOF", dof, "spg-jax's tool feeds along -z (DOF 3) and spins about z "
+                       "(DOF 7); rotate the model so that the spindle axis is z")
+        value, ramp = _constant_curve(ctx.curves, int(kw.lcid), bcard, ctx.units)
+        _refuse_unless(ramp == 0.0, bcard, "LCID", int(kw.lcid), "the tool's feed and spin are constant")
+        value *= float(_value(kw, "sf", 1.0))
+        if dof == 3:
+            feed = -value * ctx.units.velocity
+        else:
+            omega = value / ctx.units.time
+    if feed is None or not feed > 0:
+        raise DeckError(f"*BOUNDARY_PRESCRIBED_MOTION_RIGID: the rigid part {part} needs a feed along -z (DOF 3, a "
+                        f"negative velocity): spg-jax's tool moves toward the workpiece along -z")
+    tip_index = int(np.argmin(points[:, 2]))
+    tip = np.array([0.0, 0.0, points[tip_index, 2]])
+    if np.hypot(*points[tip_index, :2]) > 1e-6 * np.ptp(points[:, 2]):
+        ctx.notes.append(f"*{card}: the tool's lowest node is off the z axis; its tip is taken on the axis at that height")
+    friction = {}
+    contacts = [kw for kw in keywords if type(kw).__name__ in CONTACTS]
+    if len(contacts) > 1:
+        raise DeckError(f"*CONTACT: {len(contacts)} contact cards; spg-jax has one contact, the tool's: keep one")
+    if contacts:
+        c = contacts[0]
+        friction = {"FS": float(_value(c, "fs", 0.0)), "FD": float(_value(c, "fd", 0.0)),
+                    "DC": float(_value(c, "dc", 0.0)) * ctx.units.time / ctx.units.length}
+        if friction["FD"] == 0.0:
+            friction["FD"] = friction["FS"]
+        ctx.notes.append(f"*{_keyword_name(c)}: its friction (FS, FD, DC) with spg-jax's penalty contact of the tool "
+                         f"(tool.alpha, tool.margin: spg-jax's defaults)")
+    else:
+        ctx.notes.append("no *CONTACT card: the tool's contact is frictionless")
+    tool = {"enabled": True, "shape": "mesh", "path": "", "origin": tip.tolist(), "axis": [0.0, 0.0, 1.0],
+            "rpm": float(omega or 0.0) * 60.0 / (2.0 * math.pi), "feed": feed, **friction}
+    return tool, meshio.Mesh(points - tip, [("triangle", tris)])
+
+
 def _frames(keywords, units: UnitSystem, end_time: float):
     for kw in keywords:
         if type(kw).__name__ == "DatabaseBinaryD3Plot":
@@ -819,8 +924,9 @@ def _frames(keywords, units: UnitSystem, end_time: float):
 
 
 def write_scene(imported: ImportedDeck, out_toml) -> list:
-    """Write the scene ``out_toml`` and its mesh ``<stem>_mesh.vtu`` beside it (the scene names
-    the mesh relative to itself); returns the paths written."""
+    """Write the scene ``out_toml``, its mesh ``<stem>_mesh.vtu`` and the tool's surface
+    ``<stem>_tool.stl`` beside it (the scene names them relative to itself); returns the paths
+    written."""
     import meshio
     import tomli_w
 
@@ -830,10 +936,16 @@ def write_scene(imported: ImportedDeck, out_toml) -> list:
     meshio.write(str(mesh_path), imported.mesh, binary=True)
     scene = dict(imported.scene)
     scene["geometry"] = dict(scene["geometry"], path=mesh_path.name)
+    written = [out_toml, mesh_path]
+    if imported.tool_mesh is not None:
+        tool_path = out_toml.with_name(out_toml.stem + "_tool.stl")
+        meshio.write(str(tool_path), imported.tool_mesh, file_format="stl")
+        scene["tool"] = dict(scene["tool"], path=tool_path.name)
+        written.append(tool_path)
     header = ["# Imported by spg-jax from an LS-DYNA keyword deck; `spg-jax run` runs it.",
               f"# Units: the deck's {imported.units.name}, converted to SI (m, s, kg, N, Pa)."]
     header += [f"# note: {n}" for n in imported.notes]
     if imported.not_understood:
         header.append("# not understood (ignored): " + ", ".join(f"*{k}" for k in sorted(imported.not_understood)))
     out_toml.write_text("\n".join(header) + "\n" + tomli_w.dumps(scene), encoding="utf-8")
-    return [out_toml, mesh_path]
+    return written

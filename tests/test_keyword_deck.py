@@ -12,6 +12,7 @@
 """
 import json
 import math
+from collections import Counter
 from pathlib import Path
 
 import lsdyna_mesh_reader as mesh_reader  # the test extra: an independent reader of nodes and elements
@@ -124,6 +125,53 @@ def test_cli_runs_a_deck_into_its_run_folder_with_a_d3plot(tmp_path, capsys):
     assert cli.main(["import", str(DECK), "--out", str(tmp_path / "scene.toml")]) == 0
     assert cli.main(["import", str(DECK), "--out", str(tmp_path / "scene.toml")]) == 2  # exists, no --overwrite
     assert cli.main(["run", "taylor_bar", "--units", "mm-ms-kg"]) == 2  # --units is for decks
+
+
+DRILL = REPO / "decks" / "drilling.k"
+
+
+def test_drilling_deck_imports_its_rigid_tool_motion_and_friction(tmp_path):
+    """decks/drilling.k: the SPG disk clamped at the rim, the tetrahedral rigid tool's closed
+    outward surface (every edge in two triangles, the enclosed volume that of its tetrahedra),
+    its tip at the scene tool's origin, rpm and feed those of the scene sped up as the deck says,
+    the friction of its contact card."""
+    from spg_jax.scene import load_scene
+
+    got = import_deck(DRILL)
+    scene = load_scene("drilling", preset="quick")
+    speedup = 100.0  # decks/make_decks.py DRILLING_SPEEDUP
+    tool = got.scene["tool"]
+    assert tool["rpm"] == pytest.approx(scene["tool"]["rpm"] * speedup, rel=1e-12)
+    assert tool["feed"] == pytest.approx(scene["tool"]["feed"] * speedup, rel=1e-12)
+    assert (tool["FS"], tool["FD"]) == (0.2, 0.2) and tool["origin"] == pytest.approx(scene["tool"]["origin"])
+    tris = got.tool_mesh.cells_dict["triangle"]
+    edges = Counter(tuple(sorted(e)) for t in tris for e in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0])))
+    assert set(edges.values()) == {2}  # closed
+    x = got.tool_mesh.points
+    enclosed = np.sum(np.einsum("ij,ij->i", x[tris[:, 0]], np.cross(x[tris[:, 1]], x[tris[:, 2]]))) / 6.0
+    radius = scene["tool"]["cylinder_diameter"] / 2.0
+    assert enclosed == pytest.approx(np.pi * radius ** 2 * (radius / 3.0 + 4.5e-3), rel=0.03)  # cone + cylinder, 24 facets
+    assert got.mesh.point_data["node_set:1"].sum() == np.sum(np.hypot(*got.mesh.points[:, :2].T) >= 0.009 * (1 - 1e-9))
+    assert got.scene["bc"] == [{"name": "spc_set_1", "set": {"node_set": "1"}, "fixed": ["x", "y", "z"]}]
+    paths = write_scene(got, tmp_path / "drill.toml")
+    assert [p.name for p in paths] == ["drill.toml", "drill_mesh.vtu", "drill_tool.stl"]
+
+
+@pytest.mark.slow  # ~3 min: 1,566 steps of the 4,580-particle disk
+def test_drilling_deck_runs_and_reports_thrust_and_torque(tmp_path):
+    from spg_jax.output import read_history_csv
+
+    out = tmp_path / "drill"
+    # 0.3 mm of travel at the deck's 2.67 mm/s x 100: the tip (0.1 mm above the sheet) 0.2 mm in
+    assert cli.main(["run", str(DRILL), "--out", str(out), "--set", "time.end_time=1.8e-3", "--no-frames",
+                     "--quiet"]) == 0
+    h = read_history_csv(out / "history.csv")
+    assert h["tool_travel_m"][-1] == pytest.approx(3.0e-4, rel=1e-3)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and abs(summary["energy_error"]) < 0.02
+    # thrust and torque rise once the tip is in the sheet, as the scene's quick run at the same depth
+    touching = h["tool_travel_m"] > 1.5e-4
+    assert h["thrust_N"][touching].max() > 50.0 and h["torque_Nm"][touching].max() > 0.0
 
 
 def test_units_convert_to_si():
