@@ -359,6 +359,31 @@ def test_constraints_motions_velocities_and_mass_scaling_map_onto_the_scene(tmp_
     assert mask[4:, 2].all() and not mask[4:, :2].any()
 
 
+def test_tetrahedra_and_degenerate_hexahedra_keep_the_volume(tmp_path):
+    """The unit cube as six tetrahedra, three in LS-DYNA's degenerate form (nodes 4-8 equal),
+    three with 4 node fields, two of them inverted (the orientation is repaired); and a prism as
+    a hexahedron with repeated nodes (trilinear, exact): the particle volumes sum to the solids'."""
+    kuhn = ((0, 1, 3, 7), (0, 1, 5, 7), (0, 2, 3, 7), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 6, 7))
+    lines = []
+    for e, t in enumerate(kuhn):
+        t = [n + 1 for n in t]
+        if e in (1, 4):
+            t[1], t[2] = t[2], t[1]
+        row = t + [t[3]] * 4 if e % 2 == 0 else t
+        lines.append(",".join(str(v) for v in [e + 1, 1, *row]))
+    cube = "*NODE\n" + "\n".join(f"{i + 1},{x},{y},{z}" for i, (z, y, x) in enumerate(np.ndindex(2, 2, 2)))
+    body = cube + "\n*ELEMENT_SOLID\n" + "\n".join(lines) + "\n"
+    got = import_deck(_deck(tmp_path, HEAD + body + GOOD + "*END\n", "tets.k"))
+    assert got.mesh.cells_dict["tetra"].shape == (6, 4)
+    problem = setup(str(write_scene(got, tmp_path / "tets.toml")[0]))
+    assert problem.particles.volume.sum() == pytest.approx(1.0, rel=1e-14)
+    # the prism of nodes 1 2 4 (z = 0) and 5 6 8 (z = 1) as the hexahedron 1 2 4 4 5 6 8 8: volume 1/2
+    wedge = cube + "\n*ELEMENT_SOLID\n1,1,1,2,4,4,5,6,8,8\n"
+    got = import_deck(_deck(tmp_path, HEAD + wedge + GOOD + "*END\n", "wedge.k"))
+    problem = setup(str(write_scene(got, tmp_path / "wedge.toml")[0]))
+    assert problem.n == 6 and problem.particles.volume.sum() == pytest.approx(0.5, rel=1e-14)
+
+
 def test_units_must_be_given_once_and_unknown_keywords_are_listed(tmp_path):
     plain = _deck(tmp_path, "*KEYWORD\n*CONTROL_TERMINATION\n1e-5\n" + MESH + GOOD + "*END\n", "plain.k")
     with pytest.raises(DeckError, match=r"does not say its units .* --units mm-ms-kg"):
