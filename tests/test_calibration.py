@@ -328,6 +328,11 @@ def test_levenberg_marquardt_recovers_the_parameters_in_few_evaluations(marquard
         assert res.identifiability["sensitivity"][n] == pytest.approx(fresh["sensitivity"][n], rel=1e-8)
     fit = json.loads((folder / "marquardt" / "fit.json").read_text())
     assert fit["optimizer"]["method"] == "levenberg_marquardt" and fit["gradient_mode"] == "forward"
+    # fit.json's term losses come from the iterates' residuals, no forward run: those of a fresh one
+    for key, record in (("initial_loss_terms", res.history[0]), ("loss_terms", res.history[res.best_iteration])):
+        fresh = obj.loss_terms(jnp.asarray(record["scaled"]), data)[1]
+        for name, value in fit[key].items():
+            assert value == pytest.approx(float(fresh[name]), rel=1e-8), (key, name)
 
 
 def test_levenberg_marquardt_noisy_fit_covers_the_truth_within_its_standard_errors(folder):

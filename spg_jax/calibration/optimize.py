@@ -538,6 +538,19 @@ def _evaluate_all(obj: Objective, data, u):
     return obj.loss_terms(u, data)[1], obj.processed(u)
 
 
+def _from_residuals(obj: Objective, data, res):
+    """``_evaluate_all``'s ({term: loss}, {term: processed curve}) from the residuals [M] of
+    ``loss.residuals`` (r = sqrt(w / G) (y - target) / s per term), without a forward run."""
+    terms, curves, start = {}, {}, 0
+    for t in obj.terms:
+        r = res[start:start + t.points]
+        start += t.points
+        terms[t.name] = float(r @ r) / t.weight
+        d = data[t.name]
+        curves[t.name] = np.asarray(d.target) + r * float(d.scale) * math.sqrt(t.points / t.weight)
+    return terms, curves
+
+
 @partial(jax.jit, static_argnums=(0, 1))
 def _value_and_grad(obj: Objective, mode: str, data, u):
     return value_and_grad(lambda v: obj.loss(v, data), mode)(u)
@@ -660,9 +673,13 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
         identifiability=ident, history=tuple(history), out_dir=out,
     )
     if out is not None:
-        start_eval = _evaluate_all(obj, data, jnp.asarray(history[0]["scaled"]))
-        final_eval = _evaluate_all(obj, data, jnp.asarray(best["scaled"]))
-        _write_outputs(out, job, obj, data, result, start_eval, final_eval, precision, resumed_from)
+        def outcome(record):  # Levenberg–Marquardt has the residuals of its accepted iterates
+            known = evaluated.get(record["iteration"]) if evaluated else None
+            if known is not None:
+                return _from_residuals(obj, data, np.asarray(known[1]))
+            return _evaluate_all(obj, data, jnp.asarray(record["scaled"]))
+
+        _write_outputs(out, job, obj, data, result, outcome(history[0]), outcome(best), precision, resumed_from)
     for flag, items in ident.get("flags", {}).items():
         if items:
             say(f"identifiability: {flag}: {items}")
