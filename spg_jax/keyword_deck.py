@@ -220,7 +220,9 @@ def _read(path: Path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            deck.import_file(str(path))
+            # keyword names are case-insensitive in LS-DYNA; the library reads upper case only
+            text = path.read_text(encoding="latin-1")
+            deck.loads("\n".join(line.upper() if line.startswith("*") else line for line in text.splitlines()))
             flat = deck.expand(cwd=str(path.parent), recurse=True)
         except FileNotFoundError as e:
             raise DeckError(f"{path}: {e}") from None
@@ -529,7 +531,8 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
     keywords, unknown, title, unread = _read(path)
     if unread:
         raise DeckError(f"{path}: {unread[0]} could not be read by the keyword reader (ansys-dyna-core reads "
-                        f"upper-case keyword names and cards whose fields it can parse): check that card"
+                        f"cards whose fields it can parse, and keyword names in upper case in *INCLUDE files): "
+                        f"check that card"
                         + (f" ({len(unread)} such keywords)" if len(unread) > 1 else ""))
     if strict and unknown:
         raise DeckError(f"{path}: keywords spg-jax does not understand (strict): " +

@@ -341,7 +341,8 @@ def test_constraints_motions_velocities_and_mass_scaling_map_onto_the_scene(tmp_
     """A block in mm-ms-kg: SPC on two nodes (xyz, yz), the top face (a generated node set)
     moved at 2 mm/ms x a curve ramped over 0.001 ms, an initial velocity of 1 mm/ms, DT2MS -1e-5
     ms with TSSFAC 0.8, SPG blanks taking LS-DYNA's KERNEL 1 defaults (DX 1.8)."""
-    got = import_deck(_deck(tmp_path, BC_DECK))
+    got = import_deck(_deck(tmp_path, BC_DECK.replace("*SET_NODE_LIST_GENERATE", "*set_node_list_generate")))
+    # (keyword names are case-insensitive)
     bcs = {b["name"]: b for b in got.scene["bc"]}
     assert bcs["motion_set_2_z"]["velocity"] == ["free", "free", pytest.approx(2.0)]      # m/s
     assert bcs["motion_set_2_z"]["ramp"] == pytest.approx(1e-6)                            # s
