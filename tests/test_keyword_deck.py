@@ -22,6 +22,7 @@ import pytest
 from spg_jax import cli
 from spg_jax.keyword_deck import DeckError, import_deck, inventory, parse_units, write_scene
 from spg_jax.problem import setup
+from spg_jax.scene import SceneError
 
 REPO = Path(__file__).resolve().parents[1]
 DECK = REPO / "decks" / "taylor_bar.k"
@@ -354,7 +355,14 @@ def test_constraints_motions_velocities_and_mass_scaling_map_onto_the_scene(tmp_
     assert (got.scene["spg"]["DX"], got.scene["spg"]["KERNEL"], got.scene["spg"]["SMSTEP"]) == (1.8, 1, 5)
     assert got.scene["material"] == {"model": "elastic", "density": pytest.approx(7800.0), "E": pytest.approx(2e11),
                                      "nu": 0.3}
-    problem = setup(str(write_scene(got, tmp_path / "bc.toml")[0]))  # the scene sets up: the sets resolve
+    toml = write_scene(got, tmp_path / "bc.toml")[0]
+    probe = ['probe=[{name = "top_vz_m_s", set = {node_set = "2"}, quantity = "velocity", component = "z"}, '
+             '{name = "block_vx_m_s", set = {part = 1}, quantity = "velocity", component = "x"}]']
+    probed = setup(str(toml), probe)  # probes name the imported sets too
+    assert [p[0] for p in probed.model.probes] == ["top_vz_m_s", "block_vx_m_s"]
+    with pytest.raises(SceneError, match=r"the mesh has no node_set '9' .* its sets: \['node_set:2'"):
+        setup(str(toml), ['probe=[{name = "p", set = {node_set = "9"}, quantity = "velocity"}]'])
+    problem = setup(str(toml))  # the scene sets up: the sets resolve
     mask = np.asarray(problem.ctx_arrays["bc_mask"])
     assert mask[0].tolist() == [True, True, True] and mask[1].tolist() == [False, True, True]
     assert mask[4:, 2].all() and not mask[4:, :2].any()
