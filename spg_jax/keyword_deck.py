@@ -617,7 +617,7 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
         scene["output"] = {"frames": frames}
     tool_mesh = None
     if rigid_parts:
-        scene["tool"], tool_mesh = _tool(keywords, rigid_parts[0], ids, xyz, eid, pid, conn, context)
+        scene["tool"], tool_mesh = _tool(keywords, rigid_parts[0], position_all, xyz, eid, pid, conn, context)
     elif any(type(kw).__name__ in CONTACTS for kw in keywords):
         notes.append("the *CONTACT cards have no rigid tool to act with: not used")
 
@@ -855,7 +855,7 @@ def _boundary_triangles(cells) -> np.ndarray:
     return np.asarray([f for f in faces if count[tuple(sorted(f))] == 1], np.int64)
 
 
-def _tool(keywords, part: int, ids, xyz, eid, pid, conn, ctx: _Context):
+def _tool(keywords, part: int, position_all: dict, xyz, eid, pid, conn, ctx: _Context):
     """(scene tool table, meshio triangle mesh in the tool frame) of the rigid part ``part``:
     its boundary surface, its prescribed feed along -z and spin about z
     (*BOUNDARY_PRESCRIBED_MOTION_RIGID DOF 3 and 7, constant curves) and the friction of the
@@ -865,7 +865,6 @@ def _tool(keywords, part: int, ids, xyz, eid, pid, conn, ctx: _Context):
     card = f"PART {part}"
     mine = pid == part
     nodes = np.unique(conn[mine][conn[mine] > 0])
-    position_all = {int(n): i for i, n in enumerate(ids)}
     position = {int(n): i for i, n in enumerate(nodes)}
     points = xyz[[position_all[int(n)] for n in nodes]] * ctx.units.length
     cells, _ = _cells(eid[mine], conn[mine], position, points)
