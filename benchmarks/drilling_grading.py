@@ -91,12 +91,12 @@ def is_current(run_dir: Path, name: str) -> bool:
     return summary.get("status") == "completed" and scene_digest(stored) == scene_digest(resolved(name))
 
 
-def run_variant(name: str, root: Path) -> None:
-    """Run the variant with the CLI (no frames), recording its whole-command wall time."""
-    run_dir = root / name
-    cmd = [sys.executable, "-m", "spg_jax", "run", "drilling", "--out", str(run_dir), "--overwrite",
+def run_drilling(run_dir: Path, options: list[str], overrides: dict) -> None:
+    """``spg-jax run drilling OPTIONS --set KEY=VALUE ...`` (no frames) into run_dir, in a
+    subprocess, recording its whole-command wall time and the load in run_dir/timing.json."""
+    cmd = [sys.executable, "-m", "spg_jax", "run", "drilling", *options, "--out", str(run_dir), "--overwrite",
            "--no-frames", "--quiet"]
-    for key, value in VARIANTS[name].items():
+    for key, value in overrides.items():
         cmd += ["--set", f"{key}={value!r}"]
     print(" ".join(cmd[2:]), flush=True)
     t0 = time.perf_counter()
@@ -106,12 +106,22 @@ def run_variant(name: str, root: Path) -> None:
         "load_average_1_5_15_min_at_end": os.getloadavg()}) + "\n")
 
 
-def collect(name: str, run_dir: Path) -> dict:
+def run_variant(name: str, root: Path) -> None:
+    """Run the variant with the CLI (no frames), recording its whole-command wall time."""
+    run_drilling(root / name, [], VARIANTS[name])
+
+
+def read_run(run_dir: Path) -> tuple[dict, dict, dict, np.ndarray, np.ndarray]:
+    """(summary, timing, history, travel in mm, the curves' travel grid in mm) of a run folder."""
     s = json.loads((run_dir / "summary.json").read_text())
     timing = json.loads((run_dir / "timing.json").read_text()) if (run_dir / "timing.json").exists() else {}
     hist = read_history_csv(run_dir / "history.csv")
     travel_mm = hist["tool_travel_m"] * 1e3
-    grid = np.arange(0.0, travel_mm[-1] + 1e-9, CURVE_STEP_MM)
+    return s, timing, hist, travel_mm, np.arange(0.0, travel_mm[-1] + 1e-9, CURVE_STEP_MM)
+
+
+def collect(name: str, run_dir: Path) -> dict:
+    s, timing, hist, travel_mm, grid = read_run(run_dir)
     return {
         "overrides": VARIANTS[name], "particles": s["n_particles"], "steps": s["n_steps"],
         "neighbor_capacity": s.get("neighbor_capacity"),

@@ -161,6 +161,34 @@ def drilling(scene: dict, history: dict) -> dict:
     return out
 
 
+def conduction(scene: dict, history: dict) -> dict:
+    """Temperature probes of the ``conduction`` scene against the semi-infinite solid whose face
+    (the first [[thermal_bc]], a plane) is held at T_s from T_0: T = T_s + (T_0 - T_s)
+    erf(d / (2 sqrt(alpha t))), d the probe plane's distance from the face, alpha = k / (rho cp),
+    at the end of the run. Errors are fractions of T_s - T_0; ``in_tolerance``: all within 2 %."""
+    from math import erf, sqrt
+
+    m = scene["material"]
+    face = scene["thermal_bc"][0]
+    t_s = face["temperature"] or m["T_room"]
+    t_0 = scene["thermal"]["initial_temperature"] or m["T_room"]
+    alpha = m["conductivity"] / (m["density"] * m["cp"])
+    t = float(history["time_s"][-1])
+    out, worst = {"diffusion_length_mm": 2e3 * sqrt(alpha * t)}, 0.0
+    for p in scene["probe"]:
+        if p["quantity"] != "temperature" or "plane" not in p["set"]:
+            continue
+        depth = abs(float(p["set"]["plane"]["value"]) - float(face["set"]["plane"]["value"]))
+        exact = t_s + (t_0 - t_s) * erf(depth / (2.0 * sqrt(alpha * t)))
+        error = (float(history[p["name"]][-1]) - exact) / (t_s - t_0)
+        out[f"{p['name']}_exact_K"] = exact
+        out[f"{p['name']}_error"] = error
+        worst = max(worst, abs(error))
+    out["max_error"] = worst
+    out["in_tolerance"] = bool(worst <= 0.02)
+    return out
+
+
 def notched_tension(scene: dict, history: dict) -> dict:
     """Separation of the ``notched_tension`` scene (``spg_jax.fracture``)."""
     from .fracture import notched_tension_summary
@@ -175,6 +203,8 @@ HEADLINE = {
     "drilling": ("peak_thrust_filtered_N", "mean_thrust_filtered_N", "peak_torque_filtered_Nm",
                  "mean_torque_filtered_Nm", "peak_thrust_N", "peak_torque_Nm", "final_travel_mm", "max_eps_p"),
     "notched_tension": ("peak_force_N", "strain_at_peak", "separation_strain", "residual_force_fraction"),
+    "conduction": ("diffusion_length_mm", "max_error", "in_tolerance"),
 }
-ANALYSES = {"bar_wave": bar_wave, "taylor_bar": taylor_bar, "drilling": drilling, "notched_tension": notched_tension}
+ANALYSES = {"bar_wave": bar_wave, "taylor_bar": taylor_bar, "drilling": drilling, "notched_tension": notched_tension,
+            "conduction": conduction}
 PLOTS = {"taylor_bar": taylor_bar_plot}

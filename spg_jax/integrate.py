@@ -37,13 +37,16 @@ from .parameters import RunParams
 from .timestep import gerschgorin_rows, lanczos_max
 from .linalg3 import adjugate3, det3, inv3, sym3_eigvals
 from .materials.elastic import elastic_update
-from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update
+from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update, thermal_factor
 from .materials.objective import hughes_winget, rotation_matrix
 from .smoothing import SPGOperators, resisting_force
-from .status import CONTACT_OVERFLOW, CONTACT_UNRESOLVED, NONFINITE, NONFINITE_STRESS, NONFINITE_VELOCITY
+from .status import (CONTACT_OVERFLOW, CONTACT_UNRESOLVED, NONFINITE, NONFINITE_STRESS, NONFINITE_TEMPERATURE,
+                     NONFINITE_VELOCITY)
+from . import thermal
 
 
-PROBE_QUANTITIES = ("velocity", "displacement", "position", "radial", "stress", "pressure", "reaction_force")
+PROBE_QUANTITIES = ("velocity", "displacement", "position", "radial", "stress", "pressure", "reaction_force",
+                    "temperature")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,10 +67,16 @@ class Model:
     initial kernel for the whole run, ``Static.ops``);
     tool: whether a rigid moving tool (``contact.tool``: penalty + Coulomb friction) is present;
     contact_capacity: the tool contact's candidate slots M (``contact.tool.tool_contact``'s broad
-    phase; 0: every particle is evaluated);
+    phase; 0: every particle is evaluated); friction_limit: the tool's friction is limited to
+    ``ContactParams.vc`` x the particle's area V^(2/3), x the Johnson–Cook thermal factor of its
+    temperature when one is carried (``friction_limit``);
     plastic_stabilization: how the stabilization behaves in Johnson–Cook plastic flow
     (``material_update``): "tangent" (stiffness scaled by H / (3G + H)) or "shared_yield"
-    (elastic stiffness, its shear stress shares the particle's yield surface).
+    (elastic stiffness, its shear stress shares the particle's yield surface);
+    thermal_substeps, thermal_interval: 0 without heat conduction; else conduction runs every
+    thermal_interval steps in thermal_substeps sub-steps (``thermal.conduction_plan``): the
+    temperature field with conduction, friction heating and thermal boundary conditions
+    (``Static.thermal``, ``State.heat``).
     """
 
     material: str = "elastic"
@@ -80,7 +89,10 @@ class Model:
     kernel: KernelConfig | None = None
     tool: bool = False
     contact_capacity: int = 0
+    friction_limit: bool = False
     plastic_stabilization: str = "tangent"
+    thermal_substeps: int = 0
+    thermal_interval: int = 0
 
 
 @partial(
@@ -88,7 +100,7 @@ class Model:
     data_fields=[
         "ops", "volume", "added_mass", "dt", "bc_mask", "bc_entry", "bc_ramp_s", "bc_stop_s", "f_ext", "probe_sets",
         "time_scale", "rate_scale", "wall_point", "wall_normal", "end_time", "x_initial", "safety", "kernel_geometry",
-        "tool_geometry", "tool_origin", "tool_rotation",
+        "tool_geometry", "tool_origin", "tool_rotation", "thermal",
     ],
     meta_fields=[],
 )
@@ -110,7 +122,9 @@ class Static:
     displacements); safety: the time-step safety factor (-); kernel_geometry:
     ``kernel_update.KernelGeometry`` (None without kernel updates and failure); tool_geometry
     (``contact.FrictionDrill`` | ``contact.TriangleSurface``), tool_origin [3] (m, the tip at
-    t = 0), tool_rotation [3, 3] (tool to world at t = 0): the tool, None without one.
+    t = 0), tool_rotation [3, 3] (tool to world at t = 0): the tool, None without one;
+    thermal: ``thermal.ThermalSetup`` (boundary conditions, initial temperatures), None without
+    heat conduction.
     """
 
     ops: SPGOperators
@@ -134,6 +148,7 @@ class Static:
     tool_geometry: object = None
     tool_origin: jax.Array | None = None
     tool_rotation: jax.Array | None = None
+    thermal: thermal.ThermalSetup | None = None
 
 
 def masses(static: Static, params: RunParams):
@@ -154,7 +169,7 @@ def tool_motion(static: Static, params: RunParams) -> ToolMotion:
     jax.tree_util.register_dataclass,
     data_fields=[
         "x", "x_ref", "v", "F", "sigma", "q", "history", "time", "dt_prev", "step", "e_int",
-        "e_stab", "w_ext", "status", "error_step", "error_particle", "kernel",
+        "e_stab", "w_ext", "status", "error_step", "error_particle", "kernel", "heat",
     ],
     meta_fields=[],
 )
@@ -170,7 +185,9 @@ class State:
     e_int, e_stab, w_ext: internal, stabilization energy and external work (J);
     status: int32 bits of ``status`` (0 = ok; set bits stay set); error_step, error_particle:
     the step and particle of the first non-finite value (0 while there is none);
-    kernel: ``kernel_update.KernelState`` (current operators, bonds) or None (the set-up's kernel, ``Static.ops``).
+    kernel: ``kernel_update.KernelState`` (current operators, bonds) or None (the set-up's kernel, ``Static.ops``);
+    heat: ``thermal.HeatState`` (the heat added up, J; time since the last conduction) with heat
+    conduction, else None.
     """
 
     x: jax.Array
@@ -190,18 +207,21 @@ class State:
     error_step: jax.Array
     error_particle: jax.Array
     kernel: KernelState | None = None
+    heat: thermal.HeatState | None = None
 
 
-def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64, kernel=None) -> State:
+def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64, kernel=None, temperature=None) -> State:
     """Initial state at rest stress-free: x0 [N, 3] (m), v0 [N, 3] (m/s, taken as v^{-1/2});
-    kernel: the initial ``KernelState`` when ``model.kernel`` is set."""
+    kernel: the initial ``KernelState`` when ``model.kernel`` is set; temperature: [N] K where
+    a temperature is carried (default the material's T_room)."""
     n = x0.shape[0]
     x0 = jnp.asarray(x0, dtype)
     history = {}
     if model.material == "johnson_cook":
         history["eps_p"] = jnp.zeros(n, dtype)
         if model.jc_options.heating:
-            history["T"] = jnp.full(n, material_params.T_room, dtype)
+            t0 = material_params.T_room if temperature is None else temperature
+            history["T"] = jnp.broadcast_to(jnp.asarray(t0, dtype), (n,))
     if model.kernel is not None and model.kernel.idam == 3:
         history["strain"] = jnp.zeros((n, 3, 3), dtype)
     e64 = jnp.zeros((), jnp.float64)
@@ -211,6 +231,7 @@ def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64, ke
         sigma=jnp.zeros((n, 3, 3), dtype), q=jnp.zeros((n, 3), dtype), history=history,
         time=jnp.zeros((), dtype), dt_prev=-jnp.ones((), dtype), step=i0, e_int=e64, e_stab=e64, w_ext=e64,
         status=i0, error_step=i0, error_particle=i0, kernel=kernel,
+        heat=thermal.HeatState.zero() if model.thermal_substeps else None,
     )
 
 
@@ -403,7 +424,7 @@ def make_step(model: Model):
             # takes, so the penalty stays stable, and it is fixed in time, so a sudden fall of
             # the adaptive step (a rebuild after bond failures) does not scale the contact force
             contact = tool_contact(s.x, s.v, mass, static.dt, static.tool_geometry, pose, params.contact,
-                                   model.contact_capacity)
+                                   model.contact_capacity, friction_limit(model, static, params, s))
             force = force + contact.force
         v_free = s.v + dt_v * force / mass[:, None]
         if model.wall == "kinematic":  # before prescribed velocities, which override it
@@ -420,6 +441,10 @@ def make_step(model: Model):
         if model.tool:
             applied = applied + contact.force
         new, _ = advance(model, static, params, s, v_new, applied, dt, dt_v)
+        if model.thermal_substeps:
+            # the workpiece's share of the friction work of step n, -f_t . v_t dt per particle
+            friction = -jnp.sum(contact.friction_force * contact.slip_velocity, axis=-1) if model.tool else None
+            new = heat_update(model, static, params, s, new, friction, dt)
         if model.tool:  # a particle beyond the mesh tool's margin, or past the last slot, got no force: flagged
             code = jnp.where(contact.overflow, CONTACT_UNRESOLVED, 0)
             if model.contact_capacity:
@@ -447,11 +472,17 @@ def make_step(model: Model):
             record["torque_Nm"] = contact.torque.astype(jnp.float64)
             record["tool_power_W"] = contact.tool_power.astype(jnp.float64)
             record["friction_power_W"] = contact.friction_dissipation.astype(jnp.float64)
+            # the penalty's elastic energy 1/2 k g^2 (k = alpha m / static.dt^2), at t^n
+            pen = jnp.where(contact.in_contact, -contact.gap, 0.0)
+            record["contact_energy_J"] = (0.5 * params.contact.alpha / static.dt**2 * jnp.sum(mass * pen * pen)
+                                          ).astype(jnp.float64)
             record["contact_particles"] = jnp.sum(contact.in_contact).astype(jnp.float64)
         if "eps_p" in new.history:
             record["max_eps_p"] = jnp.max(new.history["eps_p"]).astype(jnp.float64)
         if "T" in new.history:
             record["max_temperature_K"] = jnp.max(new.history["T"]).astype(jnp.float64)
+        if model.thermal_substeps:
+            record.update(heat_records(static, params, new))
         if model.kernel is not None and model.kernel.idam:
             n_broken = jnp.sum(new.kernel.n_broken)
             record["broken_bonds"] = n_broken.astype(jnp.float64)
@@ -531,9 +562,78 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
         status=(s.status | code).astype(jnp.int32),
         error_step=jnp.where(first, s.step, s.error_step).astype(jnp.int32),
         error_particle=jnp.where(first, where_bad, s.error_particle).astype(jnp.int32),
-        kernel=kernel,
+        kernel=kernel, heat=s.heat,
     )
     return new, dw_ext
+
+
+def friction_limit(model: Model, static: Static, params: RunParams, s: State):
+    """[N] the largest friction force on each particle (N), or None without a limit: VC x the
+    particle's area V^(2/3) (its volume's face), and with a temperature field x the Johnson–Cook
+    thermal factor 1 - T*^m of its temperature, so that an interface heated to the melting point
+    carries no shear (the shear strength of the softened material bounds it)."""
+    if not model.friction_limit:
+        return None
+    limit = params.contact.vc * static.volume ** (2.0 / 3.0)
+    if "T" in s.history:
+        limit = limit * thermal_factor(params.material, s.history["T"])
+    return limit
+
+
+def heat_update(model: Model, static: Static, params: RunParams, s: State, new: State, friction_power, dt) -> State:
+    """The heat of one step (``thermal`` module docstring) on the state ``new`` after the
+    mechanics of the step from ``s``: the plastic heat already in its temperature is booked,
+    the friction heat heat_partition x friction_power [N] (W, model time; None without a tool)
+    x dt (s) added; conduction and convection act every ``model.thermal_interval`` steps (and at
+    the end time) over the physical time since their last action (time_scale x the steps)."""
+    mat = params.material
+    capacity = thermal.heat_capacity(static.volume, mat.density, mat.cp)
+    T = new.history["T"]
+    plastic = jnp.sum(capacity * (T - s.history["T"]))
+    friction = jnp.zeros((), T.dtype)
+    if friction_power is not None:
+        q = params.contact.heat_partition * friction_power * dt
+        T = T + q / capacity
+        friction = jnp.sum(q)
+    pending = s.heat.pending + (static.time_scale * dt).astype(jnp.float64)
+
+    def conduct(T):
+        return thermal.heat_step(operators(static, new), static.thermal, new.F, T, capacity, mat.conductivity,
+                                 pending.astype(T.dtype), model.thermal_substeps)
+
+    if model.thermal_interval == 1:
+        T, left = conduct(T)
+        pending = jnp.zeros_like(pending)
+    else:
+        due = ((s.step + 1) % model.thermal_interval == 0) | end_reached(new.time, static.end_time, T.dtype)
+        T, left = jax.lax.cond(due, conduct, lambda T: (T, jnp.zeros((), jnp.float64)), T)
+        pending = jnp.where(due, 0.0, pending)
+    bad = ~jnp.isfinite(T)
+    first = ((new.status & NONFINITE) == 0) & jnp.any(bad)
+    ledger = thermal.HeatState(plastic=s.heat.plastic + plastic.astype(jnp.float64),
+                               friction=s.heat.friction + friction.astype(jnp.float64),
+                               boundary=s.heat.boundary + left, pending=pending)
+    return dataclasses.replace(
+        new, history={**new.history, "T": T}, heat=ledger,
+        status=(new.status | jnp.where(jnp.any(bad), NONFINITE_TEMPERATURE, 0)).astype(jnp.int32),
+        error_step=jnp.where(first, s.step, new.error_step).astype(jnp.int32),
+        error_particle=jnp.where(first, jnp.argmax(bad), new.error_particle).astype(jnp.int32))
+
+
+def heat_records(static: Static, params: RunParams, s: State) -> dict:
+    """The heat columns of a step's record (float64): heat_J, the heat content sum C (T - T0)
+    (J); the ledger's plastic_heat_J, friction_heat_J, boundary_heat_J (J, since t = 0);
+    heat_balance_J = heat_J - (plastic + friction - boundary), zero up to round-off (conduction
+    conserves heat); surface_max_temperature_K on the tool's entry face (when it has one)."""
+    capacity = thermal.heat_capacity(static.volume, params.material.density, params.material.cp)
+    heat = jnp.sum(capacity * (s.history["T"] - static.thermal.initial)).astype(jnp.float64)
+    out = {"heat_J": heat, "plastic_heat_J": s.heat.plastic, "friction_heat_J": s.heat.friction,
+           "boundary_heat_J": s.heat.boundary,
+           "heat_balance_J": heat - (s.heat.plastic + s.heat.friction - s.heat.boundary)}
+    if static.tool_geometry is not None:
+        out["surface_max_temperature_K"] = jnp.max(jnp.where(static.thermal.surface, s.history["T"], -jnp.inf)
+                                                   ).astype(jnp.float64)
+    return out
 
 
 def operators(static: Static, s: State):
@@ -636,6 +736,8 @@ def _probe(quantity, comp, reduce, members, s: State, reaction, x_initial):
         field = -jnp.trace(s.sigma, axis1=-2, axis2=-1) / 3.0
     elif quantity == "reaction_force":
         field = reaction[:, comp]
+    elif quantity == "temperature":
+        field = s.history["T"]
     else:
         raise ValueError(f"unknown probe quantity {quantity!r}; allowed: {PROBE_QUANTITIES}")
     if reduce == "sum":

@@ -901,10 +901,11 @@ def _tool(keywords, part: int, position_all: dict, xyz, eid, pid, conn, ctx: _Co
     if contacts:
         c = contacts[0]
         friction = {"FS": float(_value(c, "fs", 0.0)), "FD": float(_value(c, "fd", 0.0)),
-                    "DC": float(_value(c, "dc", 0.0)) * ctx.units.time / ctx.units.length}
+                    "DC": float(_value(c, "dc", 0.0)) * ctx.units.time / ctx.units.length,
+                    "VC": float(_value(c, "vc", 0.0)) * ctx.units.stress}
         if friction["FD"] == 0.0:
             friction["FD"] = friction["FS"]
-        ctx.notes.append(f"*{_keyword_name(c)}: its friction (FS, FD, DC) with spg-jax's penalty contact of the tool "
+        ctx.notes.append(f"*{_keyword_name(c)}: its friction (FS, FD, DC, VC) with spg-jax's penalty contact of the tool "
                          f"(tool.alpha, tool.margin: spg-jax's defaults)")
     else:
         ctx.notes.append("no *CONTACT card: the tool's contact is frictionless")

@@ -587,6 +587,41 @@ def particles_from_mesh(points, cells: Mapping[str, np.ndarray], part: int = 0,
     )
 
 
+# the faces of each cell type (VTK node order), oriented outwards
+_FACES = {
+    "hexahedron": np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]]),
+    "tetra": np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]]),
+}
+
+
+def surface_areas(ps: ParticleSet) -> np.ndarray:
+    """[N] each particle's share of the body's surface (m^2): the faces of the mesh's cells that
+    belong to one cell only, each face's area split equally among its nodes (quadrilaterals by
+    half the cross product of their diagonals, exact for planar ones)."""
+    faces, areas = [], []
+    for kind, cells in ps.cells.items():
+        f = cells[:, _FACES[kind]].reshape(-1, _FACES[kind].shape[1])
+        x = ps.X[f]
+        if f.shape[1] == 4:
+            a = 0.5 * np.linalg.norm(np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 1]), axis=1)
+        else:
+            a = 0.5 * np.linalg.norm(np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), axis=1)
+        padded = np.full((f.shape[0], 4), -1, np.int64)
+        padded[:, :f.shape[1]] = f
+        faces.append(padded)
+        areas.append(a)
+    faces, areas = np.concatenate(faces), np.concatenate(areas)
+    _, first, count = np.unique(np.sort(faces, axis=1), axis=0, return_index=True, return_counts=True)
+    outer = first[count == 1]
+    out = np.zeros(ps.X.shape[0])
+    nodes = faces[outer]
+    share = areas[outer] / np.sum(nodes >= 0, axis=1)
+    for c in range(4):
+        ok = nodes[:, c] >= 0
+        np.add.at(out, nodes[ok, c], share[ok])
+    return out
+
+
 # --------------------------------------------------------------------------
 # Particle sets for boundary conditions
 # --------------------------------------------------------------------------

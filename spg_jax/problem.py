@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import particles as particles_mod
+from . import thermal
 from .contact import ContactParams, FrictionDrill, ToolMotion, TriangleSurface, WallParams, swept_candidates
 from .integrate import Model, State, Static, init_state
 from .kernel_update import (DEFAULT_SMSTEP, NO_FAILURE_FS, TOTAL_LAGRANGIAN, FailureParams, KernelConfig,
@@ -45,7 +46,8 @@ class Problem:
     runs: n_steps x dt = end_time; adaptive runs: end_time / dt rounded up, the step count at
     the initial step), chunk_steps; dtype; ctx_arrays: BC and probe arrays; degenerate: count of particles
     on the Shepard fallback; neighbor_capacity: K; kernel_build: the initial kernel's lists
-    (for kernel updates and bond failure).
+    (for kernel updates and bond failure); dt_thermal_critical: the conduction's stable step
+    at the set-up (s of physical time, ``thermal.critical_step``; inf without heat conduction).
     """
 
     scene: dict
@@ -64,6 +66,7 @@ class Problem:
     degenerate: int
     neighbor_capacity: int
     kernel_build: KernelBuild | None = None
+    dt_thermal_critical: float = math.inf
 
     @property
     def n(self) -> int:
@@ -85,7 +88,7 @@ def jc_options(scene: dict):
     m = scene["material"]
     if m["model"] != "johnson_cook":
         return None
-    return JohnsonCookOptions(return_mapping=m["return_mapping"], heating=m["heating"])
+    return JohnsonCookOptions(return_mapping=m["return_mapping"], heating=m["heating"] or scene["thermal"]["enabled"])
 
 
 def build_particles(scene: dict):
@@ -288,6 +291,63 @@ def _bc_arrays(scene, X, n, sets=None):
             ramp[idx, c] = bc["ramp"] / ts
             stop[idx, c] = bc["stop"] / ts
     return dict(bc_mask=mask, bc_entry=entry, bc_ramp_s=ramp, bc_stop_s=stop), members
+
+
+def thermal_arrays(scene: dict, ps, T_room: float) -> dict:
+    """The scene's ``thermal.ThermalSetup`` fields as host arrays: the initial temperatures and
+    the [[thermal_bc]] conditions (a later entry overrides an earlier one on shared particles),
+    and the tool's entry face (particles within half a spacing of the body's extreme along the
+    tool axis). T_room: material.T_room (K), what a temperature of 0 stands for."""
+    n = ps.X.shape[0]
+    t0 = scene["thermal"]["initial_temperature"] or T_room
+    fixed = np.zeros(n, bool)
+    fixed_t = np.full(n, t0)
+    convection = np.zeros(n)
+    ambient = np.full(n, T_room)
+    area = None
+    for i, tb in enumerate(scene["thermal_bc"]):
+        try:
+            idx = particles_mod.select(ps.X, tb["set"], sets=ps.sets)
+        except ValueError as e:
+            raise SceneError(f"thermal_bc.{i} ({tb['name']}).set: {e}") from None
+        temperature = tb["temperature"] or T_room
+        if tb["kind"] == "temperature":
+            fixed[idx], fixed_t[idx], convection[idx] = True, temperature, 0.0
+            continue
+        area = particles_mod.surface_areas(ps) if area is None else area
+        if not area[idx].sum() > 0:
+            raise SceneError(f"thermal_bc.{i} ({tb['name']}).set holds no particle of the body's surface: "
+                             f"convection acts through the surface")
+        fixed[idx], convection[idx], ambient[idx] = False, tb["h"] * area[idx], temperature
+    surface = np.zeros(n, bool)
+    if scene["tool"]["enabled"]:
+        e = np.asarray(scene["tool"]["axis"], float)
+        height = ps.X @ (e / np.linalg.norm(e))
+        surface = height >= height.max() - 0.5 * float(ps.spacing.min())
+    return dict(initial=np.where(fixed, fixed_t, t0), fixed=fixed, fixed_temperature=fixed_t, convection=convection,
+                ambient=ambient, surface=surface)
+
+
+def thermal_plan(scene: dict, ops, arrays: dict, params, volume, dt: float) -> tuple[int, int, float]:
+    """(conduction sub-steps, interval in steps, the conduction's critical step in s of physical
+    time; ``thermal.conduction_plan``) for the base step dt (s, model time) and nodal volumes
+    [N] (m^3); SceneError when thermal.substeps or thermal.interval leave a conduction step
+    above the critical step."""
+    capacity = thermal.heat_capacity(np.asarray(volume), float(params.density), float(params.cp))
+    dt_crit = thermal.critical_step(ops, capacity, float(params.conductivity), arrays["convection"], arrays["fixed"])
+    dt_physical = time_scale(scene) * dt
+    auto_substeps, auto_interval = thermal.conduction_plan(dt_physical, dt_crit)
+    th = scene["thermal"]
+    substeps, interval = th["substeps"] or auto_substeps, th["interval"] or auto_interval
+    if th["substeps"] and not th["interval"]:
+        interval = 1
+    if interval * dt_physical / substeps > dt_crit:
+        raise SceneError(
+            f"thermal.substeps = {substeps}, thermal.interval = {interval}: a conduction step of "
+            f"{interval * dt_physical / substeps:.4g} s (interval x time_scale x dt / substeps, physical time) "
+            f"exceeds the conduction's stable step {dt_crit:.4g} s; automatic (0 and 0): {auto_substeps} sub-steps "
+            f"every {auto_interval} steps")
+    return substeps, interval, dt_crit
 
 
 def _probe_arrays(scene, X, n, sets=None):
@@ -587,12 +647,19 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         check_tool_speed(scene, dt, float(ps.spacing.min()), tool_ctx)
         slots = contact_capacity(n, swept_candidates(ps.X, tool_ctx["tool_geometry"], tool_ctx["tool_motion"], 0.0,
                                                      model_end_time))
+    substeps, interval, dt_thermal = 0, 0, math.inf
+    if scene["thermal"]["enabled"]:
+        thermal_ctx = thermal_arrays(scene, ps, float(params.T_room))
+        substeps, interval, dt_thermal = thermal_plan(scene, ops, thermal_ctx, params, ps.volume, dt)
+        bc["thermal"] = thermal_ctx
     model = Model(
         material=scene["material"]["model"], jc_options=jc_options(scene),
         prescribed_motion=bool(bc["bc_mask"].any()), external_force=False, wall=scene["wall"]["method"] if scene["wall"]["enabled"] else "",
         adaptive_dt=adaptive,
         probes=probes, kernel=kernel_cfg, tool=scene["tool"]["enabled"], contact_capacity=slots,
-        plastic_stabilization=scene["spg"]["plastic_stabilization"],
+        friction_limit=scene["tool"]["enabled"] and scene["tool"]["VC"] > 0,
+        plastic_stabilization=scene["spg"]["plastic_stabilization"], thermal_substeps=substeps,
+        thermal_interval=interval,
     )
     ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}
     return Problem(
@@ -600,6 +667,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         added_mass=np.asarray(mass) - base_mass, dt=float(dt), dt_critical=float(dt_crit),
         end_time=float(model_end_time), n_steps=int(n_steps), chunk_steps=int(chunk), dtype=dtype, ctx_arrays=ctx_arrays,
         degenerate=int(np.asarray(ops.degenerate).sum()), neighbor_capacity=K, kernel_build=kb,
+        dt_thermal_critical=float(dt_thermal),
     )
 
 
@@ -625,6 +693,8 @@ def make_static(problem: Problem, dt=None) -> Static:
         safety=jnp.asarray(problem.scene["time"]["safety"], d), kernel_geometry=kernel_geometry(problem),
         tool_geometry=tool.get("tool_geometry"),
         tool_origin=None if motion is None else motion.origin, tool_rotation=None if motion is None else motion.rotation,
+        thermal=None if "thermal" not in a else thermal.ThermalSetup(
+            **{k: jnp.asarray(v, d if v.dtype.kind == "f" else None) for k, v in a["thermal"].items()}),
     )
 
 
@@ -700,4 +770,7 @@ def initial_state(problem: Problem, params: RunParams, v0=None) -> State:
     if problem.model.kernel is not None:
         kb = problem.kernel_build
         kernel = initial_kernel(problem.model.kernel, problem.ops, X, kb.idx, kb.mask, params.material.shear_modulus)
-    return init_state(problem.model, X, v0, params.material, problem.dtype, kernel=kernel)
+    temperature = None
+    if "thermal" in problem.ctx_arrays:
+        temperature = jnp.asarray(problem.ctx_arrays["thermal"]["initial"], problem.dtype)
+    return init_state(problem.model, X, v0, params.material, problem.dtype, kernel=kernel, temperature=temperature)

@@ -109,7 +109,7 @@ BC = {
 PROBE = {
     "name": Field("probe", "-", "history column name (choose one that carries its unit, e.g. v_mid_m_s)", str),
     "set": Field({}, "-", "particle set (as for bc)", dict),
-    "quantity": Field("velocity", "-", "velocity (m/s) | displacement (m) | position (m) | radial (m, distance from the coordinate axis given as component) | stress (Pa) | pressure (Pa, -trace(sigma)/3, positive in compression; component unused) | reaction_force (N)", str, one_of("velocity", "displacement", "position", "radial", "stress", "pressure", "reaction_force")),
+    "quantity": Field("velocity", "-", "velocity (m/s) | displacement (m) | position (m) | radial (m, distance from the coordinate axis given as component) | stress (Pa) | pressure (Pa, -trace(sigma)/3, positive in compression; component unused) | reaction_force (N) | temperature (K, component unused; needs thermal.enabled or material.heating)", str, one_of("velocity", "displacement", "position", "radial", "stress", "pressure", "reaction_force", "temperature")),
     "component": Field("x", "-", "x|y|z, or for stress xx|yy|zz|xy|yz|zx", str, one_of("x", "y", "z", "xx", "yy", "zz", "xy", "yz", "zx")),
     "reduce": Field("", "-", "mean | max | min | sum over the set ('' = sum for reaction_force, else mean)", str, one_of("", "mean", "max", "min", "sum")),
 }
@@ -145,6 +145,8 @@ TOOL = {
     "FD": declared(ContactParams)["FD"][1],
     "DC": declared(ContactParams)["DC"][1],
     "v_eps": declared(ContactParams)["v_eps"][1],
+    "heat_partition": declared(ContactParams)["heat_partition"][1],
+    "VC": declared(ContactParams)["VC"][1],
     "filter_window": Field(1.0e-4, "m", "filtered thrust and torque: centred moving average over this much tool travel (0.1 mm = 3 revolutions at 0.033 mm/rev); 0 = no filtered columns", float, non_negative),
 }
 
@@ -158,15 +160,30 @@ OUTPUT = {
     "kinetic_warning": Field(0.1, "-", "with time or mass scaling: warn when the kinetic energy exceeds this fraction of the internal energy (the run is no longer quasi-static: the scaling is too aggressive)", float, positive),
 }
 
+THERMAL = {
+    "enabled": Field(False, "-", "temperature field with heat conduction (conductivity material.conductivity, heat capacity material.density x material.cp), plastic heating (material.taylor_quinney), the workpiece's share tool.heat_partition of the friction work, and [[thermal_bc]] conditions (spg_jax.thermal; faces without one are insulated); needs material.model = johnson_cook, whose thermal softening sees the temperature. Off: no conduction (material.heating alone heats adiabatically)", bool),
+    "initial_temperature": Field(0.0, "K", "temperature of every particle at t = 0; 0 = material.T_room", float, non_negative),
+    "substeps": Field(0, "-", "conduction sub-steps per conduction, over its physical time; 0 = automatic: a mechanical step whose physical time time_scale x dt exceeds 0.5 of the conduction's stable step (set-up estimate) is split into the fewest sub-steps below it", int, in_range(0)),
+    "interval": Field(0, "-", "mechanical steps per conduction (the heat sources enter every step); 0 = automatic: the most steps whose physical time stays below 0.5 of the conduction's stable step (1 when sub-steps are needed). A plan that leaves a conduction step above the stable step is refused", int, in_range(0)),
+}
+
+THERMAL_BC = {
+    "name": Field("thermal_bc", "-", "label used in messages", str),
+    "set": Field({}, "-", "particle set (as for bc)", dict),
+    "kind": Field("temperature", "-", "temperature (the set's temperature is held at `temperature`) | convection (heat flow h A (temperature - T) out of the set's particles, A their share of the body's surface)", str, one_of("temperature", "convection")),
+    "temperature": Field(0.0, "K", "held temperature, or the ambient temperature of convection; 0 = material.T_room", float, non_negative),
+    "h": Field(0.0, "W/(m^2 K)", "convection: heat transfer coefficient (> 0)", float, non_negative),
+}
+
 SECTIONS = {
     "geometry": GEOMETRY, "material": MATERIAL, "spg": SPG, "time": TIME, "initial": INITIAL, "wall": WALL,
-    "tool": TOOL, "output": OUTPUT,
+    "tool": TOOL, "thermal": THERMAL, "output": OUTPUT,
 }
-LISTS = {"bc": BC, "probe": PROBE}
+LISTS = {"bc": BC, "probe": PROBE, "thermal_bc": THERMAL_BC}
 TOP = {
     "name": Field("scene", "-", "scene name", str),
     "description": Field("", "-", "what the scene shows", str),
-    "analysis": Field("", "-", "built-in post-processing of the results: '' | bar_wave | taylor_bar | drilling | notched_tension", str, one_of("", "bar_wave", "taylor_bar", "drilling", "notched_tension")),
+    "analysis": Field("", "-", "built-in post-processing of the results: '' | bar_wave | taylor_bar | drilling | notched_tension | conduction", str, one_of("", "bar_wave", "taylor_bar", "drilling", "notched_tension", "conduction")),
 }
 
 
@@ -265,10 +282,25 @@ def validate(raw: dict) -> dict:
     for i, p in enumerate(out["probe"]):
         if not p["set"] and p["quantity"] != "reaction_force":
             raise SceneError(f"probe.{i}.set is empty: give a particle set")
+        if p["quantity"] == "temperature" and not (out["thermal"]["enabled"] or out["material"]["heating"]):
+            raise SceneError(f"probe.{i} ({p['name']}): a temperature probe needs a temperature field "
+                             "(thermal.enabled = true, or material.heating = true)")
         if p["quantity"] != "stress" and len(p["component"]) != 1:
             raise SceneError(f"probe.{i}.component = {p['component']!r}: use x, y or z for {p['quantity']}")
         if p["quantity"] == "stress" and len(p["component"]) != 2:
             raise SceneError(f"probe.{i}.component = {p['component']!r}: use xx, yy, zz, xy, yz or zx for stress")
+    for i, tb in enumerate(out["thermal_bc"]):
+        if not tb["set"]:
+            raise SceneError(f"thermal_bc.{i}.set is empty: give a particle set, e.g. {{plane = {{axis = 'z', value = 0.0}}}}")
+        if tb["kind"] == "convection" and not tb["h"] > 0:
+            raise SceneError(f"thermal_bc.{i}.h = {tb['h']!r}: convection needs a heat transfer coefficient h > 0 "
+                             "(W/(m^2 K))")
+    if (out["thermal"]["enabled"] or out["thermal_bc"]) and out["material"]["model"] != "johnson_cook":
+        what = "thermal.enabled = true" if out["thermal"]["enabled"] else "[[thermal_bc]]"
+        raise SceneError(f"{what} needs material.model = 'johnson_cook' (its cp is the heat capacity and its "
+                         f"thermal softening sees the temperature); got {out['material']['model']!r}")
+    if out["thermal_bc"] and not out["thermal"]["enabled"]:
+        raise SceneError("[[thermal_bc]] given but thermal.enabled = false: enable the thermal field")
     w = out["wall"]
     if w["enabled"]:
         if sum(c * c for c in w["normal"]) == 0.0:

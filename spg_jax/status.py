@@ -16,12 +16,15 @@ CONTACT_OVERFLOW = 64  # more particles inside the tool's bounding cylinders tha
 SEARCH_OVERFLOW = 128  # the search grid no longer fits: a centre outside it, a support wider than a cell, or
                        # a row of three cells with more particles than the search window
 
-NONFINITE = NONFINITE_VELOCITY | NONFINITE_STRESS
+NONFINITE_TEMPERATURE = 256  # a temperature is NaN or inf (heat conduction)
+
+NONFINITE = NONFINITE_VELOCITY | NONFINITE_STRESS | NONFINITE_TEMPERATURE
 CAPACITY = NEIGHBOR_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW | CONTACT_OVERFLOW | SEARCH_OVERFLOW
 
 CAUSES = {
     NONFINITE_VELOCITY: "non-finite velocity",
     NONFINITE_STRESS: "non-finite stress",
+    NONFINITE_TEMPERATURE: "non-finite temperature",
     NEIGHBOR_OVERFLOW: "neighbour-list capacity exceeded",
     TRANSPOSE_OVERFLOW: "transpose (in-degree) capacity exceeded",
     BROKEN_OVERFLOW: "broken-bond list capacity exceeded",

@@ -163,6 +163,7 @@ def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compil
         "shepard_fallback_particles": problem.degenerate,
         "material": problem.scene["material"]["model"],
         **_kernel_summary(problem, hist),
+        **_thermal_summary(problem, hist),
     }
     kind = problem.scene["analysis"]
     if kind and hist:
@@ -175,6 +176,23 @@ def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compil
                 raise
             summary["analysis_error"] = f"the {kind} analysis needs a whole run ({type(e).__name__}: {e})"
     return summary
+
+
+def _thermal_summary(problem: Problem, hist: dict) -> dict:
+    """The heat conduction's figures: the highest temperature of the run (K) anywhere and on the
+    tool's entry face, the heat the workpiece holds at the end and the heat booked by source (J),
+    the conduction's sub-steps, interval (steps) and stable step (s of physical time)."""
+    if not problem.model.thermal_substeps:
+        return {}
+    out = {"thermal_substeps": problem.model.thermal_substeps, "thermal_interval": problem.model.thermal_interval,
+           "physical_dt_thermal_critical_s": problem.dt_thermal_critical}
+    for name in ("max_temperature_K", "surface_max_temperature_K"):
+        if name in hist and hist[name].size:
+            out[name] = float(np.max(hist[name]))
+    for name in ("heat_J", "plastic_heat_J", "friction_heat_J", "boundary_heat_J"):
+        if name in hist and hist[name].size:
+            out[name] = float(hist[name][-1])
+    return out
 
 
 def running_summary(problem: Problem, state: State, rows: dict, chunks: int) -> dict:

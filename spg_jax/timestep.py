@@ -87,20 +87,24 @@ def power_iteration(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, y0, n_i
 
 def lanczos_max(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, y0, n_steps: int):
     """(omega^2 estimate (1/s^2), unit Ritz vector [N, 3]) after n_steps Lanczos steps on
-    M^-1/2 K M^-1/2 from y0 [N, 3]; fixed_mask [N, 3]: constrained dofs.
+    M^-1/2 K M^-1/2 from y0 [N, 3] (``krylov_top``); fixed_mask [N, 3]: constrained dofs."""
+    free = ~fixed_mask
+    return krylov_top(mass_normalized_stiffness(ops, mass, lam, mu, kappa, fixed_mask), jnp.where(free, y0, 0.0), n_steps)
+
+
+def krylov_top(apply, y0, n_steps: int):
+    """(top Ritz value, unit Ritz vector shaped like y0) after n_steps Lanczos steps on the
+    symmetric positive semi-definite operator ``apply`` from y0.
 
     The estimate is the largest Ritz value, the maximum of the Rayleigh quotient over the Krylov
     space span{y0, A y0, ..., A^(n_steps-1) y0} (which holds every power iterate up to
-    n_steps - 1), so it is a lower bound of omega_max^2; it converges like a Chebyshev
+    n_steps - 1), so it is a lower bound of the top eigenvalue; it converges like a Chebyshev
     polynomial in the spectral gap, not like a power of the eigenvalue ratio, and finds a mode
     local to a few particles in a few steps where power iteration needs tens. Full
-    reorthogonalization against the stored [n_steps, N, 3] basis keeps the basis orthogonal in
+    reorthogonalization against the stored [n_steps, *y0.shape] basis keeps the basis orthogonal in
     floating point; a Krylov space that closes early (an invariant subspace) leaves zero vectors
     behind, whose zero Ritz values never win the maximum.
     """
-    apply = mass_normalized_stiffness(ops, mass, lam, mu, kappa, fixed_mask)
-    free = ~fixed_mask
-
     def unit(z):
         n = jnp.sqrt(jnp.sum(z * z))
         tiny = jnp.finfo(z.dtype).tiny
@@ -112,18 +116,18 @@ def lanczos_max(ops: SPGOperators, mass, lam, mu, kappa, fixed_mask, y0, n_steps
         z = apply(q)
         a = jnp.sum(q * z)
         for _ in range(2):  # classical Gram-Schmidt twice against every stored vector ("twice is enough")
-            z = z - jnp.einsum("k,knd->nd", jnp.einsum("knd,nd->k", basis, z), basis)
+            z = z - jnp.tensordot(jnp.tensordot(basis, z, axes=z.ndim), basis, axes=1)
         q_next, b = unit(z)
         return basis, alpha.at[j].set(a), beta.at[j].set(b), q_next
 
-    q0, _ = unit(jnp.where(free, y0, 0.0))
+    q0, _ = unit(y0)
     zeros = jnp.zeros(n_steps, q0.dtype)
     basis, alpha, beta, _ = jax.lax.fori_loop(
         0, n_steps, body, (jnp.zeros((n_steps,) + q0.shape, q0.dtype), zeros, zeros, q0))
     # T = tridiag(beta, alpha, beta): the projection of the operator on the orthonormal basis
     T = jnp.diag(alpha) + jnp.diag(beta[:-1], 1) + jnp.diag(beta[:-1], -1)
     values, vectors = jnp.linalg.eigh(T)
-    ritz, _ = unit(jnp.einsum("k,knd->nd", vectors[:, -1], basis))
+    ritz, _ = unit(jnp.tensordot(vectors[:, -1], basis, axes=1))
     return values[-1], ritz
 
 
@@ -203,7 +207,7 @@ def critical_step(ops, mass, lam, mu, kappa, fixed_mask=None, method="lanczos", 
     if method != "lanczos":
         raise ValueError(f"dt method {method!r}; allowed: 'lanczos', 'gerschgorin'")
     n_dof = int(np.asarray(~fixed_mask).sum())
-    steps = lanczos_steps(n_dof)
+    steps = min(lanczos_steps(n_dof), n_dof)  # the Krylov space closes at n_dof steps
     y0 = jnp.asarray(np.random.default_rng(seed).standard_normal((mass.shape[0], 3)), mass.dtype)
     ritz = float(_lanczos_max_jit(ops, mass, lam, mu, kappa, fixed_mask, y0, n_steps=steps)[0])
     w2 = ritz / (1.0 - LANCZOS_MARGIN)

@@ -1,22 +1,37 @@
-import os
-from pathlib import Path
+import gc
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 
-# The LS-DYNA deck tests load the native libraries of ansys-dyna-core and lasso-python (pandas,
-# h5py and theirs). In three full runs of the suite here (2026-12-24) a later XLA compile in the
-# same process then crashed with a segmentation fault (test_tool_contact, test_time_scaling, and,
-# with the deck tests moved last, the deck CLI run); the deck module passes in a process of its
-# own. Until the cause is found it runs in its own process (test_isolated_modules.py), and the
-# suite's process does not collect it; given on the command line, it runs as usual.
-ISOLATED = ("test_keyword_deck.py",)
-ISOLATED_ENV = "SPG_JAX_ISOLATED_RUN"
+
+def _memory_maps():
+    """(memory mappings of this process, the kernel's limit per process); (0, 0) where /proc
+    does not tell."""
+    try:
+        with open("/proc/self/maps") as f:
+            count = sum(1 for _ in f)
+        with open("/proc/sys/vm/max_map_count") as f:
+            return count, int(f.read())
+    except (OSError, ValueError):
+        return 0, 0
 
 
-def pytest_ignore_collect(collection_path, config):
-    if collection_path.name not in ISOLATED or os.environ.get(ISOLATED_ENV):
-        return None
-    given = {Path(a.split("::")[0]).resolve() for a in config.args}
-    return None if Path(collection_path).resolve() in given else True
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after a test module once the process holds half of the
+    memory mappings Linux allows it.
+
+    Every loaded XLA:CPU executable holds mappings of its own (setting up and running the small
+    `conduction` scene adds about 1,200), and JAX keeps them while its caches do. Over the whole
+    suite one process passed the limit (vm.max_map_count, 65,530 here), and the next compile died
+    with a segmentation fault, at whichever test came next as the suite grew (test_tool_contact,
+    test_time_scaling, the deck tests, test_thermal). jax.clear_caches() returns a process to
+    its mappings after import; clearing only past half the limit keeps the recompilation it
+    causes to a few modules."""
+    yield
+    count, limit = _memory_maps()
+    if limit and count > limit // 2:
+        jax.clear_caches()
+        gc.collect()

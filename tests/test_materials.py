@@ -527,7 +527,7 @@ def test_float32_and_per_particle_params():
     out_cu = jc(p_cu, NEWTON, sigma, eps_p, T, d_eps, dt)
     np.testing.assert_allclose(out_mix[0][::2], out64[0][::2], rtol=1e-13, atol=1e-5)  # round-off
     np.testing.assert_allclose(out_mix[0][1::2], out_cu[0][1::2], rtol=1e-13, atol=1e-5)
-    assert len(jax.tree_util.tree_leaves(p64)) == 13
+    assert len(jax.tree_util.tree_leaves(p64)) == 14  # 3 elastic + 10 Johnson–Cook + conductivity
 
 
 def test_elastic_update_and_moduli():

@@ -457,3 +457,21 @@ def test_thrust_and_torque_gradients_match_finite_differences():
         fd = (f(theta + e, x, v, mass, pose, direction)
               - f(theta - e, x, v, mass, pose, direction)) / (2 * h)
         np.testing.assert_allclose(jac[:, i], fd, rtol=1e-6, err_msg=f"theta[{i}]")
+
+
+def test_friction_limit_caps_the_friction_force():
+    """With a friction limit L below mu N (LS-DYNA's VC x area) each particle's friction force is
+    L (up to the regularization, 1 - 3e-7 at 1.26 m/s of slip) and the torque n L r; a limit above
+    mu N changes nothing."""
+    params = ContactParams(fs=0.25, fd=0.25)
+    r, n = 4 * MM, 4
+    _, pose, x = shoulder_contact(3000.0, 0.0)
+    v, mass = jnp.zeros_like(x), jnp.full(n, MASS)
+    free = tool_contact(x, v, mass, DT, DRILL, pose, params)
+    limit = 0.1 * LOAD
+    capped = tool_contact(x, v, mass, DT, DRILL, pose, params, friction_limit=jnp.full(n, limit))
+    np.testing.assert_allclose(jnp.linalg.norm(capped.friction_force, axis=1), limit, rtol=1e-6)
+    np.testing.assert_allclose(capped.torque, n * limit * r, rtol=1e-6)
+    np.testing.assert_allclose(capped.normal_force, free.normal_force, rtol=1e-15)
+    loose = tool_contact(x, v, mass, DT, DRILL, pose, params, friction_limit=jnp.full(n, LOAD))
+    np.testing.assert_array_equal(np.asarray(loose.force), np.asarray(free.force))

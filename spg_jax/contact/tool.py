@@ -19,6 +19,10 @@ k = alpha m / dt^2 and approaching relative normal speed w = max(0, -(v_rel . n)
     v_tool = v_trans + omega e x (x_c - origin),  v_rel = v - v_tool,  v_t = v_rel - (v_rel . n) n
     s = sqrt(|v_t|^2 + v_eps^2),  mu = FD + (FS - FD) exp(-DC s),  f_t = -mu f_n v_t / s
 
+With a friction limit L (LS-DYNA's viscous friction limit VC: L = VC x the particle's contact
+area; ``tool_contact``'s friction_limit) the friction is -min(mu f_n, L) v_t / s: the interface
+carries no more shear than the softer body's shear strength (VC = sigma_y / sqrt(3)).
+
 sqrt(k / m) dt = sqrt(alpha) < 2 keeps the normal penalty explicit-stable (alpha = 0.1 as the
 planar wall). In the SPG step dt is the run's base step (``time.dt``, else safety x the critical
 or the mass-scaling step; the adaptive step never exceeds it), so k is fixed in time: a
@@ -204,6 +208,10 @@ class ContactParams:
         surface speed of the default drill's cylinder at the paper's 3000 rpm (0.83 m/s): scale
         it with the tool speed when rpm is scaled (about 1e-3 of the slowest sliding speed of
         interest).
+    heat_partition: share of the friction work -f_t . v_t that heats the workpiece (default
+        0.5; ``spg_jax.thermal``); the tool takes the rest and stays isothermal.
+    vc: viscous friction limit [VC] (Pa, default 0 = none): the friction force on a particle is
+        at most vc x its contact area (LS-DYNA suggests the shear yield stress sigma_y / sqrt(3)).
     """
 
     alpha: float = parameter(0.1, "-", "penalty stiffness k = alpha m / dt^2 with dt the run's base step (fixed in "
@@ -217,6 +225,15 @@ class ContactParams:
                           default=0.0)
     v_eps: float = parameter(1.0e-3, "m/s", "friction regularization speed (about 1e-3 of the slowest sliding speed "
                              "of interest)", positive, default=1e-3)
+    heat_partition: float = parameter(0.5, "-", "fraction of the friction work that heats the workpiece with "
+                                      "thermal.enabled; the rest goes into the tool, held at its temperature (LS-DYNA's "
+                                      "thermal contacts split it alike, FTOSA, default 0.5)", in_range(0.0, 1.0),
+                                      default=0.5)
+    vc: float = parameter(0.0, "Pa", "friction limit: the friction force on a particle is at most VC x its contact "
+                          "area V^(2/3) (LS-DYNA's viscous friction coefficient VC; it suggests the shear yield stress "
+                          "sigma_y / sqrt(3)); with a temperature field the limit falls with the Johnson-Cook thermal "
+                          "factor (1 - T*^m) of the particle, to zero at the melting point; 0 = no limit", non_negative,
+                          key="VC", default=0.0)
 
 
 @jax.tree_util.register_dataclass
@@ -294,7 +311,8 @@ def swept_candidates(x, geom, motion: ToolMotion, t0: float, t1: float, interval
     return most
 
 
-def tool_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams, capacity: int = 0) -> ContactResult:
+def tool_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams, capacity: int = 0,
+                 friction_limit=None) -> ContactResult:
     """Penalty contact with friction between N particles and a rigid moving tool.
 
     x: [N, 3] positions (m); v: [N, 3] velocities (m/s); mass: [N] (kg); dt: the step the
@@ -303,18 +321,20 @@ def tool_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams, ca
     geom: a tool geometry with ``signed_distance(p_local) -> (gap, normal, unresolved)`` and
     ``bounding_cylinders()`` (``FrictionDrill``, ``TriangleSurface``); pose: the tool frame at
     this time (``ToolMotion.pose``); params: ``ContactParams``; capacity: 0 evaluates every
-    particle, M > 0 only the candidates of the broad phase in M slots (module docstring; static).
+    particle, M > 0 only the candidates of the broad phase in M slots (module docstring; static);
+    friction_limit: None, or [N] the largest friction force on each particle (N).
     """
     n = x.shape[0]
     if not capacity:
-        return _penalty_contact(x, v, mass, dt, geom, pose, params, jnp.ones(n, bool), jnp.asarray(n, jnp.int32))
+        return _penalty_contact(x, v, mass, dt, geom, pose, params, jnp.ones(n, bool), jnp.asarray(n, jnp.int32),
+                                friction_limit)
     r2, z = _axial_coordinates(lax.stop_gradient(x), pose.origin, pose.axis)
     near = inside_cylinders(r2, z, lax.stop_gradient(geom.bounding_cylinders()))
     slot = jnp.where(near, jnp.cumsum(near, dtype=jnp.int32) - 1, capacity)  # past the last slot: dropped
     idx = jnp.full(capacity, n, jnp.int32).at[slot].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
     take = lambda a: a.at[idx].get(mode="clip")  # empty slots (idx = n) evaluate a masked copy of the last particle
     res = _penalty_contact(take(x), take(v), take(mass), dt, geom, pose, params, idx < n,
-                           jnp.sum(near, dtype=jnp.int32))
+                           jnp.sum(near, dtype=jnp.int32), None if friction_limit is None else take(friction_limit))
     put = lambda a, fill: jnp.full((n,) + a.shape[1:], fill, a.dtype).at[idx].set(a, mode="drop")
     return dataclasses.replace(
         res, force=put(res.force, 0.0), normal_force=put(res.normal_force, 0.0),
@@ -323,9 +343,11 @@ def tool_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams, ca
         in_contact=put(res.in_contact, False))
 
 
-def _penalty_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams, valid, candidates) -> ContactResult:
+def _penalty_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams, valid, candidates,
+                     friction_limit=None) -> ContactResult:
     """``tool_contact`` of the particles x [M, 3], v [M, 3], mass [M] whose mask valid [M] is set
-    (the others get no force and are left out of the sums); candidates: the result's count."""
+    (the others get no force and are left out of the sums); candidates: the result's count;
+    friction_limit: None or [M] (N)."""
     gap, n_local, unresolved = geom.signed_distance(pose.to_local(x))
     normal = n_local @ pose.rotation.T
     in_contact = (gap < 0.0) & valid
@@ -339,7 +361,10 @@ def _penalty_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams
     f_n = params.alpha * mass / dt**2 * pen + c * w
     v_t = v_rel - vn[:, None] * normal
     s = jnp.sqrt(jnp.sum(v_t**2, axis=1) + params.v_eps**2)
-    f_t = -(friction_coefficient(params, s) * f_n / s)[:, None] * v_t
+    friction = friction_coefficient(params, s) * f_n
+    if friction_limit is not None:
+        friction = jnp.minimum(friction, friction_limit)
+    f_t = -(friction / s)[:, None] * v_t
     force = f_n[:, None] * normal + f_t
     tool_force = -jnp.sum(force, axis=0)
     axis = pose.axis

@@ -48,6 +48,8 @@ class JohnsonCookParams(ElasticParams):
       eps_dot0: reference strain rate (LS-DYNA EPSO), 1/s.
       cp: specific heat capacity, J/(kg K).
       taylor_quinney: fraction of plastic work turned into heat, dimensionless (default 0.9).
+      conductivity: thermal conductivity k, W/(m K) (default 50, a carbon steel); used by heat
+        conduction (``spg_jax.thermal``), not by the stress update.
     """
 
     A: jax.Array | float = parameter(3.0e8, "Pa", "JC: initial yield stress", positive)
@@ -61,6 +63,8 @@ class JohnsonCookParams(ElasticParams):
     cp: jax.Array | float = parameter(500.0, "J/(kg K)", "JC: specific heat", positive)
     taylor_quinney: jax.Array | float = parameter(0.9, "-", "fraction of plastic work turned into heat",
                                                   in_range(0.0, 1.0), default=0.9)
+    conductivity: jax.Array | float = parameter(50.0, "W/(m K)", "thermal conductivity (heat conduction, "
+                                                "thermal.enabled)", non_negative, default=50.0)
 
 
 JC_FIELDS = declared_names(JohnsonCookParams)
