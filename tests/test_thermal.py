@@ -87,7 +87,8 @@ def test_steady_linear_profile_is_exact_away_from_held_faces():
     length = 12 * H
     # 25 diffusion times L^2 / (pi^2 alpha) = 3.6 s: the transient decays to exp(-25) = 1e-11
     exact_run = setup(bar(length, linear_ends(length, 3), end_time=90.0, time_scale=2e6))
-    faces_run = setup(bar(length, linear_ends(length, 1), end_time=90.0, time_scale=2e6))
+    # 8 diffusion times: the transient is down to 3e-4, below the 3.5e-3 defect
+    faces_run = setup(bar(length, linear_ends(length, 1), end_time=30.0, time_scale=2e6))
     for p, tol in ((exact_run, 1e-8), (faces_run, 1e-2)):
         T = np.asarray(run(p, progress=False).state.history["T"])
         linear = T_ROOM + 100.0 * (1.0 - p.particles.X[:, 2] / length)
@@ -181,12 +182,9 @@ def small_drill(time_scale=1600.0, travel=0.3e-3, end_time=None, **thermal_extra
 
 @pytest.fixture(scope="module")
 def drilled():
-    """The small disk drilled 0.3 mm deep at time_scale 1600 and 3200 (RunResult, Problem)."""
-    out = {}
-    for scale in (1600.0, 3200.0):
-        p = setup(small_drill(scale))
-        out[scale] = (run(p, progress=False), p)
-    return out
+    """The small disk drilled 0.3 mm deep at time_scale 1600: (RunResult, Problem)."""
+    p = setup(small_drill(1600.0))
+    return run(p, progress=False), p
 
 
 def test_friction_and_plastic_heat_close_the_energy_balance(drilled):
@@ -195,7 +193,7 @@ def test_friction_and_plastic_heat_close_the_energy_balance(drilled):
     + the contact penalty's energy + friction work = the tool's work within 1 %. In that sum the heat is the friction work
     (all of it: the tool's share and the workpiece's) and the Taylor-Quinney share of the plastic
     work inside the internal energy."""
-    res, p = drilled[1600.0]
+    res, p = drilled
     h = res.history
     np.testing.assert_allclose(h["friction_heat_J"], 0.5 * h["friction_work_J"], rtol=1e-9)
     assert h["friction_heat_J"][-1] > 0.1 and h["plastic_heat_J"][-1] > 0.01
@@ -211,6 +209,7 @@ def test_friction_and_plastic_heat_close_the_energy_balance(drilled):
     assert res.summary["max_temperature_K"] == h["max_temperature_K"].max()
 
 
+@pytest.mark.slow
 def test_heat_flows_over_physical_time_at_any_time_scale(drilled):
     """Conduction runs on the physical clock: the conduction bar at time_scale 1e5 and 2e5 has
     the same temperatures at the same physical time, to the explicit update's own difference
@@ -223,7 +222,7 @@ def test_heat_flows_over_physical_time_at_any_time_scale(drilled):
          for s in (1e5, 2e5)]
     assert np.abs(T[1] - T[0]).max() / 100.0 < 1e-3
     assert np.abs(T[0] - T_ROOM).max() > 10.0
-    (fast, _), (faster, _) = drilled[1600.0], drilled[3200.0]
+    fast, faster = drilled[0], run(setup(small_drill(3200.0)), progress=False)
     at = lambda res, column: np.interp(0.29e-3, res.history["tool_travel_m"], res.history[column])
     for column in ("heat_J", "max_temperature_K"):
         assert abs(at(faster, column) / at(fast, column) - 1) < 0.05, column
@@ -276,6 +275,7 @@ def test_thermal_scenes_are_validated():
         setup(scene)
 
 
+@pytest.mark.slow
 def test_an_interrupted_thermal_run_resumes_to_the_same_temperatures(tmp_path, monkeypatch):
     """Stopped by SIGTERM after its second chunk, the conduction run resumes from its checkpoint
     (temperatures and the heat ledger in it) to the uninterrupted history, and its resolved
