@@ -1,8 +1,8 @@
 """Friction drilling with heat against the isothermal run, and the heat's time-scaling check.
 
 Runs the built-in ``drilling`` scene over the whole 6 mm plunge (``VARIANTS``: the ``quick``
-preset, ``quick_thermal``, ``quick_thermal`` at time_scale 800 instead of 1600, and without
-its friction limit), each as
+preset, ``quick_thermal``, ``quick_thermal`` at time_scale 800 instead of 1600 and without
+its friction limit, and ``paper_thermal``), each as
 ``spg-jax run`` in a subprocess (its whole-command wall time measured) into ``--out``/NAME. A
 folder that holds a completed run of the same resolved scene is reused, any other run again.
 Writes ``docs/data/drilling_heat.json`` (the summaries: filtered peaks and means of thrust and
@@ -35,6 +35,7 @@ VARIANTS = {
     "quick_thermal": ("quick_thermal", {}),
     "quick_thermal_s800": ("quick_thermal", {"time.time_scale": 800.0}),
     "quick_thermal_no_limit": ("quick_thermal", {"tool.VC": 0.0}),
+    "paper_thermal": ("paper_thermal", {}),
 }
 MEASURES = ("peak_thrust_filtered_N", "mean_thrust_filtered_N", "peak_torque_filtered_Nm", "mean_torque_filtered_Nm")
 HEAT = ("max_temperature_K", "surface_max_temperature_K", "heat_J", "plastic_heat_J", "friction_heat_J",
@@ -95,7 +96,8 @@ def report(results: dict) -> list[str]:
     for name, r in results.items():
         hot = "surface_max_temperature_K" in r
         lines.append(
-            f"| `{name}` | {r['steps']:,} | {r['command_wall_s'] or float('nan'):.0f} | {r['peak_thrust_filtered_N']:.0f} | "
+            f"| `{name}` | {r['steps']:,} | {'–' if r['command_wall_s'] is None else format(r['command_wall_s'], '.0f')} | "
+            f"{r['peak_thrust_filtered_N']:.0f} | "
             f"{r['mean_thrust_filtered_N']:.0f} | {r['peak_torque_filtered_Nm']:.3f} | {r['mean_torque_filtered_Nm']:.3f} | "
             + (f"{c(r['surface_max_temperature_K']):.0f} | {c(r['max_temperature_K']):.0f} | {r['friction_heat_J']:.0f} | "
                f"{r['plastic_heat_J']:.0f} | {r['boundary_heat_J']:.1f} |" if hot else "– | – | – | – | – |"))
@@ -137,7 +139,7 @@ def figure(results: dict) -> None:
         {"series": series("torque_filtered_Nm"), "ylabel": "torque [N m]"},
         {"series": series("surface_max_temperature_K", shift=-273.15, isothermal=20.0),
          "ylabel": "entry face peak [°C]"},
-    ], xlabel="tool travel [mm]", title="drilling, quick resolution: heat against isothermal")
+    ], xlabel="tool travel [mm]", title="drilling: heat against isothermal (0.5 mm; paper_thermal 0.2 mm where the tool works)")
 
 
 def main(argv=None) -> int:
