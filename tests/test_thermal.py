@@ -43,7 +43,7 @@ def test_semi_infinite_conduction_matches_erfc():
     """The ``conduction`` scene: surface held at T_s from T_0, 40 particles through the depth: T = T_s + (T_0 - T_s)
     erf(z / (2 sqrt(alpha t))). At t = 6 s the profile reaches 4 sqrt(alpha t) = 20 mm, half the
     39 mm depth, so the far end does not feel it (erfc(3.9) = 4e-8). Tolerance 2 % of the
-    temperature step (the issue's bar; measured 0.5 %, at the second layer, where the held face
+    temperature step (the acceptance bar; measured 0.5 %, at the second layer, where the held face
     meets the first free layer)."""
     hot = T_ROOM + 100.0
     p = setup("conduction")  # the built-in verification scene: this bar
