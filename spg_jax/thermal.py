@@ -53,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .linalg3 import det3, inv3
-from .smoothing import SPGOperators, apply_PT
+from .smoothing import SPGOperators, resisting_force
 from .timestep import LANCZOS_MARGIN, krylov_top, lanczos_steps
 
 # sub-steps run at this fraction of the conduction operator's stable step at the set-up: the
@@ -109,18 +109,6 @@ def heat_capacity(volume, density, cp):
     return density * cp * volume
 
 
-def _flux_gradient(ops: SPGOperators, T):
-    """Reference gradient G T = D (P T) [N, 3] (K/m) of nodal temperatures T [N] (K)."""
-    return ops.D.apply(ops.P.apply(T))
-
-
-def _apply_GT(ops: SPGOperators, q, r):
-    """G^T (V q) + r - A^T r [N] for a reference flux q [N, 3] and a stabilization term r [N]
-    (the transpose passes of ``smoothing.resisting_force``, scalar field)."""
-    dt_q = ops.T.sum(jnp.sum(ops.D.vals * (ops.quadrature_volume[:, None] * q)[:, None, :], axis=-1))
-    return apply_PT(ops, dt_q - apply_PT(ops, r)) + r
-
-
 def conduction(ops: SPGOperators, F, T, conductivity):
     """K T [N] (W): the heat each particle loses by conduction, per K T as in the module
     docstring. ops: the kernel's operators (reference X^); F: [N, 3, 3] deformation gradient
@@ -131,7 +119,8 @@ def conduction(ops: SPGOperators, F, T, conductivity):
         f_inv = inv3(F)
         g = det3(F)[:, None] * jnp.einsum("nab,ncb,nc->na", f_inv, f_inv, g)
     r = conductivity * ops.kappa_geo * (T - ops.P.apply(pt))
-    return _apply_GT(ops, conductivity * g, r)
+    # the force's transpose passes on a one-component field: flux [N, 1, 3], stabilization [N, 1]
+    return resisting_force(ops, (conductivity * g)[:, None, :], r[:, None])[:, 0]
 
 
 def conduction_plan(dt_physical: float, dt_critical: float) -> tuple[int, int]:
