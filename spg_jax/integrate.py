@@ -40,9 +40,9 @@ from .materials.elastic import elastic_update
 from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update, thermal_factor
 from .materials.objective import hughes_winget, rotation_matrix
 from .smoothing import SPGOperators, resisting_force
-from .status import (CONTACT_OVERFLOW, CONTACT_UNRESOLVED, NONFINITE, NONFINITE_STRESS, NONFINITE_TEMPERATURE,
-                     NONFINITE_VELOCITY)
-from . import thermal
+from .status import (CONTACT_OVERFLOW, CONTACT_UNRESOLVED, ELEMENT_INVERTED, NONFINITE, NONFINITE_STRESS,
+                     NONFINITE_TEMPERATURE, NONFINITE_VELOCITY)
+from . import hexahedron, thermal
 
 
 PROBE_QUANTITIES = ("velocity", "displacement", "position", "radial", "stress", "pressure", "reaction_force",
@@ -76,7 +76,11 @@ class Model:
     thermal_substeps, thermal_interval: 0 without heat conduction; else conduction runs every
     thermal_interval steps in thermal_substeps sub-steps (``thermal.conduction_plan``): the
     temperature field with conduction, friction heating and thermal boundary conditions
-    (``Static.thermal``, ``State.heat``).
+    (``Static.thermal``, ``State.heat``);
+    fem: hexahedron elements in the scene (``hexahedron``: ``Static.fem``, ``State.fem``,
+    ``RunParams.fem``); erosion: their elements can be deleted (fem.EFFEPS > 0);
+    hourglass_plastic: how the hexahedra's hourglass force behaves in plastic flow
+    (``hexahedron``): "shared_yield" (it shares the element's yield surface) or "elastic".
     """
 
     material: str = "elastic"
@@ -93,6 +97,9 @@ class Model:
     plastic_stabilization: str = "tangent"
     thermal_substeps: int = 0
     thermal_interval: int = 0
+    fem: bool = False
+    erosion: bool = False
+    hourglass_plastic: str = "shared_yield"
 
 
 @partial(
@@ -100,7 +107,7 @@ class Model:
     data_fields=[
         "ops", "volume", "added_mass", "dt", "bc_mask", "bc_entry", "bc_ramp_s", "bc_stop_s", "f_ext", "probe_sets",
         "time_scale", "rate_scale", "wall_point", "wall_normal", "end_time", "x_initial", "safety", "kernel_geometry",
-        "tool_geometry", "tool_origin", "tool_rotation", "thermal",
+        "tool_geometry", "tool_origin", "tool_rotation", "thermal", "fem",
     ],
     meta_fields=[],
 )
@@ -124,7 +131,9 @@ class Static:
     (``contact.FrictionDrill`` | ``contact.TriangleSurface``), tool_origin [3] (m, the tip at
     t = 0), tool_rotation [3, 3] (tool to world at t = 0): the tool, None without one;
     thermal: ``thermal.ThermalSetup`` (boundary conditions, initial temperatures), None without
-    heat conduction.
+    heat conduction; fem: ``hexahedron.HexMesh`` of the fem parts (None without). With fem parts
+    the node arrays [N] hold every node: the SPG particles first (a node on an SPG/FEM interface is
+    one of them), then the nodes only elements use, whose rows of ``ops`` are inactive.
     """
 
     ops: SPGOperators
@@ -149,6 +158,7 @@ class Static:
     tool_origin: jax.Array | None = None
     tool_rotation: jax.Array | None = None
     thermal: thermal.ThermalSetup | None = None
+    fem: hexahedron.HexMesh | None = None
 
 
 def masses(static: Static, params: RunParams):
@@ -169,7 +179,7 @@ def tool_motion(static: Static, params: RunParams) -> ToolMotion:
     jax.tree_util.register_dataclass,
     data_fields=[
         "x", "x_ref", "v", "F", "sigma", "q", "history", "time", "dt_prev", "step", "e_int",
-        "e_stab", "w_ext", "status", "error_step", "error_particle", "kernel", "heat",
+        "e_stab", "w_ext", "status", "error_step", "error_particle", "kernel", "heat", "fem",
     ],
     meta_fields=[],
 )
@@ -187,7 +197,8 @@ class State:
     the step and particle of the first non-finite value (0 while there is none);
     kernel: ``kernel_update.KernelState`` (current operators, bonds) or None (the set-up's kernel, ``Static.ops``);
     heat: ``thermal.HeatState`` (the heat added up, J; time since the last conduction) with heat
-    conduction, else None.
+    conduction, else None; fem: ``hexahedron.HexState`` of the fem parts' elements, else None
+    (their internal energy is part of e_int).
     """
 
     x: jax.Array
@@ -208,12 +219,15 @@ class State:
     error_particle: jax.Array
     kernel: KernelState | None = None
     heat: thermal.HeatState | None = None
+    fem: hexahedron.HexState | None = None
 
 
-def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64, kernel=None, temperature=None) -> State:
+def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64, kernel=None, temperature=None,
+               n_elements: int = 0) -> State:
     """Initial state at rest stress-free: x0 [N, 3] (m), v0 [N, 3] (m/s, taken as v^{-1/2});
     kernel: the initial ``KernelState`` when ``model.kernel`` is set; temperature: [N] K where
-    a temperature is carried (default the material's T_room)."""
+    a temperature is carried (default the material's T_room); n_elements: the hexahedra of the
+    fem parts (``model.fem``)."""
     n = x0.shape[0]
     x0 = jnp.asarray(x0, dtype)
     history = {}
@@ -232,6 +246,8 @@ def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64, ke
         time=jnp.zeros((), dtype), dt_prev=-jnp.ones((), dtype), step=i0, e_int=e64, e_stab=e64, w_ext=e64,
         status=i0, error_step=i0, error_particle=i0, kernel=kernel,
         heat=thermal.HeatState.zero() if model.thermal_substeps else None,
+        fem=hexahedron.init_hex_state(n_elements, model.material, dtype,
+                                      material_params.T_room if "T" in history else None) if model.fem else None,
     )
 
 
@@ -286,11 +302,13 @@ def step_ladder(factor):
 
 def stable_step(static: Static, s: State):
     """The adaptive step before its cap at the end time (s): static.dt x min(1, sigma_min(F)) x
-    the kernel's step factor, rounded down to the step ladder (``STEP_LEVELS``), never above
+    the kernel's step factor (and at most the fall of the hexahedra's characteristic length), rounded down to the step ladder (``STEP_LEVELS``), never above
     static.dt (penalty contacts size their stiffness alpha m / static.dt^2 for it)."""
     factor = jnp.minimum(1.0, min_singular_value(s.F))
     if s.kernel is not None:
         factor = factor * s.kernel.step_factor
+    if s.fem is not None:  # the elements' stable step follows their characteristic length
+        factor = jnp.minimum(factor, hexahedron.length_factor(static.fem, s.x, s.fem.eroded))
     return jax.lax.stop_gradient(static.dt * step_ladder(factor))
 
 
@@ -381,7 +399,7 @@ def voigt_stress(sigma):
 def leapfrog_balance(mass, s: State, v_new, applied_force, dt_v):
     """E^n - W^n (J) at t^n: the energy that central difference conserves, less the work done.
 
-    E^n = 1/2 v^{n-1/2} . M v^{n+1/2} + e_int^n + e_stab^n; W^n = w_ext^{n-1} + 1/2 dt_v
+    E^n = 1/2 v^{n-1/2} . M v^{n+1/2} + e_int^n + e_stab^n (+ the hexahedra's hourglass energy); W^n = w_ext^{n-1} + 1/2 dt_v
     g^n . v^{n-1/2} (g: applied forces and reactions, [N, 3] N). For a linear system E^n - W^n
     is exact to rounding at any stable step (v^{n+1/2} - v^{n-1/2} = dt M^-1 f^n and the midpoint
     internal energy telescope); the half-step kinetic energy 1/2 |v^{n+1/2}|^2_M is instead
@@ -391,7 +409,8 @@ def leapfrog_balance(mass, s: State, v_new, applied_force, dt_v):
     """
     kinetic = 0.5 * jnp.sum(mass * jnp.sum(s.v * v_new, axis=-1))
     work = s.w_ext + (0.5 * dt_v * jnp.sum(applied_force * s.v)).astype(jnp.float64)
-    return kinetic.astype(jnp.float64) + s.e_int + s.e_stab - work
+    stored = s.e_int + s.e_stab + (s.fem.e_hourglass if s.fem is not None else 0.0)
+    return kinetic.astype(jnp.float64) + stored - work
 
 
 def make_step(model: Model):
@@ -412,6 +431,8 @@ def make_step(model: Model):
         # velocity interval (dt^{n-1/2} + dt^{n+1/2}) / 2; the first step uses dt (v0 = v^{-1/2})
         dt_v = jnp.where(s.dt_prev >= 0, 0.5 * (s.dt_prev + dt), dt) if model.adaptive_dt else dt
         force = -internal_force(operators(static, s), s.F, s.sigma, s.q)
+        if model.fem:
+            force = force - hexahedron.resisting_force(static.fem, s.fem, s.x)
         if model.external_force:
             force = force + static.f_ext
         if model.wall == "penalty":
@@ -423,8 +444,10 @@ def make_step(model: Model):
             # stiffness alpha m / static.dt^2 like the wall's: the base step is the largest the run
             # takes, so the penalty stays stable, and it is fixed in time, so a sudden fall of
             # the adaptive step (a rebuild after bond failures) does not scale the contact force
+            # nodes removed by erosion have left the body: no contact
+            active = hexahedron.live_nodes(static.fem, s.fem.eroded) if model.erosion else None
             contact = tool_contact(s.x, s.v, mass, static.dt, static.tool_geometry, pose, params.contact,
-                                   model.contact_capacity, friction_limit(model, static, params, s))
+                                   model.contact_capacity, friction_limit(model, static, params, s), active)
             force = force + contact.force
         v_free = s.v + dt_v * force / mass[:, None]
         if model.wall == "kinematic":  # before prescribed velocities, which override it
@@ -478,7 +501,12 @@ def make_step(model: Model):
                                           ).astype(jnp.float64)
             record["contact_particles"] = jnp.sum(contact.in_contact).astype(jnp.float64)
         if "eps_p" in new.history:
-            record["max_eps_p"] = jnp.max(new.history["eps_p"]).astype(jnp.float64)
+            eps = jnp.max(new.history["eps_p"])
+            if model.fem:
+                eps = jnp.maximum(eps, jnp.max(new.fem.history["eps_p"]))
+            record["max_eps_p"] = eps.astype(jnp.float64)
+        if model.fem:
+            record.update(hex_records(static, new))
         if "T" in new.history:
             record["max_temperature_K"] = jnp.max(new.history["T"]).astype(jnp.float64)
         if model.thermal_substeps:
@@ -487,8 +515,11 @@ def make_step(model: Model):
             n_broken = jnp.sum(new.kernel.n_broken)
             record["broken_bonds"] = n_broken.astype(jnp.float64)
             record["broken_fraction"] = (n_broken / jnp.maximum(jnp.sum(static.kernel_geometry.bonds0), 1)).astype(jnp.float64)
+        if any(q in ("stress", "pressure") for _, q, _, _ in model.probes):
+            sigma_nodes = node_stress(static, new)
         for (name, quantity, comp, reduce), members in zip(model.probes, static.probe_sets):
-            record[name] = _probe(quantity, comp, reduce, members, new, reaction, static.x_initial)
+            record[name] = _probe(quantity, comp, reduce, members, new, reaction, static.x_initial,
+                                  sigma_nodes if quantity in ("stress", "pressure") else None)
         return new, record
 
     return step
@@ -551,7 +582,14 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
     # first non-finite value -> error code (kept once set)
     bad_v = ~jnp.all(jnp.isfinite(v_new), axis=-1)
     bad_s = ~jnp.all(jnp.isfinite(sigma_new), axis=(-1, -2))
-    code = jnp.where(jnp.any(bad_v), NONFINITE_VELOCITY, 0) | jnp.where(jnp.any(bad_s), NONFINITE_STRESS, 0)
+    fem, code = s.fem, 0
+    if model.fem:
+        fem, de_elements, bad_e, inverted = hex_update(model, static, params, s, du, dt)
+        de_int = de_int + de_elements
+        code = jnp.where(jnp.any(inverted), ELEMENT_INVERTED, 0)
+        # a node of the first bad element stands for it
+        bad_s = bad_s | jnp.zeros_like(bad_s).at[static.fem.elements[:, 0]].max(bad_e | inverted)
+    code = code | jnp.where(jnp.any(bad_v), NONFINITE_VELOCITY, 0) | jnp.where(jnp.any(bad_s), NONFINITE_STRESS, 0)
     where_bad = jnp.argmax(jnp.where(jnp.any(bad_v), bad_v, bad_s))
     first = ((s.status & NONFINITE) == 0) & (code != 0)
     new = State(
@@ -562,9 +600,66 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
         status=(s.status | code).astype(jnp.int32),
         error_step=jnp.where(first, s.step, s.error_step).astype(jnp.int32),
         error_particle=jnp.where(first, where_bad, s.error_particle).astype(jnp.int32),
-        kernel=kernel, heat=s.heat,
+        kernel=kernel, heat=s.heat, fem=fem,
     )
     return new, dw_ext
+
+
+def hex_update(model: Model, static: Static, params: RunParams, s: State, du, dt):
+    """The hexahedra over one step (``hexahedron``): strain and spin on the mid-step
+    configuration, the material update (the SPG particles' constitutive law), the hourglass
+    force, erosion. du: [N, 3] the displacement increments dt v^{n+1/2} (m). Returns (new
+    ``HexState``, internal energy increment (J), [E] bool non-finite stress, [E] bool inverted)."""
+    mesh, hs, mat = static.fem, s.fem, params.material
+    d_eps, d_omega, vol, gamma, b = hexahedron.kinematics(mesh, s.x + 0.5 * du, du)
+    q_rot, dg, k = hexahedron.hourglass_increment(hs, params.fem, mat.lame_lambda, mat.shear_modulus, du, mesh,
+                                                  d_omega, vol, gamma, b)
+    plastic = model.hourglass_plastic if model.material == "johnson_cook" else "elastic"
+    if plastic == "shared_yield":
+        q_trial = q_rot + k[:, None, None] * dg
+        tau_sq = hexahedron.hourglass_shear_sq(q_trial, k, vol, mat.shear_modulus)
+        shared = dataclasses.replace(model, plastic_stabilization="shared_yield")
+        sigma, history, factor = material_update(shared, mat, hs.sigma, hs.history, d_eps, d_omega, dt,
+                                                 static.rate_scale, tau_sq)
+        q_new = factor[:, None, None] * q_trial
+    else:
+        elastic = dataclasses.replace(model, plastic_stabilization="tangent")  # its factor is unused
+        sigma, history, _ = material_update(elastic, mat, hs.sigma, hs.history, d_eps, d_omega, dt,
+                                            static.rate_scale)
+        q_new = q_rot + k[:, None, None] * dg
+    eroded, eroded_mass, eroded_momentum = hs.eroded, hs.eroded_mass, hs.eroded_momentum
+    if model.erosion:
+        eroded = eroded | (history["eps_p"] >= params.fem.erosion_strain)
+        gone = hexahedron.live_nodes(mesh, hs.eroded) & ~hexahedron.live_nodes(mesh, eroded)
+        mass = masses(static, params)
+        eroded_mass = eroded_mass + jnp.sum(jnp.where(gone, mass, 0.0)).astype(jnp.float64)
+        v = du / dt
+        eroded_momentum = eroded_momentum + jnp.sum(jnp.where(gone[:, None], mass[:, None] * v, 0.0), 0
+                                                    ).astype(jnp.float64)
+    sigma = jnp.where(eroded[:, None, None], 0.0, sigma)
+    q_new = jnp.where(eroded[:, None, None], 0.0, q_new)
+    # energies of the elements live at step n, with the stress the next step's force sees (zero
+    # for an element deleted now): the second half of the trapezoid is the work of that force
+    live = ~hs.eroded
+    de_int = jnp.sum(jnp.where(live, vol * jnp.sum(0.5 * (hs.sigma + sigma) * d_eps, axis=(-1, -2)), 0.0))
+    de_hg = jnp.sum(jnp.where(live[:, None, None], 0.5 * (hs.hourglass + q_new) * dg, 0.0))
+    new = hexahedron.HexState(sigma=sigma, history=history, hourglass=q_new, eroded=eroded,
+                              e_hourglass=hs.e_hourglass + de_hg.astype(jnp.float64), eroded_mass=eroded_mass,
+                              eroded_momentum=eroded_momentum)
+    bad = ~jnp.all(jnp.isfinite(sigma), axis=(-1, -2))
+    return new, de_int, bad, live & ~(vol > 0)
+
+
+def hex_records(static: Static, s: State) -> dict:
+    """The hexahedra's columns of a step's record (float64): hourglass_energy_J (J),
+    eroded_elements (count), eroded_mass_kg (kg) and eroded_momentum_x/y/z_Ns (N s) of the
+    nodes erosion removed."""
+    out = {"hourglass_energy_J": s.fem.e_hourglass}
+    out["eroded_elements"] = jnp.sum(s.fem.eroded).astype(jnp.float64)
+    out["eroded_mass_kg"] = s.fem.eroded_mass
+    for c, axis in enumerate("xyz"):
+        out[f"eroded_momentum_{axis}_Ns"] = s.fem.eroded_momentum[c]
+    return out
 
 
 def friction_limit(model: Model, static: Static, params: RunParams, s: State):
@@ -715,8 +810,26 @@ def _norm(y):
     return jnp.where(n > 0, n, 1.0)
 
 
-def _probe(quantity, comp, reduce, members, s: State, reaction, x_initial):
-    """One component of a quantity reduced over a particle set (bool [N] members).
+def node_stress(static: Static, s: State):
+    """Cauchy stress at the nodes [N, 3, 3] (Pa): an SPG particle's own; at a node only
+    hexahedra use, the volume-weighted mean of its live elements' (``hexahedron.nodal_average``)."""
+    if s.fem is None:
+        return s.sigma
+    mean = hexahedron.nodal_average(static.fem, s.fem, s.fem.sigma, s.x)
+    return jnp.where(static.fem.spg_node[:, None, None], s.sigma, mean)
+
+
+def node_plastic_strain(static: Static, s: State):
+    """Effective plastic strain at the nodes [N] (-), as ``node_stress`` (0 without plasticity)."""
+    eps = s.history.get("eps_p", jnp.zeros(s.x.shape[0], s.x.dtype))
+    if s.fem is None or "eps_p" not in s.fem.history:
+        return eps
+    return jnp.where(static.fem.spg_node, eps, hexahedron.nodal_average(static.fem, s.fem, s.fem.history["eps_p"], s.x))
+
+
+def _probe(quantity, comp, reduce, members, s: State, reaction, x_initial, sigma=None):
+    """One component of a quantity reduced over a particle set (bool [N] members); sigma: the
+    nodes' stress [N, 3, 3] (Pa, ``node_stress``) for stress and pressure.
 
     Recorded after the step: positions and stress at t^{n+1}, velocity at t^{n+1/2}, reaction
     of step n.
@@ -731,9 +844,9 @@ def _probe(quantity, comp, reduce, members, s: State, reaction, x_initial):
         other = [c for c in range(3) if c != comp]
         field = jnp.sqrt(s.x[:, other[0]] ** 2 + s.x[:, other[1]] ** 2)
     elif quantity == "stress":
-        field = voigt_stress(s.sigma)[:, comp]
+        field = voigt_stress(sigma)[:, comp]
     elif quantity == "pressure":  # positive in compression
-        field = -jnp.trace(s.sigma, axis1=-2, axis2=-1) / 3.0
+        field = -jnp.trace(sigma, axis1=-2, axis2=-1) / 3.0
     elif quantity == "reaction_force":
         field = reaction[:, comp]
     elif quantity == "temperature":
@@ -778,5 +891,5 @@ def run_chunk(model: Model, static: Static, params: RunParams, state: State, n_s
 
 __all__ = [
     "Model", "Static", "State", "masses", "tool_motion", "advance", "init_state", "make_step", "run_chunk", "internal_force",
-    "material_update", "prescribed_velocity", "voigt_stress",
+    "material_update", "prescribed_velocity", "voigt_stress", "node_stress", "node_plastic_strain",
 ]

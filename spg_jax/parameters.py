@@ -5,7 +5,8 @@ from its ``State``).
 ``RunParams`` groups the declared parameter pytrees (``GROUPS``): material (``ElasticParams`` |
 ``JohnsonCookParams``), motion (``MotionParams``: initial and prescribed velocities, the tool's
 spin and feed), wall (``WallParams``), contact (``ContactParams``, None without a tool) and
-failure (``FailureParams``, None without kernel updates or bond failure). Each field is declared
+failure (``FailureParams``, None without kernel updates or bond failure) and fem
+(``HexParams``: hourglass and erosion of the hexahedra, None without fem parts). Each field is declared
 once (``fields.parameter``: scene default, unit, range, meaning); the scene schema, its
 ``--set`` validation, the calibration's fittable names and the study fields derive from those
 declarations (``scene_fields``, ``locate``). Values are physical: velocities and the spindle
@@ -25,6 +26,7 @@ import jax.numpy as jnp
 from .contact.tool import ContactParams
 from .contact.wall import WallParams
 from .fields import Field, declared, finite_number, parameter, vector3, vector3_or_free
+from .hexahedron import HexParams
 from .kernel_update import FailureParams
 from .materials.library import MATERIAL_CLASSES
 
@@ -53,18 +55,20 @@ class MotionParams:
 @dataclasses.dataclass(frozen=True)
 class RunParams:
     """The declared parameters of a run (pytree): material, motion, wall, contact (None without a
-    tool), failure (None without kernel updates or bond failure)."""
+    tool), failure (None without kernel updates or bond failure), fem (``hexahedron.HexParams``,
+    None without fem parts)."""
 
     material: object
     motion: MotionParams
     wall: WallParams
     contact: ContactParams | None = None
     failure: FailureParams | None = None
+    fem: HexParams | None = None
 
 
 # group of RunParams -> (its class, the scene section of its keys; None: the keys are dotted)
 GROUPS = {"motion": (MotionParams, None), "wall": (WallParams, "wall"), "contact": (ContactParams, "tool"),
-          "failure": (FailureParams, "spg")}
+          "failure": (FailureParams, "spg"), "fem": (HexParams, "fem")}
 
 
 def scene_fields(material_model: str) -> dict[str, tuple[str, str, Field]]:
@@ -79,9 +83,13 @@ def scene_fields(material_model: str) -> dict[str, tuple[str, str, Field]]:
 
 def scalar_names(scene: dict) -> list[str]:
     """The scalar names of a validated scene's run parameters (module docstring): scalars, the
-    three axes of a vector, and the prescribed (not free) components of each bc entry."""
+    three axes of a vector, and the prescribed (not free) components of each bc entry; the fem
+    group's only where the scene has a fem part."""
     out = []
-    for name, (_, _, f) in scene_fields(scene["material"]["model"]).items():
+    has_fem = any(g["section"] == "fem" for g in [scene["geometry"], *scene.get("part", [])])
+    for name, (group, _, f) in scene_fields(scene["material"]["model"]).items():
+        if group == "fem" and not has_fem:
+            continue
         if name == "bc.velocity":
             out += [f"bc.{i}.velocity.{a}" for i, bc in enumerate(scene["bc"]) for a, v in zip(AXES, bc["velocity"])
                     if v != "free"]

@@ -686,7 +686,8 @@ def select(X, spec: Mapping, tol: float | None = None, sets: Mapping | None = No
       ``r_max`` to infinity.
     * ``{"indices": [i0, i1, ...]}``: explicit indices in [0, N).
     * ``{"node_set": "NAME"}``, ``{"part": ID}``: a named set of the mesh file
-      (``sets``, a ParticleSet's ``sets``: keys ``node_set:NAME``, ``part:ID``).
+      (``sets``, a ParticleSet's ``sets``: keys ``node_set:NAME``, ``part:ID``);
+      ``{"part": "NAME"}``: the nodes of a scene part (``parts.merge``: ``part:NAME``).
 
     ``tol`` (m) defaults to 1e-6 * bounding-box diagonal of X.
 
@@ -735,15 +736,16 @@ def select(X, spec: Mapping, tol: float | None = None, sets: Mapping | None = No
         r = np.linalg.norm(X[:, others] - center, axis=1)
         mask = (r >= r_min - tol) & (r <= r_max + tol)
     elif key in ("node_set", "part"):
-        ok = isinstance(value, str) if key == "node_set" else (
-            isinstance(value, numbers.Integral) and not isinstance(value, bool))
+        ok = isinstance(value, str) or (
+            key == "part" and isinstance(value, numbers.Integral) and not isinstance(value, bool))
         if not ok:
-            raise ValueError(f"select: {key!r} must be {'a set name' if key == 'node_set' else 'an integer part id'}, "
+            raise ValueError(f"select: {key!r} must be {'a set name' if key == 'node_set' else 'a part name or an integer part id'}, "
                              f"got {value!r} in {spec!r}")
         sets = sets or {}
         name = f"{key}:{value}"
         if name not in sets:
-            known = sorted(sets) or ["none: the geometry is no mesh file with node_set:NAME / part:ID point data"]
+            known = sorted(sets) or ["none: the geometry is no mesh file with node_set:NAME / part:ID point data, "
+                                     "and the scene has no named parts"]
             raise ValueError(f"select: the mesh has no {key} {value!r} in {spec!r}; its sets: {known}")
         mask = np.zeros(X.shape[0], dtype=bool)
         mask[np.asarray(sets[name], dtype=np.int64)] = True

@@ -12,19 +12,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import hexahedron
 from . import particles as particles_mod
+from . import parts as parts_mod
 from . import thermal
 from .contact import ContactParams, FrictionDrill, ToolMotion, TriangleSurface, WallParams, swept_candidates
 from .integrate import Model, State, Static, init_state
 from .kernel_update import (DEFAULT_SMSTEP, NO_FAILURE_FS, TOTAL_LAGRANGIAN, FailureParams, KernelConfig,
                             KernelGeometry, initial_kernel)
+from .hexahedron import HexParams
 from .parameters import MotionParams, RunParams
 from .fields import declared, declared_names
 from .materials.johnson_cook import JohnsonCookOptions
 from .materials.library import MATERIAL_CLASSES, make_params
 from .neighbors import GridSpec, build_neighbors, build_transpose, row_cell_capacity
 from .scene import SceneError, load_scene
-from .smoothing import SPGOperators, build_operators, interior_second_moment
+from .smoothing import SPGOperators, build_operators, interior_second_moment, pad_operators
 from .timestep import critical_step, lanczos_steps, mass_scaling
 from .window import support_shape
 
@@ -47,7 +50,9 @@ class Problem:
     the initial step), chunk_steps; dtype; ctx_arrays: BC and probe arrays; degenerate: count of particles
     on the Shepard fallback; neighbor_capacity: K; kernel_build: the initial kernel's lists
     (for kernel updates and bond failure); dt_thermal_critical: the conduction's stable step
-    at the set-up (s of physical time, ``thermal.critical_step``; inf without heat conduction).
+    at the set-up (s of physical time, ``thermal.critical_step``; inf without heat conduction);
+    assembly: the scene's parts (``parts.Assembly``: the SPG particles, the hexahedra of the fem
+    parts); particles is its merged node set.
     """
 
     scene: dict
@@ -67,10 +72,16 @@ class Problem:
     neighbor_capacity: int
     kernel_build: KernelBuild | None = None
     dt_thermal_critical: float = math.inf
+    assembly: parts_mod.Assembly | None = None
 
     @property
     def n(self) -> int:
         return int(self.particles.X.shape[0])
+
+    @property
+    def n_elements(self) -> int:
+        """The hexahedra of the fem parts."""
+        return 0 if self.assembly is None else int(self.assembly.elements.shape[0])
 
 
 def material_params(scene: dict, dtype):
@@ -92,8 +103,27 @@ def jc_options(scene: dict):
 
 
 def build_particles(scene: dict):
-    """ParticleSet of the scene geometry (host arrays)."""
-    g = scene["geometry"]
+    """ParticleSet of the scene's first body, [geometry] (host arrays)."""
+    return body_particles(scene["geometry"], "geometry")
+
+
+def build_assembly(scene: dict) -> parts_mod.Assembly:
+    """The scene's bodies, [geometry] ("body") and each [[part]], merged (``parts.merge``)."""
+    bodies = [("body", scene["geometry"], "geometry")] + [(p["name"], p, f"part.{i}") for i, p in enumerate(scene["part"])]
+    if len(bodies) == 1 and scene["geometry"]["section"] == "spg":  # the common case: nothing to merge
+        ps = build_particles(scene)
+        return parts_mod.Assembly(ps, ps.n, ps.volume, np.zeros((0, 8), np.int64), np.zeros(0, np.int64), ("body",))
+    found = [parts_mod.Part(name, g["section"], body_particles(g, where, part=i))
+             for i, (name, g, where) in enumerate(bodies)]
+    try:
+        return parts_mod.merge(found, scene["fem"]["merge_tolerance"])
+    except ValueError as e:
+        raise SceneError(f"part: {e}") from None
+
+
+def body_particles(g: dict, where: str, part: int = 0):
+    """ParticleSet of one geometry table g (``[geometry]`` or a ``[[part]]``, named ``where`` in
+    messages), its particles given the part id."""
     point_sets = None  # named node sets: mesh files only
     try:
         if g["shape"] == "box":
@@ -104,12 +134,12 @@ def build_particles(scene: dict):
         else:
             pts, cells, point_sets = particles_mod.read_mesh_sets(g["path"])
             pts = pts * g["scale"]
-        ps = particles_mod.particles_from_mesh(pts, cells, point_sets=point_sets)
+        ps = particles_mod.particles_from_mesh(pts, cells, part=part, point_sets=point_sets)
         if g["shape"] == "cylinder" and g["curved_volume"]:
             vol = particles_mod.curved_rim_volumes(ps.X, ps.volume, g["radius"], g["axis"], g["base"])
             ps = dataclasses.replace(ps, volume=vol)
     except ValueError as e:
-        raise SceneError(f"geometry: {e}") from None
+        raise SceneError(f"{where}: {e}") from None
     if g["jitter"] > 0:
         X = particles_mod.jitter(ps.X, ps.spacing, g["jitter"], seed=0, fixed="boundary")
         ps = dataclasses.replace(ps, X=X)
@@ -586,16 +616,24 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
             require_library()
         except ImportError as e:
             raise SceneError(f"output.d3plot = true: {e}") from None
-    ps = build_particles(scene)
-    n = ps.X.shape[0]
+    assembly = build_assembly(scene)
+    ps = assembly.particles
+    n, n_spg = ps.X.shape[0], assembly.n_spg
     if scene["geometry"]["shape"] == "mesh":
         check_memory(scene, n, ps)
     spg = scene["spg"]
     tool_ctx = tool_fields(scene, dtype)  # validates the tool (raises SceneError)
-    kb = kernel_build(ps.X, ps.spacing, ps.volume, spg, dtype,
-                      headroom=spg["capacity_headroom"] if kernel_cfg is not None else 1.0)
-    ops, K = kb.ops, kb.capacity
-    check_linear_basis(ops, n, spg)
+    if n_spg == 0:  # finite elements only: no kernel
+        kernel_cfg, kb, K = None, None, 0
+        ops = pad_operators(None, n, dtype)
+    else:
+        spg_ps = assembly.spg_particles()
+        kb = kernel_build(spg_ps.X, spg_ps.spacing, spg_ps.volume, spg, dtype,
+                          headroom=spg["capacity_headroom"] if kernel_cfg is not None else 1.0)
+        ops, K = kb.ops, kb.capacity
+        check_linear_basis(ops, n_spg, spg)
+        if n > n_spg:
+            ops = pad_operators(ops, n)
     if kernel_cfg is not None:
         kernel_cfg = dataclasses.replace(
             kernel_cfg, capacity=K, transpose_capacity=kb.transpose_capacity,
@@ -603,6 +641,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         )
     params = material_params(scene, dtype)
     base_mass = ps.volume * scene["material"]["density"]
+    n_elements = assembly.elements.shape[0]
     bc, members = _bc_arrays(scene, ps.X, n, ps.sets)
     probes, probe_w = _probe_arrays(scene, ps.X, n, ps.sets)
     lam, mu = float(params.lame_lambda), float(params.shear_modulus)
@@ -613,15 +652,15 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     if t["mass_scaling_dt"] > 0:
         mass, crit = mass_scaling(ops, base_mass, lam, mu, kappa, t["mass_scaling_dt"], t["safety"], fixed,
                                        method=t["dt_method"])
+        dt_crit, what = crit.dt, crit.describe()
     else:
-        crit = critical_step(ops, jnp.asarray(mass, dtype), lam, mu, kappa, fixed, method=t["dt_method"])
-    dt_crit = crit.dt
+        dt_crit, what = _critical_step(scene, assembly, ops, params, base_mass, kappa, fixed, dtype)
     dt_auto = t["safety"] * dt_crit
     if t["dt"] > 0:
         if check_dt and t["dt"] > dt_crit:
             raise SceneError(
                 f"time.dt = {t['dt']:.4g} s exceeds the critical time step {dt_crit:.4g} s "
-                f"(time.dt_method = {t['dt_method']}: {crit.describe()}); allowed: 0 < dt <= {dt_crit:.4g} s, "
+                f"({what}); allowed: 0 < dt <= {dt_crit:.4g} s, "
                 f"or 0 for {dt_auto:.4g} s"
             )
         dt = t["dt"]
@@ -659,7 +698,8 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         probes=probes, kernel=kernel_cfg, tool=scene["tool"]["enabled"], contact_capacity=slots,
         friction_limit=scene["tool"]["enabled"] and scene["tool"]["VC"] > 0,
         plastic_stabilization=scene["spg"]["plastic_stabilization"], thermal_substeps=substeps,
-        thermal_interval=interval,
+        thermal_interval=interval, fem=n_elements > 0, erosion=n_elements > 0 and scene["fem"]["EFFEPS"] > 0,
+        hourglass_plastic=scene["fem"]["hourglass_plastic"],
     )
     ctx_arrays = {**bc, "probe_sets": probe_w, "members": members}
     return Problem(
@@ -667,8 +707,35 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         added_mass=np.asarray(mass) - base_mass, dt=float(dt), dt_critical=float(dt_crit),
         end_time=float(model_end_time), n_steps=int(n_steps), chunk_steps=int(chunk), dtype=dtype, ctx_arrays=ctx_arrays,
         degenerate=int(np.asarray(ops.degenerate).sum()), neighbor_capacity=K, kernel_build=kb,
-        dt_thermal_critical=float(dt_thermal),
+        dt_thermal_critical=float(dt_thermal), assembly=assembly,
     )
+
+
+def _critical_step(scene, assembly, ops, params, base_mass, kappa, fixed, dtype) -> tuple[float, str]:
+    """(s, description) the lower bound of the stable step: the smaller of the SPG particles'
+    (``timestep.critical_step`` on their own share of the mass) and the hexahedra's (each
+    element's 2 / omega_e with its lumped mass, ``hexahedron.element_stable_steps``). With both
+    parts the Rayleigh quotient of the sum K_spg + K_fem over M_spg + M_fem is at most the larger
+    of the two parts' own, so the smaller step bounds the coupled system's."""
+    t = scene["time"]
+    lam, mu = float(params.lame_lambda), float(params.shear_modulus)
+    rho = scene["material"]["density"]
+    dt_spg, what = math.inf, ""
+    if assembly.n_spg:
+        spg_mass = base_mass.copy()
+        spg_mass[:assembly.n_spg] = assembly.spg_volume * rho  # nodes beyond: no SPG stiffness
+        crit = critical_step(ops, jnp.asarray(spg_mass, dtype), lam, mu, kappa, fixed, method=t["dt_method"])
+        dt_spg, what = crit.dt, f"time.dt_method = {t['dt_method']}: {crit.describe()}"
+    if not assembly.elements.shape[0]:
+        return dt_spg, what
+    steps = hexahedron.element_stable_steps(assembly.particles.X[assembly.elements], rho, lam, mu, scene["fem"]["QM"])
+    e = int(np.argmin(steps))
+    if steps[e] < dt_spg:
+        what = (f"the hexahedra's: 2 / omega_max of element {e} with its lumped mass"
+                + (f"; the SPG particles': {dt_spg:.4g} s" if assembly.n_spg else ""))
+        return float(steps[e]), what
+    return dt_spg, what + f"; the hexahedra's: {float(steps[e]):.4g} s"
+
 
 
 def make_static(problem: Problem, dt=None) -> Static:
@@ -695,7 +762,18 @@ def make_static(problem: Problem, dt=None) -> Static:
         tool_origin=None if motion is None else motion.origin, tool_rotation=None if motion is None else motion.rotation,
         thermal=None if "thermal" not in a else thermal.ThermalSetup(
             **{k: jnp.asarray(v, d if v.dtype.kind == "f" else None) for k, v in a["thermal"].items()}),
+        fem=hex_mesh(problem) if problem.model.fem else None,
     )
+
+
+def hex_mesh(problem: Problem) -> hexahedron.HexMesh:
+    """The run's ``hexahedron.HexMesh`` of the problem's fem parts."""
+    asm, d = problem.assembly, problem.dtype
+    X = jnp.asarray(problem.particles.X, d)
+    elements = jnp.asarray(asm.elements, jnp.int32)
+    return hexahedron.HexMesh(elements=elements, node_slots=hexahedron.node_slots(asm.elements, problem.n),
+                              length0=hexahedron.characteristic_length(X[elements]),
+                              spg_node=jnp.arange(problem.n) < asm.n_spg)
 
 
 def run_params(problem: Problem, material=None) -> RunParams:
@@ -714,6 +792,7 @@ def run_params(problem: Problem, material=None) -> RunParams:
         material=material_params(sc, d) if material is None else material, motion=motion,
         wall=group(WallParams, sc["wall"]), contact=group(ContactParams, sc["tool"]) if sc["tool"]["enabled"] else None,
         failure=group(FailureParams, sc["spg"]) if problem.model.kernel is not None else None,
+        fem=group(HexParams, sc["fem"]) if problem.model.fem else None,
     )
 
 
@@ -773,4 +852,5 @@ def initial_state(problem: Problem, params: RunParams, v0=None) -> State:
     temperature = None
     if "thermal" in problem.ctx_arrays:
         temperature = jnp.asarray(problem.ctx_arrays["thermal"]["initial"], problem.dtype)
-    return init_state(problem.model, X, v0, params.material, problem.dtype, kernel=kernel, temperature=temperature)
+    return init_state(problem.model, X, v0, params.material, problem.dtype, kernel=kernel, temperature=temperature,
+                      n_elements=problem.n_elements)

@@ -20,7 +20,7 @@ import numpy as np
 from . import output, run_folder
 from .d3plot import D3plotWriter
 from .devices import batch_devices, fetch, padded, place
-from .integrate import State, end_reached, masses, run_chunk, voigt_stress
+from .integrate import State, end_reached, masses, node_plastic_strain, node_stress, run_chunk, voigt_stress
 from .kernel_update import damage as kernel_damage, pad_kernel
 from .neighbors import GridSpec
 from .contact import swept_candidates
@@ -64,9 +64,12 @@ class RunResult:
 
 
 def frame_fields(problem: Problem, state: State) -> dict:
-    """Per-particle fields for a ParaView frame (SI units)."""
-    s = voigt_stress(state.sigma)
-    sig = np.asarray(state.sigma, float)
+    """Per-node fields for a ParaView frame (SI units); at a node only hexahedra use, stress and
+    plastic strain are the mean of its elements' (``integrate.node_stress``)."""
+    static = make_static(problem) if problem.model.fem else None
+    sigma = node_stress(static, state) if static is not None else state.sigma
+    s = voigt_stress(sigma)
+    sig = np.asarray(sigma, float)
     dev = sig - np.trace(sig, axis1=1, axis2=2)[:, None, None] / 3 * np.eye(3)
     fields = {
         "displacement_m": np.asarray(state.x, float) - problem.particles.X,
@@ -74,7 +77,9 @@ def frame_fields(problem: Problem, state: State) -> dict:
         "stress_Pa": sig,
         "von_mises_Pa": np.sqrt(1.5 * np.sum(dev * dev, axis=(1, 2))),
         "pressure_Pa": -np.asarray(s[:, :3], float).mean(axis=1),
-        "effective_plastic_strain": np.asarray(state.history.get("eps_p", jnp.zeros(problem.n)), float),
+        "effective_plastic_strain": np.asarray(
+            node_plastic_strain(static, state) if static is not None else state.history.get("eps_p", jnp.zeros(problem.n)),
+            float),
         "part": np.asarray(problem.particles.part),
         "shepard_fallback": np.asarray((problem.ops if state.kernel is None else state.kernel.ops).degenerate, np.uint8),
     }

@@ -19,7 +19,8 @@ from typing import Any
 from .contact.tool import ContactParams
 from .contact.wall import WallParams
 from .fields import Field, declared, in_range, one_of, positive, non_negative, vector3
-from .kernel_update import FailureParams
+from .hexahedron import HOURGLASS_METHODS, HexParams
+from .kernel_update import NO_FAILURE_FS, FailureParams
 from .materials.johnson_cook import JohnsonCookParams
 from .parameters import MotionParams
 
@@ -42,6 +43,7 @@ def _support_size(v):
 
 
 GEOMETRY = {
+    "section": Field("spg", "-", "spg (SPG particles at the mesh nodes) | fem (8-node hexahedral finite elements, one-point integration with hourglass control, settings in [fem]; a box, a cylinder or a hexahedral mesh)", str, one_of("spg", "fem")),
     "shape": Field("box", "-", "box | cylinder | mesh", str, one_of("box", "cylinder", "mesh")),
     "lo": Field([0.0, 0.0, 0.0], "m", "box: lower corner", list, vector3),
     "hi": Field([0.01, 0.01, 0.01], "m", "box: upper corner", list, vector3),
@@ -64,6 +66,20 @@ MATERIAL = {
     **{k: f for k, (_, f) in declared(JohnsonCookParams).items()},  # the elastic ones first
     "heating": Field(False, "-", "adiabatic heating on/off (off: no temperature is carried)", bool),
     "return_mapping": Field("newton", "-", "newton (LS-DYNA IT=1) | linearized (IT=0)", str, one_of("newton", "linearized")),
+}
+
+# further bodies of the scene, each with every geometry field; parts that touch share the nodes
+# on their interface (spg_jax.parts)
+PART = {
+    "name": Field("part", "-", "part name, unique; sets select its nodes with {part = \"NAME\"} (the first body, [geometry], is \"body\")", str),
+    **GEOMETRY,
+}
+
+FEM = {
+    "IHQ": Field(4, "-", "hourglass control of the hexahedra (LS-DYNA IHQ): 4 = Flanagan-Belytschko stiffness form (the only one implemented)", int, one_of(*HOURGLASS_METHODS)),
+    **{k: f for k, (_, f) in declared(HexParams).items()},
+    "hourglass_plastic": Field("shared_yield", "-", "the hexahedra's hourglass force in plastic flow: shared_yield (its equivalent shear stress shares the element's yield surface, as spg.plastic_stabilization = shared_yield) | elastic (the elastic moduli throughout, LS-DYNA's IHQ 4; it stiffens plastic flow: the Taylor bar's face spreads to 4.9 mm instead of 7.0-7.35 at QM 0.1)", str, one_of("shared_yield", "elastic")),
+    "merge_tolerance": Field(1.0e-3, "-", "nodes of different parts closer than this fraction of the smaller spacing are merged into one shared node", float, in_range(0.0, 0.5, True)),
 }
 
 SPG = {
@@ -99,7 +115,7 @@ INITIAL = {
 
 BC = {
     "name": Field("bc", "-", "label used in messages and probes", str),
-    "set": Field({}, "-", "particle set: {all=true} | {box=[[x0,y0,z0],[x1,y1,z1]]} | {plane={axis, value}} | {cylinder={axis, center, r_min, r_max}} | {indices=[...]} | {node_set=\"NAME\"} | {part=ID} (the last two: sets of a mesh file, point data node_set:NAME / part:ID, as spg-jax import writes them)", dict),
+    "set": Field({}, "-", "particle set: {all=true} | {box=[[x0,y0,z0],[x1,y1,z1]]} | {plane={axis, value}} | {cylinder={axis, center, r_min, r_max}} | {indices=[...]} | {node_set=\"NAME\"} | {part=ID} (the last two: sets of a mesh file, point data node_set:NAME / part:ID, as spg-jax import writes them) | {part=\"NAME\"} (the nodes of a scene part: \"body\" or a [[part]] name)", dict),
     "velocity": declared(MotionParams)["bc.velocity"][1],
     "fixed": Field([], "-", 'components held at zero velocity, e.g. ["x", "z"]', list),
     "ramp": Field(0.0, "s", "linear ramp time of the prescribed velocity (0 = step)", float, non_negative),
@@ -177,9 +193,9 @@ THERMAL_BC = {
 
 SECTIONS = {
     "geometry": GEOMETRY, "material": MATERIAL, "spg": SPG, "time": TIME, "initial": INITIAL, "wall": WALL,
-    "tool": TOOL, "thermal": THERMAL, "output": OUTPUT,
+    "tool": TOOL, "thermal": THERMAL, "output": OUTPUT, "fem": FEM,
 }
-LISTS = {"bc": BC, "probe": PROBE, "thermal_bc": THERMAL_BC}
+LISTS = {"bc": BC, "probe": PROBE, "thermal_bc": THERMAL_BC, "part": PART}
 TOP = {
     "name": Field("scene", "-", "scene name", str),
     "description": Field("", "-", "what the scene shows", str),
@@ -256,6 +272,45 @@ def _check_spacing_fits(g: dict) -> None:
             f"geometry.spacing <= {size:g} m (a few particles across is better) or a larger body")
 
 
+def _check_geometry(where: str, g: dict) -> None:
+    """SceneError for a geometry table (``[geometry]`` or a ``[[part]]``) that cannot be built."""
+    if g["shape"] == "box" and any(h <= l for l, h in zip(g["lo"], g["hi"])):
+        raise SceneError(f"{where}.hi = {g['hi']} must exceed {where}.lo = {g['lo']} in every component")
+    if g["shape"] == "cylinder" and g["fine_radius"] >= g["radius"]:
+        raise SceneError(f"{where}.fine_radius = {g['fine_radius']} m must be below {where}.radius = {g['radius']} m "
+                         "(0 = a uniform section)")
+    try:
+        _check_spacing_fits(g)
+    except SceneError as e:
+        raise SceneError(str(e).replace("geometry.", f"{where}.")) from None
+    if g["shape"] == "mesh" and not g["path"]:
+        raise SceneError(f"{where}.path is empty: shape = 'mesh' needs a mesh file")
+    if g["section"] == "fem" and (g["jitter"] > 0 or g["curved_volume"]):
+        what = "jitter" if g["jitter"] > 0 else "curved_volume"
+        raise SceneError(f"{where}.{what} is for SPG particles; a fem part's nodes are its elements' corners "
+                         f"(section = 'fem'): leave {where}.{what} at its default")
+
+
+def _check_fem(out: dict) -> None:
+    """SceneError for what the fem parts do not support yet, or need."""
+    bodies = [out["geometry"]] + out["part"]
+    if not any(g["section"] == "fem" for g in bodies):
+        return
+    has_spg = any(g["section"] == "spg" for g in bodies)
+    spg = out["spg"]
+    if has_spg and (not spg["total_lagrangian"] or spg["FS"] < NO_FAILURE_FS):
+        raise SceneError("a scene with fem parts next to SPG parts keeps the initial SPG kernel: set "
+                         "spg.total_lagrangian = true and leave spg.FS at its default (no bond failure); kernel "
+                         "updates and bond failure next to finite elements are not implemented yet")
+    if out["thermal"]["enabled"]:
+        raise SceneError("thermal.enabled with fem parts: heat conduction in the hexahedra is not implemented yet")
+    if out["time"]["mass_scaling_dt"] > 0:
+        raise SceneError("time.mass_scaling_dt with fem parts: mass scaling of the hexahedra is not implemented yet")
+    if out["fem"]["EFFEPS"] > 0 and out["material"]["model"] != "johnson_cook":
+        raise SceneError(f"fem.EFFEPS = {out['fem']['EFFEPS']:g} erodes on the effective plastic strain: it needs "
+                         f"material.model = 'johnson_cook', got {out['material']['model']!r}")
+
+
 def validate(raw: dict) -> dict:
     """Fill defaults and check every field; returns a new plain dict. Raises SceneError."""
     allowed = set(SECTIONS) | set(LISTS) | set(TOP) | {"preset"}
@@ -310,15 +365,12 @@ def validate(raw: dict) -> dict:
                 f"wall.alpha = {w['alpha']} with time.safety = {out['time']['safety']} is unstable: "
                 f"need (2 safety)^2 + alpha < 4"
             )
-    g = out["geometry"]
-    if g["shape"] == "box" and any(h <= l for l, h in zip(g["lo"], g["hi"])):
-        raise SceneError(f"geometry.hi = {g['hi']} must exceed geometry.lo = {g['lo']} in every component")
-    if g["shape"] == "cylinder" and g["fine_radius"] >= g["radius"]:
-        raise SceneError(f"geometry.fine_radius = {g['fine_radius']} m must be below geometry.radius = {g['radius']} m "
-                         "(0 = a uniform section)")
-    _check_spacing_fits(g)
-    if g["shape"] == "mesh" and not g["path"]:
-        raise SceneError("geometry.path is empty: shape = 'mesh' needs a mesh file")
+    for where, g in [("geometry", out["geometry"])] + [(f"part.{i}", p) for i, p in enumerate(out["part"])]:
+        _check_geometry(where, g)
+    names = ["body"] + [p["name"] for p in out["part"]]
+    if len(set(names)) != len(names):
+        raise SceneError(f"part names must be unique and not 'body' (the [geometry] body): got {names[1:]}")
+    _check_fem(out)
     presets = raw.get("preset", {})
     if not isinstance(presets, dict) or not all(isinstance(v, dict) for v in presets.values()):
         raise SceneError(f"preset = {presets!r}: presets must be named tables, e.g. [preset.quick] with time.end_time = 1e-6")

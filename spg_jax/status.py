@@ -17,6 +17,7 @@ SEARCH_OVERFLOW = 128  # the search grid no longer fits: a centre outside it, a 
                        # a row of three cells with more particles than the search window
 
 NONFINITE_TEMPERATURE = 256  # a temperature is NaN or inf (heat conduction)
+ELEMENT_INVERTED = 512  # a live hexahedron's volume reached zero or below (fem parts)
 
 NONFINITE = NONFINITE_VELOCITY | NONFINITE_STRESS | NONFINITE_TEMPERATURE
 CAPACITY = NEIGHBOR_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW | CONTACT_OVERFLOW | SEARCH_OVERFLOW
@@ -25,6 +26,8 @@ CAUSES = {
     NONFINITE_VELOCITY: "non-finite velocity",
     NONFINITE_STRESS: "non-finite stress",
     NONFINITE_TEMPERATURE: "non-finite temperature",
+    ELEMENT_INVERTED: ("a hexahedron of a fem part turned inside out (volume <= 0): the step is too large for "
+                       "its deformation (time.adaptive, time.safety) or the element should have eroded (fem.EFFEPS)"),
     NEIGHBOR_OVERFLOW: "neighbour-list capacity exceeded",
     TRANSPOSE_OVERFLOW: "transpose (in-degree) capacity exceeded",
     BROKEN_OVERFLOW: "broken-bond list capacity exceeded",

@@ -61,7 +61,9 @@ def separation_report(problem: Problem, state: State, t_phys: float) -> dict | N
     (``separated_particles``) at this state: None, or {count, first particle, t (s), X, x (m),
     speed (m/s)}."""
     kb = problem.kernel_build
-    x = np.asarray(state.x, float)
+    if kb is None:  # no SPG particles
+        return None
+    x = np.asarray(state.x, float)[:kb.idx.shape[0]]  # the SPG particles come first
     far = separated_particles(x, np.asarray(kb.idx), np.asarray(kb.mask), np.asarray(kb.support, float))
     if not far.size:
         return None

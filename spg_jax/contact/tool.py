@@ -312,7 +312,7 @@ def swept_candidates(x, geom, motion: ToolMotion, t0: float, t1: float, interval
 
 
 def tool_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams, capacity: int = 0,
-                 friction_limit=None) -> ContactResult:
+                 friction_limit=None, active=None) -> ContactResult:
     """Penalty contact with friction between N particles and a rigid moving tool.
 
     x: [N, 3] positions (m); v: [N, 3] velocities (m/s); mass: [N] (kg); dt: the step the
@@ -322,14 +322,18 @@ def tool_contact(x, v, mass, dt, geom, pose: ToolPose, params: ContactParams, ca
     ``bounding_cylinders()`` (``FrictionDrill``, ``TriangleSurface``); pose: the tool frame at
     this time (``ToolMotion.pose``); params: ``ContactParams``; capacity: 0 evaluates every
     particle, M > 0 only the candidates of the broad phase in M slots (module docstring; static);
-    friction_limit: None, or [N] the largest friction force on each particle (N).
+    friction_limit: None, or [N] the largest friction force on each particle (N); active: None,
+    or [N] bool, the particles that take part (the others get no force).
     """
     n = x.shape[0]
     if not capacity:
-        return _penalty_contact(x, v, mass, dt, geom, pose, params, jnp.ones(n, bool), jnp.asarray(n, jnp.int32),
+        valid = jnp.ones(n, bool) if active is None else active
+        return _penalty_contact(x, v, mass, dt, geom, pose, params, valid, jnp.asarray(n, jnp.int32),
                                 friction_limit)
     r2, z = _axial_coordinates(lax.stop_gradient(x), pose.origin, pose.axis)
     near = inside_cylinders(r2, z, lax.stop_gradient(geom.bounding_cylinders()))
+    if active is not None:
+        near = near & active
     slot = jnp.where(near, jnp.cumsum(near, dtype=jnp.int32) - 1, capacity)  # past the last slot: dropped
     idx = jnp.full(capacity, n, jnp.int32).at[slot].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
     take = lambda a: a.at[idx].get(mode="clip")  # empty slots (idx = n) evaluate a masked copy of the last particle

@@ -1,0 +1,313 @@
+"""Eight-node hexahedral finite elements: one-point integration with Flanagan–Belytschko hourglass
+control (LS-DYNA's ELFORM 1 with the stiffness form IHQ 4), for the ``fem`` parts of a scene.
+
+Node order is VTK's (= LS-DYNA's): natural coordinates (-1,-1,-1), (1,-1,-1), (1,1,-1), (-1,1,-1),
+then the same four at zeta = +1.
+
+Uniform gradient (Flanagan & Belytschko 1981). The element's volume V(x) of its trilinear map is
+a cubic polynomial of the nodal coordinates, integrated exactly by 2 x 2 x 2 Gauss points; its
+derivative is the exact integral of the shape-function gradients,
+
+    b_a = (1/V) dV/dx_a = (1/V) int_e grad N_a dV,        [E, 8, 3] (1/m)
+
+so sum_a b_a = 0 and sum_a x_a (x) b_a = I: the gradient of a linear field is exact on any
+element shape, and the nodal forces V sigma b_a of a uniform stress cancel at every interior
+node of any mesh (the patch test), which the centroid gradient satisfies only on parallelepipeds.
+
+Hourglass control. One-point integration sees only the linear part of the velocity field; the
+four hourglass base vectors Gamma_alpha = (xi eta, eta zeta, zeta xi, xi eta zeta) at the
+nodes, made orthogonal to every linear field,
+
+    gamma_a,alpha = Gamma_a,alpha - b_a . (sum_c x_c Gamma_c,alpha)          [E, 8, 4]
+
+measure the rest: the hourglass rate g_i,alpha = sum_a v_a,i gamma_a,alpha [E, 3, 4] (m/s). The
+stiffness form accumulates a generalized hourglass force, rotated with the element like the
+stress,
+
+    Q^{n+1} = R Q^n + k dt g,      k = QM (lambda + 2 mu) V sum_a |b_a|^2 / 8     (N/m)
+
+(3/16 QM (lambda + 2 mu) h for a cube of side h), and resists with the nodal force
+f_a,i = sum_alpha Q_i,alpha gamma_a,alpha. In plastic flow the increment of k follows the
+plastic flow the hourglass force must not resist like an elastic material: with the elastic k
+throughout (``fem.hourglass_plastic = "elastic"``) the Taylor bar's face spread to 4.9 mm at
+QM 0.1 instead of the references' 7.0-7.35 mm (7.2 mm at QM 0). The default "shared_yield"
+treats it as the SPG stabilization's "shared_yield": the hourglass force's equivalent shear
+stress (``hourglass_shear_sq``) is a further deviatoric component of the element's stress and
+the radial return scales both (7.13 mm). Scaling the increment of k by the J2 tangent
+H / (3 G + H) instead left the hourglass modes all but free in plastic flow, and that Taylor bar
+went unstable at 30 us. It does no work on any linear field (rigid motion,
+uniform strain): the patch test is untouched. Its energy 1/2 (Q^n + Q^{n+1}) . g dt is the
+history's ``hourglass_energy_J``. QM = 0 leaves the twelve hourglass modes of a free element
+unresisted (``element_stiffness`` shows them).
+
+Critical step. With the lumped mass rho V / 8 per node the element's stable step is 2 / omega_e,
+omega_e^2 the largest eigenvalue of its stiffness over its mass (``element_stable_steps``,
+exact on the host at the set-up); the assembled mesh's largest frequency is at most the largest
+element's. During an adaptive run the step follows the element's characteristic length
+V / A_max (LS-DYNA's for solids) relative to its initial value.
+
+Element erosion (LS-DYNA's *MAT_ADD_EROSION with EFFEPS): an element whose effective plastic
+strain passes ``HexParams.erosion_strain`` is deleted; it keeps no stress or hourglass force. A
+node keeps its mass while it is an SPG particle or a corner of a live element; a node that loses
+its last element is removed (``removed_nodes``): it flies on force-free and out of the tool
+contact, and its mass and momentum are booked as eroded.
+"""
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .fields import in_range, non_negative, parameter
+from .linalg3 import det3
+from .materials.objective import rotation_matrix
+from .shape import SlotTranspose
+
+NATURAL = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
+                    [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=np.float64)
+# hourglass base vectors [8, 4]: xi eta, eta zeta, zeta xi, xi eta zeta at the nodes
+HOURGLASS_BASE = np.stack([NATURAL[:, 0] * NATURAL[:, 1], NATURAL[:, 1] * NATURAL[:, 2],
+                           NATURAL[:, 2] * NATURAL[:, 0], NATURAL[:, 0] * NATURAL[:, 1] * NATURAL[:, 2]], axis=1)
+# the six faces of a hexahedron, node indices in cyclic order
+FACES = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]])
+HOURGLASS_METHODS = (4,)  # IHQ values implemented: 4, Flanagan–Belytschko stiffness form
+
+
+def _natural_gradients() -> np.ndarray:
+    """dN_a / dxi_k at the 2 x 2 x 2 Gauss points (weights 1): [8 points, 8 nodes, 3]."""
+    points = NATURAL / np.sqrt(3.0)
+    out = np.zeros((8, 8, 3))
+    for q, p in enumerate(points):
+        for a, xa in enumerate(NATURAL):
+            f = 1.0 + xa * p  # the three factors (1 + xi_a xi)
+            for k in range(3):
+                out[q, a, k] = 0.125 * xa[k] * np.prod(np.delete(f, k))
+    return out
+
+
+GAUSS_GRADIENTS = _natural_gradients()
+
+
+def volumes(xe):
+    """Exact volumes [E] (m^3) of hexahedra with corners xe [E, 8, 3] (m): 2 x 2 x 2 Gauss
+    quadrature of det J, exact for the trilinear map."""
+    jac = jnp.einsum("eai,qak->eqik", xe, jnp.asarray(GAUSS_GRADIENTS, xe.dtype))
+    return jnp.sum(det3(jac), axis=1)
+
+
+def uniform_gradient(xe):
+    """(V [E] m^3, b [E, 8, 3] 1/m): volume and Flanagan–Belytschko uniform gradient dV/dx_a / V
+    of hexahedra xe [E, 8, 3] (m). V is not guarded: the caller flags inverted elements."""
+    vol, dvol = jax.vmap(jax.value_and_grad(lambda x: volumes(x[None])[0]))(xe)
+    ok = vol > 0
+    return vol, dvol / jnp.where(ok, vol, 1.0)[:, None, None]
+
+
+def hourglass_vectors(xe, b):
+    """gamma [E, 8, 4] (-): the hourglass base vectors made orthogonal to linear fields, for
+    corners xe [E, 8, 3] (m) and uniform gradients b [E, 8, 3] (1/m)."""
+    base = jnp.asarray(HOURGLASS_BASE, xe.dtype)
+    moments = jnp.einsum("eai,ah->eih", xe, base)  # sum_c x_c Gamma_c [E, 3, 4]
+    return base[None] - jnp.einsum("eai,eih->eah", b, moments)
+
+
+def characteristic_length(xe):
+    """V / A_max [E] (m): volume over the largest face area (LS-DYNA's length for solids); the
+    area of a warped face is |d1 x d2| / 2 of its diagonals."""
+    vol = volumes(xe)
+    f = xe[:, FACES]  # [E, 6, 4, 3]
+    area = 0.5 * jnp.linalg.norm(jnp.cross(f[:, :, 2] - f[:, :, 0], f[:, :, 3] - f[:, :, 1]), axis=-1)
+    return vol / jnp.max(area, axis=1)
+
+
+def hourglass_stiffness(qm, lame_lambda, shear_modulus, vol, b):
+    """k [E] (N/m) = QM (lambda + 2 mu) V sum_a |b_a|^2 / 8 (module docstring)."""
+    return qm * (lame_lambda + 2.0 * shear_modulus) * vol * jnp.sum(b * b, axis=(1, 2)) / 8.0
+
+
+def element_stiffness(xe, lame_lambda, shear_modulus, qm):
+    """Linear stiffness [E, 24, 24] (N/m) of one-point hexahedra xe [E, 8, 3] (m) about their
+    unstressed state: V b^T C b of the isotropic elastic moduli (Pa) plus the hourglass
+    stiffness k gamma gamma^T on each component; rows and columns (node a, component i) as 3a + i."""
+    vol, b = uniform_gradient(xe)
+    gamma = hourglass_vectors(xe, b)
+    k = hourglass_stiffness(qm, lame_lambda, shear_modulus, vol, b)
+    eye = jnp.eye(3, dtype=xe.dtype)
+    bb = jnp.einsum("eak,ebk->eab", b, b)
+    K = (lame_lambda * jnp.einsum("eai,ebj->eaibj", b, b) + shear_modulus * jnp.einsum("eaj,ebi->eaibj", b, b)
+         + shear_modulus * jnp.einsum("eab,ij->eaibj", bb, eye)) * vol[:, None, None, None, None]
+    K = K + jnp.einsum("e,eah,ebh,ij->eaibj", k, gamma, gamma, eye)
+    return K.reshape(xe.shape[0], 24, 24)
+
+
+def element_stable_steps(xe, density, lame_lambda, shear_modulus, qm) -> np.ndarray:
+    """2 / omega_e [E] (s): each element's stable step with its lumped mass density V / 8 per
+    node (host, float64 eigenvalues; ``element_stiffness``)."""
+    xe = jnp.asarray(xe, jnp.float64)
+    K = np.asarray(element_stiffness(xe, float(lame_lambda), float(shear_modulus), float(qm)))
+    vol = np.asarray(volumes(xe))
+    w2 = np.linalg.eigvalsh(K)[:, -1] / (float(density) * vol / 8.0)
+    return 2.0 / np.sqrt(w2)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class HexParams:
+    """Parameters of the fem parts (pytree; LS-DYNA names in brackets).
+
+    qm: hourglass coefficient [QM] of the stiffness form (-); erosion_strain: effective plastic
+    strain at which an element is deleted [*MAT_ADD_EROSION EFFEPS] (-, 0 = no erosion).
+    """
+
+    qm: float = parameter(0.1, "-", "hourglass coefficient of the stiffness form (LS-DYNA QM; its default 0.1, "
+                          "k = QM (lambda + 2 mu) V sum |b_a|^2 / 8); 0 = no hourglass control", in_range(0.0, 0.5),
+                          key="QM", default=0.1)
+    erosion_strain: float = parameter(0.0, "-", "element erosion: an element whose effective plastic strain reaches "
+                                      "this value is deleted (LS-DYNA *MAT_ADD_EROSION EFFEPS); 0 = no erosion",
+                                      non_negative, key="EFFEPS", default=0.0)
+
+
+@partial(jax.tree_util.register_dataclass, data_fields=["elements", "node_slots", "length0", "spg_node"],
+         meta_fields=[])
+@dataclasses.dataclass(frozen=True)
+class HexMesh:
+    """The hexahedra of a run (static pytree).
+
+    elements: [E, 8] int32 node indices (VTK order); node_slots: ``SlotTranspose`` [N, KE] of the
+    flat corner index 8 e + a at each node (the element-to-node sum as a gather); length0: [E]
+    characteristic lengths at the set-up (m); spg_node: [N] bool, the node is an SPG particle
+    (it keeps its mass whatever happens to its elements).
+    """
+
+    elements: jax.Array
+    node_slots: SlotTranspose
+    length0: jax.Array
+    spg_node: jax.Array
+
+
+@partial(jax.tree_util.register_dataclass,
+         data_fields=["sigma", "history", "hourglass", "eroded", "e_hourglass", "eroded_mass", "eroded_momentum"],
+         meta_fields=[])
+@dataclasses.dataclass(frozen=True)
+class HexState:
+    """The hexahedra's evolving state.
+
+    sigma: [E, 3, 3] Cauchy stress (Pa); history: material history ([E] arrays, e.g. "eps_p");
+    hourglass: [E, 3, 4] generalized hourglass force Q (N); eroded: [E] bool deleted elements;
+    e_hourglass: hourglass energy (J, float64); eroded_mass: mass of the removed nodes (kg,
+    float64); eroded_momentum: [3] their momentum when removed (N s, float64).
+    """
+
+    sigma: jax.Array
+    history: dict
+    hourglass: jax.Array
+    eroded: jax.Array
+    e_hourglass: jax.Array
+    eroded_mass: jax.Array
+    eroded_momentum: jax.Array
+
+
+def node_slots(elements: np.ndarray, n_nodes: int) -> SlotTranspose:
+    """The corners of every node (host): ``SlotTranspose`` [n_nodes, KE] of flat indices 8 e + a,
+    KE the most elements at one node (padding: index 0, masked)."""
+    flat = np.asarray(elements, np.int64).reshape(-1)
+    order = np.argsort(flat, kind="stable")
+    counts = np.bincount(flat, minlength=n_nodes)
+    ke = max(1, int(counts.max()) if counts.size else 1)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = np.arange(flat.size) - np.repeat(start, counts)
+    slot = np.zeros((n_nodes, ke), np.int32)
+    mask = np.zeros((n_nodes, ke), bool)
+    node = flat[order]
+    slot[node, rank] = order
+    mask[node, rank] = True
+    return SlotTranspose(jnp.asarray(slot), jnp.asarray(mask))
+
+
+def init_hex_state(n_elements: int, material: str, dtype, temperature=None) -> HexState:
+    """Unstressed elements; history "eps_p" for Johnson–Cook, and "T" at temperature (K) where
+    the material heats adiabatically."""
+    history = {"eps_p": jnp.zeros(n_elements, dtype)} if material == "johnson_cook" else {}
+    if temperature is not None:
+        history["T"] = jnp.full(n_elements, temperature, dtype)
+    e64 = jnp.zeros((), jnp.float64)
+    return HexState(sigma=jnp.zeros((n_elements, 3, 3), dtype), history=history,
+                    hourglass=jnp.zeros((n_elements, 3, 4), dtype), eroded=jnp.zeros(n_elements, bool),
+                    e_hourglass=e64, eroded_mass=e64, eroded_momentum=jnp.zeros(3, jnp.float64))
+
+
+def resisting_force(mesh: HexMesh, hs: HexState, x):
+    """Internal + hourglass force of the elements on the nodes [N, 3] (N), at positions x [N, 3]
+    (m): sum over a node's corners of V sigma b_a + Q gamma_a; deleted elements exert none."""
+    xe = x[mesh.elements]
+    vol, b = uniform_gradient(xe)
+    gamma = hourglass_vectors(xe, b)
+    f = vol[:, None, None] * jnp.einsum("eij,eaj->eai", hs.sigma, b) + jnp.einsum("eih,eah->eai", hs.hourglass, gamma)
+    f = jnp.where(hs.eroded[:, None, None], 0.0, f)
+    return mesh.node_slots.sum(f)
+
+
+def kinematics(mesh: HexMesh, x_mid, du):
+    """Strain and spin increments of the elements over a step: (d_eps [E, 3, 3], d_omega
+    [E, 3, 3], V_mid [E] m^3, gamma_mid [E, 8, 4], b_mid [E, 8, 3]) from the displacement
+    increments du [N, 3] (m) on the mid-step configuration x_mid [N, 3] (m)."""
+    xe = x_mid[mesh.elements]
+    vol, b = uniform_gradient(xe)
+    dL = jnp.einsum("eai,eaj->eij", du[mesh.elements], b)
+    d_eps = 0.5 * (dL + jnp.swapaxes(dL, -1, -2))
+    d_omega = 0.5 * (dL - jnp.swapaxes(dL, -1, -2))
+    return d_eps, d_omega, vol, hourglass_vectors(xe, b), b
+
+
+def hourglass_increment(hs: HexState, params: HexParams, lame_lambda, shear_modulus, du, mesh: HexMesh, d_omega,
+                        vol, gamma, b):
+    """(R Q^n [E, 3, 4] N, dg [E, 3, 4] m, k [E] N/m): the generalized hourglass force rotated by
+    the element's spin (Hughes–Winget), the step's hourglass displacement sum_a du_a gamma_a and
+    the elastic hourglass stiffness; Q^{n+1} = R Q^n + k dg elastically."""
+    dg = jnp.einsum("eai,eah->eih", du[mesh.elements], gamma)
+    k = hourglass_stiffness(params.qm, lame_lambda, shear_modulus, vol, b)
+    return jnp.einsum("eij,ejh->eih", rotation_matrix(d_omega), hs.hourglass), dg, k
+
+
+def hourglass_shear_sq(q, k, vol, shear_modulus):
+    """tau^2 [E] (Pa^2): the equivalent shear stress of the hourglass force q [E, 3, 4] (N), from
+    equal energies |q|^2 / (2 k) = tau^2 V / (2 G); zero where k = 0."""
+    c = k * vol
+    ok = c > 0
+    return jnp.where(ok, shear_modulus * jnp.sum(q * q, axis=(1, 2)) / jnp.where(ok, c, 1.0), 0.0)
+
+
+def live_nodes(mesh: HexMesh, eroded):
+    """[N] bool: nodes that are SPG particles or corners of a live element."""
+    live = jnp.broadcast_to(~eroded[:, None], mesh.elements.shape).reshape(-1)
+    return mesh.spg_node | jnp.any(mesh.node_slots.mask & live[mesh.node_slots.slot], axis=1)
+
+
+def nodal_average(mesh: HexMesh, hs: HexState, values, x):
+    """[N, ...] the volume-weighted mean over each node's live elements of element values
+    [E, ...] at positions x [N, 3] (m), 0 at a node without one (for outputs and probes)."""
+    xe = x[mesh.elements]
+    w = jnp.where(hs.eroded, 0.0, volumes(xe))
+    w8 = jnp.broadcast_to(w[:, None], mesh.elements.shape)
+    wv = w8.reshape(w8.shape + (1,) * (values.ndim - 1)) * values[:, None]
+    total = mesh.node_slots.sum(w8[..., None])[:, 0]
+    ok = total > 0
+    scale = jnp.where(ok, 1.0 / jnp.where(ok, total, 1.0), 0.0)
+    return mesh.node_slots.sum(wv) * scale.reshape(scale.shape + (1,) * (values.ndim - 1))
+
+
+def length_factor(mesh: HexMesh, x, eroded):
+    """min over live elements of V / A_max at x [N, 3] over its set-up value (-): how far the
+    elements' stable step has fallen (1 when every element is deleted)."""
+    ratio = characteristic_length(x[mesh.elements]) / mesh.length0
+    return jnp.min(jnp.where(eroded, 1.0, ratio))
+
+
+__all__ = [
+    "HexMesh", "HexParams", "HexState", "volumes", "uniform_gradient", "hourglass_vectors", "characteristic_length",
+    "element_stiffness", "element_stable_steps", "node_slots", "init_hex_state", "resisting_force", "kinematics",
+    "hourglass_increment", "hourglass_shear_sq", "live_nodes", "nodal_average", "length_factor", "HOURGLASS_METHODS",
+]

@@ -1,0 +1,246 @@
+"""Hexahedral finite elements (one-point, Flanagan–Belytschko hourglass control) and their coupling
+to SPG by shared nodes: patch test, zero-energy modes, stable step, energy, a wave crossing an
+SPG/FEM interface, the Taylor bar as a pure FEM part, gradients, erosion."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from spg_jax import hexahedron as hx
+from spg_jax.analysis import bar_wave, taylor_bar
+from spg_jax import particles as particles_mod
+from spg_jax.integrate import run_chunk
+from spg_jax.parameters import with_values
+from spg_jax.problem import initial_state, make_static, run_params, setup
+from spg_jax.runner import run
+from spg_jax.scene import SceneError
+
+LAM, MU, RHO = 1.15e11, 7.7e10, 7900.0  # steel-like (Pa, Pa, kg/m^3)
+
+
+def distorted_block(cells=3, h=1.0e-3, fraction=0.25, seed=0):
+    """Nodes [P, 3] (m) of a cells^3 hexahedral block with interior nodes moved by up to
+    fraction x h, its hexahedra [E, 8] and the interior-node mask."""
+    pts, cells_ = particles_mod.box_mesh([0, 0, 0], [cells * h] * 3, h)
+    X = pts.copy()
+    interior = np.all((X > 1e-12) & (X < cells * h - 1e-12), axis=1)
+    X[interior] += fraction * h * np.random.default_rng(seed).uniform(-1, 1, (interior.sum(), 3))
+    return X, cells_["hexahedron"], interior
+
+
+def mesh_of(X, hexes):
+    return hx.HexMesh(jnp.asarray(hexes, jnp.int32), hx.node_slots(hexes, len(X)), jnp.ones(len(hexes)),
+                      jnp.zeros(len(X), bool))
+
+
+def test_patch_test_uniform_stress_and_linear_field_on_a_distorted_mesh():
+    """A uniform stress leaves no force on an interior node, and a linear displacement field has
+    the exact strain and no hourglass part, on a mesh with interior nodes moved by 25 % of the
+    spacing (the uniform gradient's patch test; the centroid gradient fails it on such a mesh)."""
+    X, hexes, interior = distorted_block()
+    rng = np.random.default_rng(1)
+    sigma = rng.normal(size=(3, 3)) * 1e8
+    sigma = sigma + sigma.T
+    hs = dataclasses.replace(hx.init_hex_state(len(hexes), "elastic", jnp.float64),
+                             sigma=jnp.broadcast_to(jnp.asarray(sigma), (len(hexes), 3, 3)))
+    f = np.asarray(hx.resisting_force(mesh_of(X, hexes), hs, jnp.asarray(X)))
+    assert interior.sum() == 8
+    assert np.abs(f[interior]).max() < 1e-10 * np.abs(f).max()
+    grad = rng.normal(size=(3, 3)) * 1e-3
+    d_eps, d_omega, _, gamma, _ = hx.kinematics(mesh_of(X, hexes), jnp.asarray(X), jnp.asarray(X @ grad.T))
+    np.testing.assert_allclose(np.asarray(d_eps), np.broadcast_to(0.5 * (grad + grad.T), d_eps.shape), atol=1e-10 * 1e-3)
+    np.testing.assert_allclose(np.asarray(d_omega), np.broadcast_to(0.5 * (grad - grad.T), d_eps.shape), atol=1e-10 * 1e-3)
+    dg = jnp.einsum("eai,eah->eih", jnp.asarray(X @ grad.T)[hexes], gamma)
+    assert float(jnp.abs(dg).max()) < 1e-10 * 1e-3 * 1e-3
+
+
+def _zero_modes(K):
+    w = np.linalg.eigvalsh(K)
+    return int(np.sum(np.abs(w) < 1e-10 * w.max()))
+
+
+def test_only_rigid_motion_is_free_with_hourglass_control():
+    """A free element has 6 zero-energy modes (rigid motion) with QM > 0 and 18 without (the 12
+    hourglass modes of one-point integration); a 2 x 2 x 2 block assembled also has only 6."""
+    X, hexes, _ = distorted_block(cells=2, fraction=0.2)
+    K_e = np.asarray(hx.element_stiffness(jnp.asarray(X[hexes]), LAM, MU, 0.1))
+    assert [_zero_modes(k) for k in K_e] == [6] * 8
+    assert _zero_modes(np.asarray(hx.element_stiffness(jnp.asarray(X[hexes[:1]]), LAM, MU, 0.0))[0]) == 18
+    n = len(X)
+    K = np.zeros((3 * n, 3 * n))
+    dofs = (3 * hexes[:, :, None] + np.arange(3)).reshape(len(hexes), 24)
+    for k, d in zip(K_e, dofs):
+        K[np.ix_(d, d)] += k
+    assert _zero_modes(K) == 6
+
+
+def test_assembled_frequency_is_bounded_by_the_elements():
+    """The set-up's stable step: the largest frequency of the assembled mesh (lumped masses) is
+    at most the largest element's, so min_e 2 / omega_e is a stable step for the mesh."""
+    X, hexes, _ = distorted_block(cells=3, fraction=0.3, seed=2)
+    K_e = np.asarray(hx.element_stiffness(jnp.asarray(X[hexes]), LAM, MU, 0.1))
+    vol = np.asarray(hx.volumes(jnp.asarray(X[hexes])))
+    n = len(X)
+    K, m = np.zeros((3 * n, 3 * n)), np.zeros(n)
+    dofs = (3 * hexes[:, :, None] + np.arange(3)).reshape(len(hexes), 24)
+    for k, d, e in zip(K_e, dofs, range(len(hexes))):
+        K[np.ix_(d, d)] += k
+        np.add.at(m, hexes[e], RHO * vol[e] / 8)
+    s = 1.0 / np.sqrt(np.repeat(m, 3))
+    w2_mesh = np.linalg.eigvalsh(s[:, None] * K * s[None, :]).max()
+    dt_elements = hx.element_stable_steps(X[hexes], RHO, LAM, MU, 0.1).min()
+    assert 2.0 / np.sqrt(w2_mesh) >= dt_elements * (1 - 1e-12)
+    # and the bound is not loose by much on this mesh (the step is not wasted)
+    assert 2.0 / np.sqrt(w2_mesh) < 1.5 * dt_elements
+
+
+def test_bar_wave_as_finite_elements_conserves_energy_and_travels_at_the_wave_speed():
+    """The laterally confined bar pushed at one end, as a pure fem part: the front travels at
+    c_P and carries the stress jump rho c_P v (the scene's bar_wave analysis; the SPG bar's
+    tolerances in test_integrate: 2 % on the speed, 3 % on the jump), and the energy that central
+    difference conserves is kept to round-off (a linear system)."""
+    problem = setup("bar_wave", {"geometry.section": "fem"})
+    res = run(problem, None, progress=False, write_frames=False)
+    a = bar_wave(problem.scene, res.history)
+    assert abs(a["wave_speed_error"]) < 0.02 and abs(a["stress_jump_error"]) < 0.03, a
+    assert abs(a["pressure_jump_error"]) < 0.03, a
+    scale = np.abs(res.history["external_work_J"]).max()
+    assert np.abs(res.history["energy_balance_J"]).max() < 1e-10 * scale
+
+
+def _bar_with_far_part(section: str):
+    L, h = 0.078, 2.0e-3
+    over = {"bc.0.ramp": 3.0e-6, "bc.0.stop": 6.0e-6, "time.end_time": 22.0e-6, "time.dt": 2.3e-7, "probe": [],
+            "part": [{"name": "far", "section": section, "shape": "box", "lo": [L, 0.0, 0.0],
+                      "hi": [2 * L, 0.004, 0.004], "spacing": h}]}
+    problem = setup("bar_wave", over)
+    return problem, run(problem, None, progress=False, write_frames=False), L
+
+
+def test_wave_crossing_an_spg_fem_interface_reflects_under_two_percent():
+    """A 6 us pulse runs along an SPG bar into a finite-element bar sharing the interface nodes.
+    By linearity the coupled bar's velocity minus that of the same bar all in SPG is the
+    reflected wave alone; in the SPG half after the pulse has crossed, its energy (twice its
+    kinetic energy, as for any travelling wave) is under 2 % of the work the piston put in."""
+    coupled, res_c, L = _bar_with_far_part("fem")
+    reference, res_r, _ = _bar_with_far_part("spg")
+    assert coupled.n_elements == 39 * 2 * 2 and coupled.assembly.n_spg == 40 * 9
+    np.testing.assert_array_equal(coupled.particles.X, reference.particles.X)
+    near = coupled.particles.X[:, 0] < L - 1e-9
+    dv = np.asarray(res_c.state.v) - np.asarray(res_r.state.v)
+    reflected = np.sum(np.asarray(coupled.base_mass)[near] * np.sum(dv[near] ** 2, axis=1))
+    incident = res_c.history["external_work_J"][-1]
+    assert incident > 0
+    assert reflected < 0.02 * incident
+    # the pulse did cross: most of the energy is beyond the interface
+    far = ~near
+    ke = 0.5 * np.asarray(coupled.base_mass) * np.sum(np.asarray(res_c.state.v) ** 2, axis=1)
+    assert ke[far].sum() > 0.8 * ke.sum()
+
+
+def test_shared_interface_nodes_carry_both_masses():
+    L = 0.078
+    p = setup("bar_wave", {"probe": [], "part": [{"name": "far", "section": "fem", "shape": "box", "lo": [L, 0, 0],
+                                                   "hi": [2 * L, 0.004, 0.004], "spacing": 2e-3}]})
+    assert p.n == 79 * 9  # 40 + 40 planes of 3 x 3 nodes, one plane shared
+    np.testing.assert_allclose(p.particles.volume.sum(), 2 * L * 0.004 * 0.004, rtol=1e-12)
+    np.testing.assert_allclose(p.assembly.spg_volume.sum(), L * 0.004 * 0.004, rtol=1e-12)
+    shared = np.flatnonzero(np.abs(p.particles.X[:, 0] - L) < 1e-9)
+    assert shared.size == 9 and shared.max() < p.assembly.n_spg  # interface nodes are SPG particles
+    np.testing.assert_allclose(p.particles.volume[shared], 2 * p.assembly.spg_volume[shared], rtol=1e-12)
+    # the SPG kernel is built on the SPG particles: no row reaches a node only elements use
+    cols = np.asarray(p.ops.P.cols)[:p.assembly.n_spg]
+    vals = np.asarray(p.ops.P.vals)[:p.assembly.n_spg]
+    assert not np.any((cols >= p.assembly.n_spg) & (vals != 0))
+    # a set can name a part
+    assert setup("bar_wave", {"probe": [], "bc": [{"name": "b", "set": {"part": "far"}, "fixed": ["x"]}],
+                              "part": [{"name": "far", "section": "fem", "shape": "box", "lo": [L, 0, 0],
+                                        "hi": [2 * L, 0.004, 0.004], "spacing": 2e-3}]}
+                 ).ctx_arrays["bc_mask"][:, 0].sum() == 40 * 9
+
+
+def test_taylor_bar_as_finite_elements_lands_in_the_reference_band_quick():
+    """The Taylor bar (copper at 227 m/s) as one fem part at the quick preset's 1.067 mm: face
+    radius 7.0-7.35 mm and length 21.2-21.7 mm at 80 us, the band of the FE references
+    (docs/benchmarks.md); measured 7.13 mm and 21.49 mm."""
+    problem = setup("taylor_bar", {"geometry.section": "fem", "geometry.curved_volume": False}, preset="quick")
+    res = run(problem, None, progress=False, write_frames=False)
+    a = taylor_bar(problem.scene, res.history)
+    assert 7.0 <= a["final_radius_mm"] <= 7.35 and 21.2 <= a["final_length_mm"] <= 21.7, a
+    assert res.history["hourglass_energy_J"][-1] < 0.05 * res.history["internal_energy_J"][-1]
+
+
+@pytest.mark.slow
+def test_taylor_bar_as_finite_elements_lands_in_the_reference_band():
+    """As the quick test at the scene's 0.8 mm (measured 7.16 mm, 21.46 mm; about 90 s)."""
+    problem = setup("taylor_bar", {"geometry.section": "fem", "geometry.curved_volume": False})
+    a = taylor_bar(problem.scene, run(problem, None, progress=False, write_frames=False).history)
+    assert 7.0 <= a["final_radius_mm"] <= 7.35 and 21.2 <= a["final_length_mm"] <= 21.7, a
+
+
+def _fixed_steps(problem):
+    return dataclasses.replace(problem, model=dataclasses.replace(problem.model, adaptive_dt=False))
+
+
+def _impact_block(**fem):
+    h = 1.0e-3
+    return {
+        "name": "impact", "geometry": {"section": "fem", "shape": "box", "lo": [0, 0, 0], "hi": [3 * h, 3 * h, 4 * h],
+                                       "spacing": h},
+        "material": {"model": "johnson_cook", "density": 8960.0, "E": 1.17e11, "nu": 0.35, "A": 4.0e8, "B": 1.0e8,
+                     "n": 1.0, "C": 0.0},
+        "initial": {"velocity": [0.0, 0.0, -150.0]},
+        "wall": {"enabled": True, "method": "kinematic"},
+        "fem": fem, "time": {"end_time": 4.0e-6},
+    }
+
+
+@pytest.mark.parametrize("name, value", [("material.A", 4.0e8), ("fem.QM", 0.1)])
+def test_gradient_through_finite_elements_matches_central_differences(name, value):
+    """d(internal energy after 40 steps of a plastic impact)/d(yield A, hourglass QM) through the
+    hexahedra (stress update, hourglass force with its shared yield), jvp against central
+    differences in float64."""
+    problem = _fixed_steps(setup(_impact_block()))
+    static, params = make_static(problem), run_params(problem)
+    state0 = initial_state(problem, params)
+
+    def energy(v):
+        _, rec = run_chunk(problem.model, static, with_values(params, {name: v}, "johnson_cook"), state0, 40)
+        return rec["internal_energy_J"][-1] + rec["hourglass_energy_J"][-1]
+
+    x0 = jnp.asarray(value)
+    _, tangent = jax.jvp(energy, (x0,), (jnp.ones_like(x0),))
+    h = 1e-4 * value
+    fd = (energy(x0 + h) - energy(x0 - h)) / (2 * h)
+    assert abs(float(fd)) > 0
+    np.testing.assert_allclose(float(tangent), float(fd), rtol=1e-5)
+
+
+def test_erosion_deletes_elements_and_books_the_lost_mass():
+    """With fem.EFFEPS the elements at the impact face erode; nodes that lose their last element
+    leave with their mass and momentum booked, and the energy balance still closes (they fly on
+    force-free, their kinetic energy kept)."""
+    res = run(setup(_impact_block(EFFEPS=0.05)), None, progress=False, write_frames=False)
+    h = res.history
+    assert h["eroded_elements"][-1] > 0
+    assert h["eroded_mass_kg"][-1] > 0
+    assert h["eroded_momentum_z_Ns"][-1] < 0  # the removed face nodes were moving down
+    never = run(setup(_impact_block()), None, progress=False, write_frames=False).history
+    assert never["eroded_elements"][-1] == 0 and never["eroded_mass_kg"][-1] == 0
+    assert res.summary["energy_error"] < 1e-3
+
+
+def test_unsupported_combinations_are_refused_with_the_reason():
+    L = 0.078
+    part = [{"name": "far", "section": "fem", "shape": "box", "lo": [L, 0, 0], "hi": [2 * L, 0.004, 0.004],
+             "spacing": 2e-3}]
+    with pytest.raises(SceneError, match="total_lagrangian"):
+        setup("bar_wave", {"spg.total_lagrangian": False, "part": part})
+    with pytest.raises(SceneError, match="EFFEPS"):
+        setup("bar_wave", {"geometry.section": "fem", "fem.EFFEPS": 0.5})
+    with pytest.raises(SceneError, match="unique"):
+        setup("bar_wave", {"part": [dict(part[0], name="body")]})
+    with pytest.raises(SceneError, match="jitter"):
+        setup("bar_wave", {"geometry.section": "fem", "geometry.jitter": 0.1})
