@@ -62,7 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .fields import in_range, non_negative, parameter
-from .linalg3 import det3
+from .linalg3 import adjugate3, det3
 from .materials.objective import rotation_matrix
 from .shape import SlotTranspose
 
@@ -100,8 +100,14 @@ def volumes(xe):
 
 def uniform_gradient(xe):
     """(V [E] m^3, b [E, 8, 3] 1/m): volume and Flanagan–Belytschko uniform gradient dV/dx_a / V
-    of hexahedra xe [E, 8, 3] (m). V is not guarded: the caller flags inverted elements."""
-    vol, dvol = jax.vmap(jax.value_and_grad(lambda x: volumes(x[None])[0]))(xe)
+    of hexahedra xe [E, 8, 3] (m), in closed form: V = sum_q det J_q over the Gauss points, and
+    d det J / dJ is the cofactor matrix, so dV/dx_a,i = sum_q sum_k cof(J_q)_ik dN_a/dxi_k (q).
+    V is not guarded: the caller flags inverted elements."""
+    grads = jnp.asarray(GAUSS_GRADIENTS, xe.dtype)
+    jac = jnp.einsum("eai,qak->eqik", xe, grads)
+    cofactor = jnp.swapaxes(adjugate3(jac), -1, -2)
+    vol = jnp.sum(det3(jac), axis=1)
+    dvol = jnp.einsum("eqik,qak->eai", cofactor, grads)
     ok = vol > 0
     return vol, dvol / jnp.where(ok, vol, 1.0)[:, None, None]
 
@@ -143,14 +149,25 @@ def element_stiffness(xe, lame_lambda, shear_modulus, qm):
     return K.reshape(xe.shape[0], 24, 24)
 
 
+def element_max_eigenvalues(xe, lame_lambda, shear_modulus, qm) -> np.ndarray:
+    """lambda_max [E] (N/m): the largest eigenvalue of each element's stiffness
+    (``element_stiffness``) for corners xe [E, 8, 3] (m); host, float64. With a lumped share m
+    per node its stable step is 2 sqrt(m / lambda_max)."""
+    K = np.asarray(element_stiffness(jnp.asarray(xe, jnp.float64), float(lame_lambda), float(shear_modulus),
+                                     float(qm)))
+    return np.linalg.eigvalsh(K)[:, -1]
+
+
+def element_volumes(xe) -> np.ndarray:
+    """Volumes [E] (m^3) of hexahedra xe [E, 8, 3] (m); host, float64."""
+    return np.asarray(volumes(jnp.asarray(xe, jnp.float64)))
+
+
 def element_stable_steps(xe, density, lame_lambda, shear_modulus, qm) -> np.ndarray:
     """2 / omega_e [E] (s): each element's stable step with its lumped mass density V / 8 per
-    node (host, float64 eigenvalues; ``element_stiffness``)."""
-    xe = jnp.asarray(xe, jnp.float64)
-    K = np.asarray(element_stiffness(xe, float(lame_lambda), float(shear_modulus), float(qm)))
-    vol = np.asarray(volumes(xe))
-    w2 = np.linalg.eigvalsh(K)[:, -1] / (float(density) * vol / 8.0)
-    return 2.0 / np.sqrt(w2)
+    node (host, float64; ``element_max_eigenvalues``)."""
+    share = float(density) * element_volumes(xe) / 8.0
+    return 2.0 * np.sqrt(share / element_max_eigenvalues(xe, lame_lambda, shear_modulus, qm))
 
 
 @jax.tree_util.register_dataclass
@@ -308,6 +325,6 @@ def length_factor(mesh: HexMesh, x, eroded):
 
 __all__ = [
     "HexMesh", "HexParams", "HexState", "volumes", "uniform_gradient", "hourglass_vectors", "characteristic_length",
-    "element_stiffness", "element_stable_steps", "node_slots", "init_hex_state", "resisting_force", "kinematics",
+    "element_stiffness", "element_max_eigenvalues", "element_volumes", "element_stable_steps", "node_slots", "init_hex_state", "resisting_force", "kinematics",
     "hourglass_increment", "hourglass_shear_sq", "live_nodes", "nodal_average", "length_factor", "HOURGLASS_METHODS",
 ]

@@ -132,8 +132,9 @@ class Static:
     t = 0), tool_rotation [3, 3] (tool to world at t = 0): the tool, None without one;
     thermal: ``thermal.ThermalSetup`` (boundary conditions, initial temperatures), None without
     heat conduction; fem: ``hexahedron.HexMesh`` of the fem parts (None without). With fem parts
-    the node arrays [N] hold every node: the SPG particles first (a node on an SPG/FEM interface is
-    one of them), then the nodes only elements use, whose rows of ``ops`` are inactive.
+    the node arrays [N] hold every node: the n SPG particles first (a node on an SPG/FEM interface
+    is one of them), then the nodes only elements use; ``ops`` (and a kernel state) cover the n
+    particles alone (``spg_rows``).
     """
 
     ops: SPGOperators
@@ -190,7 +191,8 @@ class State:
     x: [N, 3] positions (m); x_ref: [N, 3] kernel reference X^ (m); v: [N, 3] velocity at
     n - 1/2 (m/s); F: [N, 3, 3] deformation gradient relative to X^ (= G x); sigma: [N, 3, 3]
     Cauchy stress (Pa); q: [N, 3] stabilization force kappa (d - A d) (N); history: dict of
-    material history ([N] arrays: "eps_p", "T" when carried); time (s); dt_prev: the last step
+    material history ([N] arrays: "eps_p", "T" when carried); F, sigma, q and the history are the
+    SPG particles' (the first rows, ``spg_rows``): at a node only elements use they stay I, 0; time (s); dt_prev: the last step
     dt^{n-1/2} (s, negative before the first step); step (int);
     e_int, e_stab, w_ext: internal, stabilization energy and external work (J);
     status: int32 bits of ``status`` (0 = ok; set bits stay set); error_step, error_particle:
@@ -430,7 +432,9 @@ def make_step(model: Model):
             dt = static.dt
         # velocity interval (dt^{n-1/2} + dt^{n+1/2}) / 2; the first step uses dt (v0 = v^{-1/2})
         dt_v = jnp.where(s.dt_prev >= 0, 0.5 * (s.dt_prev + dt), dt) if model.adaptive_dt else dt
-        force = -internal_force(operators(static, s), s.F, s.sigma, s.q)
+        ops = operators(static, s)
+        rows = lambda a: spg_rows(a, ops)
+        force = -to_nodes(internal_force(ops, rows(s.F), rows(s.sigma), rows(s.q)), s.x.shape[0])
         if model.fem:
             force = force - hexahedron.resisting_force(static.fem, s.fem, s.x)
         if model.external_force:
@@ -445,9 +449,9 @@ def make_step(model: Model):
             # takes, so the penalty stays stable, and it is fixed in time, so a sudden fall of
             # the adaptive step (a rebuild after bond failures) does not scale the contact force
             # nodes removed by erosion have left the body: no contact
-            active = hexahedron.live_nodes(static.fem, s.fem.eroded) if model.erosion else None
+            in_body = hexahedron.live_nodes(static.fem, s.fem.eroded) if model.erosion else None
             contact = tool_contact(s.x, s.v, mass, static.dt, static.tool_geometry, pose, params.contact,
-                                   model.contact_capacity, friction_limit(model, static, params, s), active)
+                                   model.contact_capacity, friction_limit(model, static, params, s), in_body)
             force = force + contact.force
         v_free = s.v + dt_v * force / mass[:, None]
         if model.wall == "kinematic":  # before prescribed velocities, which override it
@@ -502,8 +506,8 @@ def make_step(model: Model):
             record["contact_particles"] = jnp.sum(contact.in_contact).astype(jnp.float64)
         if "eps_p" in new.history:
             eps = jnp.max(new.history["eps_p"])
-            if model.fem:
-                eps = jnp.maximum(eps, jnp.max(new.fem.history["eps_p"]))
+            if model.fem:  # of the live elements
+                eps = jnp.maximum(eps, jnp.max(jnp.where(new.fem.eroded, 0.0, new.fem.history["eps_p"])))
             record["max_eps_p"] = eps.astype(jnp.float64)
         if model.fem:
             record.update(hex_records(static, new))
@@ -535,12 +539,13 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
     dt = static.dt if dt is None else dt
     dt_v = dt if dt_v is None else dt_v
     ops = operators(static, s)
+    rows = lambda a: spg_rows(a, ops)
     du = dt * v_new
-    # kinematics through the smoothed gradient, one shared P pass
+    # kinematics through the smoothed gradient, one shared P pass (the SPG particles' rows)
     p = ops.P.apply(du)
     dF = ops.D.apply(p)
-    r_inc = du - ops.P.apply(p)
-    F_mid = s.F + 0.5 * dF
+    r_inc = rows(du) - ops.P.apply(p)
+    F_mid = rows(s.F) + 0.5 * dF
     dL = jnp.einsum("nab,nbc->nac", dF, inv3(F_mid))
     d_eps = 0.5 * (dL + jnp.swapaxes(dL, -1, -2))
     d_omega = 0.5 * (dL - jnp.swapaxes(dL, -1, -2))
@@ -552,16 +557,17 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
         # turns with the particle (Hughes–Winget, as the stress); the interval's own part is
         # accumulated unrotated, so it stays parallel to d - A d
         q_c = jnp.einsum("nab,nb->na", rotation_matrix(d_omega), kernel.q_carried)
-        q_trial = q_c + (s.q - kernel.q_carried) + kernel.kappa[:, None] * r_inc
+        q_trial = q_c + (rows(s.q) - kernel.q_carried) + kernel.kappa[:, None] * r_inc
     else:
         kappa = ops.kappa_geo * params.material.shear_modulus
-        q_trial = s.q + kappa[:, None] * r_inc  # the elastic predictor; "tangent" scales it below
+        q_trial = rows(s.q) + kappa[:, None] * r_inc  # the elastic predictor; "tangent" scales it below
     tau_sq = stabilization_shear_sq(ops, q_trial) if shared else None
     sigma_new, history, stab_factor = material_update(
-        model, params.material, s.sigma, s.history, d_eps, d_omega, dt, static.rate_scale, tau_sq
+        model, params.material, rows(s.sigma), {k: rows(v) for k, v in s.history.items()}, d_eps, d_omega, dt,
+        static.rate_scale, tau_sq
     )
     if "strain" in s.history:  # objectively integrated total strain (bond failure IDAM 3)
-        history = {**history, "strain": hughes_winget(s.history["strain"], d_omega) + d_eps}
+        history = {**history, "strain": hughes_winget(rows(s.history["strain"]), d_omega) + d_eps}
     if shared:  # the return scales the whole force, the carried part with it
         q_new = stab_factor[:, None] * q_trial
         if rebased:
@@ -572,16 +578,16 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
             kernel = dataclasses.replace(kernel, scale=stab_factor)
         kernel = dataclasses.replace(kernel, q_carried=q_c)
     else:
-        q_new = q_trial if stab_factor is None else s.q + (stab_factor * kappa)[:, None] * r_inc
+        q_new = q_trial if stab_factor is None else rows(s.q) + (stab_factor * kappa)[:, None] * r_inc
     # energies (float64 accumulators)
     v_node = 0.5 * (s.v + v_new)
     vol_mid = ops.quadrature_volume * det3(F_mid)
-    de_int = jnp.sum(vol_mid * jnp.sum(0.5 * (s.sigma + sigma_new) * d_eps, axis=(-1, -2)))
-    de_stab = jnp.sum(0.5 * (s.q + q_new) * r_inc)
+    de_int = jnp.sum(vol_mid * jnp.sum(0.5 * (rows(s.sigma) + sigma_new) * d_eps, axis=(-1, -2)))
+    de_stab = jnp.sum(0.5 * (rows(s.q) + q_new) * r_inc)
     dw_ext = (jnp.sum(applied_force * v_node) * dt_v).astype(jnp.float64)
     # first non-finite value -> error code (kept once set)
     bad_v = ~jnp.all(jnp.isfinite(v_new), axis=-1)
-    bad_s = ~jnp.all(jnp.isfinite(sigma_new), axis=(-1, -2))
+    bad_s = to_nodes(~jnp.all(jnp.isfinite(sigma_new), axis=(-1, -2)), s.x.shape[0])
     fem, code = s.fem, 0
     if model.fem:
         fem, de_elements, bad_e, inverted = hex_update(model, static, params, s, du, dt)
@@ -593,7 +599,8 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
     where_bad = jnp.argmax(jnp.where(jnp.any(bad_v), bad_v, bad_s))
     first = ((s.status & NONFINITE) == 0) & (code != 0)
     new = State(
-        x=s.x + du, x_ref=s.x_ref, v=v_new, F=s.F + dF, sigma=sigma_new, q=q_new, history=history,
+        x=s.x + du, x_ref=s.x_ref, v=v_new, F=into_rows(s.F, rows(s.F) + dF), sigma=into_rows(s.sigma, sigma_new),
+        q=into_rows(s.q, q_new), history={k: into_rows(s.history[k], v) for k, v in history.items()},
         time=s.time + dt, dt_prev=jnp.asarray(dt, s.time.dtype), step=s.step + 1,
         e_int=s.e_int + de_int.astype(jnp.float64), e_stab=s.e_stab + de_stab.astype(jnp.float64),
         w_ext=s.w_ext + dw_ext,
@@ -628,7 +635,8 @@ def hex_update(model: Model, static: Static, params: RunParams, s: State, du, dt
                                             static.rate_scale)
         q_new = q_rot + k[:, None, None] * dg
     eroded, eroded_mass, eroded_momentum = hs.eroded, hs.eroded_mass, hs.eroded_momentum
-    if model.erosion:
+    if model.erosion:  # a deleted element's history stays as it was at its deletion
+        history = {k: jnp.where(hs.eroded, hs.history[k], v) for k, v in history.items()}
         eroded = eroded | (history["eps_p"] >= params.fem.erosion_strain)
         gone = hexahedron.live_nodes(mesh, hs.eroded) & ~hexahedron.live_nodes(mesh, eroded)
         mass = masses(static, params)
@@ -736,6 +744,24 @@ def operators(static: Static, s: State):
     return static.ops if s.kernel is None else s.kernel.ops
 
 
+def spg_rows(a, ops: SPGOperators):
+    """The SPG particles' rows of a node array a [N, ...]: the first n, n the operators' rows
+    (all of a when every node is a particle)."""
+    n = ops.volume.shape[0]
+    return a if a.shape[0] == n else a[:n]
+
+
+def to_nodes(a, n_nodes: int):
+    """A particle array a [n, ...] as a node array [n_nodes, ...], zero at the nodes beyond."""
+    extra = n_nodes - a.shape[0]
+    return a if not extra else jnp.concatenate([a, jnp.zeros((extra,) + a.shape[1:], a.dtype)])
+
+
+def into_rows(full, part):
+    """The node array full [N, ...] with its first rows replaced by part [n, ...]."""
+    return part if part.shape[0] == full.shape[0] else full.at[:part.shape[0]].set(part)
+
+
 # Lanczos steps (warm-started) on the rebuilt kernel after new bond failures, and the margin on
 # their omega^2 estimate (the largest Ritz value approaches omega_max^2 from below). Ten power
 # iterations were not enough: in the quick preset a particle left with 11 of its 32 bonds carried
@@ -764,11 +790,13 @@ def update_kernel(model: Model, static: Static, params: RunParams, s: State) -> 
     min(1, safety 2 / omega / dt) of the base step, but at most ``KERNEL_STEP_GROWTH`` times the
     previous factor: a fall of the step is followed at once, a rise slowly.
     """
-    ks, x_ref, F, overflow = kernel_update(model.kernel, static.kernel_geometry, params.failure, s.kernel, s.x, s.x_ref,
-                                           s.F, s.history)
+    rows = lambda a: spg_rows(a, s.kernel.ops)  # the SPG particles (nodes beyond: finite elements')
+    ks, x_ref, F, overflow = kernel_update(model.kernel, static.kernel_geometry, params.failure, s.kernel, rows(s.x),
+                                           rows(s.x_ref), rows(s.F), {k: rows(v) for k, v in s.history.items()})
     mu, lam = params.material.shear_modulus, params.material.lame_lambda
-    mass = masses(static, params)
-    q = jnp.where(ks.ops.weight[:, None] > 0, s.q, 0.0)  # no stabilization at inactive particles
+    mass = rows(masses(static, params))
+    fixed = rows(static.bc_mask)
+    q = jnp.where(ks.ops.weight[:, None] > 0, rows(s.q), 0.0)  # no stabilization at inactive particles
     if model.kernel.rebases:
         # the force is carried into the next interval with its stored energy |q|^2 / (2 kappa)
         kappa = ks.ops.kappa_geo * mu * ks.scale
@@ -781,11 +809,11 @@ def update_kernel(model: Model, static: Static, params: RunParams, s: State) -> 
             # start: the previous mode plus a random vector weighted by the Gerschgorin row
             # bounds, which points at the particles that just stiffened
             kappa = ks.ops.kappa_geo * mu
-            rows = jnp.where(static.bc_mask, 0.0, gerschgorin_rows(ks.ops, lam, mu, kappa) / mass[:, None])
-            stiff = jnp.max(rows) > 0  # else nothing is bonded any more: any step is stable
-            local = ks.mode * jnp.sqrt(rows / jnp.where(stiff, jnp.max(rows), 1.0))
+            bound = jnp.where(fixed, 0.0, gerschgorin_rows(ks.ops, lam, mu, kappa) / mass[:, None])
+            stiff = jnp.max(bound) > 0  # else nothing is bonded any more: any step is stable
+            local = ks.mode * jnp.sqrt(bound / jnp.where(stiff, jnp.max(bound), 1.0))
             y0 = ks.mode / _norm(ks.mode) + local / _norm(local)
-            w2, mode = lanczos_max(ks.ops, mass, lam, mu, kappa, static.bc_mask, jnp.where(stiff, y0, ks.mode),
+            w2, mode = lanczos_max(ks.ops, mass, lam, mu, kappa, fixed, jnp.where(stiff, y0, ks.mode),
                                    KERNEL_LANCZOS_STEPS)
             good = stiff & (w2 > 0) & jnp.isfinite(w2)
             dt_max = static.safety * 2.0 * jax.lax.rsqrt(KERNEL_OMEGA_MARGIN * jnp.where(good, w2, 1.0))
@@ -801,7 +829,8 @@ def update_kernel(model: Model, static: Static, params: RunParams, s: State) -> 
         ks = jax.lax.cond(changed, estimate, lambda k: k, ks)
         ks = dataclasses.replace(ks, step_factor=jax.lax.stop_gradient(ks.step_factor),
                                  mode=jax.lax.stop_gradient(ks.mode))
-    return dataclasses.replace(s, kernel=ks, x_ref=x_ref, F=F, q=q, status=s.status | overflow)
+    return dataclasses.replace(s, kernel=ks, x_ref=into_rows(s.x_ref, x_ref), F=into_rows(s.F, F), q=into_rows(s.q, q),
+                               status=s.status | overflow)
 
 
 def _norm(y):

@@ -86,7 +86,7 @@ def scalar_names(scene: dict) -> list[str]:
     three axes of a vector, and the prescribed (not free) components of each bc entry; the fem
     group's only where the scene has a fem part."""
     out = []
-    has_fem = any(g["section"] == "fem" for g in [scene["geometry"], *scene.get("part", [])])
+    has_fem = any(g["section"] == "fem" or g.get("fem_cells") for g in [scene["geometry"], *scene.get("part", [])])
     for name, (group, _, f) in scene_fields(scene["material"]["model"]).items():
         if group == "fem" and not has_fem:
             continue

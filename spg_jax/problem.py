@@ -27,7 +27,7 @@ from .materials.johnson_cook import JohnsonCookOptions
 from .materials.library import MATERIAL_CLASSES, make_params
 from .neighbors import GridSpec, build_neighbors, build_transpose, row_cell_capacity
 from .scene import SceneError, load_scene
-from .smoothing import SPGOperators, build_operators, interior_second_moment, pad_operators
+from .smoothing import SPGOperators, build_operators, empty_operators, interior_second_moment
 from .timestep import critical_step, lanczos_steps, mass_scaling
 from .window import support_shape
 
@@ -110,20 +110,28 @@ def build_particles(scene: dict):
 def build_assembly(scene: dict) -> parts_mod.Assembly:
     """The scene's bodies, [geometry] ("body") and each [[part]], merged (``parts.merge``)."""
     bodies = [("body", scene["geometry"], "geometry")] + [(p["name"], p, f"part.{i}") for i, p in enumerate(scene["part"])]
-    if len(bodies) == 1 and scene["geometry"]["section"] == "spg":  # the common case: nothing to merge
+    g0 = scene["geometry"]
+    if len(bodies) == 1 and g0["section"] == "spg" and not g0["fem_cells"]:  # the common case: nothing to merge
         ps = build_particles(scene)
         return parts_mod.Assembly(ps, ps.n, ps.volume, np.zeros((0, 8), np.int64), np.zeros(0, np.int64), ("body",))
-    found = [parts_mod.Part(name, g["section"], body_particles(g, where, part=i))
-             for i, (name, g, where) in enumerate(bodies)]
+    found = []
+    for name, g, where in bodies:
+        if g["fem_cells"]:  # one mesh, two parts: its cells outside the region SPG, inside finite elements
+            found.append(parts_mod.Part(name, "spg", body_particles(g, where, len(found), cells_of="spg")))
+            found.append(parts_mod.Part(f"{name}_fem", "fem", body_particles(g, where, len(found), cells_of="fem")))
+        else:
+            found.append(parts_mod.Part(name, g["section"], body_particles(g, where, len(found))))
     try:
         return parts_mod.merge(found, scene["fem"]["merge_tolerance"])
     except ValueError as e:
         raise SceneError(f"part: {e}") from None
 
 
-def body_particles(g: dict, where: str, part: int = 0):
+def body_particles(g: dict, where: str, part: int = 0, cells_of: str = ""):
     """ParticleSet of one geometry table g (``[geometry]`` or a ``[[part]]``, named ``where`` in
-    messages), its particles given the part id."""
+    messages), its particles given the part id; cells_of: "" every cell, "spg" or "fem" only the
+    cells outside or inside the table's ``fem_cells`` region (the two parts of a body split there;
+    ``cell_split``)."""
     point_sets = None  # named node sets: mesh files only
     try:
         if g["shape"] == "box":
@@ -134,6 +142,10 @@ def body_particles(g: dict, where: str, part: int = 0):
         else:
             pts, cells, point_sets = particles_mod.read_mesh_sets(g["path"])
             pts = pts * g["scale"]
+        if cells_of:
+            inside = cell_split(pts, cells, g["fem_cells"], where)
+            cells = {kind: conn[inside[kind] == (cells_of == "fem")] for kind, conn in cells.items()}
+            cells = {kind: conn for kind, conn in cells.items() if conn.shape[0]}
         ps = particles_mod.particles_from_mesh(pts, cells, part=part, point_sets=point_sets)
         if g["shape"] == "cylinder" and g["curved_volume"]:
             vol = particles_mod.curved_rim_volumes(ps.X, ps.volume, g["radius"], g["axis"], g["base"])
@@ -144,6 +156,29 @@ def body_particles(g: dict, where: str, part: int = 0):
         X = particles_mod.jitter(ps.X, ps.spacing, g["jitter"], seed=0, fixed="boundary")
         ps = dataclasses.replace(ps, X=X)
     return ps
+
+
+def cell_split(points, cells: dict, region: dict, where: str) -> dict:
+    """{cell kind: [E] bool} the cells whose centroid lies in ``region`` (a set as for bc:
+    box, cylinder, plane, ...; ``particles.select`` on the centroids). SceneError when the region
+    holds every cell or none, or a tetrahedron (the finite elements are hexahedra)."""
+    kinds = list(cells)
+    centroids = np.concatenate([np.asarray(points)[cells[k]].mean(axis=1) for k in kinds])
+    try:
+        chosen = particles_mod.select(centroids, region)
+    except ValueError as e:
+        raise SceneError(f"{where}.fem_cells: {e} (among the cell centroids)") from None
+    inside = np.zeros(centroids.shape[0], bool)
+    inside[chosen] = True
+    if inside.all():
+        raise SceneError(f"{where}.fem_cells holds every cell: use {where}.section = 'fem' for a body of finite elements")
+    out, start = {}, 0
+    for k in kinds:
+        out[k] = inside[start:start + cells[k].shape[0]]
+        start += cells[k].shape[0]
+    if "tetra" in out and out["tetra"].any():
+        raise SceneError(f"{where}.fem_cells holds tetrahedra: the finite elements are 8-node hexahedra")
+    return out
 
 
 _build_operators_jit = jax.jit(build_operators, static_argnames=("ispline",))
@@ -625,15 +660,13 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     tool_ctx = tool_fields(scene, dtype)  # validates the tool (raises SceneError)
     if n_spg == 0:  # finite elements only: no kernel
         kernel_cfg, kb, K = None, None, 0
-        ops = pad_operators(None, n, dtype)
-    else:
+        ops = empty_operators(dtype)
+    else:  # the kernel of the SPG particles, the first n_spg nodes
         spg_ps = assembly.spg_particles()
         kb = kernel_build(spg_ps.X, spg_ps.spacing, spg_ps.volume, spg, dtype,
                           headroom=spg["capacity_headroom"] if kernel_cfg is not None else 1.0)
         ops, K = kb.ops, kb.capacity
         check_linear_basis(ops, n_spg, spg)
-        if n > n_spg:
-            ops = pad_operators(ops, n)
     if kernel_cfg is not None:
         kernel_cfg = dataclasses.replace(
             kernel_cfg, capacity=K, transpose_capacity=kb.transpose_capacity,
@@ -644,17 +677,11 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     n_elements = assembly.elements.shape[0]
     bc, members = _bc_arrays(scene, ps.X, n, ps.sets)
     probes, probe_w = _probe_arrays(scene, ps.X, n, ps.sets)
-    lam, mu = float(params.lame_lambda), float(params.shear_modulus)
+    mu = float(params.shear_modulus)
     kappa = ops.kappa_geo * mu
     t = scene["time"]
     fixed = jnp.asarray(bc["bc_mask"])
-    mass = base_mass
-    if t["mass_scaling_dt"] > 0:
-        mass, crit = mass_scaling(ops, base_mass, lam, mu, kappa, t["mass_scaling_dt"], t["safety"], fixed,
-                                       method=t["dt_method"])
-        dt_crit, what = crit.dt, crit.describe()
-    else:
-        dt_crit, what = _critical_step(scene, assembly, ops, params, base_mass, kappa, fixed, dtype)
+    mass, dt_crit, what = _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixed, dtype)
     dt_auto = t["safety"] * dt_crit
     if t["dt"] > 0:
         if check_dt and t["dt"] > dt_crit:
@@ -711,31 +738,47 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     )
 
 
-def _critical_step(scene, assembly, ops, params, base_mass, kappa, fixed, dtype) -> tuple[float, str]:
-    """(s, description) the lower bound of the stable step: the smaller of the SPG particles'
-    (``timestep.critical_step`` on their own share of the mass) and the hexahedra's (each
-    element's 2 / omega_e with its lumped mass, ``hexahedron.element_stable_steps``). With both
-    parts the Rayleigh quotient of the sum K_spg + K_fem over M_spg + M_fem is at most the larger
-    of the two parts' own, so the smaller step bounds the coupled system's."""
+def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixed, dtype):
+    """(mass [N] kg, s, description): the nodal masses with the mass scaling of
+    time.mass_scaling_dt (LS-DYNA DT2MS), and the lower bound of their stable step, the smaller
+    of the SPG particles' (``timestep.critical_step`` on their own share of the mass) and the
+    hexahedra's (each element's 2 / omega_e with its lumped share rho V / 8 per node,
+    ``hexahedron.element_max_eigenvalues``). With both parts the Rayleigh quotient of
+    K_spg + K_fem over M_spg + M_fem is at most the larger of the two parts' own, so the smaller
+    step bounds the coupled system's. Mass scaling raises each part's share where its own step
+    is short: the SPG particles' as ``timestep.mass_scaling``, an element's share uniformly to
+    lambda_e (dt_target / (2 safety))^2 (lambda_e its stiffness's largest eigenvalue, N/m)."""
     t = scene["time"]
     lam, mu = float(params.lame_lambda), float(params.shear_modulus)
-    rho = scene["material"]["density"]
+    rho, target = scene["material"]["density"], t["mass_scaling_dt"]
+    n_spg, elements = assembly.n_spg, assembly.elements
+    mass = np.zeros_like(base_mass)
     dt_spg, what = math.inf, ""
-    if assembly.n_spg:
-        spg_mass = base_mass.copy()
-        spg_mass[:assembly.n_spg] = assembly.spg_volume * rho  # nodes beyond: no SPG stiffness
-        crit = critical_step(ops, jnp.asarray(spg_mass, dtype), lam, mu, kappa, fixed, method=t["dt_method"])
+    if n_spg:
+        spg_mass = assembly.spg_volume * rho  # the particles' own share
+        fixed_spg = jnp.asarray(fixed)[:n_spg]
+        if target > 0:
+            spg_mass, crit = mass_scaling(ops, spg_mass, lam, mu, kappa, target, t["safety"], fixed_spg,
+                                          method=t["dt_method"])
+        else:
+            crit = critical_step(ops, jnp.asarray(spg_mass, dtype), lam, mu, kappa, fixed_spg, method=t["dt_method"])
+        mass[:n_spg] = np.asarray(spg_mass)
         dt_spg, what = crit.dt, f"time.dt_method = {t['dt_method']}: {crit.describe()}"
-    if not assembly.elements.shape[0]:
-        return dt_spg, what
-    steps = hexahedron.element_stable_steps(assembly.particles.X[assembly.elements], rho, lam, mu, scene["fem"]["QM"])
+    if not elements.shape[0]:
+        return mass, dt_spg, what
+    X = assembly.particles.X[elements]
+    eigen = hexahedron.element_max_eigenvalues(X, lam, mu, scene["fem"]["QM"])
+    share = rho * hexahedron.element_volumes(X) / 8.0
+    if target > 0:
+        share = np.maximum(share, eigen * (target / (2.0 * t["safety"])) ** 2)
+    mass += np.bincount(elements.reshape(-1), np.repeat(share, 8), mass.size)
+    steps = 2.0 / np.sqrt(eigen / share)
     e = int(np.argmin(steps))
     if steps[e] < dt_spg:
         what = (f"the hexahedra's: 2 / omega_max of element {e} with its lumped mass"
-                + (f"; the SPG particles': {dt_spg:.4g} s" if assembly.n_spg else ""))
-        return float(steps[e]), what
-    return dt_spg, what + f"; the hexahedra's: {float(steps[e]):.4g} s"
-
+                + (f"; the SPG particles': {dt_spg:.4g} s" if n_spg else ""))
+        return mass, float(steps[e]), what
+    return mass, dt_spg, what + f"; the hexahedra's: {float(steps[e]):.4g} s"
 
 
 def make_static(problem: Problem, dt=None) -> Static:
@@ -830,10 +873,11 @@ def kernel_geometry(problem: Problem) -> KernelGeometry | None:
     if problem.model.kernel is None:
         return None
     d, kb, ps = problem.dtype, problem.kernel_build, problem.particles
+    n_spg = kb.idx.shape[0]  # the SPG particles, the first nodes
     return KernelGeometry(
         grid_origin=jnp.asarray(kb.grid.origin, d), cell_size=jnp.asarray(kb.grid.cell_size, d),
-        support0=jnp.asarray(kb.support, d), spacing0=jnp.asarray(ps.spacing, d),
-        volume0=jnp.asarray(ps.volume, d), m_interior=jnp.asarray(kb.m_interior, d),
+        support0=jnp.asarray(kb.support, d), spacing0=jnp.asarray(ps.spacing[:n_spg], d),
+        volume0=jnp.asarray(problem.assembly.spg_volume, d), m_interior=jnp.asarray(kb.m_interior, d),
         bonds0=jnp.sum(kb.mask, axis=1, dtype=jnp.int32) - 1,
     )
 
@@ -848,7 +892,8 @@ def initial_state(problem: Problem, params: RunParams, v0=None) -> State:
     kernel = None
     if problem.model.kernel is not None:
         kb = problem.kernel_build
-        kernel = initial_kernel(problem.model.kernel, problem.ops, X, kb.idx, kb.mask, params.material.shear_modulus)
+        kernel = initial_kernel(problem.model.kernel, problem.ops, X[:kb.idx.shape[0]], kb.idx, kb.mask,
+                                params.material.shear_modulus)
     temperature = None
     if "thermal" in problem.ctx_arrays:
         temperature = jnp.asarray(problem.ctx_arrays["thermal"]["initial"], problem.dtype)

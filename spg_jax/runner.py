@@ -81,13 +81,23 @@ def frame_fields(problem: Problem, state: State) -> dict:
             node_plastic_strain(static, state) if static is not None else state.history.get("eps_p", jnp.zeros(problem.n)),
             float),
         "part": np.asarray(problem.particles.part),
-        "shepard_fallback": np.asarray((problem.ops if state.kernel is None else state.kernel.ops).degenerate, np.uint8),
+        "shepard_fallback": node_values((problem.ops if state.kernel is None else state.kernel.ops).degenerate, problem.n,
+                                        np.uint8),
     }
     if problem.model.kernel is not None and problem.model.kernel.idam:
-        fields["damage"] = np.asarray(kernel_damage(kernel_geometry(problem), state.kernel), float)
+        fields["damage"] = node_values(kernel_damage(kernel_geometry(problem), state.kernel), problem.n, float)
     if "T" in state.history:
         fields["temperature_K"] = np.asarray(state.history["T"], float)
     return fields
+
+
+def node_values(particle_values, n_nodes: int, dtype) -> np.ndarray:
+    """A field of the SPG particles [n] as a node field [n_nodes] (0 at the nodes beyond, which
+    only finite elements use)."""
+    out = np.zeros(n_nodes, dtype)
+    values = np.asarray(particle_values, dtype)
+    out[:values.shape[0]] = values
+    return out
 
 
 def check_status(state: State, problem: Problem) -> None:
@@ -647,7 +657,8 @@ def grow_capacity(problem: Problem, flags: int, before: State, after: State):
     if flags & NEIGHBOR_OVERFLOW:  # a row longer than K
         new = dataclasses.replace(new, capacity=round_capacity(1.5 * cfg.capacity))
     if flags & SEARCH_OVERFLOW:  # a centre outside the grid, a support wider than a cell, a cell too full
-        x = np.concatenate([np.asarray(before.x, float), np.asarray(after.x, float)])
+        n = kb.support.shape[0]  # the SPG particles (the nodes beyond are finite elements')
+        x = np.concatenate([np.asarray(before.x, float)[:n], np.asarray(after.x, float)[:n]])
         a = kb.support * (1.25 if cfg.scheme == 1 else 1.0)
         x = x[np.all(np.isfinite(x), axis=1)]
         grid = GridSpec.for_points(x, a, margin=0.5, cell_slack=0.25)

@@ -20,7 +20,7 @@ from .contact.tool import ContactParams
 from .contact.wall import WallParams
 from .fields import Field, declared, in_range, one_of, positive, non_negative, vector3
 from .hexahedron import HOURGLASS_METHODS, HexParams
-from .kernel_update import NO_FAILURE_FS, FailureParams
+from .kernel_update import FailureParams
 from .materials.johnson_cook import JohnsonCookParams
 from .parameters import MotionParams
 
@@ -44,6 +44,7 @@ def _support_size(v):
 
 GEOMETRY = {
     "section": Field("spg", "-", "spg (SPG particles at the mesh nodes) | fem (8-node hexahedral finite elements, one-point integration with hourglass control, settings in [fem]; a box, a cylinder or a hexahedral mesh)", str, one_of("spg", "fem")),
+    "fem_cells": Field({}, "-", "section spg: the cells whose centroid lies in this set (as for bc, e.g. {cylinder = {axis = \"z\", center = [0, 0], r_min = 3.5e-3}}) are hexahedral finite elements, a part named NAME_fem sharing the nodes with the SPG rest; {} = none", dict),
     "shape": Field("box", "-", "box | cylinder | mesh", str, one_of("box", "cylinder", "mesh")),
     "lo": Field([0.0, 0.0, 0.0], "m", "box: lower corner", list, vector3),
     "hi": Field([0.01, 0.01, 0.01], "m", "box: upper corner", list, vector3),
@@ -285,6 +286,9 @@ def _check_geometry(where: str, g: dict) -> None:
         raise SceneError(str(e).replace("geometry.", f"{where}.")) from None
     if g["shape"] == "mesh" and not g["path"]:
         raise SceneError(f"{where}.path is empty: shape = 'mesh' needs a mesh file")
+    if g["fem_cells"] and g["section"] != "spg":
+        raise SceneError(f"{where}.fem_cells splits an SPG body; {where}.section = {g['section']!r} is all "
+                         "finite elements already")
     if g["section"] == "fem" and (g["jitter"] > 0 or g["curved_volume"]):
         what = "jitter" if g["jitter"] > 0 else "curved_volume"
         raise SceneError(f"{where}.{what} is for SPG particles; a fem part's nodes are its elements' corners "
@@ -294,18 +298,10 @@ def _check_geometry(where: str, g: dict) -> None:
 def _check_fem(out: dict) -> None:
     """SceneError for what the fem parts do not support yet, or need."""
     bodies = [out["geometry"]] + out["part"]
-    if not any(g["section"] == "fem" for g in bodies):
+    if not any(g["section"] == "fem" or g["fem_cells"] for g in bodies):
         return
-    has_spg = any(g["section"] == "spg" for g in bodies)
-    spg = out["spg"]
-    if has_spg and (not spg["total_lagrangian"] or spg["FS"] < NO_FAILURE_FS):
-        raise SceneError("a scene with fem parts next to SPG parts keeps the initial SPG kernel: set "
-                         "spg.total_lagrangian = true and leave spg.FS at its default (no bond failure); kernel "
-                         "updates and bond failure next to finite elements are not implemented yet")
     if out["thermal"]["enabled"]:
         raise SceneError("thermal.enabled with fem parts: heat conduction in the hexahedra is not implemented yet")
-    if out["time"]["mass_scaling_dt"] > 0:
-        raise SceneError("time.mass_scaling_dt with fem parts: mass scaling of the hexahedra is not implemented yet")
     if out["fem"]["EFFEPS"] > 0 and out["material"]["model"] != "johnson_cook":
         raise SceneError(f"fem.EFFEPS = {out['fem']['EFFEPS']:g} erodes on the effective plastic strain: it needs "
                          f"material.model = 'johnson_cook', got {out['material']['model']!r}")

@@ -152,32 +152,13 @@ def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: 
     return SPGOperators(P, D, SlotTranspose(slot, slot_mask), volume, kappa_geo, degenerate, weight)
 
 
-def pad_operators(ops: SPGOperators | None, n: int, dtype=None) -> SPGOperators:
-    """The operators of the first rows' particles extended to n nodes (host): each added node
-    [n0, n) is inactive, as a finite element's node is for the SPG part (unit P row on itself,
-    zero D row, no volume, weight 0, no stabilization), so it takes no part in the SPG forces and
-    no SPG row reads it. ops None: every one of the n nodes inactive (a scene without SPG parts;
-    dtype then gives the precision)."""
-    if ops is None:
-        k, kt, n0 = 1, 1, 0
-    else:
-        (n0, k), kt, dtype = ops.P.cols.shape, ops.T.slot.shape[1], ops.volume.dtype
-    extra = n - n0
-    own = np.arange(n0, n, dtype=np.int32)
-    cols = jnp.asarray(np.repeat(own[:, None], k, axis=1))
-    p_vals = np.zeros((extra, k))
-    p_vals[:, 0] = 1.0
-    slot = np.zeros((extra, kt), np.int32)
-    slot[:, 0] = own * k  # the flat index of the row's own first slot
-    slot_mask = np.zeros((extra, kt), bool)
-    slot_mask[:, 0] = True
-    zeros = jnp.zeros(extra, dtype)
-    added = SPGOperators(P=Ell(cols, jnp.asarray(p_vals, dtype)), D=Ell(cols, jnp.zeros((extra, k, 3), dtype)),
-                         T=SlotTranspose(jnp.asarray(slot), jnp.asarray(slot_mask)), volume=zeros, kappa_geo=zeros,
-                         degenerate=jnp.zeros(extra, bool), weight=zeros)
-    if ops is None:
-        return added
-    return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]), ops, added)
+def empty_operators(dtype) -> SPGOperators:
+    """Operators of no particle (a scene of finite elements only): every array has 0 rows."""
+    cols = jnp.zeros((0, 1), jnp.int32)
+    zeros = jnp.zeros(0, dtype)
+    return SPGOperators(P=Ell(cols, jnp.zeros((0, 1), dtype)), D=Ell(cols, jnp.zeros((0, 1, 3), dtype)),
+                        T=SlotTranspose(cols, jnp.zeros((0, 1), bool)), volume=zeros, kappa_geo=zeros,
+                        degenerate=jnp.zeros(0, bool), weight=zeros)
 
 
 @lru_cache(maxsize=32)
@@ -211,7 +192,7 @@ __all__ = [
     "SPGOperators",
     "build_operators",
     "interior_second_moment",
-    "pad_operators",
+    "empty_operators",
     "smooth",
     "smooth_T",
     "smoothed_gradient",

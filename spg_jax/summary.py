@@ -136,7 +136,9 @@ def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compil
         "scene": problem.scene["name"],
         "status": status,
         "error": error_msg,
-        "n_particles": problem.n,
+        "n_particles": problem.n,  # nodes: with fem parts the SPG particles and the element-only nodes
+        "spg_particles": int(problem.ops.volume.shape[0]),
+        "elements": problem.n_elements,
         "n_steps": steps_done,
         # clocks: a run sped up by time.time_scale S runs on a model clock S times faster than
         # the physical one; model_* quantities are on the model clock, physical_* on the real one

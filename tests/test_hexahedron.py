@@ -110,11 +110,11 @@ def test_bar_wave_as_finite_elements_conserves_energy_and_travels_at_the_wave_sp
     assert np.abs(res.history["energy_balance_J"]).max() < 1e-10 * scale
 
 
-def _bar_with_far_part(section: str):
+def _bar_with_far_part(section: str, extra: dict | None = None):
     L, h = 0.078, 2.0e-3
     over = {"bc.0.ramp": 3.0e-6, "bc.0.stop": 6.0e-6, "time.end_time": 22.0e-6, "time.dt": 2.3e-7, "probe": [],
             "part": [{"name": "far", "section": section, "shape": "box", "lo": [L, 0.0, 0.0],
-                      "hi": [2 * L, 0.004, 0.004], "spacing": h}]}
+                      "hi": [2 * L, 0.004, 0.004], "spacing": h}], **(extra or {})}
     problem = setup("bar_wave", over)
     return problem, run(problem, None, progress=False, write_frames=False), L
 
@@ -236,11 +236,42 @@ def test_unsupported_combinations_are_refused_with_the_reason():
     L = 0.078
     part = [{"name": "far", "section": "fem", "shape": "box", "lo": [L, 0, 0], "hi": [2 * L, 0.004, 0.004],
              "spacing": 2e-3}]
-    with pytest.raises(SceneError, match="total_lagrangian"):
-        setup("bar_wave", {"spg.total_lagrangian": False, "part": part})
+    with pytest.raises(SceneError, match="fem_cells"):
+        setup("bar_wave", {"geometry.fem_cells": {"all": True}})
     with pytest.raises(SceneError, match="EFFEPS"):
         setup("bar_wave", {"geometry.section": "fem", "fem.EFFEPS": 0.5})
     with pytest.raises(SceneError, match="unique"):
         setup("bar_wave", {"part": [dict(part[0], name="body")]})
     with pytest.raises(SceneError, match="jitter"):
         setup("bar_wave", {"geometry.section": "fem", "geometry.jitter": 0.1})
+
+
+def test_wave_crossing_an_interface_with_kernel_updates_of_the_spg_part():
+    """As the interface test with the SPG part's kernel rebuilt every 5 steps (Eulerian): the
+    update works on the SPG particles alone."""
+    extra = {"spg.total_lagrangian": False, "spg.KERNEL": 1, "spg.SMSTEP": 5}
+    coupled, res_c, L = _bar_with_far_part("fem", extra)
+    reference, res_r, _ = _bar_with_far_part("spg", extra)
+    # the kernel covers the SPG particles alone, the first nodes
+    assert res_c.state.kernel.idx.shape[0] == coupled.assembly.n_spg == 40 * 9 < coupled.n
+    assert res_r.state.kernel.idx.shape[0] == reference.n
+    near = coupled.particles.X[:, 0] < L - 1e-9
+    dv = np.asarray(res_c.state.v) - np.asarray(res_r.state.v)
+    reflected = np.sum(np.asarray(coupled.base_mass)[near] * np.sum(dv[near] ** 2, axis=1))
+    assert reflected < 0.02 * res_c.history["external_work_J"][-1]
+
+
+def test_a_body_split_into_spg_core_and_element_ring_shares_its_nodes():
+    """geometry.fem_cells: the drilling disk's cells beyond r = 3.5 mm become hexahedra, the core
+    stays SPG; the two parts share the nodes on the cut and carry the whole disk's volume."""
+    region = {"cylinder": {"axis": "z", "center": [0.0, 0.0], "r_min": 3.5e-3}}
+    whole = setup("drilling", preset="quick")
+    split = setup("drilling", {"geometry.fem_cells": region}, preset="quick")
+    assert split.n == whole.n
+    np.testing.assert_allclose(split.particles.volume.sum(), whole.particles.volume.sum(), rtol=1e-12)
+    r = np.hypot(split.particles.X[:, 0], split.particles.X[:, 1])
+    n_spg = split.assembly.n_spg
+    assert r[:n_spg].max() < 3.5e-3 + 1.0e-3 and r[n_spg:].min() > 3.5e-3 - 1.0e-3
+    centroid = split.particles.X[split.assembly.elements].mean(axis=1)
+    assert np.hypot(centroid[:, 0], centroid[:, 1]).min() >= 3.5e-3
+    assert split.kernel_build.idx.shape[0] == n_spg and split.model.fem
