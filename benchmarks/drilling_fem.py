@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from spg_jax.output import device_description, plot_panels
-from spg_jax.scene import load_scene, scene_digest
+from spg_jax.scene import load_scene
 
-from drilling_grading import read_run, run_drilling
+from drilling_grading import holds_run_of, read_run, run_drilling
 
 ROOT = Path(__file__).resolve().parents[1]
 RING = {"geometry.fem_cells": {"cylinder": {"axis": "z", "center": [0.0, 0.0], "r_min": 3.5e-3}}}
@@ -42,7 +42,7 @@ STUDIES = {
                 "friction drilling: SPG against finite elements with erosion (0.5 mm, S = 1600)"),
     "layout": ({"quick": ("quick", {}), "quick_layout": ("quick", RING), "paper": ("paper", {}),
                 "paper_layout": ("paper", RING)}, None,
-               "friction drilling: whole-disk SPG against an SPG core in a ring of elements (r > 3.5 mm)"),
+               "friction drilling: whole-disk SPG against an SPG core in elements (r > 3.5 mm)"),
 }
 MEASURES = ("peak_thrust_filtered_N", "mean_thrust_filtered_N", "peak_torque_filtered_Nm", "mean_torque_filtered_Nm")
 CURVES = {"thrust_filtered_N": 2, "torque_filtered_Nm": 5, "eroded_fraction": 6, "eroded_elements": 0}
@@ -55,12 +55,7 @@ def resolved(variant: tuple) -> dict:
 
 def is_current(run_dir: Path, variant: tuple) -> bool:
     """A completed run of exactly this variant's resolved scene is in run_dir."""
-    try:
-        summary = json.loads((run_dir / "summary.json").read_text())
-        stored = {k: v for k, v in load_scene(run_dir / "scene.toml").items() if k != "preset"}
-    except (OSError, ValueError):
-        return False
-    return summary.get("status") == "completed" and scene_digest(stored) == scene_digest(resolved(variant))
+    return holds_run_of(run_dir, resolved(variant))
 
 
 def toml_literal(value) -> str:
@@ -120,7 +115,7 @@ def figure(results: dict, path: Path, title: str) -> None:
                                   ("eroded mass (% of the disk's)", "eroded_fraction", 100.0)]:
         series = {name: np.asarray(r["curves"][column][:size]) * scale for name, r in results.items()
                   if column in r["curves"]}
-        if series:
+        if any(np.any(y != 0) for y in series.values()):
             panels.append({"series": series, "ylabel": ylabel})
     plot_panels(path, x, panels, xlabel="tool travel (mm)", title=title)
 

@@ -82,13 +82,19 @@ def resolved(name: str) -> dict:
 
 def is_current(run_dir: Path, name: str) -> bool:
     """A completed run of exactly this variant's resolved scene is in run_dir."""
+    return holds_run_of(run_dir, resolved(name))
+
+
+def holds_run_of(run_dir: Path, scene: dict) -> bool:
+    """Whether run_dir holds a completed run of exactly this resolved scene (without its preset
+    table, which a run's scene.toml omits)."""
     try:
         summary = json.loads((run_dir / "summary.json").read_text())
         stored = load_scene(run_dir / "scene.toml")
     except (OSError, ValueError):
         return False
     stored = {k: v for k, v in stored.items() if k != "preset"}
-    return summary.get("status") == "completed" and scene_digest(stored) == scene_digest(resolved(name))
+    return summary.get("status") == "completed" and scene_digest(stored) == scene_digest(scene)
 
 
 def run_drilling(run_dir: Path, options: list[str], overrides: dict) -> None:

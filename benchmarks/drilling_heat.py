@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from spg_jax.output import device_description, plot_panels
-from spg_jax.scene import load_scene, scene_digest
+from spg_jax.scene import load_scene
 
-from drilling_grading import CURVE_STEP_MM, read_run, run_drilling
+from drilling_grading import CURVE_STEP_MM, holds_run_of, read_run, run_drilling
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "docs" / "data" / "drilling_heat.json"
@@ -52,12 +52,7 @@ def resolved(name: str) -> dict:
 
 def is_current(run_dir: Path, name: str) -> bool:
     """A completed run of exactly this variant's resolved scene is in run_dir."""
-    try:
-        summary = json.loads((run_dir / "summary.json").read_text())
-        stored = {k: v for k, v in load_scene(run_dir / "scene.toml").items() if k != "preset"}
-    except (OSError, ValueError):
-        return False
-    return summary.get("status") == "completed" and scene_digest(stored) == scene_digest(resolved(name))
+    return holds_run_of(run_dir, resolved(name))
 
 
 def run_variant(name: str, root: Path) -> None:

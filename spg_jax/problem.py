@@ -772,6 +772,8 @@ def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixe
     if target > 0:
         share = np.maximum(share, eigen * (target / (2.0 * t["safety"])) ** 2)
     mass += np.bincount(elements.reshape(-1), np.repeat(share, 8), mass.size)
+    if not target > 0:  # the same sum as the nodal volumes', exactly
+        mass = base_mass.copy()
     steps = 2.0 / np.sqrt(eigen / share)
     e = int(np.argmin(steps))
     if steps[e] < dt_spg:

@@ -246,6 +246,8 @@ def test_unsupported_combinations_are_refused_with_the_reason():
         setup("bar_wave", {"geometry.section": "fem", "geometry.jitter": 0.1})
 
 
+# slow (29 s: the kernel update compiles for both bars); the default suite's interface test keeps the kernel
+@pytest.mark.slow
 def test_wave_crossing_an_interface_with_kernel_updates_of_the_spg_part():
     """As the interface test with the SPG part's kernel rebuilt every 5 steps (Eulerian): the
     update works on the SPG particles alone."""
@@ -262,16 +264,34 @@ def test_wave_crossing_an_interface_with_kernel_updates_of_the_spg_part():
 
 
 def test_a_body_split_into_spg_core_and_element_ring_shares_its_nodes():
-    """geometry.fem_cells: the drilling disk's cells beyond r = 3.5 mm become hexahedra, the core
-    stays SPG; the two parts share the nodes on the cut and carry the whole disk's volume."""
-    region = {"cylinder": {"axis": "z", "center": [0.0, 0.0], "r_min": 3.5e-3}}
-    whole = setup("drilling", preset="quick")
-    split = setup("drilling", {"geometry.fem_cells": region}, preset="quick")
+    """geometry.fem_cells: a disk's cells beyond r = 1.5 mm become hexahedra, the core stays SPG;
+    the two parts share the nodes on the cut and carry the whole disk's volume."""
+    disk = {"name": "disk", "geometry": {"shape": "cylinder", "radius": 3.0e-3, "length": 1.0e-3, "spacing": 0.5e-3},
+            "material": {"model": "elastic", "density": 8000.0, "E": 2.0e11, "nu": 0.3}, "time": {"end_time": 1e-7}}
+    region = {"cylinder": {"axis": "z", "center": [0.0, 0.0], "r_min": 1.5e-3}}
+    whole = setup(disk)
+    split = setup({**disk, "geometry": {**disk["geometry"], "fem_cells": region}})
     assert split.n == whole.n
     np.testing.assert_allclose(split.particles.volume.sum(), whole.particles.volume.sum(), rtol=1e-12)
     r = np.hypot(split.particles.X[:, 0], split.particles.X[:, 1])
     n_spg = split.assembly.n_spg
-    assert r[:n_spg].max() < 3.5e-3 + 1.0e-3 and r[n_spg:].min() > 3.5e-3 - 1.0e-3
+    assert 0 < n_spg < split.n and split.model.fem
+    assert r[:n_spg].max() < 1.5e-3 + 0.5e-3 and r[n_spg:].min() > 1.5e-3 - 0.5e-3
     centroid = split.particles.X[split.assembly.elements].mean(axis=1)
-    assert np.hypot(centroid[:, 0], centroid[:, 1]).min() >= 3.5e-3
-    assert split.kernel_build.idx.shape[0] == n_spg and split.model.fem
+    assert np.hypot(centroid[:, 0], centroid[:, 1]).min() >= 1.5e-3
+    assert split.ops.volume.shape[0] == n_spg  # the kernel covers the SPG particles alone
+    # the cut's nodes are both: SPG particles with elements at them
+    at_elements = np.zeros(split.n, bool)
+    at_elements[split.assembly.elements.reshape(-1)] = True
+    assert at_elements[:n_spg].any()
+
+
+def test_mass_scaling_raises_the_elements_step_to_the_target():
+    """time.mass_scaling_dt with elements: each element's share of its nodes' mass is raised until
+    its own stable step times the safety reaches the target (the drilling disk as elements: the
+    target 1.2 us against about 0.04 us unscaled)."""
+    unscaled = setup("drilling", {"time.mass_scaling_dt": 0.0, "time.end_time": 1e-3}, preset="fem_erosion")
+    scaled = setup("drilling", {"time.end_time": 1e-3}, preset="fem_erosion")
+    assert unscaled.dt_critical < 0.1e-6 and not unscaled.added_mass.any()
+    assert 0.9 * scaled.dt_critical >= 1.2e-6 * (1 - 1e-9)
+    assert scaled.added_mass.min() >= 0 and scaled.added_mass.sum() > 10 * scaled.base_mass.sum()
