@@ -64,10 +64,11 @@ import numpy as np
 from .fields import in_range, non_negative, parameter
 from .linalg3 import adjugate3, det3
 from .materials.objective import rotation_matrix
+from .neighbors import NeighborList, build_transpose
+from .particles import HEX_GAUSS_GRADIENTS, HEX_NODES, hex_volumes
 from .shape import SlotTranspose
 
-NATURAL = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
-                    [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=np.float64)
+NATURAL = HEX_NODES
 # hourglass base vectors [8, 4]: xi eta, eta zeta, zeta xi, xi eta zeta at the nodes
 HOURGLASS_BASE = np.stack([NATURAL[:, 0] * NATURAL[:, 1], NATURAL[:, 1] * NATURAL[:, 2],
                            NATURAL[:, 2] * NATURAL[:, 0], NATURAL[:, 0] * NATURAL[:, 1] * NATURAL[:, 2]], axis=1)
@@ -76,26 +77,18 @@ FACES = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3,
 HOURGLASS_METHODS = (4,)  # IHQ values implemented: 4, Flanagan–Belytschko stiffness form
 
 
-def _natural_gradients() -> np.ndarray:
-    """dN_a / dxi_k at the 2 x 2 x 2 Gauss points (weights 1): [8 points, 8 nodes, 3]."""
-    points = NATURAL / np.sqrt(3.0)
-    out = np.zeros((8, 8, 3))
-    for q, p in enumerate(points):
-        for a, xa in enumerate(NATURAL):
-            f = 1.0 + xa * p  # the three factors (1 + xi_a xi)
-            for k in range(3):
-                out[q, a, k] = 0.125 * xa[k] * np.prod(np.delete(f, k))
-    return out
+GAUSS_GRADIENTS = HEX_GAUSS_GRADIENTS  # dN_a / dxi_k [8 Gauss points (weights 1), 8 nodes, 3]
 
 
-GAUSS_GRADIENTS = _natural_gradients()
+def _jacobians(xe):
+    """J [E, 8, 3, 3] = dx / dxi at the 2 x 2 x 2 Gauss points of hexahedra xe [E, 8, 3] (m)."""
+    return jnp.einsum("eai,qak->eqik", xe, jnp.asarray(GAUSS_GRADIENTS, xe.dtype))
 
 
 def volumes(xe):
     """Exact volumes [E] (m^3) of hexahedra with corners xe [E, 8, 3] (m): 2 x 2 x 2 Gauss
     quadrature of det J, exact for the trilinear map."""
-    jac = jnp.einsum("eai,qak->eqik", xe, jnp.asarray(GAUSS_GRADIENTS, xe.dtype))
-    return jnp.sum(det3(jac), axis=1)
+    return jnp.sum(det3(_jacobians(xe)), axis=1)
 
 
 def uniform_gradient(xe):
@@ -104,7 +97,7 @@ def uniform_gradient(xe):
     d det J / dJ is the cofactor matrix, so dV/dx_a,i = sum_q sum_k cof(J_q)_ik dN_a/dxi_k (q).
     V is not guarded: the caller flags inverted elements."""
     grads = jnp.asarray(GAUSS_GRADIENTS, xe.dtype)
-    jac = jnp.einsum("eai,qak->eqik", xe, grads)
+    jac = _jacobians(xe)
     cofactor = jnp.swapaxes(adjugate3(jac), -1, -2)
     vol = jnp.sum(det3(jac), axis=1)
     dvol = jnp.einsum("eqik,qak->eai", cofactor, grads)
@@ -158,15 +151,10 @@ def element_max_eigenvalues(xe, lame_lambda, shear_modulus, qm) -> np.ndarray:
     return np.linalg.eigvalsh(K)[:, -1]
 
 
-def element_volumes(xe) -> np.ndarray:
-    """Volumes [E] (m^3) of hexahedra xe [E, 8, 3] (m); host, float64."""
-    return np.asarray(volumes(jnp.asarray(xe, jnp.float64)))
-
-
 def element_stable_steps(xe, density, lame_lambda, shear_modulus, qm) -> np.ndarray:
     """2 / omega_e [E] (s): each element's stable step with its lumped mass density V / 8 per
     node (host, float64; ``element_max_eigenvalues``)."""
-    share = float(density) * element_volumes(xe) / 8.0
+    share = float(density) * hex_volumes(np.asarray(xe, np.float64)) / 8.0
     return 2.0 * np.sqrt(share / element_max_eigenvalues(xe, lame_lambda, shear_modulus, qm))
 
 
@@ -229,19 +217,11 @@ class HexState:
 
 def node_slots(elements: np.ndarray, n_nodes: int) -> SlotTranspose:
     """The corners of every node (host): ``SlotTranspose`` [n_nodes, KE] of flat indices 8 e + a,
-    KE the most elements at one node (padding: index 0, masked)."""
-    flat = np.asarray(elements, np.int64).reshape(-1)
-    order = np.argsort(flat, kind="stable")
-    counts = np.bincount(flat, minlength=n_nodes)
-    ke = max(1, int(counts.max()) if counts.size else 1)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    rank = np.arange(flat.size) - np.repeat(start, counts)
-    slot = np.zeros((n_nodes, ke), np.int32)
-    mask = np.zeros((n_nodes, ke), bool)
-    node = flat[order]
-    slot[node, rank] = order
-    mask[node, rank] = True
-    return SlotTranspose(jnp.asarray(slot), jnp.asarray(mask))
+    the transpose of the elements as a gather list (``neighbors.build_transpose``)."""
+    idx = jnp.asarray(elements, jnp.int32)
+    full = jnp.ones(idx.shape, bool)
+    tr = build_transpose(NeighborList(idx, full, jnp.full(idx.shape[0], 8, jnp.int32), jnp.asarray(False)), n_nodes)
+    return SlotTranspose(tr.slot, tr.mask)
 
 
 def init_hex_state(n_elements: int, material: str, dtype, temperature=None) -> HexState:
@@ -325,6 +305,6 @@ def length_factor(mesh: HexMesh, x, eroded):
 
 __all__ = [
     "HexMesh", "HexParams", "HexState", "volumes", "uniform_gradient", "hourglass_vectors", "characteristic_length",
-    "element_stiffness", "element_max_eigenvalues", "element_volumes", "element_stable_steps", "node_slots", "init_hex_state", "resisting_force", "kinematics",
+    "element_stiffness", "element_max_eigenvalues", "element_stable_steps", "node_slots", "init_hex_state", "resisting_force", "kinematics",
     "hourglass_increment", "hourglass_shear_sq", "live_nodes", "nodal_average", "length_factor", "HOURGLASS_METHODS",
 ]

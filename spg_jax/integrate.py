@@ -192,8 +192,8 @@ class State:
     n - 1/2 (m/s); F: [N, 3, 3] deformation gradient relative to X^ (= G x); sigma: [N, 3, 3]
     Cauchy stress (Pa); q: [N, 3] stabilization force kappa (d - A d) (N); history: dict of
     material history ([N] arrays: "eps_p", "T" when carried); F, sigma, q and the history are the
-    SPG particles' (the first rows, ``spg_rows``): at a node only elements use they stay I, 0; time (s); dt_prev: the last step
-    dt^{n-1/2} (s, negative before the first step); step (int);
+    SPG particles' (the first rows, ``spg_rows``): at a node only elements use they stay I, 0;
+    time (s); dt_prev: the last step dt^{n-1/2} (s, negative before the first step); step (int);
     e_int, e_stab, w_ext: internal, stabilization energy and external work (J);
     status: int32 bits of ``status`` (0 = ok; set bits stay set); error_step, error_particle:
     the step and particle of the first non-finite value (0 while there is none);
@@ -304,8 +304,9 @@ def step_ladder(factor):
 
 def stable_step(static: Static, s: State):
     """The adaptive step before its cap at the end time (s): static.dt x min(1, sigma_min(F)) x
-    the kernel's step factor (and at most the fall of the hexahedra's characteristic length), rounded down to the step ladder (``STEP_LEVELS``), never above
-    static.dt (penalty contacts size their stiffness alpha m / static.dt^2 for it)."""
+    the kernel's step factor (and at most the fall of the hexahedra's characteristic length),
+    rounded down to the step ladder (``STEP_LEVELS``), never above static.dt (penalty contacts
+    size their stiffness alpha m / static.dt^2 for it)."""
     factor = jnp.minimum(1.0, min_singular_value(s.F))
     if s.kernel is not None:
         factor = factor * s.kernel.step_factor
@@ -401,8 +402,8 @@ def voigt_stress(sigma):
 def leapfrog_balance(mass, s: State, v_new, applied_force, dt_v):
     """E^n - W^n (J) at t^n: the energy that central difference conserves, less the work done.
 
-    E^n = 1/2 v^{n-1/2} . M v^{n+1/2} + e_int^n + e_stab^n (+ the hexahedra's hourglass energy); W^n = w_ext^{n-1} + 1/2 dt_v
-    g^n . v^{n-1/2} (g: applied forces and reactions, [N, 3] N). For a linear system E^n - W^n
+    E^n = 1/2 v^{n-1/2} . M v^{n+1/2} + e_int^n + e_stab^n (+ the hexahedra's hourglass energy);
+    W^n = w_ext^{n-1} + 1/2 dt_v g^n . v^{n-1/2} (g: applied forces and reactions, [N, 3] N). For a linear system E^n - W^n
     is exact to rounding at any stable step (v^{n+1/2} - v^{n-1/2} = dt M^-1 f^n and the midpoint
     internal energy telescope); the half-step kinetic energy 1/2 |v^{n+1/2}|^2_M is instead
     weighted by 1 / (1 - (omega dt / 2)^2) per mode, which near the stability limit looks like a

@@ -37,7 +37,8 @@ _EDGES = {
 _NODES_PER_CELL = {"hexahedron": 8, "tetra": 4}
 
 # Reference coordinates of the VTK hexahedron nodes in [-1, 1]^3.
-_HEX_REF = np.array(
+# natural coordinates of the hexahedron's nodes in VTK (= LS-DYNA) order [8, 3]
+HEX_NODES = np.array(
     [[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
      [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]],
     dtype=np.float64,
@@ -460,29 +461,29 @@ def _hex_shape_gradients() -> np.ndarray:
     """dN_a/dxi_k [8 Gauss points, 8 nodes, 3] at the 2x2x2 Gauss points (unit weights)."""
     g = 1.0 / np.sqrt(3.0)
     grads = []
-    for xi in _HEX_REF * g:  # the Gauss points are the scaled reference nodes
+    for xi in HEX_NODES * g:  # the Gauss points are the scaled reference nodes
         # N_a = prod_l (1 + ref_al xi_l) / 8
-        f = 1.0 + _HEX_REF * xi
+        f = 1.0 + HEX_NODES * xi
         grads.append(np.stack(
-            [_HEX_REF[:, k] * np.prod(np.delete(f, k, axis=1), axis=1) / 8.0 for k in range(3)],
+            [HEX_NODES[:, k] * np.prod(np.delete(f, k, axis=1), axis=1) / 8.0 for k in range(3)],
             axis=1,
         ))
     return np.array(grads)
 
 
-_HEX_DN = _hex_shape_gradients()
+HEX_GAUSS_GRADIENTS = _hex_shape_gradients()  # [8 Gauss points, 8 nodes, 3]
 
 
-def _hex_volumes(x: np.ndarray) -> np.ndarray:
+def hex_volumes(x: np.ndarray) -> np.ndarray:
     """Volumes [E] of trilinear hexahedra x [E, 8, 3]: 2x2x2 Gauss sum of det J.
 
     det J has degree <= 2 in each reference coordinate, so the rule is exact.
     """
     xt = np.swapaxes(x, 1, 2)  # [E, 3, 8]
-    return sum(np.linalg.det(xt @ dN) for dN in _HEX_DN)
+    return sum(np.linalg.det(xt @ dN) for dN in HEX_GAUSS_GRADIENTS)
 
 
-_VOLUME = {"hexahedron": _hex_volumes, "tetra": _tet_volumes}
+_VOLUME = {"hexahedron": hex_volumes, "tetra": _tet_volumes}
 
 
 def particles_from_mesh(points, cells: Mapping[str, np.ndarray], part: int = 0,

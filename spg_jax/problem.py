@@ -768,7 +768,7 @@ def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixe
         return mass, dt_spg, what
     X = assembly.particles.X[elements]
     eigen = hexahedron.element_max_eigenvalues(X, lam, mu, scene["fem"]["QM"])
-    share = rho * hexahedron.element_volumes(X) / 8.0
+    share = rho * particles_mod.hex_volumes(X) / 8.0
     if target > 0:
         share = np.maximum(share, eigen * (target / (2.0 * t["safety"])) ** 2)
     mass += np.bincount(elements.reshape(-1), np.repeat(share, 8), mass.size)
