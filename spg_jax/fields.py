@@ -74,6 +74,19 @@ def vector3_or_free(v):
     return None if ok else 'not a list of three entries, each a finite number or "free"'
 
 
+def time_curve(v):
+    """Check: a piecewise-linear history [[t, factor], ...] (t in s, strictly increasing from
+    t >= 0; factors finite), or [] for none."""
+    if not isinstance(v, list):
+        return "not a list of [time, factor] pairs"
+    if not all(isinstance(p, list) and len(p) == 2 and all(finite_number(c) for c in p) for p in v):
+        return "not a list of [time, factor] pairs of finite numbers"
+    times = [p[0] for p in v]
+    if times and (times[0] < 0.0 or any(b <= a for a, b in zip(times, times[1:]))):
+        return "not a history whose times start at t >= 0 and increase strictly"
+    return None
+
+
 def parameter(scene_default, unit: str, doc: str, check=None, key: str | None = None, kind=float, **dataclass_field):
     """A dataclass field that is a traced parameter: its scene default, unit, range and meaning.
     key: the scene's name of the field where it differs (LS-DYNA's ``FS`` for ``fs``; a dotted

@@ -107,7 +107,7 @@ class Model:
     data_fields=[
         "ops", "volume", "added_mass", "dt", "bc_mask", "bc_entry", "bc_ramp_s", "bc_stop_s", "f_ext", "probe_sets",
         "time_scale", "rate_scale", "wall_point", "wall_normal", "end_time", "x_initial", "safety", "kernel_geometry",
-        "tool_geometry", "tool_origin", "tool_rotation", "thermal", "fem",
+        "tool_geometry", "tool_origin", "tool_rotation", "tool_curves", "thermal", "fem",
     ],
     meta_fields=[],
 )
@@ -129,7 +129,9 @@ class Static:
     displacements); safety: the time-step safety factor (-); kernel_geometry:
     ``kernel_update.KernelGeometry`` (None without kernel updates and failure); tool_geometry
     (``contact.FrictionDrill`` | ``contact.TriangleSurface``), tool_origin [3] (m, the tip at
-    t = 0), tool_rotation [3, 3] (tool to world at t = 0): the tool, None without one;
+    t = 0), tool_rotation [3, 3] (tool to world at t = 0), tool_curves (rpm times [K] s, rpm
+    factors [K], feed times [L] s, feed factors [L]; model time, ``problem.tool_curves``): the
+    tool, None without one;
     thermal: ``thermal.ThermalSetup`` (boundary conditions, initial temperatures), None without
     heat conduction; fem: ``hexahedron.HexMesh`` of the fem parts (None without). With fem parts
     the node arrays [N] hold every node: the n SPG particles first (a node on an SPG/FEM interface
@@ -158,6 +160,7 @@ class Static:
     tool_geometry: object = None
     tool_origin: jax.Array | None = None
     tool_rotation: jax.Array | None = None
+    tool_curves: tuple | None = None
     thermal: thermal.ThermalSetup | None = None
     fem: hexahedron.HexMesh | None = None
 
@@ -168,12 +171,13 @@ def masses(static: Static, params: RunParams):
 
 
 def tool_motion(static: Static, params: RunParams) -> ToolMotion:
-    """The tool's motion in model time: constant spin and feed (``MotionParams``) x time_scale."""
+    """The tool's motion in model time: the spin and feed (``MotionParams``) x time_scale x their
+    histories' factors (``Static.tool_curves``)."""
     d = static.dt.dtype
-    zero = jnp.zeros(1, d)
     m = params.motion
-    return ToolMotion(static.tool_origin, static.tool_rotation, zero, (m.tool_rpm * static.time_scale)[None].astype(d),
-                      zero, (m.tool_feed * static.time_scale)[None].astype(d))
+    rpm_time, rpm_factor, feed_time, feed_factor = static.tool_curves
+    return ToolMotion(static.tool_origin, static.tool_rotation, rpm_time, (m.tool_rpm * static.time_scale * rpm_factor).astype(d),
+                      feed_time, (m.tool_feed * static.time_scale * feed_factor).astype(d))
 
 
 @partial(

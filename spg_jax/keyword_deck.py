@@ -48,6 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .contact.tool import frame_from_axis
+
 __all__ = ["DeckError", "UnitSystem", "parse_units", "ImportedDeck", "import_deck", "inventory", "write_scene",
            "is_deck", "DECK_SUFFIXES"]
 
@@ -69,7 +71,7 @@ UNDERSTOOD = {
     "BoundarySpcSet", "BoundarySpcNode", "BoundaryPrescribedMotionSet", "BoundaryPrescribedMotionNode",
     "InitialVelocity", "InitialVelocityGeneration", "InitialVelocityNode",
     "RigidwallPlanar", "ControlTermination", "ControlTimestep", "DatabaseBinaryD3Plot", "DefineCurve",
-    "MatRigid", "BoundaryPrescribedMotionRigid",
+    "MatRigid", "BoundaryPrescribedMotionRigid", "Hourglass", "ControlHourglass", "MatAddErosion",
 }
 # contacts whose friction (FS, FD, DC) spg-jax's tool contact takes (its own penalty contact)
 CONTACTS = {"ContactAutomaticNodesToSurface", "ContactAutomaticSurfaceToSurface", "ContactNodesToSurface",
@@ -77,6 +79,8 @@ CONTACTS = {"ContactAutomaticNodesToSurface", "ContactAutomaticSurfaceToSurface"
             "ContactFormingNodesToSurface", "ContactFormingSurfaceToSurface", "ContactAutomaticOneWaySurfaceToSurface",
             "ContactSpg"}
 UNDERSTOOD |= CONTACTS
+# the scene part of a deck's finite-element parts next to its SPG parts
+FEM_PART = "fem"
 # LS-DYNA's support sizes when DX, DY, DZ are blank, by KERNEL
 DEFAULT_SUPPORT = {0: 1.6, 1: 1.8, 2: 1.5}
 
@@ -142,7 +146,10 @@ class ImportedDeck:
     ``node_set:SID`` and ``part:PID``), ``units`` (the deck's), ``notes`` (what a mapping
     changed or left out), ``not_understood`` ({keyword: count}), ``element_ids`` [E] and
     ``node_ids`` [P] (the deck's ids of the mesh's cells and points, in order), ``tool_mesh``
-    (the rigid tool's boundary triangles in the tool frame, SI; None without a tool)."""
+    (the rigid tool's boundary triangles in the tool frame, SI; None without a tool),
+    ``fem_mesh`` (the finite-element parts' hexahedra, SI, with the same point data, when the
+    deck has SPG parts too: a [[part]] of section fem sharing the interface nodes; a deck of
+    finite elements alone has them in ``mesh``, geometry.section = fem)."""
 
     scene: dict
     mesh: object
@@ -152,15 +159,22 @@ class ImportedDeck:
     node_ids: np.ndarray
     element_ids: np.ndarray
     tool_mesh: object = None
+    fem_mesh: object = None
 
     def report(self) -> str:
         """What was understood, the notes and the keywords not understood, as text."""
         g = self.mesh
         n_cells = sum(len(c.data) for c in g.cells)
-        lines = [f"deck: {len(g.points)} nodes, {n_cells} solid elements ({', '.join(c.type for c in g.cells)}), "
-                 f"units {self.units.name} converted to SI",
-                 f"material {self.scene['material']['model']}, {len(self.scene.get('bc', []))} boundary conditions, "
-                 f"end time {self.scene['time']['end_time']:.6g} s"]
+        section = "finite elements" if self.scene["geometry"].get("section") == "fem" else "SPG"
+        lines = [f"deck: {len(g.points)} nodes, {n_cells} solid elements ({', '.join(c.type for c in g.cells)}) as "
+                 f"{section}, units {self.units.name} converted to SI"]
+        if self.fem_mesh is not None:
+            lines.append(f"finite elements: {len(self.fem_mesh.points)} nodes, {len(self.fem_mesh.cells[0].data)} "
+                         f"hexahedra (ELFORM 1, IHQ 4, QM {self.scene['fem']['QM']:g}"
+                         + (f", erosion at EFFEPS {self.scene['fem']['EFFEPS']:g}" if "EFFEPS" in self.scene["fem"] else "")
+                         + "), sharing the interface nodes")
+        lines.append(f"material {self.scene['material']['model']}, {len(self.scene.get('bc', []))} boundary "
+                     f"conditions, end time {self.scene['time']['end_time']:.6g} s")
         lines += [f"note: {n}" for n in self.notes]
         if self.not_understood:
             lines.append("not understood (ignored): " + ", ".join(
@@ -251,13 +265,16 @@ def _read(path: Path):
 
 
 def _by_id(keywords, cls_names, field, what):
+    """{id: card} of the keywords of cls_names, each card set of a keyword that holds several
+    (*SECTION_SOLID, *HOURGLASS) on its own."""
     out = {}
     for kw in keywords:
         if type(kw).__name__ in cls_names:
-            key = int(_value(kw, field, 0))
-            if key in out:
-                raise DeckError(f"*{_keyword_name(kw)} {field.upper()} = {key}: {what} {key} is defined twice")
-            out[key] = kw
+            for card in getattr(kw, "sets", None) or [kw]:
+                key = int(_value(card, field, 0))
+                if key in out:
+                    raise DeckError(f"*{_keyword_name(kw)} {field.upper()} = {key}: {what} {key} is defined twice")
+                out[key] = card
     return out
 
 
@@ -361,7 +378,7 @@ def _part_sets(keywords):
 
 
 def _parts(keywords):
-    """{pid: (secid, mid, eosid, heading)}."""
+    """{pid: (secid, mid, eosid, hgid, heading)}."""
     out = {}
     for kw in keywords:
         if type(kw).__name__ != "Part":
@@ -370,9 +387,9 @@ def _parts(keywords):
             pid = int(row["pid"])
             if pid in out:
                 raise DeckError(f"*PART {pid} is defined twice")
-            eos = row.get("eosid")
+            eos, hg = row.get("eosid"), row.get("hgid")
             out[pid] = (int(row["secid"]), int(row["mid"]), 0 if _blank(eos) else int(eos),
-                        str(row.get("heading") or "").strip())
+                        0 if _blank(hg) else int(hg), str(row.get("heading") or "").strip())
     return out
 
 
@@ -408,6 +425,41 @@ def _section(sec, units: UnitSystem, notes: list) -> dict:
         "IDAM": idam, "FS": float(_value(sec, "fs", 1.0e11)), "STRETCH": float(_value(sec, "stretch", 1.0e10)),
         "plastic_stabilization": "shared_yield",
     }
+    return out
+
+
+# the erosion criteria of *MAT_ADD_EROSION besides EFFEPS, which spg-jax does not have
+EROSION_REFUSED = ("mxpres", "mneps", "voleps", "mnpres", "sigp1", "sigvm", "mxeps", "epssh", "sigth", "impulse",
+                   "failtm", "idam")
+
+
+def _fem_section(sec, hourglass, control, erosion, notes: list) -> dict:
+    """fem.* of a *SECTION_SOLID (ELFORM 1) with its part's *HOURGLASS (or *CONTROL_HOURGLASS)
+    and the material's *MAT_ADD_EROSION (None: none)."""
+    card = f"SECTION_SOLID {int(sec.secid)}"
+    elform = int(_value(sec, "elform", 1))
+    _refuse_unless(elform == 1, card, "ELFORM", elform, "spg-jax's finite elements are ELFORM 1 (8-node hexahedra, "
+                   "one-point integration with hourglass control)")
+    source, ihq, qm = "LS-DYNA's default", 1, 0.1
+    if hourglass is not None:
+        source, ihq, qm = (f"*HOURGLASS {int(hourglass.hgid)}", int(_value(hourglass, "ihq", 1)),
+                           float(_value(hourglass, "qm", 0.1)))
+    elif control is not None:
+        source, ihq, qm = ("*CONTROL_HOURGLASS", int(_value(control, "ihq", 1)), float(_value(control, "qh", 0.1)))
+    _refuse_unless(ihq in (0, 1, 4), source, "IHQ", ihq, "spg-jax's hourglass control is the stiffness form IHQ 4 "
+                   "(IHQ 1, LS-DYNA's viscous default, is run as IHQ 4 with a note)")
+    if ihq != 4:
+        notes.append(f"{source}: IHQ {ihq} (viscous) is run as spg-jax's stiffness form IHQ 4 with QM = {qm:g}")
+    out = {"IHQ": 4, "QM": qm}
+    if erosion is not None:
+        ecard = f"MAT_ADD_EROSION {int(erosion.mid)}"
+        for f in EROSION_REFUSED:
+            v = _value(erosion, f, 0.0)
+            _refuse_unless(v in (0, 0.0), ecard, f.upper(), v, "spg-jax erodes on the effective plastic strain "
+                           "(EFFEPS) only")
+        effeps = float(_value(erosion, "effeps", 0.0))
+        if effeps > 0:
+            out["EFFEPS"] = effeps
     return out
 
 
@@ -485,14 +537,36 @@ def _material(mat, eos, units: UnitSystem, notes: list) -> dict:
     return out
 
 
-def _constant_curve(curves, lcid: int, card: str, units: UnitSystem):
-    """(value, ramp time s) of a *DEFINE_CURVE that is constant, or rises linearly from 0 to a
-    constant; value in the curve's ordinate units x SFO."""
+def _curve(curves, lcid: int, card: str):
+    """(abscissas, ordinates) of *DEFINE_CURVE lcid with its SFA, OFFA, SFO, OFFO applied, in the
+    deck's units."""
     if lcid not in curves:
         raise DeckError(f"*{card} LCID = {lcid}: no *DEFINE_CURVE {lcid}")
     c = curves[lcid]
     t = np.asarray(c.curves["a1"], float) * float(_value(c, "sfa", 1.0) or 1.0) + float(_value(c, "offa", 0.0))
     v = np.asarray(c.curves["o1"], float) * float(_value(c, "sfo", 1.0) or 1.0) + float(_value(c, "offo", 0.0))
+    if not v.size:
+        raise DeckError(f"*DEFINE_CURVE {lcid} (used by *{card}): the curve has no points")
+    return t, v
+
+
+def _history(curves, lcid: int, card: str, units: UnitSystem):
+    """(peak, factors [[t s, factor], ...] or []) of a curve as a scene history: the ordinate of
+    largest magnitude (the deck's units) and the ordinates over it, [] for a constant curve."""
+    t, v = _curve(curves, lcid, card)
+    peak = float(v[np.argmax(np.abs(v))])
+    if np.allclose(v, v[-1], rtol=1e-12, atol=0.0) or peak == 0.0:
+        return float(v[-1]), []
+    if t[0] < 0.0 or np.any(np.diff(t) <= 0.0):
+        raise DeckError(f"*DEFINE_CURVE {lcid} (used by *{card}): its abscissas must start at t >= 0 and increase "
+                        f"strictly, got {t.tolist()}")
+    return peak, [[float(a) * units.time, float(b / peak)] for a, b in zip(t, v)]
+
+
+def _constant_curve(curves, lcid: int, card: str, units: UnitSystem):
+    """(value, ramp time s) of a *DEFINE_CURVE that is constant, or rises linearly from 0 to a
+    constant; value in the curve's ordinate units x SFO."""
+    t, v = _curve(curves, lcid, card)
     if v.size and np.allclose(v, v[-1], rtol=1e-12, atol=0.0):
         return float(v[-1]), 0.0
     if v.size >= 3 and v[0] == 0.0 and np.allclose(v[1:], v[-1], rtol=1e-12, atol=0.0) and t[0] <= 0.0:
@@ -550,11 +624,11 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
     curves = _by_id(keywords, ("DefineCurve",), "lcid", "curve")
 
     used_parts = sorted(set(int(p) for p in pid))
-    spg_parts, rigid_parts = [], []
+    spg_parts, fem_parts, rigid_parts = [], [], []
     for p in used_parts:
         if p not in parts:
             raise DeckError(f"*ELEMENT_SOLID elements of part {p}: no *PART {p}")
-        secid, mid, eosid, heading = parts[p]
+        secid, mid, eosid, hgid, heading = parts[p]
         if secid not in sections:
             raise DeckError(f"*PART {p} ({heading or 'untitled'}): SECID = {secid} has no *SECTION_SOLID_SPG or *SECTION_SOLID")
         if mid not in materials:
@@ -562,48 +636,65 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
                             f"(*MAT_ELASTIC, *MAT_JOHNSON_COOK, *MAT_PLASTIC_KINEMATIC)")
         if type(materials[mid]).__name__ == "MatRigid":
             rigid_parts.append(p)
-            continue
-        if type(sections[secid]).__name__ != "SectionSolidSpg":
-            raise DeckError(f"*PART {p} ({heading or 'untitled'}): *SECTION_SOLID {secid} makes it a finite-element "
-                            f"part; spg-jax runs SPG parts (*SECTION_SOLID_SPG, ELFORM 47) and rigid tools only")
-        spg_parts.append(p)
-    if not spg_parts:
-        raise DeckError("the deck has no SPG part (*PART with a *SECTION_SOLID_SPG section)")
+        elif type(sections[secid]).__name__ == "SectionSolidSpg":
+            spg_parts.append(p)
+        else:
+            fem_parts.append(p)
+    if not spg_parts + fem_parts:
+        raise DeckError("the deck has no deformable part (*PART with a *SECTION_SOLID_SPG or *SECTION_SOLID section "
+                        "and a material other than *MAT_RIGID)")
     if len(rigid_parts) > 1:
         raise DeckError(f"*PART {rigid_parts[0]} and {rigid_parts[1]}: several rigid parts; spg-jax has one tool")
-    first = parts[spg_parts[0]]
-    for p in spg_parts[1:]:
-        if parts[p][:3] != first[:3]:
-            raise DeckError(f"*PART {p} and *PART {spg_parts[0]}: different sections or materials; a scene has one "
-                            f"SPG body with one section and material (give the parts the same SECID, MID, EOSID)")
-    secid, mid, eosid, heading = first
-    section = _section(sections[secid], system, notes)
+    deformable = spg_parts + fem_parts
+    for group, what, same in ((spg_parts, "SPG", (0,)), (fem_parts, "finite-element", (0, 3)), (deformable, "", (1, 2))):
+        for p in group[1:]:
+            if any(parts[p][i] != parts[group[0]][i] for i in same):
+                fields = ", ".join(("SECID", "MID", "EOSID", "HGID")[i] for i in same)
+                raise DeckError(f"*PART {p} and *PART {group[0]}: different {fields}; the "
+                                + (f"{what} parts of a scene share one section" if what else
+                                   "deformable parts of a scene share one material")
+                                + f" (give them the same {fields})")
+    _, mid, eosid, _, _ = parts[deformable[0]]
+    section = _section(sections[parts[spg_parts[0]][0]], system, notes) if spg_parts else None
+    fem = None
+    if fem_parts:
+        erosions = _by_id(keywords, ("MatAddErosion",), "mid", "*MAT_ADD_EROSION")
+        hourglasses = _by_id(keywords, ("Hourglass",), "hgid", "hourglass")
+        secid, _, _, hgid, heading = parts[fem_parts[0]]
+        if hgid and hgid not in hourglasses:
+            raise DeckError(f"*PART {fem_parts[0]} ({heading or 'untitled'}): HGID = {hgid} has no *HOURGLASS")
+        control = [kw for kw in keywords if type(kw).__name__ == "ControlHourglass"]
+        fem = _fem_section(sections[secid], hourglasses.get(hgid) if hgid else None, control[0] if control else None,
+                           erosions.get(mid), notes)
+    elif any(type(kw).__name__ in ("MatAddErosion", "Hourglass", "ControlHourglass") for kw in keywords):
+        notes.append("*MAT_ADD_EROSION and *HOURGLASS act on finite elements; the deck has none (SPG parts fail "
+                     "by bond failure, spg.FS): not used")
     mat = materials[mid]
     eos = eoses.get(eosid) if eosid else None
     if eosid and eos is None:
-        raise DeckError(f"*PART {spg_parts[0]}: EOSID = {eosid} has no *EOS_LINEAR_POLYNOMIAL")
+        raise DeckError(f"*PART {deformable[0]}: EOSID = {eosid} has no *EOS_LINEAR_POLYNOMIAL")
     if type(mat).__name__ not in ("MatJohnsonCook", "Mat015") and eos is not None:
-        raise DeckError(f"*PART {spg_parts[0]}: EOSID = {eosid} with *{_keyword_name(mat)}: only *MAT_JOHNSON_COOK "
+        raise DeckError(f"*PART {deformable[0]}: EOSID = {eosid} with *{_keyword_name(mat)}: only *MAT_JOHNSON_COOK "
                         f"takes an equation of state here")
     material = _material(mat, eos, system, notes)
 
-    # mesh: the nodes the SPG elements use, in node-id order
+    # the deformable parts' nodes, in node-id order
     position_all = {int(n): i for i, n in enumerate(ids)}
-    use = np.isin(pid, spg_parts)
+    use = np.isin(pid, deformable)
     used_nodes = np.unique(conn[use][conn[use] > 0])
     missing = [int(n) for n in used_nodes if int(n) not in position_all]
     if missing:
         bad = int(eid[use][np.any(conn[use] == missing[0], axis=1)][0])
         raise DeckError(f"*ELEMENT_SOLID element {bad}: node {missing[0]} is not defined by any *NODE")
-    node_ids = used_nodes
-    position = {int(n): i for i, n in enumerate(node_ids)}
-    points = xyz[[position_all[int(n)] for n in node_ids]] * system.length
-    cells, element_ids = _cells(eid[use], conn[use], position, points)
-    part_of = dict(zip(eid.tolist(), pid.tolist()))
 
     scene = {"name": path.stem, "description": f"imported from the LS-DYNA deck {path.name}" + (f": {title}" if title else ""),
-             "geometry": {"shape": "mesh", "path": ""}, "material": material, "spg": section}
-    context = _Context(system, curves, _node_sets(keywords), _part_sets(keywords), set(spg_parts), node_ids, notes)
+             "geometry": {"shape": "mesh", "path": ""}, "material": material}
+    if section is not None:
+        scene["spg"] = section
+    if fem is not None:
+        scene["fem"] = fem
+    part_nodes = {p: set(np.unique(conn[pid == p][conn[pid == p] > 0]).tolist()) for p in deformable}
+    context = _Context(system, curves, _node_sets(keywords), _part_sets(keywords), part_nodes, used_nodes, notes)
     scene["time"] = _time(keywords, system, notes)
     velocity = _initial_velocity(keywords, context)
     if velocity is not None:
@@ -621,13 +712,38 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
     elif any(type(kw).__name__ in CONTACTS for kw in keywords):
         notes.append("the *CONTACT cards have no rigid tool to act with: not used")
 
-    point_data = {f"part:{p}": np.isin(node_ids, conn[pid == p]).astype(np.uint8) for p in spg_parts}
-    for sid, members in context.node_sets.items():
-        point_data[f"node_set:{sid}"] = np.isin(node_ids, sorted(members)).astype(np.uint8)
-    mesh = meshio.Mesh(points, [(t, c) for t, c in cells.items()], point_data=point_data,
-                       cell_data={"part_id": [np.asarray([part_of[int(e)] for e in block], np.int32)
-                                              for block in _split(element_ids, cells)]})
-    return ImportedDeck(scene, mesh, system, tuple(notes), unknown, node_ids, element_ids, tool_mesh)
+    def body(group):  # (meshio mesh, node ids, element ids) of the parts in group
+        mine = np.isin(pid, group)
+        node_ids = np.unique(conn[mine][conn[mine] > 0])
+        position = {int(n): i for i, n in enumerate(node_ids)}
+        points = xyz[[position_all[int(n)] for n in node_ids]] * system.length
+        cells, element_ids = _cells(eid[mine], conn[mine], position, points)
+        point_data = {f"part:{p}": np.isin(node_ids, conn[pid == p]).astype(np.uint8) for p in group}
+        for sid, members in context.node_sets.items():
+            point_data[f"node_set:{sid}"] = np.isin(node_ids, sorted(members)).astype(np.uint8)
+        part_of = dict(zip(eid.tolist(), pid.tolist()))
+        mesh = meshio.Mesh(points, [(t, c) for t, c in cells.items()], point_data=point_data,
+                           cell_data={"part_id": [np.asarray([part_of[int(e)] for e in block], np.int32)
+                                                  for block in _split(element_ids, cells)]})
+        return mesh, node_ids, element_ids
+
+    fem_mesh = None
+    if fem_parts:
+        fem_mesh, _, fem_elements = body(fem_parts)
+        hexes = fem_mesh.cells_dict.get("hexahedron", np.zeros((0, 8), np.int64))
+        bad = [int(e) for e, row in zip(fem_elements, hexes) if np.unique(row).size < 8]
+        bad += [int(e) for e in fem_elements[len(hexes):]]  # tetrahedra follow the hexahedra
+        if bad:
+            raise DeckError(f"*ELEMENT_SOLID element {bad[0]} of a finite-element part (*SECTION_SOLID): spg-jax's "
+                            f"finite elements are 8-node hexahedra with 8 distinct nodes (tetrahedra and degenerate "
+                            f"hexahedra can be SPG parts)")
+    if spg_parts:
+        mesh, node_ids, element_ids = body(spg_parts)
+    else:  # finite elements only: they are the body
+        mesh, node_ids, element_ids = body(fem_parts)
+        scene["geometry"]["section"] = "fem"
+        fem_mesh = None
+    return ImportedDeck(scene, mesh, system, tuple(notes), unknown, node_ids, element_ids, tool_mesh, fem_mesh)
 
 
 def _split(element_ids, cells):
@@ -661,7 +777,7 @@ class _Context:
     curves: dict
     node_sets: dict
     part_sets: dict
-    spg_parts: set
+    part_nodes: dict
     node_ids: np.ndarray
     notes: list
 
@@ -669,7 +785,7 @@ class _Context:
         if sid not in self.node_sets:
             raise DeckError(f"*{card} NSID = {sid}: no *SET_NODE {sid}")
         if not np.isin(self.node_ids, sorted(self.node_sets[sid])).any():
-            raise DeckError(f"*{card} NSID = {sid}: set {sid} holds no node of the SPG parts")
+            raise DeckError(f"*{card} NSID = {sid}: set {sid} holds no node of the deformable parts")
         return str(sid)
 
     def covers_body(self, members) -> bool:
@@ -700,7 +816,9 @@ def _time(keywords, units: UnitSystem, notes: list) -> dict:
 
 
 def _initial_velocity(keywords, ctx: _Context):
-    found = []
+    """The scene's initial velocity [3] (m/s) of the deck's initial-velocity cards, or None: one
+    velocity, the cards together covering every node of the deformable parts."""
+    found = []  # (velocity [3] m/s, the deck node ids the card covers)
     for kw in keywords:
         name = type(kw).__name__
         if name == "InitialVelocityGeneration":
@@ -709,18 +827,16 @@ def _initial_velocity(keywords, ctx: _Context):
             _refuse_unless(omega == 0.0, card, "OMEGA", omega, "a rotating initial velocity is not available")
             styp, sid = int(_value(kw, "styp", 2)), int(_value(kw, "id", 0))
             if styp == 2:
-                parts = {sid} if sid else set(ctx.spg_parts)
+                parts = {sid} if sid else set(ctx.part_nodes)
             elif styp == 1:
                 if sid not in ctx.part_sets:
                     raise DeckError(f"*{card} ID = {sid}: no *SET_PART {sid}")
                 parts = ctx.part_sets[sid]
             else:
-                members = ctx.node_sets.get(sid, set()) if sid else set(ctx.node_ids.tolist())
-                parts = ctx.spg_parts if ctx.covers_body(members) else set()
-            _refuse_unless(ctx.spg_parts <= parts, card, "ID", sid,
-                           "the scene's initial velocity is one velocity for the whole SPG body: the set must hold "
-                           "every SPG part")
-            found.append([float(_value(kw, c, 0.0)) * ctx.units.velocity for c in ("vx", "vy", "vz")])
+                parts = None
+            members = (set().union(*(ctx.part_nodes.get(p, set()) for p in parts)) if parts is not None
+                       else ctx.node_sets.get(sid, set()) if sid else set(ctx.node_ids.tolist()))
+            found.append(([float(_value(kw, c, 0.0)) * ctx.units.velocity for c in ("vx", "vy", "vz")], members))
         elif name == "InitialVelocity":
             card = "INITIAL_VELOCITY"
             for f in ("vxr", "vyr", "vzr", "nsidex", "boxid"):
@@ -728,24 +844,23 @@ def _initial_velocity(keywords, ctx: _Context):
                 _refuse_unless(v in (0, 0.0), card, f.upper(), v, "not available (one velocity for the whole body)")
             nsid = int(_value(kw, "nsid", 0))
             members = ctx.node_sets.get(nsid, set()) if nsid else set(ctx.node_ids.tolist())
-            _refuse_unless(ctx.covers_body(members), card, "NSID", nsid,
-                           "the set must hold every node of the SPG body (one initial velocity for the whole body)")
-            found.append([float(_value(kw, c, 0.0)) * ctx.units.velocity for c in ("vx", "vy", "vz")])
+            found.append(([float(_value(kw, c, 0.0)) * ctx.units.velocity for c in ("vx", "vy", "vz")], members))
         elif name == "InitialVelocityNode":
             frame = kw.nodes if hasattr(kw, "nodes") else None
             if frame is None:
                 continue
             v = np.asarray(frame[["vx", "vy", "vz"]].fillna(0.0), float)
-            same = np.allclose(v, v[:1], rtol=1e-12, atol=0.0)
-            covered = ctx.covers_body(set(np.asarray(frame["nid"], np.int64).tolist()))
-            _refuse_unless(same and covered, "INITIAL_VELOCITY_NODE", "VX, VY, VZ", "per node",
-                           "the scene's initial velocity is one velocity for the whole SPG body")
-            found.append((v[0] * ctx.units.velocity).tolist())
+            _refuse_unless(np.allclose(v, v[:1], rtol=1e-12, atol=0.0), "INITIAL_VELOCITY_NODE", "VX, VY, VZ",
+                           "per node", "the scene's initial velocity is one velocity for the whole body")
+            found.append(((v[0] * ctx.units.velocity).tolist(), set(np.asarray(frame["nid"], np.int64).tolist())))
     if not found:
         return None
-    if any(not np.allclose(f, found[0]) for f in found[1:]):
+    if any(not np.allclose(f[0], found[0][0]) for f in found[1:]):
         raise DeckError("*INITIAL_VELOCITY: several different initial velocities; the scene has one for the whole body")
-    return found[0]
+    if not ctx.covers_body(set().union(*(f[1] for f in found))):
+        raise DeckError("*INITIAL_VELOCITY: the initial-velocity cards leave nodes of the deformable parts at rest; the "
+                        "scene's initial velocity is one velocity for the whole body (cover every part)")
+    return found[0][0]
 
 
 _DOFS = {1: "x", 2: "y", 3: "z"}
@@ -857,9 +972,10 @@ def _boundary_triangles(cells) -> np.ndarray:
 
 def _tool(keywords, part: int, position_all: dict, xyz, eid, pid, conn, ctx: _Context):
     """(scene tool table, meshio triangle mesh in the tool frame) of the rigid part ``part``:
-    its boundary surface, its prescribed feed along -z and spin about z
-    (*BOUNDARY_PRESCRIBED_MOTION_RIGID DOF 3 and 7, constant curves) and the friction of the
-    deck's contact card."""
+    its boundary surface, its feed and spin (*BOUNDARY_PRESCRIBED_MOTION_RIGID, a translation
+    DOF 1-3 and the rotation about the same axis, DOF 5-7, any curves: ``tool.feed_curve``,
+    ``tool.rpm_curve``) about the axis through its centre of mass (LS-DYNA turns a rigid body
+    about it), and the friction of the deck's contact card."""
     import meshio
 
     card = f"PART {part}"
@@ -871,29 +987,42 @@ def _tool(keywords, part: int, position_all: dict, xyz, eid, pid, conn, ctx: _Co
     tris = _boundary_triangles(cells)
     if tris.size == 0:
         raise DeckError(f"*{card}: the rigid part's solid elements have no boundary surface")
-    feed, omega = None, None
+    motion = {}  # "translation" | "rotation": (axis 0-2, peak in SI, history)
     for kw in keywords:
         if type(kw).__name__ != "BoundaryPrescribedMotionRigid" or int(_value(kw, "pid", 0)) != part:
             continue
         bcard = f"BOUNDARY_PRESCRIBED_MOTION_RIGID {part}"
         dof, vad = int(_value(kw, "dof", 0)), int(_value(kw, "vad", 0))
         _refuse_unless(vad == 0, bcard, "VAD", vad, "the tool's motion is prescribed as velocities (VAD 0)")
-        _refuse_unless(dof in (3, 7), bcard, "DOF", dof, "spg-jax's tool feeds along -z (DOF 3) and spins about z "
-                       "(DOF 7); rotate the model so that the spindle axis is z")
-        value, ramp = _constant_curve(ctx.curves, int(kw.lcid), bcard, ctx.units)
-        _refuse_unless(ramp == 0.0, bcard, "LCID", int(kw.lcid), "the tool's feed and spin are constant")
-        value *= float(_value(kw, "sf", 1.0))
-        if dof == 3:
-            feed = -value * ctx.units.velocity
-        else:
-            omega = value / ctx.units.time
-    if feed is None or not feed > 0:
-        raise DeckError(f"*BOUNDARY_PRESCRIBED_MOTION_RIGID: the rigid part {part} needs a feed along -z (DOF 3, a "
-                        f"negative velocity): spg-jax's tool moves toward the workpiece along -z")
-    tip_index = int(np.argmin(points[:, 2]))
-    tip = np.array([0.0, 0.0, points[tip_index, 2]])
-    if np.hypot(*points[tip_index, :2]) > 1e-6 * np.ptp(points[:, 2]):
-        ctx.notes.append(f"*{card}: the tool's lowest node is off the z axis; its tip is taken on the axis at that height")
+        _refuse_unless(dof in (1, 2, 3, 5, 6, 7), bcard, "DOF", dof, "spg-jax's tool feeds along its spindle axis "
+                       "(DOF 1, 2, 3: x, y, z) and spins about it (DOF 5, 6, 7)")
+        _refuse_unless(float(_value(kw, "birth", 0.0)) == 0.0, bcard, "BIRTH", _value(kw, "birth"),
+                       "the tool's motion is prescribed from t = 0 (write the rest as a curve)")
+        _refuse_unless(float(_value(kw, "death", 1e28)) >= 1e27, bcard, "DEATH", _value(kw, "death"),
+                       "the tool's motion is prescribed for the whole run (write a stop as a curve that falls to 0)")
+        kind = "translation" if dof <= 3 else "rotation"
+        _refuse_unless(kind not in motion, bcard, "DOF", dof, f"the tool has one {kind}; the deck prescribes two")
+        peak, history = _history(ctx.curves, int(kw.lcid), bcard, ctx.units)
+        scale = ctx.units.velocity if kind == "translation" else 1.0 / ctx.units.time
+        motion[kind] = ((dof - 1) % 4, peak * float(_value(kw, "sf", 1.0)) * scale, history)
+        if history:
+            ctx.notes.append(f"*{bcard} DOF {dof}: *DEFINE_CURVE {int(kw.lcid)} is held at its last value after "
+                             f"t = {history[-1][0]:.6g} s (LS-DYNA would extrapolate its last segment)")
+    axes = {m[0] for m in motion.values()}
+    if not motion or len(axes) > 1:
+        raise DeckError(f"*BOUNDARY_PRESCRIBED_MOTION_RIGID: the rigid part {part} needs a feed along an axis (DOF "
+                        f"1, 2 or 3) and/or a spin about it (DOF 5, 6 or 7, the same axis); got "
+                        f"{ {k: 'xyz'[m[0]] for k, m in motion.items()} or 'none'}")
+    axis_index = axes.pop()
+    velocity = motion.get("translation", (axis_index, 0.0, []))[1]
+    # the spindle axis points from the tip into the tool: the feed moves the tool along -axis
+    axis = np.zeros(3)
+    axis[axis_index] = -1.0 if velocity > 0 else 1.0
+    centre = _centre_of_volume(cells, points)
+    along = (points - centre) @ axis
+    tip = centre + axis * along.min()
+    frame = frame_from_axis(axis)
+    omega = motion.get("rotation", (axis_index, 0.0, []))[1] * axis[axis_index]  # right-handed about axis
     friction = {}
     contacts = [kw for kw in keywords if type(kw).__name__ in CONTACTS]
     if len(contacts) > 1:
@@ -909,9 +1038,26 @@ def _tool(keywords, part: int, position_all: dict, xyz, eid, pid, conn, ctx: _Co
                          f"(tool.alpha, tool.margin: spg-jax's defaults)")
     else:
         ctx.notes.append("no *CONTACT card: the tool's contact is frictionless")
-    tool = {"enabled": True, "shape": "mesh", "path": "", "origin": tip.tolist(), "axis": [0.0, 0.0, 1.0],
-            "rpm": float(omega or 0.0) * 60.0 / (2.0 * math.pi), "feed": feed, **friction}
-    return tool, meshio.Mesh(points - tip, [("triangle", tris)])
+    tool = {"enabled": True, "shape": "mesh", "path": "", "origin": tip.tolist(), "axis": axis.tolist(),
+            "rpm": omega * 60.0 / (2.0 * math.pi), "feed": abs(velocity), **friction}
+    for kind, key in (("translation", "feed_curve"), ("rotation", "rpm_curve")):
+        if motion.get(kind, (0, 0.0, []))[2]:
+            tool[key] = motion[kind][2]
+    return tool, meshio.Mesh((points - tip) @ frame, [("triangle", tris)])
+
+
+def _centre_of_volume(cells, points) -> np.ndarray:
+    """[3] the volume centroid of tetrahedra and hexahedra (each hexahedron as its corners' mean
+    with its volume), m."""
+    from .particles import hex_volumes
+
+    weights, centres = [], []
+    for kind, conn in cells.items():
+        x = points[conn]
+        weights.append(np.abs(np.linalg.det(x[:, 1:4] - x[:, :1]) / 6.0) if kind == "tetra" else hex_volumes(x))
+        centres.append(x.mean(axis=1))
+    w, c = np.concatenate(weights), np.concatenate(centres)
+    return (w[:, None] * c).sum(axis=0) / w.sum()
 
 
 def _frames(keywords, units: UnitSystem, end_time: float):
@@ -927,7 +1073,8 @@ def _frames(keywords, units: UnitSystem, end_time: float):
 
 
 def write_scene(imported: ImportedDeck, out_toml) -> list:
-    """Write the scene ``out_toml``, its mesh ``<stem>_mesh.vtu`` and the tool's surface
+    """Write the scene ``out_toml``, its mesh ``<stem>_mesh.vtu``, the finite-element parts'
+    mesh ``<stem>_fem.vtu`` (a [[part]] named ``FEM_PART``) and the tool's surface
     ``<stem>_tool.stl`` beside it (the scene names them relative to itself); returns the paths
     written."""
     import meshio
@@ -940,6 +1087,11 @@ def write_scene(imported: ImportedDeck, out_toml) -> list:
     scene = dict(imported.scene)
     scene["geometry"] = dict(scene["geometry"], path=mesh_path.name)
     written = [out_toml, mesh_path]
+    if imported.fem_mesh is not None:
+        fem_path = out_toml.with_name(out_toml.stem + "_fem.vtu")
+        meshio.write(str(fem_path), imported.fem_mesh, binary=True)
+        scene["part"] = [{"name": FEM_PART, "section": "fem", "shape": "mesh", "path": fem_path.name}]
+        written.append(fem_path)
     if imported.tool_mesh is not None:
         tool_path = out_toml.with_name(out_toml.stem + "_tool.stl")
         meshio.write(str(tool_path), imported.tool_mesh, file_format="stl")

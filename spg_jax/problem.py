@@ -255,17 +255,34 @@ def tool_sweep_per_step(scene: dict, dt: float, tool_ctx: dict) -> tuple[float, 
     """
     t = scene["tool"]
     ts = time_scale(scene)
-    feed = abs(t["feed"]) * ts
+    curves = tool_curves(scene)
+    peak_feed, peak_rpm = float(np.abs(curves["feed"][1]).max()), float(np.abs(curves["rpm"][1]).max())
+    feed = abs(t["feed"]) * ts * peak_feed
     what = f"tool.feed = {t['feed']:g} m/s x time.time_scale = {ts:g}"
+    if t["feed_curve"]:
+        what += f" x the largest |factor| of tool.feed_curve, {peak_feed:g}"
     speed = feed
     if t["shape"] == "mesh":
         v = np.asarray(tool_ctx["tool_geometry"].vertices, float).reshape(-1, 3)
         r_max = float(np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2).max())
-        rim = abs(t["rpm"]) * ts * 2.0 * math.pi / 60.0 * r_max
+        rim = abs(t["rpm"]) * peak_rpm * ts * 2.0 * math.pi / 60.0 * r_max
         speed = feed + rim
-        what += (f" plus the rim speed of the mesh tool, tool.rpm = {t['rpm']:g} /min x time_scale at "
-                 f"r = {r_max:.4g} m ({rim:.4g} m/s)")
+        what += (f" plus the rim speed of the mesh tool, tool.rpm = {t['rpm']:g} /min"
+                 + (f" x the largest |factor| of tool.rpm_curve, {peak_rpm:g}," if t["rpm_curve"] else "")
+                 + f" x time_scale at r = {r_max:.4g} m ({rim:.4g} m/s)")
     return speed * dt, what
+
+
+def tool_curves(scene: dict) -> dict:
+    """{"rpm": (times [K] s, factors [K]), "feed": (times [L] s, factors [L])}: the tool's
+    spindle-speed and feed histories (``tool.rpm_curve``, ``tool.feed_curve``) in model time
+    (physical time / time.time_scale); a constant factor 1 at t = 0 where the scene has none."""
+    ts = time_scale(scene)
+    out = {}
+    for name in ("rpm", "feed"):
+        table = np.asarray(scene["tool"][f"{name}_curve"] or [[0.0, 1.0]], float).reshape(-1, 2)
+        out[name] = (table[:, 0] / ts, table[:, 1])
+    return out
 
 
 def check_tool_speed(scene: dict, dt: float, spacing: float, tool_ctx: dict) -> None:
@@ -805,6 +822,8 @@ def make_static(problem: Problem, dt=None) -> Static:
         safety=jnp.asarray(problem.scene["time"]["safety"], d), kernel_geometry=kernel_geometry(problem),
         tool_geometry=tool.get("tool_geometry"),
         tool_origin=None if motion is None else motion.origin, tool_rotation=None if motion is None else motion.rotation,
+        tool_curves=None if motion is None else tuple(jnp.asarray(v, d) for name in ("rpm", "feed")
+                                                      for v in tool_curves(problem.scene)[name]),
         thermal=None if "thermal" not in a else thermal.ThermalSetup(
             **{k: jnp.asarray(v, d if v.dtype.kind == "f" else None) for k, v in a["thermal"].items()}),
         fem=hex_mesh(problem) if problem.model.fem else None,
@@ -863,7 +882,10 @@ def tool_fields(scene: dict, dtype) -> dict:
         else:
             geom = TriangleSurface.from_file(t["path"], margin=t["margin"], scale=t["scale"])
         ts = time_scale(scene)
-        motion = ToolMotion.create(t["rpm"] * ts, t["feed"] * ts, origin=t["origin"], axis=t["axis"])
+        curves = tool_curves(scene)
+        motion = ToolMotion.create(t["rpm"] * ts * curves["rpm"][1], t["feed"] * ts * curves["feed"][1],
+                                   origin=t["origin"], axis=t["axis"], rpm_time=curves["rpm"][0],
+                                   feed_time=curves["feed"][0])
     except ValueError as e:
         raise SceneError(f"tool: {e}") from None
     cast = lambda v: jnp.asarray(v, dtype)

@@ -18,7 +18,7 @@ from typing import Any
 
 from .contact.tool import ContactParams
 from .contact.wall import WallParams
-from .fields import Field, declared, in_range, one_of, positive, non_negative, vector3
+from .fields import Field, declared, in_range, one_of, positive, non_negative, time_curve, vector3
 from .hexahedron import HOURGLASS_METHODS, HexParams
 from .kernel_update import FailureParams
 from .materials.johnson_cook import JohnsonCookParams
@@ -156,6 +156,8 @@ TOOL = {
     "axis": Field([0.0, 0.0, 1.0], "-", "spindle axis from the tip into the tool body; the feed moves the tool along -axis", list, vector3),
     "rpm": declared(MotionParams)["tool.rpm"][1],
     "feed": declared(MotionParams)["tool.feed"][1],
+    "rpm_curve": Field([], "-", "spindle-speed history [[t, factor], ...] (t in s of physical time): the speed at t is tool.rpm x factor, linear between the points, constant beyond the ends (LS-DYNA's *DEFINE_CURVE with SF = tool.rpm); [] = tool.rpm throughout", list, time_curve),
+    "feed_curve": Field([], "-", "feed history [[t, factor], ...] (t in s of physical time): the feed at t is tool.feed x factor, as rpm_curve; the travel is its exact integral; [] = tool.feed throughout", list, time_curve),
     "alpha": declared(ContactParams)["alpha"][1],
     "damping": declared(ContactParams)["damping"][1],
     "FS": declared(ContactParams)["FS"][1],
@@ -477,17 +479,18 @@ def load_scene(scene: str | Path | dict, overrides: list[str] | dict | None = No
     if "geometry" not in raw:
         raise SceneError(_no_geometry_message(raw, scene))
     out = validate(raw)
-    g = out["geometry"]
-    if g["shape"] == "mesh":
-        p = Path(g["path"]).expanduser()
+    for where, g in [("geometry", out["geometry"])] + [(f"part.{i}", p) for i, p in enumerate(out["part"])]:
+        if g["shape"] != "mesh":
+            continue
+        given = g["path"]
+        p = Path(given).expanduser()
         if folder is not None and not p.is_absolute():
             p = folder / p
-        given = raw.get("geometry", {}).get("path", g["path"])
         if not p.is_file():
             rel = f" (relative to {str(folder)!r})" if folder is not None and not Path(given).is_absolute() else ""
-            raise SceneError(f"geometry.path = {given!r}: no such mesh file{rel}")
+            raise SceneError(f"{where}.path = {given!r}: no such mesh file{rel}")
         if p.stat().st_size == 0:
-            raise SceneError(f"geometry.path = {given!r}: the mesh file {str(p)!r} is empty (0 bytes)")
+            raise SceneError(f"{where}.path = {given!r}: the mesh file {str(p)!r} is empty (0 bytes)")
         g["path"] = str(p)
     tool = out["tool"]
     if tool["enabled"] and tool["shape"] == "mesh":

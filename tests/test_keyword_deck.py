@@ -280,8 +280,15 @@ GOOD = ("*PART\nblock\n1,1,1\n*SECTION_SOLID_SPG\n1,47\n1.6,1.6,1.6\n*MAT_ELASTI
      r"\*MAT_JOHNSON_COOK 1 VP = 1.0: this option is not available"),
     (MESH + GOOD.replace("1.6,1.6,1.6\n", "1.6,1.6,1.6\n1,1e11,,3\n"),
      r"\*SECTION_SOLID_SPG 1 ITB = 3: MC-SPG \(ITB 3\) is not available"),
-    (MESH + GOOD.replace("*SECTION_SOLID_SPG\n1,47\n1.6,1.6,1.6\n", "*SECTION_SOLID\n1,1\n"),
-     r"\*PART 1 \(block\): \*SECTION_SOLID 1 makes it a finite-element part"),
+    (MESH + GOOD.replace("*SECTION_SOLID_SPG\n1,47\n1.6,1.6,1.6\n", "*SECTION_SOLID\n1,2\n"),
+     r"\*SECTION_SOLID 1 ELFORM = 2: spg-jax's finite elements are ELFORM 1"),
+    (MESH.replace("1,1,1,2,4,3,5,6,8,7", "1,1,1,2,4,4,5,6,8,8") + GOOD.replace(
+        "*SECTION_SOLID_SPG\n1,47\n1.6,1.6,1.6\n", "*SECTION_SOLID\n1,1\n"),
+     r"element 1 of a finite-element part .* 8-node hexahedra with 8 distinct nodes"),
+    (MESH + GOOD.replace("*SECTION_SOLID_SPG\n1,47\n1.6,1.6,1.6\n", "*SECTION_SOLID\n1,1\n*HOURGLASS\n1,2\n")
+     .replace("block\n1,1,1", "block\n1,1,1,0,1"), r"\*HOURGLASS 1 IHQ = 2: spg-jax's hourglass control is"),
+    (MESH + GOOD.replace("*SECTION_SOLID_SPG\n1,47\n1.6,1.6,1.6\n", "*SECTION_SOLID\n1,1\n") +
+     "*MAT_ADD_EROSION\n1,,1e9\n", r"\*MAT_ADD_EROSION 1 MXPRES = 1000000000.0: spg-jax erodes on .* \(EFFEPS\) only"),
     (MESH + GOOD + "*SET_NODE_LIST\n1\n1,2,3,4,5,6,7,8\n*BOUNDARY_SPC_SET\n1,0,1,1,1\n",
      r"drops fields of 1 comma-separated lines .* fixed 10-column format"),
     (MESH + GOOD + "*BOUNDARY_SPC_SET\n4,0,1,1,1\n", r"\*BOUNDARY_SPC_SET 4 NSID = 4: no \*SET_NODE 4"),
@@ -399,10 +406,151 @@ def test_units_must_be_given_once_and_unknown_keywords_are_listed(tmp_path):
         import_deck(plain)
     with pytest.raises(DeckError, match="declares its units by \\*CONTROL_UNITS"):
         import_deck(_deck(tmp_path, HEAD + MESH + GOOD + "*END\n"), units="m-s-kg")
-    extra = _deck(tmp_path, HEAD + MESH + GOOD + "*CONTROL_HOURGLASS\n1,0.1\n*END\n", "extra.k")
+    extra = _deck(tmp_path, HEAD + MESH + GOOD + "*CONTROL_ENERGY\n2,2,2,2\n*END\n", "extra.k")
     got = import_deck(extra)
-    assert got.not_understood == {"CONTROL_HOURGLASS": 1} and "*CONTROL_HOURGLASS" in got.report()
-    with pytest.raises(DeckError, match=r"does not understand \(strict\): \*CONTROL_HOURGLASS"):
+    assert got.not_understood == {"CONTROL_ENERGY": 1} and "*CONTROL_ENERGY" in got.report()
+    with pytest.raises(DeckError, match=r"does not understand \(strict\): \*CONTROL_ENERGY"):
         import_deck(extra, strict=True)
     # the block: 1 m cube of steel, SI
     assert got.mesh.points.shape == (8, 3) and got.scene["material"]["E"] == 2.0e11
+
+
+def _tool_deck(motion: str) -> str:
+    """A 1 mm SPG cube and a rigid 1 mm cube of six tetrahedra at x in [2, 3] mm (part 2), moved
+    by the *BOUNDARY_PRESCRIBED_MOTION_RIGID cards ``motion`` (mm-ms-kg)."""
+    kuhn = ((0, 1, 3, 7), (0, 1, 5, 7), (0, 2, 3, 7), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 6, 7))
+    corners = [(x, y, z) for z, y, x in np.ndindex(2, 2, 2)]
+    nodes = MESH.split("\n*ELEMENT_SOLID")[0] + "\n" + "\n".join(
+        f"{9 + i},{2 + x},{y},{z}" for i, (x, y, z) in enumerate(corners))
+    tets = "\n".join(f"{10 + e},2,{','.join(str(9 + n) for n in t)}" for e, t in enumerate(kuhn))
+    return ("*KEYWORD\n*CONTROL_UNITS\nmm,ms,kg,k\n*CONTROL_TERMINATION\n0.01\n" + nodes +
+            "\n*ELEMENT_SOLID\n1,1,1,2,4,3,5,6,8,7\n" + tets + "\n" +
+            "*PART\nblock\n1,1,1\n*SECTION_SOLID_SPG\n1,47\n1.6,1.6,1.6\n*MAT_ELASTIC\n1,7.8e-6,200.0,0.3\n"
+            "*PART\ntool\n2,2,2\n*SECTION_SOLID\n2,1\n*MAT_RIGID\n2,7.8e-6,200.0,0.3\n" + motion +
+            "*DEFINE_CURVE\n1\n0.0,1.0\n1.0,1.0\n*DEFINE_CURVE\n2\n0.0,0.0\n0.005,1.0\n0.01,1.0\n*END\n")
+
+
+def test_a_rigid_tool_along_x_with_a_spin_curve_keeps_its_place(tmp_path):
+    """*BOUNDARY_PRESCRIBED_MOTION_RIGID along x (DOF 1, +2 m/s) and about x (DOF 5, 100 rad/s
+    x a curve ramped over 5 us): the spindle axis is -x (the feed moves the tool along -axis),
+    the tip on the line through the tool's centre of mass at its leading face, the spin
+    right-handed about the axis (-100 rad/s), the ramp a tool.rpm_curve. The set-up's tool
+    surface at t = 0 lies on the deck's tool nodes (round-off), and its pose follows the curve."""
+    import jax.numpy as jnp
+
+    from spg_jax.integrate import tool_motion
+    from spg_jax.problem import make_static, run_params
+
+    deck = _deck(tmp_path, _tool_deck("*BOUNDARY_PRESCRIBED_MOTION_RIGID\n2,1,0,1,2.0\n"
+                                      "*BOUNDARY_PRESCRIBED_MOTION_RIGID\n2,5,0,2,0.1\n"), "tool.k")
+    got = import_deck(deck)
+    tool = got.scene["tool"]
+    assert tool["axis"] == [-1.0, 0.0, 0.0] and tool["feed"] == pytest.approx(2.0)
+    assert tool["origin"] == pytest.approx([3e-3, 0.5e-3, 0.5e-3], rel=1e-12)
+    assert tool["rpm"] == pytest.approx(-100.0 * 60.0 / (2.0 * np.pi), rel=1e-12)
+    assert tool["rpm_curve"] == [[0.0, 0.0], [pytest.approx(5e-6), 1.0], [pytest.approx(1e-5), 1.0]]
+    assert "feed_curve" not in tool and any("held at its last value" in n for n in got.notes)
+    problem = setup(str(write_scene(got, tmp_path / "tool.toml")[0]))
+    static = make_static(problem)
+    pose = tool_motion(static, run_params(problem)).pose(jnp.asarray(0.0))
+    vertices = np.asarray(static.tool_geometry.vertices).reshape(-1, 3)
+    world = np.asarray(pose.origin) + vertices @ np.asarray(pose.rotation).T
+    deck_nodes = 1e-3 * np.array([(2 + x, y, z) for z, y, x in np.ndindex(2, 2, 2)], float)
+    assert np.abs(world[:, None, :] - deck_nodes[None]).sum(axis=2).min(axis=1).max() < 1e-15
+    later = tool_motion(static, run_params(problem)).pose(jnp.asarray(8e-6))
+    assert float(later.angle) == pytest.approx(-100.0 * (2.5e-6 + 3e-6), rel=1e-12)  # the ramp's integral
+    assert np.asarray(later.origin) == pytest.approx([3e-3 + 2.0 * 8e-6, 0.5e-3, 0.5e-3], rel=1e-12)
+    with pytest.raises(DeckError, match=r"and/or a spin about it .*got \{'translation': 'x', 'rotation': 'z'\}"):
+        import_deck(_deck(tmp_path, _tool_deck("*BOUNDARY_PRESCRIBED_MOTION_RIGID\n2,1,0,1,2.0\n"
+                                               "*BOUNDARY_PRESCRIBED_MOTION_RIGID\n2,7,0,2,0.1\n"), "skew.k"))
+    # the same tool in metres: 1,000 x the extent against the 0.5 mm contact margin
+    huge = _tool_deck("*BOUNDARY_PRESCRIBED_MOTION_RIGID\n2,1,0,1,2.0\n").replace("mm,ms,kg", "m,ms,kg")
+    with pytest.raises(SceneError, match=r"tool: .* would hold .* cells .* large against its margin; raise tool.margin"):
+        setup(str(write_scene(import_deck(_deck(tmp_path, huge, "huge.k")), tmp_path / "huge.toml")[0]))
+
+
+def _taylor_deck_with_finite_elements(tmp_path, upper_half: bool) -> Path:
+    """decks/make_decks.py's Taylor bar with *SECTION_SOLID (ELFORM 1) and *HOURGLASS IHQ 4,
+    QM 0.1: the whole bar, or (upper_half) the elements whose centroid lies above mid-length
+    as part 2 next to the SPG part 1, the same material (mm-ms-kg)."""
+    import importlib.util
+
+    from spg_jax.particles import cylinder_mesh
+
+    spec = importlib.util.spec_from_file_location("make_decks", REPO / "decks" / "make_decks.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    deck, mesh = module.taylor_bar("quick", tmp_path)
+    fem = "*SECTION_SOLID\n2,1\n*HOURGLASS\n1,4,0.1\n"
+    text = deck.read_text()
+    if upper_half:
+        g = load_scene_raw("taylor_bar")
+        points, cells = cylinder_mesh(g["radius"], g["length"], g["spacing"], g["axis"], g["base"])
+        upper = points[cells["hexahedron"]].mean(axis=1)[:, 2] > g["base"][2] + g["length"] / 2
+        lines = mesh.read_text().split("\n")
+        start = lines.index("*ELEMENT_SOLID") + 1
+        for e in np.flatnonzero(upper):
+            eid, _, rest = lines[start + e].split(",", 2)
+            lines[start + e] = f"{eid},2,{rest}"
+        mesh.write_text("\n".join(lines))
+        text = text.replace("*SECTION_SOLID_SPG", fem + "*PART\nupper half\n2,2,1,1,1\n*SECTION_SOLID_SPG")
+        card = text[text.index("*INITIAL_VELOCITY_GENERATION"):text.index("*RIGIDWALL_PLANAR")]
+        text = text.replace(card, card + card.replace("\n1,2,", "\n2,2,"))  # the same velocity for part 2
+    else:
+        head, tail = text.split("*SECTION_SOLID_SPG")
+        text = head.replace("copper bar\n1,1,1,1", "copper bar\n1,2,1,1,1") + fem + "*MAT_JOHNSON_COOK" + tail.split(
+            "*MAT_JOHNSON_COOK", 1)[1]
+        text = text.replace("*RIGIDWALL_PLANAR", "*MAT_ADD_EROSION\n$ mid, excl, mxpres, mneps, effeps\n1,,,,0.4\n"
+                            "*RIGIDWALL_PLANAR")
+    deck.write_text(text)
+    return deck
+
+
+def load_scene_raw(name):
+    from spg_jax.scene import load_scene
+
+    return load_scene(name, preset="quick")["geometry"]
+
+
+@pytest.mark.parametrize("upper_half", [False, True])
+def test_finite_element_parts_of_a_deck_set_up_the_scenes_parts(tmp_path, upper_half):
+    """*SECTION_SOLID parts are hexahedral finite elements: the Taylor deck as finite elements
+    sets up the built-in scene with geometry.section = fem, and with its upper half as a
+    finite-element part the scene split there by geometry.fem_cells (the interface nodes shared).
+    *MAT_ADD_EROSION's EFFEPS is fem.EFFEPS. The model, the static arrays and the parameters are
+    those of the scene to round-off, so the run (one pure chunk function of the three) is too."""
+    import jax
+
+    from spg_jax.problem import make_static, run_params
+
+    imported = import_deck(_taylor_deck_with_finite_elements(tmp_path, upper_half))
+    assert imported.scene["fem"] == {"IHQ": 4, "QM": 0.1, **({} if upper_half else {"EFFEPS": 0.4})}
+    # what the deck does not say: the scene's probes and its adaptive step (a deck's step follows
+    # the kernel updates only); its SPG stabilization option: an SPG part's is shared_yield, a
+    # deck without SPG parts keeps the scene default (unused)
+    over = ["time.end_time=2e-6", "geometry.curved_volume=false", "probe=[]", "time.adaptive=false",
+            f"spg.plastic_stabilization={'shared_yield' if upper_half else 'tangent'}"]
+    if upper_half:
+        assert imported.fem_mesh is not None and imported.scene["spg"]["KERNEL"] == 0
+        g = load_scene_raw("taylor_bar")
+        over += [f"geometry.fem_cells={{box = [[-1, -1, {g['base'][2] + g['length'] / 2}], [1, 1, 1]]}}"]
+        over += AS_THE_DECK_SAYS[:1] + ["spg.FS=1e11", "spg.STRETCH=1e10"]  # the deck's blanks: no failure
+    else:
+        assert imported.fem_mesh is None and imported.scene["geometry"]["section"] == "fem"
+        over += ["geometry.section=fem", "fem.EFFEPS=0.4"]
+    toml = write_scene(imported, tmp_path / "fem.toml")[0]
+    a = setup(str(toml), ["time.end_time=2e-6"])
+    b = setup("taylor_bar", over, preset="quick")
+    assert a.model == b.model and a.n_elements == b.n_elements > 0 and a.n == b.n
+    assert a.assembly.n_spg == b.assembly.n_spg == (0 if not upper_half else a.assembly.n_spg) and (
+        a.assembly.n_spg > 0) == upper_half
+    for name, x, y in (("static", make_static(a), make_static(b)), ("params", run_params(a), run_params(b))):
+        for (path, u), v in zip(jax.tree_util.tree_leaves_with_path(x), jax.tree_util.tree_leaves(y)):
+            if jax.tree_util.keystr(path) == ".material.conductivity":
+                continue  # a deck's conductivity is *MAT_THERMAL's, not read: unused without heat
+            u, v = np.asarray(u), np.asarray(v)
+            if u.dtype.kind == "f" and v.size:
+                np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-12 * max(np.abs(v).max(), 1e-300),
+                                           err_msg=f"{name}{jax.tree_util.keystr(path)}")
+            else:
+                np.testing.assert_array_equal(u, v, err_msg=f"{name}{jax.tree_util.keystr(path)}")

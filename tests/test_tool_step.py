@@ -92,3 +92,38 @@ def test_tool_fields_are_validated():
         load_scene(plate(shape="mesh"))
     with pytest.raises(SceneError, match="tool: FrictionDrill needs"):
         setup(plate(tip_diameter=6.0e-3))
+    with pytest.raises(SceneError, match=r"tool.rpm_curve = .* is not a history whose times start at t >= 0"):
+        load_scene(plate(rpm_curve=[[0.0, 1.0], [0.0, 2.0]]))
+    with pytest.raises(SceneError, match=r"tool.feed_curve = .* is not a list of \[time, factor\] pairs"):
+        load_scene(plate(feed_curve=[[0.0, 1.0, 2.0]]))
+
+
+def test_spin_and_feed_histories_drive_the_tool_pose_and_the_speed_check():
+    """tool.rpm_curve and tool.feed_curve scale the declared speeds by piecewise-linear factors of
+    physical time (as LS-DYNA's load curves with SF): the spin ramps from rest over 40 us, the
+    feed falls from 1 to 0 over 50 us and stays there. At time_scale 2, the model pose at model
+    time t is the exact integral over physical time 2 t: angle = 2 pi rpm / 60 int f_rpm, travel
+    = feed int f_feed (round-off). The run stops feeding after 50 us of physical time: its final
+    travel is feed x 25 us. The tool-speed check takes the largest factor."""
+    import jax.numpy as jnp
+
+    from spg_jax.integrate import tool_motion
+    from spg_jax.problem import make_static, run_params, tool_sweep_per_step
+
+    scene = plate(rpm_curve=[[0.0, 0.0], [4.0e-5, 1.0]], feed_curve=[[0.0, 1.0], [5.0e-5, 0.0]])
+    scene["time"] = {"end_time": 1.0e-4, "time_scale": 2.0}
+    problem = setup(scene)
+    motion = tool_motion(make_static(problem), run_params(problem))
+    for t_phys in (1.0e-5, 3.0e-5, 4.5e-5, 8.0e-5):
+        pose = motion.pose(jnp.asarray(t_phys / 2.0))
+        spin = t_phys ** 2 / 8.0e-5 if t_phys <= 4.0e-5 else 2.0e-5 + (t_phys - 4.0e-5)  # int f_rpm, s
+        fed = t_phys - t_phys ** 2 / 1.0e-4 if t_phys <= 5.0e-5 else 2.5e-5  # int f_feed, s
+        assert float(pose.angle) == pytest.approx(2.0 * np.pi / 60.0 * 30000.0 * spin, rel=1e-12)
+        assert float(1.0e-4 - pose.origin[2]) == pytest.approx(5.0 * fed, rel=1e-12)
+        assert float(pose.omega) == pytest.approx(2.0 * np.pi / 60.0 * 30000.0 * 2.0 * min(t_phys / 4.0e-5, 1.0),
+                                                  rel=1e-12)  # model time: x time_scale
+    res = run(problem, progress=False, write_frames=False)
+    assert res.summary["status"] == "completed"
+    assert res.history["tool_travel_m"][-1] == pytest.approx(5.0 * 2.5e-5, rel=1e-12)
+    doubled = {**problem.scene, "tool": {**problem.scene["tool"], "feed_curve": [[0.0, 2.0]]}}
+    assert tool_sweep_per_step(doubled, 1e-8, {})[0] == pytest.approx(2.0 * 5.0 * 2.0 * 1e-8, rel=1e-12)

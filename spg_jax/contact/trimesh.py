@@ -46,6 +46,7 @@ from jax import lax
 _FAR_OUTSIDE, _FAR_INSIDE = -1, -2  # cell_row codes of far cells
 _CHUNK = 1 << 16  # pairs per host distance evaluation
 BOUND_SLABS = 16  # slabs of equal height of the bounding cylinders (``TriangleSurface.bounding_cylinders``)
+MAX_GRID_ENTRIES = 1 << 24  # cells, and cell-triangle pairs, of the host build (memory: ~0.5 GB each)
 
 
 def closest_point_on_triangle(p, a, b, c, xp=jnp):
@@ -160,7 +161,7 @@ class TriangleSurface:
         if not h > 0.0:
             raise ValueError(f"{name}: cell_size must be > 0 m, got {cell_size}")
         verts, pn = _closed_surface(points, triangles, name)
-        origin, dims, cell_row, rows, mask = _build_grid(verts, pn, float(margin), h)
+        origin, dims, cell_row, rows, mask = _build_grid(verts, pn, float(margin), h, name)
         far_gap = float(h * np.linalg.norm(dims))
         return cls(jnp.asarray(verts), jnp.asarray(pn), jnp.asarray(cell_row), jnp.asarray(rows),
                    jnp.asarray(mask), jnp.asarray(_bounding_cylinders(verts)), origin, h, dims, float(margin),
@@ -283,13 +284,18 @@ def _closed_surface(points, triangles, name):
     return v, pn / norm
 
 
-def _build_grid(verts, pn, margin, h):
-    """Host build of the near-cell candidate rows (see the module docstring)."""
+def _build_grid(verts, pn, margin, h, name):
+    """Host build of the near-cell candidate rows (see the module docstring). ValueError when
+    the grid or its cell-triangle pairs would exceed ``MAX_GRID_ENTRIES``."""
     lo, hi = verts.min(axis=(0, 1)), verts.max(axis=(0, 1))
     pad = margin + 2.0 * h
     origin = lo - pad
     dims = tuple(int(d) for d in np.ceil((hi - lo + 2.0 * pad) / h))
     n_cells = math.prod(dims)
+    if n_cells > MAX_GRID_ENTRIES:
+        raise ValueError(f"{name}: its contact grid, cells of {h:.4g} m (the margin) over its extent "
+                         f"{(hi - lo).max():.4g} m, would hold {n_cells:,} cells (at most {MAX_GRID_ENTRIES:,}): the "
+                         f"tool is large against its margin; raise tool.margin (m), or check tool.scale and the units")
     rho = 0.5 * math.sqrt(3.0) * h
     slack = 1e-9 * float(np.max(hi - lo + 2.0 * pad))  # absorbs host/device rounding differences
     reach = margin + 3.0 * rho + slack
@@ -298,6 +304,9 @@ def _build_grid(verts, pn, margin, h):
     i1 = np.clip(np.floor((verts.max(1) + reach - origin) / h).astype(np.int64), 0, dims_a - 1)
     n = i1 - i0 + 1  # [T, 3] cells per axis of each triangle's reach box
     count = np.prod(n, axis=1)
+    if count.sum() > MAX_GRID_ENTRIES:
+        raise ValueError(f"{name}: its {len(verts):,} triangles reach {int(count.sum()):,} cells of the contact grid "
+                         f"(at most {MAX_GRID_ENTRIES:,}): raise tool.margin (m), or coarsen the surface")
     tri_id = np.repeat(np.arange(len(verts)), count)
     local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
     nyz = (n[:, 1] * n[:, 2])[tri_id]
