@@ -79,6 +79,16 @@ CONTACTS = {"ContactAutomaticNodesToSurface", "ContactAutomaticSurfaceToSurface"
             "ContactFormingNodesToSurface", "ContactFormingSurfaceToSurface", "ContactAutomaticOneWaySurfaceToSurface",
             "ContactSpg"}
 UNDERSTOOD |= CONTACTS
+# LS-DYNA's ASCII outputs and what spg-jax writes of each, every step, in history.csv
+ASCII_DATABASES = {
+    "DatabaseGlstat": "the global energies (kinetic_energy_J, internal_energy_J, ..., energy_error)",
+    "DatabaseMatsum": "the energies of the one deformable body (kinetic_energy_J, internal_energy_J, ...)",
+    "DatabaseRcforc": "the tool's contact forces (thrust_N, torque_Nm, tool force and work columns)",
+    "DatabaseRwforc": "the rigid wall's force (wall_force_N)",
+    "DatabaseSpcforc": "reaction_force probes of every constrained component of each *BOUNDARY_SPC",
+    "DatabaseNodout": "displacement and velocity probes of the *DATABASE_HISTORY_NODE nodes",
+}
+UNDERSTOOD |= set(ASCII_DATABASES) | {"DatabaseHistoryNode"}
 # the scene part of a deck's finite-element parts next to its SPG parts
 FEM_PART = "fem"
 # LS-DYNA's support sizes when DX, DY, DZ are blank, by KERNEL
@@ -221,10 +231,51 @@ def _keyword_name(kw) -> str:
     return f"{kw.keyword}_{sub}" if sub and sub != kw.keyword else kw.keyword
 
 
+def _normalizer(Deck):
+    """An import handler of ansys-dyna-core (it sees every keyword block, in included files too,
+    before the library reads it) that mends two things the library does not do: keyword names
+    in lower or mixed case (LS-DYNA ignores case; the library reads upper case only) are read
+    upper-cased, and the node ids of every line of *DATABASE_HISTORY_NODE are collected (the
+    library keeps its first line only)."""
+    from ansys.dyna.core.lib.import_handler import ImportHandler
+
+    class Normalizer(ImportHandler):
+        def __init__(self):
+            self.history_nodes: list[int] = []
+            self.errors: list[str] = []  # raised after reading (the library may catch what a handler raises)
+
+        def before_import(self, context, keyword, buffer):
+            text = buffer.read()
+            head = keyword.strip().upper()
+            if head == "*DATABASE_HISTORY_NODE":
+                for line in text.splitlines()[1:]:
+                    if not line.strip() or line.startswith("$"):
+                        continue
+                    fields = line.split(",") if "," in line else [line[i:i + 10] for i in range(0, len(line), 10)]
+                    try:
+                        self.history_nodes += [int(f) for f in fields if f.strip() and int(f) > 0]
+                    except ValueError:
+                        self.errors.append(f"*DATABASE_HISTORY_NODE: {line.strip()!r} is not a line of node ids")
+            if keyword.strip() == head:
+                return True
+            sub = Deck(format=context.deck.format)
+            sub.loads(_upper_keywords(text))
+            for kw in sub.all_keywords:
+                if not isinstance(kw, str):
+                    kw.deck = None  # move it from the scratch deck
+                context.deck.append(kw)
+            return False
+
+    return Normalizer()
+
+
 def _read(path: Path):
-    """(keywords, not understood {name: count}, title) of the deck with its includes expanded."""
+    """(keywords, not understood {name: count}, title, keywords the reader could not parse,
+    *DATABASE_HISTORY_NODE node ids) of the deck with its includes expanded."""
     Deck = _library()
     deck = Deck()
+    normalizer = _normalizer(Deck)
+    deck.register_import_handler(normalizer)
     # ansys-dyna-core 0.12 reads a comma-separated line of a list card (*SET_NODE_LIST's node
     # lines) as if it held 2-3 fields and drops the rest, with only a logged warning: caught
     # here and refused, never a set with members missing
@@ -234,9 +285,7 @@ def _read(path: Path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            # keyword names are case-insensitive in LS-DYNA; the library reads upper case only
-            text = path.read_text(encoding="latin-1")
-            deck.loads("\n".join(line.upper() if line.startswith("*") else line for line in text.splitlines()))
+            deck.loads(_upper_keywords(path.read_text(encoding="latin-1")))
             flat = deck.expand(cwd=str(path.parent), recurse=True)
         except FileNotFoundError as e:
             raise DeckError(f"{path}: {e}") from None
@@ -244,6 +293,8 @@ def _read(path: Path):
             raise DeckError(f"{path}: the deck could not be read: {type(e).__name__}: {e}") from None
         finally:
             line_log.removeHandler(dropped)
+    if normalizer.errors:
+        raise DeckError(f"{path}: {normalizer.errors[0]}")
     if dropped.messages:
         raise DeckError(f"{path}: the keyword reader (ansys-dyna-core) drops fields of {len(dropped.messages)} "
                         f"comma-separated lines ({dropped.messages[0]}): write list cards such as *SET_NODE_LIST "
@@ -261,7 +312,12 @@ def _read(path: Path):
         if type(kw).__name__ not in UNDERSTOOD:
             unknown[_keyword_name(kw)] += 1
     return ([kw for kw in keywords if type(kw).__name__ in UNDERSTOOD], dict(unknown), str(deck.title or "").strip(),
-            unread)
+            unread, normalizer.history_nodes)
+
+
+def _upper_keywords(text: str) -> str:
+    """text with its keyword lines (those starting with "*") in upper case."""
+    return "\n".join(line.upper() if line.startswith("*") else line for line in text.splitlines())
 
 
 def _by_id(keywords, cls_names, field, what):
@@ -579,7 +635,7 @@ def inventory(path) -> dict:
     """What a deck holds, before any mapping: {"title", "nodes": P, "solid_elements": E,
     "solid_parts": {pid: elements}, "keywords": {name: count} (understood), "not_understood":
     {name: count}}."""
-    keywords, unknown, title, _ = _read(Path(path))
+    keywords, unknown, title, _, _ = _read(Path(path))
     has = {type(kw).__name__ for kw in keywords}
     nodes = _nodes(keywords)[0] if "Node" in has else np.zeros(0)
     eid, pid, _ = _solids(keywords) if "ElementSolid" in has else (np.zeros(0), np.zeros(0, np.int64), None)
@@ -602,11 +658,10 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
     path = Path(path)
     if not path.is_file():
         raise DeckError(f"deck {path} not found")
-    keywords, unknown, title, unread = _read(path)
+    keywords, unknown, title, unread, history_nodes = _read(path)
     if unread:
         raise DeckError(f"{path}: {unread[0]} could not be read by the keyword reader (ansys-dyna-core reads "
-                        f"cards whose fields it can parse, and keyword names in upper case in *INCLUDE files): "
-                        f"check that card"
+                        f"cards whose fields it can parse): check that card"
                         + (f" ({len(unread)} such keywords)" if len(unread) > 1 else ""))
     if strict and unknown:
         raise DeckError(f"{path}: keywords spg-jax does not understand (strict): " +
@@ -704,8 +759,11 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
     if wall is not None:
         scene["wall"] = wall
     frames = _frames(keywords, system, scene["time"]["end_time"])
-    if frames is not None:
-        scene["output"] = {"frames": frames}
+    if frames is not None:  # LS-DYNA's users read d3plot: written next to the VTU frames
+        scene["output"] = {"frames": frames, "d3plot": True}
+    probes = _databases(keywords, scene, history_nodes, rigid_parts, context)
+    if probes:
+        scene["probe"] = probes
     tool_mesh = None
     if rigid_parts:
         scene["tool"], tool_mesh = _tool(keywords, rigid_parts[0], position_all, xyz, eid, pid, conn, context)
@@ -1058,6 +1116,39 @@ def _centre_of_volume(cells, points) -> np.ndarray:
         centres.append(x.mean(axis=1))
     w, c = np.concatenate(weights), np.concatenate(centres)
     return (w[:, None] * c).sum(axis=0) / w.sum()
+
+
+def _databases(keywords, scene: dict, history_nodes: list, rigid_parts: list, ctx: _Context) -> list:
+    """The probes the deck's *DATABASE_SPCFORC and *DATABASE_NODOUT (with
+    *DATABASE_HISTORY_NODE) ask for, and a note for each ASCII output: spg-jax's history.csv
+    holds its quantities at every step, finer than any DT."""
+    probes = []
+    present = {type(kw).__name__: kw for kw in keywords if type(kw).__name__ in ASCII_DATABASES}
+    for name, kw in present.items():
+        card = "DATABASE_" + name[len("Database"):].upper()
+        dt = float(_value(kw, "dt", 0.0)) * ctx.units.time
+        if (name == "DatabaseRcforc" and not rigid_parts) or (name == "DatabaseRwforc" and "wall" not in scene):
+            ctx.notes.append(f"*{card}: the deck has no {'tool' if name == 'DatabaseRcforc' else 'rigid wall'}: "
+                             f"nothing to write")
+            continue
+        ctx.notes.append(f"*{card} (DT {dt:.4g} s): history.csv has {ASCII_DATABASES[name]} at every step")
+    if "DatabaseSpcforc" in present:
+        for bc in scene["bc"]:
+            probes += [{"name": f"{bc['name']}_reaction_{c}_N", "set": bc["set"], "quantity": "reaction_force",
+                        "component": c} for c in bc.get("fixed", [])]
+    if history_nodes and "DatabaseNodout" not in present:
+        ctx.notes.append("*DATABASE_HISTORY_NODE without *DATABASE_NODOUT: LS-DYNA writes no node history; "
+                         "no probes added")
+    elif history_nodes:
+        for nid in dict.fromkeys(history_nodes):
+            if not np.isin(nid, ctx.node_ids):
+                raise DeckError(f"*DATABASE_HISTORY_NODE node {nid}: no node of the deformable parts")
+            key = f"history_node_{nid}"
+            ctx.node_sets[key] = {nid}
+            for quantity, unit in (("displacement", "m"), ("velocity", "m_s")):
+                probes += [{"name": f"node_{nid}_{quantity}_{c}_{unit}", "set": {"node_set": key},
+                            "quantity": quantity, "component": c} for c in "xyz"]
+    return probes
 
 
 def _frames(keywords, units: UnitSystem, end_time: float):

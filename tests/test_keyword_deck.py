@@ -554,3 +554,38 @@ def test_finite_element_parts_of_a_deck_set_up_the_scenes_parts(tmp_path, upper_
                                            err_msg=f"{name}{jax.tree_util.keystr(path)}")
             else:
                 np.testing.assert_array_equal(u, v, err_msg=f"{name}{jax.tree_util.keystr(path)}")
+
+
+def test_ascii_databases_history_nodes_and_lower_case_includes(tmp_path):
+    """The block of BC_DECK with its node set in an *INCLUDEd file written in lower case (LS-DYNA
+    ignores case; ansys-dyna-core reads upper case only, the import mends it), and LS-DYNA's
+    ASCII outputs: *DATABASE_SPCFORC gives a reaction-force probe per constrained component,
+    *DATABASE_NODOUT the displacements and velocities of the *DATABASE_HISTORY_NODE nodes (two
+    lines of ids: the reader keeps one, the import reads both), *DATABASE_GLSTAT a note (every
+    step is in history.csv), *DATABASE_BINARY_D3PLOT d3plot output. The top node's probe follows
+    its prescribed motion, ramped over 1 us: u_z(t) = 2 m/s x (t - 0.5 us), exact but in the step
+    across the ramp's kink (leapfrog's midpoint velocities: within slope x dt^2 / 8)."""
+    from spg_jax.runner import run
+
+    (tmp_path / "sets.k").write_text("*keyword\n*set_node_list_generate\n2\n         5         8\n*end\n")
+    text = BC_DECK.replace("*SET_NODE_LIST_GENERATE\n2\n         5         8\n", "*INCLUDE\nsets.k\n")
+    text = text.replace("*END", "*DATABASE_SPCFORC\n1e-4\n*DATABASE_NODOUT\n1e-4\n*DATABASE_GLSTAT\n1e-4\n"
+                        "*DATABASE_BINARY_D3PLOT\n0.005\n*DATABASE_HISTORY_NODE\n         1         2\n         8\n*END")
+    got = import_deck(_deck(tmp_path, text, "outputs.k"))
+    assert got.not_understood == {}
+    probes = {p["name"]: p for p in got.scene["probe"]}
+    assert {"spc_node_xyz_reaction_x_N", "spc_node_xyz_reaction_z_N", "spc_node_yz_reaction_y_N"} <= set(probes)
+    assert "spc_node_yz_reaction_x_N" not in probes
+    assert [n for n in probes if n.startswith("node_")] == [
+        f"node_{i}_{q}_{c}_{u}" for i in (1, 2, 8) for q, u in (("displacement", "m"), ("velocity", "m_s")) for c in "xyz"]
+    assert got.mesh.point_data["node_set:history_node_8"].tolist() == [0] * 7 + [1]
+    assert got.mesh.point_data["node_set:2"].tolist() == [0, 0, 0, 0, 1, 1, 1, 1]  # from the include
+    assert got.scene["output"] == {"frames": 2, "d3plot": True}
+    assert any(n.startswith("*DATABASE_GLSTAT (DT 1e-07 s): history.csv has the global energies") for n in got.notes)
+    toml = write_scene(got, tmp_path / "outputs.toml")[0]
+    res = run(setup(str(toml), ["output.d3plot=false", "time.end_time=2e-6"]), progress=False, write_frames=False)
+    h = res.history
+    t, dt = h["time_s"], h["time_s"][1] - h["time_s"][0]
+    np.testing.assert_allclose(h["node_8_displacement_z_m"], 2.0 * np.where(t < 1e-6, t ** 2 / 2e-6, t - 0.5e-6),
+                               rtol=1e-12, atol=2.0 / 1e-6 * dt ** 2 / 8)
+    assert np.all(h["node_1_velocity_x_m_s"] == 0.0) and "spc_node_xyz_reaction_z_N" in h
