@@ -105,7 +105,8 @@ class Model:
 @partial(
     jax.tree_util.register_dataclass,
     data_fields=[
-        "ops", "volume", "added_mass", "dt", "bc_mask", "bc_entry", "bc_ramp_s", "bc_stop_s", "f_ext", "probe_sets",
+        "ops", "volume", "added_mass", "dt", "bc_mask", "bc_entry", "bc_ramp_s", "bc_stop_s", "bc_curves", "f_ext",
+        "probe_sets",
         "time_scale", "rate_scale", "wall_point", "wall_normal", "end_time", "x_initial", "safety", "kernel_geometry",
         "tool_geometry", "tool_origin", "tool_rotation", "tool_curves", "thermal", "fem",
     ],
@@ -121,7 +122,8 @@ class Static:
     bc_entry: [N, 3] int32, the bc entry whose velocity (``MotionParams.bc_velocity``) a
     prescribed component follows (-1: held at zero); bc_ramp_s: [N, 3] linear ramp time (s of
     model time, 0 = step); bc_stop_s: [N, 3] model time after which the prescribed velocity is
-    zero (s, inf = never); f_ext: [N, 3] N; probe_sets: tuple of [N] bool set membership per
+    zero (s, inf = never); bc_curves: (times [B, K] s of model time, factors [B, K]) each bc
+    entry's velocity history (``problem.bc_curves``); f_ext: [N, 3] N; probe_sets: tuple of [N] bool set membership per
     probe; time_scale: the process speed-up (-): prescribed and initial velocities and the
     spindle speed are multiplied by it; rate_scale: time speed-up factor seen by rate-dependent
     materials (1 = physical time); wall_point: [3] m, wall_normal: [3] unit; end_time: s of
@@ -147,6 +149,7 @@ class Static:
     bc_entry: jax.Array
     bc_ramp_s: jax.Array
     bc_stop_s: jax.Array
+    bc_curves: tuple
     f_ext: jax.Array
     probe_sets: tuple
     time_scale: jax.Array
@@ -330,8 +333,11 @@ def internal_force(ops: SPGOperators, F, sigma, q):
 
 def prescribed_velocity(static: Static, params: RunParams, t):
     """Prescribed velocity [N, 3] (m/s, model) at model time t (s): the bc entry's velocity x
-    time_scale x clip(t / ramp, 0, 1), zero after the stop time and where a component is held."""
+    time_scale x its history's factor (``Static.bc_curves``) x clip(t / ramp, 0, 1), zero after
+    the stop time and where a component is held."""
     table = params.motion.bc_velocity
+    times, factors = static.bc_curves
+    table = table * jax.vmap(jnp.interp, (None, 0, 0))(t, times, factors)[: table.shape[0], None]
     if table.shape[0] == 0:  # no bc entry: every prescribed component is held
         table = jnp.zeros((1, 3), table.dtype)
     held = static.bc_entry < 0

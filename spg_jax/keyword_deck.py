@@ -362,40 +362,53 @@ def _solids(keywords):
     return eid, pid, conn
 
 
-def _tet_volume(x):
-    return np.linalg.det(x[1:] - x[:1]) / 6.0
+def _points(ids, xyz, node_ids, eid, conn) -> np.ndarray:
+    """[P, 3] the *NODE coordinates (deck units) of node_ids (sorted deck ids), from the deck's
+    ids [M] and xyz [M, 3]; DeckError naming the first element (eid, conn) using an undefined
+    node."""
+    order = np.argsort(ids, kind="stable")
+    at = np.minimum(np.searchsorted(ids[order], node_ids), ids.size - 1)
+    found = ids[order][at] == node_ids
+    if not found.all():
+        node = int(node_ids[~found][0])
+        bad = int(eid[np.any(conn == node, axis=1)][0])
+        raise DeckError(f"*ELEMENT_SOLID element {bad}: node {node} is not defined by any *NODE")
+    return xyz[order[at]]
 
 
-def _cells(eid, conn, position, xyz):
-    """VTK cells {hexahedron: [E, 8], tetra: [E, 4]} of deck connectivity (deck node ids) and
-    the deck element ids of each block, in order."""
-    hexes, tets, hex_ids, tet_ids = [], [], [], []
-    for e, row in zip(eid, conn):
-        nodes = [int(n) for n in row if n > 0]
-        missing = [n for n in nodes if n not in position]
-        if missing:
-            raise DeckError(f"*ELEMENT_SOLID element {int(e)}: node {missing[0]} is not defined by any *NODE")
-        distinct = list(dict.fromkeys(nodes))
-        if len(distinct) == 4:
-            idx = [position[n] for n in distinct]
-            if _tet_volume(xyz[idx]) < 0:
-                idx[1], idx[2] = idx[2], idx[1]
-            tets.append(idx)
-            tet_ids.append(e)
-        elif len(nodes) == 8 and len(distinct) >= 5:
-            hexes.append([position[n] for n in nodes])
-            hex_ids.append(e)
-        else:
-            raise DeckError(f"*ELEMENT_SOLID element {int(e)}: {len(distinct)} distinct nodes {distinct}: "
-                            f"neither a hexahedron (8 nodes, degenerate ones with 5-7 distinct) nor a tetrahedron (4)")
+def _cells(eid, conn, node_ids, xyz):
+    """VTK cells {hexahedron: [E, 8], tetra: [E, 4]} of deck connectivity conn [E, 8] (deck node
+    ids, 0 = blank) as indices into node_ids (sorted, holding every id used), xyz [P, 3] their
+    coordinates, and the deck element ids of each block, in order. A row of four distinct nodes
+    (in any of LS-DYNA's tetrahedron forms) is a tetrahedron, oriented positively; eight node
+    fields with 5-8 distinct nodes a hexahedron (degenerate ones trilinear)."""
+    index = np.where(conn > 0, np.searchsorted(node_ids, np.maximum(conn, 0)), -1)
+    given = conn > 0
+    # a field is new when no earlier field of its row holds the same node
+    new = given & ~np.any((conn[:, :, None] == conn[:, None, :]) & np.tri(8, 8, -1, bool).T[None], axis=1)
+    distinct = new.sum(axis=1)
+    is_tet = distinct == 4
+    is_hex = given.all(axis=1) & (distinct >= 5)
+    bad = ~(is_tet | is_hex)
+    if bad.any():
+        e = int(np.flatnonzero(bad)[0])
+        nodes = [int(n) for n, f in zip(conn[e], new[e]) if f]
+        raise DeckError(f"*ELEMENT_SOLID element {int(eid[e])}: {len(nodes)} distinct nodes {nodes}: neither a "
+                        f"hexahedron (8 nodes, degenerate ones with 5-7 distinct) nor a tetrahedron (4)")
     cells, ids = {}, []
-    if hexes:
-        cells["hexahedron"] = np.asarray(hexes, np.int64)
-        ids.append(np.asarray(hex_ids, np.int64))
-    if tets:
-        cells["tetra"] = np.asarray(tets, np.int64)
-        ids.append(np.asarray(tet_ids, np.int64))
-    return cells, np.concatenate(ids)
+    if is_hex.any():
+        cells["hexahedron"] = index[is_hex]
+        ids.append(eid[is_hex])
+    if is_tet.any():
+        rows = index[is_tet]
+        first = np.argsort(~new[is_tet], axis=1, kind="stable")[:, :4]  # the distinct fields, in order
+        tets = np.take_along_axis(rows, first, axis=1)
+        x = xyz[tets]
+        flip = np.linalg.det(x[:, 1:] - x[:, :1]) < 0
+        tets[flip, 1], tets[flip, 2] = tets[flip, 2].copy(), tets[flip, 1].copy()
+        cells["tetra"] = tets
+        ids.append(eid[is_tet])
+    return cells, np.concatenate(ids).astype(np.int64)
 
 
 def _node_sets(keywords):
@@ -619,16 +632,17 @@ def _history(curves, lcid: int, card: str, units: UnitSystem):
     return peak, [[float(a) * units.time, float(b / peak)] for a, b in zip(t, v)]
 
 
-def _constant_curve(curves, lcid: int, card: str, units: UnitSystem):
-    """(value, ramp time s) of a *DEFINE_CURVE that is constant, or rises linearly from 0 to a
-    constant; value in the curve's ordinate units x SFO."""
+def _bc_curve(curves, lcid: int, card: str, units: UnitSystem):
+    """(value, ramp time s, history) of a *DEFINE_CURVE as a bc velocity (value in the curve's
+    ordinate units x SFO): constant, or rising linearly from 0 to a constant (a ramp), or any
+    other curve as a history (``_history``)."""
     t, v = _curve(curves, lcid, card)
-    if v.size and np.allclose(v, v[-1], rtol=1e-12, atol=0.0):
-        return float(v[-1]), 0.0
-    if v.size >= 3 and v[0] == 0.0 and np.allclose(v[1:], v[-1], rtol=1e-12, atol=0.0) and t[0] <= 0.0:
-        return float(v[-1]), float(t[1]) * units.time
-    raise DeckError(f"*DEFINE_CURVE {lcid} (used by *{card}): spg-jax prescribes constant velocities, "
-                    f"optionally ramped linearly from 0 (points (0, 0), (t1, v), ... (t, v)); this curve is neither")
+    if np.allclose(v, v[-1], rtol=1e-12, atol=0.0):
+        return float(v[-1]), 0.0, []
+    if v.size >= 3 and v[0] == 0.0 and np.allclose(v[1:], v[-1], rtol=1e-12, atol=0.0) and t[0] <= 0.0 < t[1]:
+        return float(v[-1]), float(t[1]) * units.time, []
+    peak, history = _history(curves, lcid, card, units)
+    return peak, 0.0, history
 
 
 def inventory(path) -> dict:
@@ -734,13 +748,9 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
     material = _material(mat, eos, system, notes)
 
     # the deformable parts' nodes, in node-id order
-    position_all = {int(n): i for i, n in enumerate(ids)}
     use = np.isin(pid, deformable)
     used_nodes = np.unique(conn[use][conn[use] > 0])
-    missing = [int(n) for n in used_nodes if int(n) not in position_all]
-    if missing:
-        bad = int(eid[use][np.any(conn[use] == missing[0], axis=1)][0])
-        raise DeckError(f"*ELEMENT_SOLID element {bad}: node {missing[0]} is not defined by any *NODE")
+    _points(ids, xyz, used_nodes, eid[use], conn[use])  # every one defined by *NODE
 
     scene = {"name": path.stem, "description": f"imported from the LS-DYNA deck {path.name}" + (f": {title}" if title else ""),
              "geometry": {"shape": "mesh", "path": ""}, "material": material}
@@ -766,16 +776,15 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
         scene["probe"] = probes
     tool_mesh = None
     if rigid_parts:
-        scene["tool"], tool_mesh = _tool(keywords, rigid_parts[0], position_all, xyz, eid, pid, conn, context)
+        scene["tool"], tool_mesh = _tool(keywords, rigid_parts[0], ids, xyz, eid, pid, conn, context)
     elif any(type(kw).__name__ in CONTACTS for kw in keywords):
         notes.append("the *CONTACT cards have no rigid tool to act with: not used")
 
     def body(group):  # (meshio mesh, node ids, element ids) of the parts in group
         mine = np.isin(pid, group)
         node_ids = np.unique(conn[mine][conn[mine] > 0])
-        position = {int(n): i for i, n in enumerate(node_ids)}
-        points = xyz[[position_all[int(n)] for n in node_ids]] * system.length
-        cells, element_ids = _cells(eid[mine], conn[mine], position, points)
+        points = _points(ids, xyz, node_ids, eid[mine], conn[mine]) * system.length
+        cells, element_ids = _cells(eid[mine], conn[mine], node_ids, points)
         point_data = {f"part:{p}": np.isin(node_ids, conn[pid == p]).astype(np.uint8) for p in group}
         for sid, members in context.node_sets.items():
             point_data[f"node_set:{sid}"] = np.isin(node_ids, sorted(members)).astype(np.uint8)
@@ -960,7 +969,7 @@ def _boundary_conditions(keywords, ctx: _Context) -> list:
             _refuse_unless(vad == 0, card, "VAD", vad, "spg-jax prescribes velocities (VAD 0)")
             _refuse_unless(float(_value(kw, "birth", 0.0)) == 0.0, card, "BIRTH", _value(kw, "birth"),
                            "prescribed motion starts at t = 0")
-            value, ramp = _constant_curve(ctx.curves, int(kw.lcid), card, ctx.units)
+            value, ramp, history = _bc_curve(ctx.curves, int(kw.lcid), card, ctx.units)
             velocity = ["free", "free", "free"]
             velocity[dof - 1] = value * float(_value(kw, "sf", 1.0)) * ctx.units.velocity
             if is_set:
@@ -971,6 +980,10 @@ def _boundary_conditions(keywords, ctx: _Context) -> list:
                 chosen = {"node_set": key}
             bc = {"name": f"motion_{'set' if is_set else 'node'}_{target}_{_DOFS[dof]}", "set": chosen,
                   "velocity": velocity, "ramp": ramp}
+            if history:
+                bc["curve"] = history
+                ctx.notes.append(f"*{card}: *DEFINE_CURVE {int(kw.lcid)} is held at its last value after "
+                                 f"t = {history[-1][0]:.6g} s (LS-DYNA would extrapolate its last segment)")
             death = float(_value(kw, "death", 1e28))
             if death < 1e27:
                 bc["stop"] = death * ctx.units.time
@@ -1028,7 +1041,7 @@ def _boundary_triangles(cells) -> np.ndarray:
     return np.asarray([f for f in faces if count[tuple(sorted(f))] == 1], np.int64)
 
 
-def _tool(keywords, part: int, position_all: dict, xyz, eid, pid, conn, ctx: _Context):
+def _tool(keywords, part: int, ids, xyz, eid, pid, conn, ctx: _Context):
     """(scene tool table, meshio triangle mesh in the tool frame) of the rigid part ``part``:
     its boundary surface, its feed and spin (*BOUNDARY_PRESCRIBED_MOTION_RIGID, a translation
     DOF 1-3 and the rotation about the same axis, DOF 5-7, any curves: ``tool.feed_curve``,
@@ -1039,9 +1052,8 @@ def _tool(keywords, part: int, position_all: dict, xyz, eid, pid, conn, ctx: _Co
     card = f"PART {part}"
     mine = pid == part
     nodes = np.unique(conn[mine][conn[mine] > 0])
-    position = {int(n): i for i, n in enumerate(nodes)}
-    points = xyz[[position_all[int(n)] for n in nodes]] * ctx.units.length
-    cells, _ = _cells(eid[mine], conn[mine], position, points)
+    points = _points(ids, xyz, nodes, eid[mine], conn[mine]) * ctx.units.length
+    cells, _ = _cells(eid[mine], conn[mine], nodes, points)
     tris = _boundary_triangles(cells)
     if tris.size == 0:
         raise DeckError(f"*{card}: the rigid part's solid elements have no boundary surface")

@@ -375,6 +375,21 @@ def _bc_arrays(scene, X, n, sets=None):
     return dict(bc_mask=mask, bc_entry=entry, bc_ramp_s=ramp, bc_stop_s=stop), members
 
 
+def bc_curves(scene: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(times [B, K] s of model time, factors [B, K]): each bc entry's velocity history
+    (``bc.curve``; factor 1 from t = 0 where it has none), padded to the longest by its last
+    factor at later times (the tables stay strictly increasing). B is at least 1."""
+    ts = time_scale(scene)
+    tables = [np.asarray(bc["curve"] or [[0.0, 1.0]], float).reshape(-1, 2) for bc in scene["bc"]] or [np.array([[0.0, 1.0]])]
+    k = max(t.shape[0] for t in tables)
+    times, factors = np.zeros((len(tables), k)), np.zeros((len(tables), k))
+    for b, t in enumerate(tables):
+        pad = k - t.shape[0]
+        times[b] = np.concatenate([t[:, 0], t[-1, 0] + np.arange(1, pad + 1)]) / ts
+        factors[b] = np.concatenate([t[:, 1], np.full(pad, t[-1, 1])])
+    return times, factors
+
+
 def thermal_arrays(scene: dict, ps, T_room: float) -> dict:
     """The scene's ``thermal.ThermalSetup`` fields as host arrays: the initial temperatures and
     the [[thermal_bc]] conditions (a later entry overrides an earlier one on shared particles),
@@ -814,6 +829,7 @@ def make_static(problem: Problem, dt=None) -> Static:
         dt=jnp.asarray(problem.dt if dt is None else dt, d),
         bc_mask=jnp.asarray(a["bc_mask"]), bc_entry=jnp.asarray(a["bc_entry"]),
         bc_ramp_s=jnp.asarray(a["bc_ramp_s"], d), bc_stop_s=jnp.asarray(a["bc_stop_s"], d),
+        bc_curves=tuple(jnp.asarray(v, d) for v in bc_curves(problem.scene)),
         f_ext=jnp.zeros((problem.n, 3), d), probe_sets=tuple(jnp.asarray(w) for w in a["probe_sets"]),
         time_scale=jnp.asarray(time_scale(problem.scene), d),
         rate_scale=jnp.asarray(time_scale(problem.scene) if problem.scene["time"]["rate_physical"] else 1.0, d),

@@ -121,6 +121,7 @@ BC = {
     "fixed": Field([], "-", 'components held at zero velocity, e.g. ["x", "z"]', list),
     "ramp": Field(0.0, "s", "linear ramp time of the prescribed velocity (0 = step)", float, non_negative),
     "stop": Field(math.inf, "s", "time after which the prescribed velocity is zero (prescribed displacement = velocity x stop)", float, in_range(0.0, lo_open=True, finite=False)),
+    "curve": Field([], "-", "velocity history [[t, factor], ...] (t in s of physical time): the prescribed velocity at t is velocity x factor (x the ramp, until stop), linear between the points, constant beyond the ends (LS-DYNA's *DEFINE_CURVE with SF = velocity); [] = factor 1", list, time_curve),
 }
 
 PROBE = {

@@ -470,18 +470,20 @@ def test_forward_gives_the_run_history_step_for_step(drill):
 
 
 def test_small_recovery_of_yield_and_friction_from_30_percent_off(folder, plate, plate_target):
-    """The whole fit in the default suite, on the small plate (243 particles, 390 steps): from
-    30 % off, L-BFGS with forward-mode gradients recovers A and COF of the noise-free targets
-    within 1 % in at most 30 iterations. A wrong gradient sends L-BFGS's line search astray and
-    a broken optimizer does not move: either fails this test. 1 %: the targets are the
-    forward's own curves, so the optimum is exact; the fit stops on its ftol (1e-10 relative
-    loss change) or gradient tolerance well inside it."""
+    """The whole fit in the default suite, on the small plate (243 particles, 390 steps), with the
+    shipped jobs' optimizer: from 30 % off, Levenberg-Marquardt on the forward-mode residual
+    Jacobian recovers A and COF of the noise-free targets within 1 % in at most 12 evaluations.
+    A wrong Jacobian misleads its steps and a broken optimizer does not move: either fails this
+    test (L-BFGS is tested on the toy forward of test_calibration). 1 %: the targets are the
+    forward's own curves, so the optimum is exact; the fit stops on xtol (1e-3 relative step)
+    well inside it."""
     fwd, _ = plate
-    job = load_job(plate_job(folder), folder=folder)
+    job = load_job(plate_job(folder, optimizer={"method": "levenberg_marquardt", "max_iter": 12, "xtol": 1e-3}),
+                   folder=folder)
     res = calibrate(job, fwd, progress=False, report_identifiability=False)
     errors = {n: res.params[n] / TRUE[n] - 1 for n in TRUE}
     assert all(abs(res.start[n] / TRUE[n] - 1) > 0.29 for n in TRUE)
-    assert res.iterations <= 30 and res.loss < 1e-3 * res.initial_loss
+    assert res.iterations <= 12 and res.loss < 1e-3 * res.initial_loss
     assert all(abs(e) < 0.01 for e in errors.values()), errors
 
 

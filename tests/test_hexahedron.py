@@ -161,6 +161,7 @@ def test_shared_interface_nodes_carry_both_masses():
                  ).ctx_arrays["bc_mask"][:, 0].sum() == 40 * 9
 
 
+@pytest.mark.slow  # ~30 s; the default suite sets the FE Taylor deck up against this scene (test_keyword_deck)
 def test_taylor_bar_as_finite_elements_lands_in_the_reference_band_quick():
     """The Taylor bar (copper at 227 m/s) as one fem part at the quick preset's 1.067 mm: face
     radius 7.0-7.35 mm and length 21.2-21.7 mm at 80 us, the band of the FE references
@@ -263,6 +264,7 @@ def test_wave_crossing_an_interface_with_kernel_updates_of_the_spg_part():
     assert reflected < 0.02 * res_c.history["external_work_J"][-1]
 
 
+@pytest.mark.slow  # ~15 s; the split's set-up is also checked against a deck's two parts (test_keyword_deck)
 def test_a_body_split_into_spg_core_and_element_ring_shares_its_nodes():
     """geometry.fem_cells: a disk's cells beyond r = 1.5 mm become hexahedra, the core stays SPG;
     the two parts share the nodes on the cut and carry the whole disk's volume."""

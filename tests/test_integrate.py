@@ -113,6 +113,30 @@ def test_clamped_boundary_holds():
     assert np.abs(u_bar[clamp, 0]).max() < 0.01 * np.abs(u[:, 0]).max()
 
 
+def test_a_velocity_history_drives_the_prescribed_face():
+    """bc.curve shapes a prescribed velocity in physical time: the block's top face moves at
+    1 m/s x a factor that rises 0 -> 1 over 1 us and falls to -0.5 at 2 us, held after; at
+    time_scale 2 the model moves twice as fast over half the time. Its displacement probe is
+    the exact integral of the history, but for the steps across the two kinks (midpoint
+    velocities: within the slope's jump x dt^2 / 8 each, 2e-10 m against 2.5e-7 m here)."""
+    top = {"plane": {"axis": "z", "value": 0.005}}
+    scene = block_scene(**{
+        "time.time_scale": 2.0, "time.end_time": 3.0e-6, "time.dt": 1.0e-8,
+        "bc": [{"name": "top", "set": top, "velocity": ["free", "free", 1.0],
+                "curve": [[0.0, 0.0], [1.0e-6, 1.0], [2.0e-6, -0.5]]},
+               {"name": "base", "set": {"plane": {"axis": "z", "value": 0.0}}, "fixed": ["x", "y", "z"]}],
+        "probe": [{"name": "top_uz_m", "set": top, "quantity": "displacement", "component": "z"}]})
+    res = run(setup(scene), progress=False, write_frames=False)
+    t, u = res.history["time_s"], res.history["top_uz_m"]  # physical time
+    exact = np.where(t < 1e-6, t ** 2 / 2e-6,
+                     np.where(t < 2e-6, 0.5e-6 + (t - 1e-6) - 0.75 * (t - 1e-6) ** 2 / 1e-6,
+                              0.5e-6 + 0.25e-6 - 0.5 * (t - 2e-6)))
+    dt = t[1] - t[0]  # physical s per step
+    kinks = (1.0 + 1.5 + 1.5) / 1e-6  # m/s^2: the jumps of the slope at 0, 1 and 2 us
+    np.testing.assert_allclose(u, exact, rtol=0, atol=kinks * dt ** 2 / 8)
+    assert t[-1] == pytest.approx(3.0e-6, rel=1e-12) and res.summary["status"] == "completed"
+
+
 def test_free_flight_conserves_momentum():
     problem = setup(block_scene())
     rng = np.random.default_rng(0)
@@ -294,6 +318,7 @@ def test_step_compiles_only_declared_components():
     assert {"log", "scan"} <= prims_jc
 
 
+@pytest.mark.slow  # ~20 s; the Taylor bar's band is checked by the deck and FE tests and test_tradeoff
 def test_taylor_bar_coarse_trend_and_mass():
     """Coarse Taylor bar (quick preset): the bar shortens, the face mushrooms, mass is exact,
     the face stays on the wall and the face's reactions balance the momentum.
@@ -446,8 +471,9 @@ def test_heating_is_a_scene_switch():
     assert np.all((T > 293.15 + 1e-9) == (eps > 0))
 
 
-@pytest.mark.parametrize("stabilization, wall", [("tangent", "penalty"), ("shared_yield", "penalty"),
-                                                ("shared_yield", "kinematic")])
+@pytest.mark.parametrize("stabilization, wall", [  # the third combination: slow, for the suite's time
+    ("tangent", "penalty"), ("shared_yield", "kinematic"),
+    pytest.param("shared_yield", "penalty", marks=pytest.mark.slow)])
 def test_gradients_through_plasticity_and_wall_contact(stabilization, wall):
     """d(output)/dA and d(output)/d(impact speed) of a short Johnson–Cook impact on the wall.
 

@@ -589,3 +589,45 @@ def test_ascii_databases_history_nodes_and_lower_case_includes(tmp_path):
     np.testing.assert_allclose(h["node_8_displacement_z_m"], 2.0 * np.where(t < 1e-6, t ** 2 / 2e-6, t - 0.5e-6),
                                rtol=1e-12, atol=2.0 / 1e-6 * dt ** 2 / 8)
     assert np.all(h["node_1_velocity_x_m_s"] == 0.0) and "spc_node_xyz_reaction_z_N" in h
+
+
+def test_an_interrupted_deck_run_resumes_to_the_uninterrupted_history(tmp_path, monkeypatch):
+    """spg-jax run DECK.k stopped by SIGTERM at its third chunk (exit 130) resumes from the run
+    folder alone (its scene.toml names the imported mesh) to the history of an uninterrupted run
+    of the same deck, bit for bit."""
+    import os
+    import signal
+
+    from spg_jax import runner
+    from spg_jax.output import read_history_csv
+
+    deck = _deck(tmp_path, BC_DECK, "block.k")
+    sets = ["--set", "time.end_time=1e-6", "--set", "output.chunk_steps=10", "--no-frames", "--quiet"]
+    assert cli.main(["run", str(deck), "--out", str(tmp_path / "whole")] + sets) == 0
+    original = runner.running_summary
+
+    def reporting(problem, state, rows, chunks):
+        if chunks == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return original(problem, state, rows, chunks)
+
+    monkeypatch.setattr(runner, "running_summary", reporting)
+    out = tmp_path / "stopped"
+    assert cli.main(["run", str(deck), "--out", str(out)] + sets) == 130
+    monkeypatch.undo()
+    assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
+    assert cli.main(["run", "--resume", str(out), "--quiet"]) == 0
+    whole, resumed = (read_history_csv(p / "history.csv") for p in (tmp_path / "whole", out))
+    assert list(whole) == list(resumed) and whole["time_s"].size > 30
+    for k in whole:
+        np.testing.assert_array_equal(resumed[k], whole[k], err_msg=k)
+
+
+def test_a_prescribed_motion_curve_becomes_the_bc_velocity_history(tmp_path):
+    """A *DEFINE_CURVE that is neither constant nor a ramp from 0 becomes bc.curve: the velocity
+    is SF x the curve's largest ordinate, the history its shape in physical time (mm-ms-kg)."""
+    shaped = BC_DECK.replace("0.0,0.0\n0.001,1.0\n1.0,1.0\n", "0.0,0.0\n0.001,1.0\n0.002,-0.5\n")
+    bcs = {b["name"]: b for b in import_deck(_deck(tmp_path, shaped, "shaped.k")).scene["bc"]}
+    bc = bcs["motion_set_2_z"]
+    assert bc["velocity"] == ["free", "free", pytest.approx(2.0)] and bc["ramp"] == 0.0
+    assert bc["curve"] == [[0.0, 0.0], [pytest.approx(1e-6), 1.0], [pytest.approx(2e-6), -0.5]]
