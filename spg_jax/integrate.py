@@ -337,7 +337,8 @@ def prescribed_velocity(static: Static, params: RunParams, t):
     the stop time and where a component is held."""
     table = params.motion.bc_velocity
     times, factors = static.bc_curves
-    table = table * jax.vmap(jnp.interp, (None, 0, 0))(t, times, factors)[: table.shape[0], None]
+    if times.shape[1] > 1:  # a history: its factor at t (a constant factor 1 is no work)
+        table = table * jax.vmap(jnp.interp, (None, 0, 0))(t, times, factors)[: table.shape[0], None]
     if table.shape[0] == 0:  # no bc entry: every prescribed component is held
         table = jnp.zeros((1, 3), table.dtype)
     held = static.bc_entry < 0
