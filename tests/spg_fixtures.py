@@ -3,6 +3,8 @@
 Operators are cached by their arguments so that tests reuse compiled functions and results.
 """
 import copy
+import os
+import signal
 from functools import lru_cache
 
 import jax.numpy as jnp
@@ -128,3 +130,19 @@ def with_sections(base: dict, **sections) -> dict:
         else:
             s[key] = value
     return s
+
+
+def signal_at_chunk(monkeypatch, chunk: int, signum=signal.SIGINT):
+    """Send ``signum`` to this process (the test is the sender) when the run reports ``chunk``:
+    a user's Ctrl-C (SIGINT) or a scheduler's SIGTERM at a chunk boundary. ``monkeypatch.undo()``
+    ends it."""
+    from spg_jax import runner
+
+    original = runner.running_summary
+
+    def reporting(problem, state, rows, chunks):
+        if chunks == chunk:
+            os.kill(os.getpid(), signum)
+        return original(problem, state, rows, chunks)
+
+    monkeypatch.setattr(runner, "running_summary", reporting)

@@ -219,6 +219,35 @@ def test_gradient_through_finite_elements_matches_central_differences(name, valu
     np.testing.assert_allclose(float(tangent), float(fd), rtol=1e-5)
 
 
+@pytest.mark.slow  # ~90 s: the in-loop rebuild compiled for the primal and the tangent
+def test_gradient_through_an_spg_fem_body_with_kernel_updates_matches_central_differences():
+    """The impact block with its top layer of cells as hexahedra and the SPG rest's kernel
+    rebuilt every 5 steps (updated Lagrangian: new search and shape functions inside the scan,
+    the interface nodes shared): d(internal + hourglass energy after 20 steps)/d(yield A), jvp
+    against central differences in float64, within one piece of the rebuilds' neighbour lists
+    (relative step 1e-4)."""
+    h = 1.0e-3
+    scene = _impact_block()
+    scene["geometry"] = {**scene["geometry"], "section": "spg", "fem_cells": {"box": [[-1, -1, 3.0 * h], [1, 1, 1]]}}
+    scene["spg"] = {"KERNEL": 0, "SMSTEP": 5}
+    problem = _fixed_steps(setup(scene))
+    assert problem.model.kernel is not None and problem.model.kernel.active and problem.n_elements == 9
+    static, params = make_static(problem), run_params(problem)
+    state0 = initial_state(problem, params)
+
+    @jax.jit
+    def energy(a):
+        _, rec = run_chunk(problem.model, static, with_values(params, {"material.A": a}, "johnson_cook"), state0, 20)
+        return rec["internal_energy_J"][-1] + rec["hourglass_energy_J"][-1]
+
+    x0 = jnp.asarray(4.0e8)
+    _, tangent = jax.jit(lambda a: jax.jvp(energy, (a,), (jnp.ones_like(a),)))(x0)
+    step = 1e-4 * x0
+    fd = (energy(x0 + step) - energy(x0 - step)) / (2 * step)
+    assert abs(float(fd)) > 0
+    np.testing.assert_allclose(float(tangent), float(fd), rtol=1e-5)
+
+
 def test_erosion_deletes_elements_and_books_the_lost_mass():
     """With fem.EFFEPS the elements at the impact face erode; nodes that lose their last element
     leave with their mass and momentum booked, and the energy balance still closes (they fly on

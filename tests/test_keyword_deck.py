@@ -595,23 +595,15 @@ def test_an_interrupted_deck_run_resumes_to_the_uninterrupted_history(tmp_path, 
     """spg-jax run DECK.k stopped by SIGTERM at its third chunk (exit 130) resumes from the run
     folder alone (its scene.toml names the imported mesh) to the history of an uninterrupted run
     of the same deck, bit for bit."""
-    import os
     import signal
 
-    from spg_jax import runner
+    from spg_fixtures import signal_at_chunk
     from spg_jax.output import read_history_csv
 
     deck = _deck(tmp_path, BC_DECK, "block.k")
     sets = ["--set", "time.end_time=1e-6", "--set", "output.chunk_steps=10", "--no-frames", "--quiet"]
     assert cli.main(["run", str(deck), "--out", str(tmp_path / "whole")] + sets) == 0
-    original = runner.running_summary
-
-    def reporting(problem, state, rows, chunks):
-        if chunks == 3:
-            os.kill(os.getpid(), signal.SIGTERM)
-        return original(problem, state, rows, chunks)
-
-    monkeypatch.setattr(runner, "running_summary", reporting)
+    signal_at_chunk(monkeypatch, 3, signal.SIGTERM)
     out = tmp_path / "stopped"
     assert cli.main(["run", str(deck), "--out", str(out)] + sets) == 130
     monkeypatch.undo()

@@ -17,6 +17,7 @@ from spg_jax.output import read_history_csv
 from spg_jax.problem import setup
 from spg_jax.run_folder import CHECKPOINT_NAME, RunFolderError, claim
 from spg_jax.runner import run
+from spg_fixtures import signal_at_chunk
 
 # a short notched-tension run: bond failure (kernel state), adaptive steps, 10 chunks
 NOTCHED = ["time.end_time=10e-6", "output.chunk_steps=15", "output.checkpoint_chunks=2", "output.frames=4"]
@@ -32,18 +33,6 @@ def uninterrupted(tmp_path_factory):
     return run(notched(), out, progress=False), out
 
 
-def _signal_at_chunk(monkeypatch, chunk, signum=signal.SIGINT):
-    """Send ``signum`` to this process (the test is the sender) when the run reports ``chunk``."""
-    original = runner.running_summary
-
-    def reporting(problem, state, rows, chunks):
-        if chunks == chunk:
-            os.kill(os.getpid(), signum)
-        return original(problem, state, rows, chunks)
-
-    monkeypatch.setattr(runner, "running_summary", reporting)
-
-
 def _same_history(a: dict, b: dict, rtol=1e-12):
     assert list(a) == list(b)
     for k in a:
@@ -53,7 +42,7 @@ def _same_history(a: dict, b: dict, rtol=1e-12):
 def test_an_interrupted_run_leaves_a_consistent_folder_and_resumes_to_the_same_history(uninterrupted, tmp_path, monkeypatch):
     whole, _ = uninterrupted
     out = tmp_path / "run"
-    _signal_at_chunk(monkeypatch, 3, signal.SIGTERM)
+    signal_at_chunk(monkeypatch, 3, signal.SIGTERM)
     res = run(notched(), out, progress=False)
     assert res.summary["status"] == "interrupted" and "SIGTERM" in res.summary["error"]
     summary = json.loads((out / "summary.json").read_text())

@@ -280,21 +280,13 @@ def test_an_interrupted_thermal_run_resumes_to_the_same_temperatures(tmp_path, m
     """Stopped by SIGTERM after its second chunk, the conduction run resumes from its checkpoint
     (temperatures and the heat ledger in it) to the uninterrupted history, and its resolved
     scene.toml (with the [[thermal_bc]] table) sets it up again."""
-    import os
     import signal
 
-    from spg_jax import runner
+    from spg_fixtures import signal_at_chunk
 
     overrides = ["output.chunk_steps=60", "output.checkpoint_chunks=2", "time.end_time=3.0"]
     whole = run(setup("conduction", overrides=overrides), progress=False)
-    original = runner.running_summary
-
-    def stop_after_second(problem, state, rows, chunks):
-        if chunks == 2:
-            os.kill(os.getpid(), signal.SIGTERM)
-        return original(problem, state, rows, chunks)
-
-    monkeypatch.setattr(runner, "running_summary", stop_after_second)
+    signal_at_chunk(monkeypatch, 2, signal.SIGTERM)
     out = tmp_path / "run"
     assert run(setup("conduction", overrides=overrides), out, progress=False).summary["status"] == "interrupted"
     monkeypatch.undo()
