@@ -194,9 +194,10 @@ class CriticalStep:
 def critical_step(ops, mass, lam, mu, kappa, fixed_mask=None, method="lanczos", seed=0) -> CriticalStep:
     """Lower bound (``CriticalStep``) of the stability limit 2/omega_max (s), without safety
     factor; see the module docstring for the two methods. mass [N] (kg), lam, mu (Pa), kappa
-    [N] (N/m), fixed_mask [N, 3] constrained dofs (left out of the operator)."""
+    [N] (N/m), fixed_mask [N, 3] constrained dofs (left out of the operator; with every dof
+    held, the free body's bound, which the constraints can only raise)."""
     mass = jnp.asarray(mass)
-    if fixed_mask is None:
+    if fixed_mask is None or bool(np.all(np.asarray(fixed_mask))):
         fixed_mask = jnp.zeros(mass.shape + (3,), bool)
     fixed_mask = jnp.asarray(fixed_mask)
     rows = gerschgorin_rows(ops, lam, mu, kappa)

@@ -332,3 +332,54 @@ def test_friction_limit_follows_the_softening_and_has_gradients():
         fd = (f(jnp.asarray(x0 + 1e-6 * e)) - f(jnp.asarray(x0 - 1e-6 * e))) / 2e-6
         assert abs(float(tangent)) > 0, names[i]
         np.testing.assert_allclose(float(tangent), float(fd), rtol=1e-6, err_msg=names[i])
+
+
+def _flat_tool(path, radius=1.0e-3, height=1.0e-3, sides=24):
+    """A closed prism of ``sides`` sides (radius, height; m) written as STL: the tool frame's flat
+    face at z = 0, the axis +z."""
+    import meshio
+
+    t = 2.0 * np.pi * np.arange(sides) / sides
+    ring = np.stack([radius * np.cos(t), radius * np.sin(t), np.zeros(sides)], 1)
+    pts = np.concatenate([ring, ring + [0.0, 0.0, height], [[0.0, 0.0, 0.0], [0.0, 0.0, height]]])
+    b, c = 2 * sides, 2 * sides + 1
+    tris = []
+    for i in range(sides):
+        j = (i + 1) % sides
+        tris += [[b, j, i], [c, sides + i, sides + j], [i, j, sides + j], [i, sides + j, sides + i]]
+    meshio.write_points_cells(path, pts, [("triangle", np.asarray(tris))])
+    return path
+
+
+def test_a_block_under_a_spinning_flat_tool_heats_by_mu_n_v_times_the_partition(tmp_path):
+    """The top face of a held block (2 x 2 x 2 particles, 0.5 mm) under a flat tool that spins
+    at 3000 rad/s and presses down: every particle in contact sits at R = 0.35 mm from the axis,
+    so it slides at v = omega R, and the face's normal force is the thrust N. The workpiece's
+    friction heat is then heat_partition x mu x N x v, summed over the steps: within 1e-6, the
+    regularized Coulomb law's mu N v / sqrt(1 + (v_eps / v)^2) being 4.4e-7 below it at v_eps
+    1e-3 m/s, and equal to that to round-off (the particles are at rest: all the friction power
+    is dissipated)."""
+    h, omega, mu, partition = 0.5e-3, 3000.0, 0.3, 0.4
+    scene = {
+        "name": "spun_block",
+        "geometry": {"shape": "box", "lo": [-h / 2, -h / 2, -h], "hi": [h / 2, h / 2, 0.0], "spacing": h},
+        "material": {"model": "johnson_cook", "library": "aisi304_m2"},
+        "spg": {"total_lagrangian": True},
+        "time": {"end_time": 2.0e-6},
+        "bc": [{"name": "held", "set": {"all": True}, "fixed": ["x", "y", "z"]}],
+        "tool": {"enabled": True, "shape": "mesh", "path": str(_flat_tool(tmp_path / "flat.stl")),
+                 "origin": [0.0, 0.0, 5.0e-6], "rpm": omega * 60.0 / (2.0 * np.pi), "feed": 10.0, "FS": mu, "FD": mu,
+                 "heat_partition": partition, "v_eps": 1.0e-3},
+        "thermal": {"enabled": True},
+        "output": {"frames": 1},
+    }
+    res = run(setup(scene), progress=False, write_frames=False)
+    h_ = res.history
+    assert h_["contact_particles"].max() == 4 and h_["thrust_N"].max() > 0
+    dt = np.diff(np.concatenate([[0.0], h_["time_s"]]))
+    v = omega * np.hypot(h / 2, h / 2)  # m/s
+    expected = partition * mu * np.cumsum(h_["thrust_N"] * v * dt)
+    np.testing.assert_allclose(h_["friction_heat_J"], expected, rtol=1e-6, atol=1e-6 * expected[-1])
+    regularized = expected / np.sqrt(1.0 + (1.0e-3 / v) ** 2)
+    np.testing.assert_allclose(h_["friction_heat_J"], regularized, rtol=1e-9, atol=1e-12 * expected[-1])
+    assert expected[-1] > 0
