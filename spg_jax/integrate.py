@@ -108,7 +108,7 @@ class Model:
         "ops", "volume", "added_mass", "dt", "bc_mask", "bc_entry", "bc_ramp_s", "bc_stop_s", "bc_curves", "f_ext",
         "probe_sets",
         "time_scale", "rate_scale", "wall_point", "wall_normal", "end_time", "x_initial", "safety", "kernel_geometry",
-        "tool_geometry", "tool_origin", "tool_rotation", "tool_curves", "thermal", "fem",
+        "tool_geometry", "tool_origin", "tool_rotation", "tool_curves", "thermal", "fem", "spg_share",
     ],
     meta_fields=[],
 )
@@ -135,7 +135,9 @@ class Static:
     factors [K], feed times [L] s, feed factors [L]; model time, ``problem.tool_curves``): the
     tool, None without one;
     thermal: ``thermal.ThermalSetup`` (boundary conditions, initial temperatures), None without
-    heat conduction; fem: ``hexahedron.HexMesh`` of the fem parts (None without). With fem parts
+    heat conduction; fem: ``hexahedron.HexMesh`` of the fem parts (None without); spg_share:
+    (volume [n] m^3, added mass [n] kg) the SPG particles' own shares, with fem parts (None
+    without: the nodes' are theirs). With fem parts
     the node arrays [N] hold every node: the n SPG particles first (a node on an SPG/FEM interface
     is one of them), then the nodes only elements use; ``ops`` (and a kernel state) cover the n
     particles alone (``spg_rows``).
@@ -166,11 +168,23 @@ class Static:
     tool_curves: tuple | None = None
     thermal: thermal.ThermalSetup | None = None
     fem: hexahedron.HexMesh | None = None
+    spg_share: tuple | None = None
 
 
 def masses(static: Static, params: RunParams):
     """Particle masses [N] (kg): density x volume, plus the mass-scaling mass."""
     return params.material.density * static.volume + static.added_mass
+
+
+def spg_masses(static: Static, params: RunParams, n: int):
+    """The n SPG particles' own masses [n] (kg): their SPG nodal volume x density plus their share
+    of the mass-scaling mass, the mass of the SPG part's stable-step bound (at an interface node
+    the node's mass also holds the elements' shares, which the SPG stiffness alone must not see)."""
+    if static.spg_share is None:
+        m = masses(static, params)
+        return m if m.shape[0] == n else m[:n]
+    volume, added = static.spg_share
+    return params.material.density * volume + added
 
 
 def tool_motion(static: Static, params: RunParams) -> ToolMotion:
@@ -806,7 +820,7 @@ def update_kernel(model: Model, static: Static, params: RunParams, s: State) -> 
     ks, x_ref, F, overflow = kernel_update(model.kernel, static.kernel_geometry, params.failure, s.kernel, rows(s.x),
                                            rows(s.x_ref), rows(s.F), {k: rows(v) for k, v in s.history.items()})
     mu, lam = params.material.shear_modulus, params.material.lame_lambda
-    mass = rows(masses(static, params))
+    mass = spg_masses(static, params, s.kernel.ops.volume.shape[0])
     fixed = rows(static.bc_mask)
     q = jnp.where(ks.ops.weight[:, None] > 0, rows(s.q), 0.0)  # no stabilization at inactive particles
     if model.kernel.rebases:
@@ -931,6 +945,6 @@ def run_chunk(model: Model, static: Static, params: RunParams, state: State, n_s
 
 
 __all__ = [
-    "Model", "Static", "State", "masses", "tool_motion", "advance", "init_state", "make_step", "run_chunk", "internal_force",
+    "Model", "Static", "State", "masses", "spg_masses", "tool_motion", "advance", "init_state", "make_step", "run_chunk", "internal_force",
     "material_update", "prescribed_velocity", "voigt_stress", "node_stress", "node_plastic_strain",
 ]

@@ -52,7 +52,8 @@ class Problem:
     (for kernel updates and bond failure); dt_thermal_critical: the conduction's stable step
     at the set-up (s of physical time, ``thermal.critical_step``; inf without heat conduction);
     assembly: the scene's parts (``parts.Assembly``: the SPG particles, the hexahedra of the fem
-    parts); particles is its merged node set.
+    parts); particles is its merged node set; spg_added_mass: [n_spg] kg, the SPG particles' own
+    share of added_mass (with fem parts; at an interface node added_mass adds the elements').
     """
 
     scene: dict
@@ -73,6 +74,7 @@ class Problem:
     kernel_build: KernelBuild | None = None
     dt_thermal_critical: float = math.inf
     assembly: parts_mod.Assembly | None = None
+    spg_added_mass: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -713,7 +715,8 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     kappa = ops.kappa_geo * mu
     t = scene["time"]
     fixed = jnp.asarray(bc["bc_mask"])
-    mass, dt_crit, what = _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixed, dtype)
+    mass, spg_mass, dt_crit, what = _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixed,
+                                                            dtype)
     dt_auto = t["safety"] * dt_crit
     if t["dt"] > 0:
         if check_dt and t["dt"] > dt_crit:
@@ -767,11 +770,12 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         end_time=float(model_end_time), n_steps=int(n_steps), chunk_steps=int(chunk), dtype=dtype, ctx_arrays=ctx_arrays,
         degenerate=int(np.asarray(ops.degenerate).sum()), neighbor_capacity=K, kernel_build=kb,
         dt_thermal_critical=float(dt_thermal), assembly=assembly,
+        spg_added_mass=spg_mass - assembly.spg_volume * scene["material"]["density"] if n_elements and n_spg else None,
     )
 
 
 def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixed, dtype):
-    """(mass [N] kg, s, description): the nodal masses with the mass scaling of
+    """(mass [N] kg, SPG share [n_spg] kg, s, description): the nodal masses with the mass scaling of
     time.mass_scaling_dt (LS-DYNA DT2MS), and the lower bound of their stable step, the smaller
     of the SPG particles' (``timestep.critical_step`` on their own share of the mass) and the
     hexahedra's (each element's 2 / omega_e with its lumped share rho V / 8 per node,
@@ -785,6 +789,7 @@ def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixe
     rho, target = scene["material"]["density"], t["mass_scaling_dt"]
     n_spg, elements = assembly.n_spg, assembly.elements
     mass = np.zeros_like(base_mass)
+    spg_mass = np.zeros(n_spg)
     dt_spg, what = math.inf, ""
     if n_spg:
         spg_mass = assembly.spg_volume * rho  # the particles' own share
@@ -794,10 +799,11 @@ def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixe
                                           method=t["dt_method"])
         else:
             crit = critical_step(ops, jnp.asarray(spg_mass, dtype), lam, mu, kappa, fixed_spg, method=t["dt_method"])
-        mass[:n_spg] = np.asarray(spg_mass)
+        spg_mass = np.asarray(spg_mass, float)
+        mass[:n_spg] = spg_mass
         dt_spg, what = crit.dt, f"time.dt_method = {t['dt_method']}: {crit.describe()}"
     if not elements.shape[0]:
-        return mass, dt_spg, what
+        return mass, spg_mass, dt_spg, what
     X = assembly.particles.X[elements]
     eigen = hexahedron.element_max_eigenvalues(X, lam, mu, scene["fem"]["QM"])
     share = rho * particles_mod.hex_volumes(X) / 8.0
@@ -811,8 +817,8 @@ def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixe
     if steps[e] < dt_spg:
         what = (f"the hexahedra's: 2 / omega_max of element {e} with its lumped mass"
                 + (f"; the SPG particles': {dt_spg:.4g} s" if n_spg else ""))
-        return mass, float(steps[e]), what
-    return mass, dt_spg, what + f"; the hexahedra's: {float(steps[e]):.4g} s"
+        return mass, spg_mass, float(steps[e]), what
+    return mass, spg_mass, dt_spg, what + f"; the hexahedra's: {float(steps[e]):.4g} s"
 
 
 def make_static(problem: Problem, dt=None) -> Static:
@@ -843,6 +849,8 @@ def make_static(problem: Problem, dt=None) -> Static:
         thermal=None if "thermal" not in a else thermal.ThermalSetup(
             **{k: jnp.asarray(v, d if v.dtype.kind == "f" else None) for k, v in a["thermal"].items()}),
         fem=hex_mesh(problem) if problem.model.fem else None,
+        spg_share=None if problem.spg_added_mass is None else (
+            jnp.asarray(problem.assembly.spg_volume, d), jnp.asarray(problem.spg_added_mass, d)),
     )
 
 

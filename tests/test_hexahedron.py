@@ -317,6 +317,37 @@ def test_a_body_split_into_spg_core_and_element_ring_shares_its_nodes():
     assert at_elements[:n_spg].any()
 
 
+def test_the_spg_particles_step_estimates_use_their_own_share_of_the_mass():
+    """At a node of the SPG/FEM cut the mass is the SPG share plus the elements' shares; the SPG
+    stiffness alone must see the SPG share, as the set-up's bound does (the coupled Rayleigh
+    quotient argument), else its in-loop re-estimates after kernel rebuilds overstate the step.
+    spg_masses gives that share: smaller at the cut's nodes, the node mass elsewhere, and with
+    mass scaling the share whose own critical step reaches the target (the mass the set-up
+    scaled); for an SPG-only scene it is the node mass."""
+    from spg_jax.integrate import masses, spg_masses
+    from spg_jax.timestep import critical_step
+
+    disk = {"name": "disk", "geometry": {"shape": "cylinder", "radius": 3.0e-3, "length": 1.0e-3, "spacing": 0.5e-3,
+                                         "fem_cells": {"cylinder": {"axis": "z", "center": [0.0, 0.0], "r_min": 1.5e-3}}},
+            "material": {"model": "elastic", "density": 8000.0, "E": 2.0e11, "nu": 0.3},
+            "time": {"end_time": 1e-7, "mass_scaling_dt": 2.0e-7}}
+    problem = setup(disk)
+    static, params = make_static(problem), run_params(problem)
+    n = problem.assembly.n_spg
+    own, node = np.asarray(spg_masses(static, params, n)), np.asarray(masses(static, params))[:n]
+    cut = np.zeros(problem.n, bool)
+    cut[problem.assembly.elements.reshape(-1)] = True
+    assert cut[:n].any() and np.all(own[cut[:n]] < node[cut[:n]])
+    np.testing.assert_array_equal(own[~cut[:n]], node[~cut[:n]])
+    lam, mu = (float(params.material.lame_lambda), float(params.material.shear_modulus))
+    kappa = problem.ops.kappa_geo * mu
+    step = critical_step(problem.ops, jnp.asarray(own), lam, mu, kappa, jnp.asarray(problem.ctx_arrays["bc_mask"])[:n])
+    assert 0.9 * step.dt >= 2.0e-7 * (1 - 1e-3)  # the target, within the Lanczos estimate's margin
+    whole = setup({**disk, "geometry": {**disk["geometry"], "fem_cells": {}}})
+    s_whole, p_whole = make_static(whole), run_params(whole)
+    np.testing.assert_array_equal(np.asarray(spg_masses(s_whole, p_whole, whole.n)), np.asarray(masses(s_whole, p_whole)))
+
+
 def test_mass_scaling_raises_the_elements_step_to_the_target():
     """time.mass_scaling_dt with elements: each element's share of its nodes' mass is raised until
     its own stable step times the safety reaches the target (the drilling disk as elements: the
