@@ -164,6 +164,7 @@ def summarize(problem: Problem, hist: dict, steps_done: int, wall: float, compil
         "added_mass_fraction_by_part": added,
         "kinetic_to_internal_max": kinetic_to_internal_max(hist),
         "neighbor_capacity": problem.neighbor_capacity,
+        **({"contact_capacity": problem.model.contact_capacity} if problem.model.tool else {}),
         "shepard_fallback_particles": problem.degenerate,
         "material": problem.scene["material"]["model"],
         **_kernel_summary(problem, hist),

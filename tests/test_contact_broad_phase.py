@@ -246,6 +246,7 @@ def test_setup_sizes_the_slots_and_too_few_regrow_to_the_same_history(ample_and_
     # 8 slots overflowed (the status bit) in the first chunk, 32 in the last: regrown, the chunk repeated
     assert [g[1:] for g in grown] == [(8, 32), (32, 64)] and all(f & CAPACITY == CONTACT_OVERFLOW for f, *_ in grown)
     assert tiny.summary["status"] == ample.summary["status"] == "completed"
+    assert tiny.summary["contact_capacity"] == 64  # the summary reports the slots the run ended with
     assert ample.history["contact_particles"].max() >= 5
     same_history(tiny.history, ample.history)
 
