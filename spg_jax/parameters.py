@@ -83,12 +83,14 @@ def scene_fields(material_model: str) -> dict[str, tuple[str, str, Field]]:
 
 def scalar_names(scene: dict) -> list[str]:
     """The scalar names of a validated scene's run parameters (module docstring): scalars, the
-    three axes of a vector, and the prescribed (not free) components of each bc entry; the fem
-    group's only where the scene has a fem part."""
+    three axes of a vector, and the prescribed (not free) components of each bc entry; those of
+    the fem parts, the wall and the tool (its contact, spin and feed) only where the scene has
+    them."""
     out = []
     has_fem = any(g["section"] == "fem" or g.get("fem_cells") for g in [scene["geometry"], *scene.get("part", [])])
+    absent = {"fem": not has_fem, "wall": not scene["wall"]["enabled"], "contact": not scene["tool"]["enabled"]}
     for name, (group, _, f) in scene_fields(scene["material"]["model"]).items():
-        if group == "fem" and not has_fem:
+        if absent.get(group) or (name.startswith("tool.") and not scene["tool"]["enabled"]):
             continue
         if name == "bc.velocity":
             out += [f"bc.{i}.velocity.{a}" for i, bc in enumerate(scene["bc"]) for a, v in zip(AXES, bc["velocity"])

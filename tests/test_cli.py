@@ -70,7 +70,7 @@ def test_scenes_parameters_lists_what_a_study_can_vary_and_a_job_fit(capsys):
     assert rows["tool.rpm"][1:4] == ["2000", "1/min", "yes"]
     assert rows["material.A"][1:4] == ["2.05e+08", "Pa", "yes"]
     assert rows["initial.velocity.z"][1:3] == ["0", "m/s"]
-    assert rows["wall.alpha"][3] != "yes"  # the drilling scene has no wall
+    assert "wall.alpha" not in rows and rows["tool.FS"][3] == "yes"  # the drilling scene has a tool, no wall
     assert main(["scenes", "--parameters"]) == 2
 
 

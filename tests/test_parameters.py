@@ -37,7 +37,11 @@ def test_the_scene_schema_holds_the_declared_fields_themselves():
 def test_scalar_names_address_scalars_vector_components_and_prescribed_bc_components():
     scene = load_scene(PUSHED)
     names = scalar_names(scene)
-    assert {"material.E", "tool.feed", "tool.rpm", "wall.alpha", "initial.velocity.z"} <= set(names)
+    assert {"material.E", "initial.velocity.z"} <= set(names)
+    # the pushed block has no tool and no wall: none of their parameters is listed
+    assert not [n for n in names if n.startswith(("tool.", "wall."))]
+    with_both = scalar_names(load_scene({**PUSHED, "tool": {"enabled": True}, "wall": {"enabled": True}}))
+    assert {"tool.feed", "tool.rpm", "tool.FS", "wall.alpha"} <= set(with_both)
     # the push entry prescribes x and z; y is free, and the base entry only holds (no velocity)
     assert [n for n in names if n.startswith("bc.")] == ["bc.1.velocity.x", "bc.1.velocity.z"]
     assert locate("bc.1.velocity.z", "elastic")[:3] == ("motion", "bc_velocity", (1, 2))
