@@ -333,6 +333,9 @@ def validate(raw: dict) -> dict:
             raise SceneError(f"bc.{i}.fixed = {bc['fixed']!r}: components must be among 'x', 'y', 'z'")
         if not bc["set"]:
             raise SceneError(f"bc.{i}.set is empty: give a particle set, e.g. {{plane = {{axis = 'x', value = 0.0}}}}")
+        if bc["curve"] and all(v == "free" for v in bc["velocity"]):
+            raise SceneError(f"bc.{i}.curve shapes a prescribed velocity, but bc.{i}.velocity prescribes none "
+                             f"({bc['velocity']}); give the velocity it scales, or drop the curve")
     for i, p in enumerate(out["probe"]):
         if not p["set"] and p["quantity"] != "reaction_force":
             raise SceneError(f"probe.{i}.set is empty: give a particle set")

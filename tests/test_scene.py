@@ -160,6 +160,10 @@ def test_bc_and_probe_consistency():
         load_scene(scene(bc=[{"set": {"all": True}, "fixed": ["x", "w"]}]))
     with pytest.raises(SceneError, match=r"bc\.0\.set is empty"):
         load_scene(scene(bc=[{"fixed": ["x"]}]))
+    with pytest.raises(SceneError, match=r"bc\.0\.curve shapes a prescribed velocity, but bc\.0\.velocity prescribes none"):
+        load_scene(scene(bc=[{"set": {"all": True}, "fixed": ["x"], "curve": [[0.0, 1.0], [1e-6, 0.0]]}]))
+    with pytest.raises(SceneError, match=r"bc\.0\.curve = .* is not a history whose times start at t >= 0"):
+        load_scene(scene(bc=[{"set": {"all": True}, "velocity": [1.0, "free", "free"], "curve": [[-1.0, 1.0]]}]))
     with pytest.raises(SceneError, match=r"probe\.0\.component = 'x': use xx, yy, zz, xy, yz or zx for stress"):
         load_scene(scene(probe=[{"set": {"all": True}, "quantity": "stress", "component": "x"}]))
 
