@@ -64,7 +64,7 @@ def main(argv=None) -> int:
             rows.append({"cells": cells, "elements": elements, "tetrahedra": tets, "nodes": int((cells + 1) ** 3),
                          "import_s": min(read), "write_s": min(write)})
             print(f"{elements:>8} elements ({tets} tetrahedra): import {min(read):7.2f} s, write {min(write):6.2f} s")
-    OUT.write_text(json.dumps({"device": device_description(), "precision": "host (NumPy float64)",
+    OUT.write_text(json.dumps({"device": device_description(), "precision": "host (NumPy float64)", "rounds": args.repeat,
                                "note": "fastest of the rounds; this 2-core CPU, otherwise idle", "rows": rows},
                               indent=2) + "\n")
     print(f"wrote {OUT}")
