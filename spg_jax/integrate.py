@@ -176,13 +176,13 @@ def masses(static: Static, params: RunParams):
     return params.material.density * static.volume + static.added_mass
 
 
-def spg_masses(static: Static, params: RunParams, n: int):
-    """The n SPG particles' own masses [n] (kg): their SPG nodal volume x density plus their share
-    of the mass-scaling mass, the mass of the SPG part's stable-step bound (at an interface node
-    the node's mass also holds the elements' shares, which the SPG stiffness alone must not see)."""
+def spg_masses(static: Static, params: RunParams, ops: SPGOperators):
+    """The SPG particles' own masses [n] (kg; n the rows of ops): their SPG nodal volume x
+    density plus their share of the mass-scaling mass, the mass of the SPG part's stable-step
+    bound (at an interface node the node's mass also holds the elements' shares, which the SPG
+    stiffness alone must not see)."""
     if static.spg_share is None:
-        m = masses(static, params)
-        return m if m.shape[0] == n else m[:n]
+        return spg_rows(masses(static, params), ops)
     volume, added = static.spg_share
     return params.material.density * volume + added
 
@@ -820,7 +820,7 @@ def update_kernel(model: Model, static: Static, params: RunParams, s: State) -> 
     ks, x_ref, F, overflow = kernel_update(model.kernel, static.kernel_geometry, params.failure, s.kernel, rows(s.x),
                                            rows(s.x_ref), rows(s.F), {k: rows(v) for k, v in s.history.items()})
     mu, lam = params.material.shear_modulus, params.material.lame_lambda
-    mass = spg_masses(static, params, s.kernel.ops.volume.shape[0])
+    mass = spg_masses(static, params, s.kernel.ops)
     fixed = rows(static.bc_mask)
     q = jnp.where(ks.ops.weight[:, None] > 0, rows(s.q), 0.0)  # no stabilization at inactive particles
     if model.kernel.rebases:

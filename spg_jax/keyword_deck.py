@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from .contact.tool import frame_from_axis
+from .particles import hex_volumes
 
 __all__ = ["DeckError", "UnitSystem", "parse_units", "ImportedDeck", "import_deck", "inventory", "write_scene",
            "is_deck", "DECK_SUFFIXES"]
@@ -619,29 +620,30 @@ def _curve(curves, lcid: int, card: str):
     return t, v
 
 
-def _history(curves, lcid: int, card: str, units: UnitSystem):
+def _history(curves, lcid: int, card: str, units: UnitSystem, notes: list):
     """(peak, factors [[t s, factor], ...] or []) of a curve as a scene history: the ordinate of
-    largest magnitude (the deck's units) and the ordinates over it, [] for a constant curve."""
+    largest magnitude (the deck's units) and the ordinates over it, [] for a constant curve (a
+    history is held at its last value, where LS-DYNA extrapolates: noted)."""
     t, v = _curve(curves, lcid, card)
-    peak = float(v[np.argmax(np.abs(v))])
-    if np.allclose(v, v[-1], rtol=1e-12, atol=0.0) or peak == 0.0:
+    if np.allclose(v, v[-1], rtol=1e-12, atol=0.0):
         return float(v[-1]), []
     if t[0] < 0.0 or np.any(np.diff(t) <= 0.0):
         raise DeckError(f"*DEFINE_CURVE {lcid} (used by *{card}): its abscissas must start at t >= 0 and increase "
                         f"strictly, got {t.tolist()}")
+    peak = float(v[np.argmax(np.abs(v))])
+    notes.append(f"*{card}: *DEFINE_CURVE {lcid} is held at its last value after t = {t[-1] * units.time:.6g} s "
+                 f"(LS-DYNA would extrapolate its last segment)")
     return peak, [[float(a) * units.time, float(b / peak)] for a, b in zip(t, v)]
 
 
-def _bc_curve(curves, lcid: int, card: str, units: UnitSystem):
+def _bc_curve(curves, lcid: int, card: str, units: UnitSystem, notes: list):
     """(value, ramp time s, history) of a *DEFINE_CURVE as a bc velocity (value in the curve's
-    ordinate units x SFO): constant, or rising linearly from 0 to a constant (a ramp), or any
-    other curve as a history (``_history``)."""
+    ordinate units x SFO): rising linearly from 0 to a constant (a ramp), or else constant or
+    any other curve as a history (``_history``)."""
     t, v = _curve(curves, lcid, card)
-    if np.allclose(v, v[-1], rtol=1e-12, atol=0.0):
-        return float(v[-1]), 0.0, []
     if v.size >= 3 and v[0] == 0.0 and np.allclose(v[1:], v[-1], rtol=1e-12, atol=0.0) and t[0] <= 0.0 < t[1]:
         return float(v[-1]), float(t[1]) * units.time, []
-    peak, history = _history(curves, lcid, card, units)
+    peak, history = _history(curves, lcid, card, units, notes)
     return peak, 0.0, history
 
 
@@ -788,20 +790,20 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
         point_data = {f"part:{p}": np.isin(node_ids, conn[pid == p]).astype(np.uint8) for p in group}
         for sid, members in context.node_sets.items():
             point_data[f"node_set:{sid}"] = np.isin(node_ids, sorted(members)).astype(np.uint8)
-        part_of = dict(zip(eid.tolist(), pid.tolist()))
+        order = np.argsort(eid[mine], kind="stable")
+        part_of = pid[mine][order][np.searchsorted(eid[mine][order], element_ids)].astype(np.int32)
         mesh = meshio.Mesh(points, [(t, c) for t, c in cells.items()], point_data=point_data,
-                           cell_data={"part_id": [np.asarray([part_of[int(e)] for e in block], np.int32)
-                                                  for block in _split(element_ids, cells)]})
+                           cell_data={"part_id": _split(part_of, cells)})
         return mesh, node_ids, element_ids
 
     fem_mesh = None
     if fem_parts:
         fem_mesh, _, fem_elements = body(fem_parts)
-        hexes = fem_mesh.cells_dict.get("hexahedron", np.zeros((0, 8), np.int64))
-        bad = [int(e) for e, row in zip(fem_elements, hexes) if np.unique(row).size < 8]
-        bad += [int(e) for e in fem_elements[len(hexes):]]  # tetrahedra follow the hexahedra
-        if bad:
-            raise DeckError(f"*ELEMENT_SOLID element {bad[0]} of a finite-element part (*SECTION_SOLID): spg-jax's "
+        hexes = np.sort(fem_mesh.cells_dict.get("hexahedron", np.zeros((0, 8), np.int64)), axis=1)
+        bad = np.concatenate([np.any(hexes[:, 1:] == hexes[:, :-1], axis=1),  # repeated nodes
+                              np.ones(fem_elements.size - len(hexes), bool)])  # tetrahedra follow the hexahedra
+        if bad.any():
+            raise DeckError(f"*ELEMENT_SOLID element {int(fem_elements[bad][0])} of a finite-element part (*SECTION_SOLID): spg-jax's "
                             f"finite elements are 8-node hexahedra with 8 distinct nodes (tetrahedra and degenerate "
                             f"hexahedra can be SPG parts)")
     if spg_parts:
@@ -969,7 +971,7 @@ def _boundary_conditions(keywords, ctx: _Context) -> list:
             _refuse_unless(vad == 0, card, "VAD", vad, "spg-jax prescribes velocities (VAD 0)")
             _refuse_unless(float(_value(kw, "birth", 0.0)) == 0.0, card, "BIRTH", _value(kw, "birth"),
                            "prescribed motion starts at t = 0")
-            value, ramp, history = _bc_curve(ctx.curves, int(kw.lcid), card, ctx.units)
+            value, ramp, history = _bc_curve(ctx.curves, int(kw.lcid), card, ctx.units, ctx.notes)
             velocity = ["free", "free", "free"]
             velocity[dof - 1] = value * float(_value(kw, "sf", 1.0)) * ctx.units.velocity
             if is_set:
@@ -982,8 +984,6 @@ def _boundary_conditions(keywords, ctx: _Context) -> list:
                   "velocity": velocity, "ramp": ramp}
             if history:
                 bc["curve"] = history
-                ctx.notes.append(f"*{card}: *DEFINE_CURVE {int(kw.lcid)} is held at its last value after "
-                                 f"t = {history[-1][0]:.6g} s (LS-DYNA would extrapolate its last segment)")
             death = float(_value(kw, "death", 1e28))
             if death < 1e27:
                 bc["stop"] = death * ctx.units.time
@@ -1072,12 +1072,9 @@ def _tool(keywords, part: int, ids, xyz, eid, pid, conn, ctx: _Context):
                        "the tool's motion is prescribed for the whole run (write a stop as a curve that falls to 0)")
         kind = "translation" if dof <= 3 else "rotation"
         _refuse_unless(kind not in motion, bcard, "DOF", dof, f"the tool has one {kind}; the deck prescribes two")
-        peak, history = _history(ctx.curves, int(kw.lcid), bcard, ctx.units)
+        peak, history = _history(ctx.curves, int(kw.lcid), f"{bcard} DOF {dof}", ctx.units, ctx.notes)
         scale = ctx.units.velocity if kind == "translation" else 1.0 / ctx.units.time
         motion[kind] = ((dof - 1) % 4, peak * float(_value(kw, "sf", 1.0)) * scale, history)
-        if history:
-            ctx.notes.append(f"*{bcard} DOF {dof}: *DEFINE_CURVE {int(kw.lcid)} is held at its last value after "
-                             f"t = {history[-1][0]:.6g} s (LS-DYNA would extrapolate its last segment)")
     axes = {m[0] for m in motion.values()}
     if not motion or len(axes) > 1:
         raise DeckError(f"*BOUNDARY_PRESCRIBED_MOTION_RIGID: the rigid part {part} needs a feed along an axis (DOF "
@@ -1119,8 +1116,6 @@ def _tool(keywords, part: int, ids, xyz, eid, pid, conn, ctx: _Context):
 def _centre_of_volume(cells, points) -> np.ndarray:
     """[3] the volume centroid of tetrahedra and hexahedra (each hexahedron as its corners' mean
     with its volume), m."""
-    from .particles import hex_volumes
-
     weights, centres = [], []
     for kind, conn in cells.items():
         x = points[conn]

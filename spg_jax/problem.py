@@ -275,16 +275,18 @@ def tool_sweep_per_step(scene: dict, dt: float, tool_ctx: dict) -> tuple[float, 
     return speed * dt, what
 
 
+def history_table(curve: list, scene: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(times [K] s of model time, factors [K]) of a scene history [[t, factor], ...] (t in s of
+    physical time; ``fields.time_curve``); a constant factor 1 from t = 0 for [] (none)."""
+    table = np.asarray(curve or [[0.0, 1.0]], float).reshape(-1, 2)
+    return table[:, 0] / time_scale(scene), table[:, 1]
+
+
 def tool_curves(scene: dict) -> dict:
     """{"rpm": (times [K] s, factors [K]), "feed": (times [L] s, factors [L])}: the tool's
     spindle-speed and feed histories (``tool.rpm_curve``, ``tool.feed_curve``) in model time
-    (physical time / time.time_scale); a constant factor 1 at t = 0 where the scene has none."""
-    ts = time_scale(scene)
-    out = {}
-    for name in ("rpm", "feed"):
-        table = np.asarray(scene["tool"][f"{name}_curve"] or [[0.0, 1.0]], float).reshape(-1, 2)
-        out[name] = (table[:, 0] / ts, table[:, 1])
-    return out
+    (``history_table``)."""
+    return {name: history_table(scene["tool"][f"{name}_curve"], scene) for name in ("rpm", "feed")}
 
 
 def check_tool_speed(scene: dict, dt: float, spacing: float, tool_ctx: dict) -> None:
@@ -381,14 +383,13 @@ def bc_curves(scene: dict) -> tuple[np.ndarray, np.ndarray]:
     """(times [B, K] s of model time, factors [B, K]): each bc entry's velocity history
     (``bc.curve``; factor 1 from t = 0 where it has none), padded to the longest by its last
     factor at later times (the tables stay strictly increasing). B is at least 1."""
-    ts = time_scale(scene)
-    tables = [np.asarray(bc["curve"] or [[0.0, 1.0]], float).reshape(-1, 2) for bc in scene["bc"]] or [np.array([[0.0, 1.0]])]
-    k = max(t.shape[0] for t in tables)
+    tables = [history_table(bc["curve"], scene) for bc in scene["bc"]] or [history_table([], scene)]
+    k = max(t.size for t, _ in tables)
     times, factors = np.zeros((len(tables), k)), np.zeros((len(tables), k))
-    for b, t in enumerate(tables):
-        pad = k - t.shape[0]
-        times[b] = np.concatenate([t[:, 0], t[-1, 0] + np.arange(1, pad + 1)]) / ts
-        factors[b] = np.concatenate([t[:, 1], np.full(pad, t[-1, 1])])
+    for b, (t, f) in enumerate(tables):
+        pad = k - t.size
+        times[b] = np.concatenate([t, t[-1] + np.arange(1, pad + 1)])
+        factors[b] = np.concatenate([f, np.full(pad, f[-1])])
     return times, factors
 
 

@@ -334,7 +334,7 @@ def test_the_spg_particles_step_estimates_use_their_own_share_of_the_mass():
     problem = setup(disk)
     static, params = make_static(problem), run_params(problem)
     n = problem.assembly.n_spg
-    own, node = np.asarray(spg_masses(static, params, n)), np.asarray(masses(static, params))[:n]
+    own, node = np.asarray(spg_masses(static, params, problem.ops)), np.asarray(masses(static, params))[:n]
     cut = np.zeros(problem.n, bool)
     cut[problem.assembly.elements.reshape(-1)] = True
     assert cut[:n].any() and np.all(own[cut[:n]] < node[cut[:n]])
@@ -345,7 +345,7 @@ def test_the_spg_particles_step_estimates_use_their_own_share_of_the_mass():
     assert 0.9 * step.dt >= 2.0e-7 * (1 - 1e-3)  # the target, within the Lanczos estimate's margin
     whole = setup({**disk, "geometry": {**disk["geometry"], "fem_cells": {}}})
     s_whole, p_whole = make_static(whole), run_params(whole)
-    np.testing.assert_array_equal(np.asarray(spg_masses(s_whole, p_whole, whole.n)), np.asarray(masses(s_whole, p_whole)))
+    np.testing.assert_array_equal(np.asarray(spg_masses(s_whole, p_whole, whole.ops)), np.asarray(masses(s_whole, p_whole)))
 
 
 def test_mass_scaling_raises_the_elements_step_to_the_target():
