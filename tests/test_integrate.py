@@ -118,7 +118,9 @@ def test_a_velocity_history_drives_the_prescribed_face():
     1 m/s x a factor that rises 0 -> 1 over 1 us and falls to -0.5 at 2 us, held after; at
     time_scale 2 the model moves twice as fast over half the time. Its displacement probe is
     the exact integral of the history, but for the steps across the two kinks (midpoint
-    velocities: within the slope's jump x dt^2 / 8 each, 2e-10 m against 2.5e-7 m here)."""
+    velocities: within the slope's jump x dt^2 / 8 each, 2e-10 m against 2.5e-7 m here). The
+    declared bc velocity stays a run parameter: d(final displacement)/d(bc.0.velocity.z) by jvp
+    through the chunk equals the central difference (float64)."""
     top = {"plane": {"axis": "z", "value": 0.005}}
     scene = block_scene(**{
         "time.time_scale": 2.0, "time.end_time": 3.0e-6, "time.dt": 1.0e-8,
@@ -135,6 +137,27 @@ def test_a_velocity_history_drives_the_prescribed_face():
     kinks = (1.0 + 1.5 + 1.5) / 1e-6  # m/s^2: the jumps of the slope at 0, 1 and 2 us
     np.testing.assert_allclose(u, exact, rtol=0, atol=kinks * dt ** 2 / 8)
     assert t[-1] == pytest.approx(3.0e-6, rel=1e-12) and res.summary["status"] == "completed"
+    from spg_jax.integrate import run_chunk
+    from spg_jax.problem import initial_state
+
+    problem = setup(scene)
+    static, params = make_static(problem), run_params(problem)
+    state0 = initial_state(problem, params)
+
+    @jax.jit
+    def final(v):
+        _, rec = run_chunk(problem.model, static, with_values(params, {"bc.0.velocity.z": v}, "elastic"), state0,
+                           problem.n_steps)
+        return rec["top_uz_m"][-1]
+
+    v0 = jnp.asarray(1.0)
+    _, tangent = jax.jvp(final, (v0,), (jnp.ones_like(v0),))
+    # the face's displacement is linear in the velocity (no truncation error), and it is a
+    # difference of positions near 5 mm, whose round-off (~1e-18 m a step) a 1e-2 step keeps
+    # below 1e-7 of the central difference
+    fd = (final(v0 * (1 + 1e-2)) - final(v0 * (1 - 1e-2))) / 2e-2
+    assert abs(float(tangent)) > 0
+    np.testing.assert_allclose(float(tangent), float(fd), rtol=1e-6)
 
 
 def test_free_flight_conserves_momentum():
