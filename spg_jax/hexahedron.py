@@ -46,6 +46,17 @@ exact on the host at the set-up); the assembled mesh's largest frequency is at m
 element's. During an adaptive run the step follows the element's characteristic length
 V / A_max (LS-DYNA's for solids) relative to its initial value.
 
+Heat conduction (``conduction``). The temperature is a nodal field; an element's conductance
+is integrated in full, 2 x 2 x 2 Gauss points on the current configuration,
+
+    (K T)_a = sum_q w_q det J_q k grad N_a(q) . grad T(q),      grad N_a = J^-T dN_a / dxi,
+
+so it has no zero-energy mode to control (the conductance of one-point integration would have
+four per element), K 1 = 0 and K is symmetric positive semi-definite: an insulated mesh keeps
+its heat, and a linear temperature field has the exact flux on any element shape. An element's
+temperature (its Johnson–Cook softening and adiabatic heating) is the mean of its corners'; its
+plastic heat goes to its corners in the lumped shares V / 8 of the heat capacity.
+
 Element erosion (LS-DYNA's *MAT_ADD_EROSION with EFFEPS): an element whose effective plastic
 strain passes ``HexParams.erosion_strain`` is deleted; it keeps no stress or hourglass force. A
 node keeps its mass while it is an SPG particle or a corner of a live element; a node that loses
@@ -175,7 +186,7 @@ class HexParams:
                                       non_negative, key="EFFEPS", default=0.0)
 
 
-@partial(jax.tree_util.register_dataclass, data_fields=["elements", "node_slots", "length0", "spg_node"],
+@partial(jax.tree_util.register_dataclass, data_fields=["elements", "node_slots", "length0", "spg_node", "volume0"],
          meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class HexMesh:
@@ -184,13 +195,15 @@ class HexMesh:
     elements: [E, 8] int32 node indices (VTK order); node_slots: ``SlotTranspose`` [N, KE] of the
     flat corner index 8 e + a at each node (the element-to-node sum as a gather); length0: [E]
     characteristic lengths at the set-up (m); spg_node: [N] bool, the node is an SPG particle
-    (it keeps its mass whatever happens to its elements).
+    (it keeps its mass whatever happens to its elements); volume0: [E] volumes at the set-up
+    (m^3; a node's share of an element's mass and heat capacity is 1/8 of it).
     """
 
     elements: jax.Array
     node_slots: SlotTranspose
     length0: jax.Array
     spg_node: jax.Array
+    volume0: jax.Array
 
 
 @partial(jax.tree_util.register_dataclass,
@@ -277,6 +290,26 @@ def hourglass_shear_sq(q, k, vol, shear_modulus):
     return jnp.where(ok, shear_modulus * jnp.sum(q * q, axis=(1, 2)) / jnp.where(ok, c, 1.0), 0.0)
 
 
+def conduction(mesh: HexMesh, x, T, conductivity, eroded=None):
+    """K T [N] (W): the heat each node loses by conduction through the elements (module
+    docstring), at positions x [N, 3] (m), temperatures T [N] (K) and conductivity (W/(m K));
+    deleted elements (eroded [E] bool) conduct none. grad N = adj(J)^T dN/dxi / det J, so the
+    Gauss point's weight det J divides once: w det J grad N_a . grad T = (adj^T dN_a) . (adj^T
+    dN T) / det J (an inverted element, det J <= 0, conducts none; the mechanics flags it)."""
+    xe = x[mesh.elements]
+    jac = _jacobians(xe)
+    det = det3(jac)
+    # dN/dxi mapped by the transposed adjugate: det J grad N_a [E, q, 8, 3]
+    g = jnp.einsum("eqki,qak->eqai", adjugate3(jac), jnp.asarray(GAUSS_GRADIENTS, xe.dtype))
+    gT = jnp.einsum("eqai,ea->eqi", g, T[mesh.elements])
+    ok = det > 0
+    w = jnp.where(ok, conductivity / jnp.where(ok, det, 1.0), 0.0)
+    if eroded is not None:
+        w = jnp.where(eroded[:, None], 0.0, w)
+    flux = jnp.einsum("eq,eqai,eqi->ea", w, g, gT)
+    return mesh.node_slots.sum(flux)
+
+
 def live_nodes(mesh: HexMesh, eroded):
     """[N] bool: nodes that are SPG particles or corners of a live element."""
     live = jnp.broadcast_to(~eroded[:, None], mesh.elements.shape).reshape(-1)
@@ -306,5 +339,5 @@ def length_factor(mesh: HexMesh, x, eroded):
 __all__ = [
     "HexMesh", "HexParams", "HexState", "volumes", "uniform_gradient", "hourglass_vectors", "characteristic_length",
     "element_stiffness", "element_max_eigenvalues", "element_stable_steps", "node_slots", "init_hex_state", "resisting_force", "kinematics",
-    "hourglass_increment", "hourglass_shear_sq", "live_nodes", "nodal_average", "length_factor", "HOURGLASS_METHODS",
+    "hourglass_increment", "hourglass_shear_sq", "conduction", "live_nodes", "nodal_average", "length_factor", "HOURGLASS_METHODS",
 ]

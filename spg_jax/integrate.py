@@ -37,7 +37,8 @@ from .parameters import RunParams
 from .timestep import gerschgorin_rows, lanczos_max
 from .linalg3 import adjugate3, det3, inv3, sym3_eigvals
 from .materials.elastic import elastic_update
-from .materials.johnson_cook import JohnsonCookOptions, equivalent_strain_rate, flow_stress, jc_update, thermal_factor
+from .materials.johnson_cook import (JohnsonCookOptions, equivalent_strain_rate, flow_stress, homologous_temperature,
+                                     jc_update, thermal_factor)
 from .materials.objective import hughes_winget, rotation_matrix
 from .smoothing import SPGOperators, resisting_force
 from .status import (CONTACT_OVERFLOW, CONTACT_UNRESOLVED, ELEMENT_INVERTED, NONFINITE, NONFINITE_STRESS,
@@ -269,8 +270,10 @@ def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64, ke
         time=jnp.zeros((), dtype), dt_prev=-jnp.ones((), dtype), step=i0, e_int=e64, e_stab=e64, w_ext=e64,
         status=i0, error_step=i0, error_particle=i0, kernel=kernel,
         heat=thermal.HeatState.zero() if model.thermal_substeps else None,
+        # with heat conduction an element's temperature is its corners' mean (``hex_update``)
         fem=hexahedron.init_hex_state(n_elements, model.material, dtype,
-                                      material_params.T_room if "T" in history else None) if model.fem else None,
+                                      material_params.T_room if "T" in history and not model.thermal_substeps
+                                      else None) if model.fem else None,
     )
 
 
@@ -537,8 +540,11 @@ def make_step(model: Model):
             record["max_eps_p"] = eps.astype(jnp.float64)
         if model.fem:
             record.update(hex_records(static, new))
-        if "T" in new.history:
-            record["max_temperature_K"] = jnp.max(new.history["T"]).astype(jnp.float64)
+        if "T" in new.history:  # of the particles, and of the live elements with their own temperature
+            hottest = jnp.max(new.history["T"])
+            if model.fem and "T" in new.fem.history:
+                hottest = jnp.maximum(hottest, jnp.max(jnp.where(new.fem.eroded, -jnp.inf, new.fem.history["T"])))
+            record["max_temperature_K"] = hottest.astype(jnp.float64)
         if model.thermal_substeps:
             record.update(heat_records(static, params, new))
         if model.kernel is not None and model.kernel.idam:
@@ -549,7 +555,8 @@ def make_step(model: Model):
             sigma_nodes = node_stress(static, new)
         for (name, quantity, comp, reduce), members in zip(model.probes, static.probe_sets):
             record[name] = _probe(quantity, comp, reduce, members, new, reaction, static.x_initial,
-                                  sigma_nodes if quantity in ("stress", "pressure") else None)
+                                  sigma_nodes if quantity in ("stress", "pressure") else None,
+                                  node_temperature(static, new) if quantity == "temperature" else None)
         return new, record
 
     return step
@@ -616,7 +623,7 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
     bad_s = to_nodes(~jnp.all(jnp.isfinite(sigma_new), axis=(-1, -2)), s.x.shape[0])
     fem, code = s.fem, 0
     if model.fem:
-        fem, de_elements, bad_e, inverted = hex_update(model, static, params, s, du, dt)
+        fem, de_elements, bad_e, inverted, heated = hex_update(model, static, params, s, du, dt)
         de_int = de_int + de_elements
         code = jnp.where(jnp.any(inverted), ELEMENT_INVERTED, 0)
         # a node of the first bad element stands for it
@@ -624,9 +631,12 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
     code = code | jnp.where(jnp.any(bad_v), NONFINITE_VELOCITY, 0) | jnp.where(jnp.any(bad_s), NONFINITE_STRESS, 0)
     where_bad = jnp.argmax(jnp.where(jnp.any(bad_v), bad_v, bad_s))
     first = ((s.status & NONFINITE) == 0) & (code != 0)
+    history = {k: into_rows(s.history[k], v) for k, v in history.items()}
+    if model.fem and model.thermal_substeps:  # the nodal temperature: both parts' plastic heat
+        history["T"] = nodal_plastic_heating(static, s.history["T"], history["T"], heated)
     new = State(
         x=s.x + du, x_ref=s.x_ref, v=v_new, F=into_rows(s.F, rows(s.F) + dF), sigma=into_rows(s.sigma, sigma_new),
-        q=into_rows(s.q, q_new), history={k: into_rows(s.history[k], v) for k, v in history.items()},
+        q=into_rows(s.q, q_new), history=history,
         time=s.time + dt, dt_prev=jnp.asarray(dt, s.time.dtype), step=s.step + 1,
         e_int=s.e_int + de_int.astype(jnp.float64), e_stab=s.e_stab + de_stab.astype(jnp.float64),
         w_ext=s.w_ext + dw_ext,
@@ -638,12 +648,35 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
     return new, dw_ext
 
 
+def nodal_plastic_heating(static: Static, T, T_spg, heated):
+    """The nodal temperatures [N] (K) after the plastic heat of a step, with fem parts and heat
+    conduction: from T [N] (K) at the step's start, the SPG particles' rows of T_spg [N] (K,
+    their adiabatic update) and the elements' temperature rises heated [E] (K), each part's heat
+    rho c_p V dT spread over the node's whole heat capacity (its SPG share plus V0 / 8 of each
+    element, ``Static.volume``)."""
+    mesh = static.fem
+    share = 0.125 * mesh.volume0 * heated
+    heat = mesh.node_slots.sum(jnp.broadcast_to(share[:, None], mesh.elements.shape))  # [N] m^3 K
+    if static.spg_share is not None:  # SPG and elements: the particles' own volume share
+        n = static.spg_share[0].shape[0]
+        heat = heat.at[:n].add(static.spg_share[0] * (T_spg[:n] - T[:n]))
+    return T + heat / static.volume
+
+
 def hex_update(model: Model, static: Static, params: RunParams, s: State, du, dt):
     """The hexahedra over one step (``hexahedron``): strain and spin on the mid-step
     configuration, the material update (the SPG particles' constitutive law), the hourglass
-    force, erosion. du: [N, 3] the displacement increments dt v^{n+1/2} (m). Returns (new
-    ``HexState``, internal energy increment (J), [E] bool non-finite stress, [E] bool inverted)."""
+    force, erosion. du: [N, 3] the displacement increments dt v^{n+1/2} (m). With heat
+    conduction an element's temperature is the mean of its corners' (``State.history["T"]``).
+    Returns (new ``HexState``, internal energy increment (J), [E] bool non-finite stress, [E]
+    bool inverted, [E] the elements' adiabatic temperature rise (K) with heat conduction, else
+    None)."""
     mesh, hs, mat = static.fem, s.fem, params.material
+    hs_history = hs.history
+    T_elements = None
+    if model.thermal_substeps:
+        T_elements = jnp.mean(s.history["T"][mesh.elements], axis=1)
+        hs = dataclasses.replace(hs, history={**hs.history, "T": T_elements})
     d_eps, d_omega, vol, gamma, b = hexahedron.kinematics(mesh, s.x + 0.5 * du, du)
     q_rot, dg, k = hexahedron.hourglass_increment(hs, params.fem, mat.lame_lambda, mat.shear_modulus, du, mesh,
                                                   d_omega, vol, gamma, b)
@@ -681,7 +714,11 @@ def hex_update(model: Model, static: Static, params: RunParams, s: State, du, dt
                               e_hourglass=hs.e_hourglass + de_hg.astype(jnp.float64), eroded_mass=eroded_mass,
                               eroded_momentum=eroded_momentum)
     bad = ~jnp.all(jnp.isfinite(sigma), axis=(-1, -2))
-    return new, de_int, bad, live & ~(vol > 0)
+    heated = None
+    if T_elements is not None:  # the temperature lives at the nodes
+        heated = history.pop("T") - T_elements
+        new = dataclasses.replace(new, history={k: history[k] for k in hs_history})
+    return new, de_int, bad, live & ~(vol > 0), heated
 
 
 def hex_records(static: Static, s: State) -> dict:
@@ -727,8 +764,9 @@ def heat_update(model: Model, static: Static, params: RunParams, s: State, new: 
     pending = s.heat.pending + (static.time_scale * dt).astype(jnp.float64)
 
     def conduct(T):
+        fem = dict(mesh=static.fem, x=new.x, eroded=new.fem.eroded if model.erosion else None) if model.fem else {}
         return thermal.heat_step(operators(static, new), static.thermal, new.F, T, capacity, mat.conductivity,
-                                 pending.astype(T.dtype), model.thermal_substeps)
+                                 pending.astype(T.dtype), model.thermal_substeps, **fem)
 
     if model.thermal_interval == 1:
         T, left = conduct(T)
@@ -817,8 +855,12 @@ def update_kernel(model: Model, static: Static, params: RunParams, s: State) -> 
     previous factor: a fall of the step is followed at once, a rise slowly.
     """
     rows = lambda a: spg_rows(a, s.kernel.ops)  # the SPG particles (nodes beyond: finite elements')
+    failure_scale = None
+    if model.kernel.idam and "T" in s.history:  # the failure's temperature term, 1 + D5 T*
+        failure_scale = 1.0 + params.failure.fs_thermal * homologous_temperature(params.material, rows(s.history["T"]))
     ks, x_ref, F, overflow = kernel_update(model.kernel, static.kernel_geometry, params.failure, s.kernel, rows(s.x),
-                                           rows(s.x_ref), rows(s.F), {k: rows(v) for k, v in s.history.items()})
+                                           rows(s.x_ref), rows(s.F), {k: rows(v) for k, v in s.history.items()},
+                                           failure_scale)
     mu, lam = params.material.shear_modulus, params.material.lame_lambda
     mass = spg_masses(static, params, s.kernel.ops)
     fixed = rows(static.bc_mask)
@@ -882,9 +924,20 @@ def node_plastic_strain(static: Static, s: State):
     return jnp.where(static.fem.spg_node, eps, hexahedron.nodal_average(static.fem, s.fem, s.fem.history["eps_p"], s.x))
 
 
-def _probe(quantity, comp, reduce, members, s: State, reaction, x_initial, sigma=None):
+def node_temperature(static: Static, s: State):
+    """Temperature at the nodes [N] (K): the nodal field with heat conduction; with adiabatic
+    heating alone (the elements carry their own) as ``node_stress`` at the nodes only
+    elements use."""
+    T = s.history["T"]
+    if s.fem is None or "T" not in s.fem.history:
+        return T
+    return jnp.where(static.fem.spg_node, T, hexahedron.nodal_average(static.fem, s.fem, s.fem.history["T"], s.x))
+
+
+def _probe(quantity, comp, reduce, members, s: State, reaction, x_initial, sigma=None, temperature=None):
     """One component of a quantity reduced over a particle set (bool [N] members); sigma: the
-    nodes' stress [N, 3, 3] (Pa, ``node_stress``) for stress and pressure.
+    nodes' stress [N, 3, 3] (Pa, ``node_stress``) for stress and pressure; temperature: the
+    nodes' [N] (K, ``node_temperature``) for temperature.
 
     Recorded after the step: positions and stress at t^{n+1}, velocity at t^{n+1/2}, reaction
     of step n.
@@ -905,7 +958,7 @@ def _probe(quantity, comp, reduce, members, s: State, reaction, x_initial, sigma
     elif quantity == "reaction_force":
         field = reaction[:, comp]
     elif quantity == "temperature":
-        field = s.history["T"]
+        field = temperature
     else:
         raise ValueError(f"unknown probe quantity {quantity!r}; allowed: {PROBE_QUANTITIES}")
     if reduce == "sum":
@@ -947,4 +1000,5 @@ def run_chunk(model: Model, static: Static, params: RunParams, state: State, n_s
 __all__ = [
     "Model", "Static", "State", "masses", "spg_masses", "tool_motion", "advance", "init_state", "make_step", "run_chunk", "internal_force",
     "material_update", "prescribed_velocity", "voigt_stress", "node_stress", "node_plastic_strain",
+    "node_temperature",
 ]

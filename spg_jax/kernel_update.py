@@ -121,7 +121,8 @@ class KernelConfig:
 class FailureParams:
     """Bond-failure parameters (pytree, scene section ``spg``): fs: failure value (unit of the
     quantity, - for strains); fs_band: relative width of the graded-failure band (-, used when
-    ``KernelConfig.graded``); stretch: critical relative stretch (-, >= 1)."""
+    ``KernelConfig.graded``); stretch: critical relative stretch (-, >= 1); fs_thermal: the
+    failure's temperature coefficient D5 (-, ``update``'s failure_scale)."""
 
     fs: jax.Array = parameter(1.0e11, "-", "critical value of the IDAM quantity for bond failure (pair mean); >= 1e10 = "
                               "no failure (LS-DYNA default 1e11)", non_negative, key="FS")
@@ -132,6 +133,12 @@ class FailureParams:
                                    in_range(0.0, 2.0, hi_open=True), key="failure_band")
     stretch: jax.Array = parameter(1.0, "-", "critical relative stretch |x_K - x_J| / rest length of a bond, >= 1 "
                                    "(bonds fail only in tension)", in_range(1.0), key="STRETCH")
+    fs_thermal: jax.Array = parameter(0.0, "-", "temperature term of bond failure (spg-jax option, the D5 of the "
+                                      "Johnson-Cook fracture strain): with a temperature field a particle's failure "
+                                      "quantity is its IDAM quantity / (1 + D5 T*), T* = (T - T_room) / (T_melt - "
+                                      "T_room) clipped to [0, 1], so at a uniform temperature bonds fail at "
+                                      "FS (1 + D5 T*); 0 = none (LS-DYNA's SPG failure)",
+                                      in_range(-1.0, lo_open=True), key="failure_thermal")
 
 
 @jax.tree_util.register_dataclass
@@ -285,13 +292,15 @@ def break_bonds(cfg: KernelConfig, failure: FailureParams, ks: KernelState, x, q
 
 
 def update(cfg: KernelConfig, geometry: KernelGeometry, failure: FailureParams | None, ks: KernelState, x, x_ref, F,
-           history):
+           history, failure_scale=None):
     """One kernel update at the end of an interval: bond check, then rebase and rebuild.
 
     geometry: the set-up's search grid and supports; failure: the bond-failure parameters (used
     when ``cfg.idam``).
     x: [N, 3] current positions (m); x_ref: [N, 3] kernel reference X^ (m); F: [N, 3, 3]
-    deformation gradient relative to X^; history: material history (failure quantity).
+    deformation gradient relative to X^; history: material history (failure quantity);
+    failure_scale: [N] (-) what each particle's failure quantity is divided by, 1 + D5 T* with a
+    temperature field (``FailureParams.fs_thermal``), None = 1.
     Returns (KernelState, new X^ [N, 3], new F [N, 3, 3], status bits of the capacities that
     overflowed: ``status.NEIGHBOR_OVERFLOW``, ``SEARCH_OVERFLOW``, ``TRANSPOSE_OVERFLOW``,
     ``BROKEN_OVERFLOW``).
@@ -300,6 +309,8 @@ def update(cfg: KernelConfig, geometry: KernelGeometry, failure: FailureParams |
     flags = jnp.zeros((), jnp.int32)
     if cfg.idam:
         quantity = failure_quantity(cfg.idam, history)
+        if failure_scale is not None:  # >= 1 + min(D5, 0) > 0
+            quantity = quantity / failure_scale
         ks, flags = break_bonds(cfg, failure, ks, x, quantity if cfg.graded else jax.lax.stop_gradient(quantity))
     ops = ks.ops
     if not cfg.rebases:  # total Lagrangian with failure: same X^ and lists, new mask, F = G x

@@ -428,13 +428,18 @@ def thermal_arrays(scene: dict, ps, T_room: float) -> dict:
                 ambient=ambient, surface=surface)
 
 
-def thermal_plan(scene: dict, ops, arrays: dict, params, volume, dt: float) -> tuple[int, int, float]:
+def thermal_plan(scene: dict, ops, arrays: dict, params, assembly: parts_mod.Assembly, dt: float) -> tuple[int, int, float]:
     """(conduction sub-steps, interval in steps, the conduction's critical step in s of physical
-    time; ``thermal.conduction_plan``) for the base step dt (s, model time) and nodal volumes
-    [N] (m^3); SceneError when thermal.substeps or thermal.interval leave a conduction step
-    above the critical step."""
+    time; ``thermal.conduction_plan``) for the base step dt (s, model time) of the assembly's
+    nodes (SPG particles, and hexahedra conducting with them); SceneError when
+    thermal.substeps or thermal.interval leave a conduction step above the critical step."""
+    volume = assembly.particles.volume
     capacity = thermal.heat_capacity(np.asarray(volume), float(params.density), float(params.cp))
-    dt_crit = thermal.critical_step(ops, capacity, float(params.conductivity), arrays["convection"], arrays["fixed"])
+    mesh = x = None
+    if assembly.elements.shape[0]:
+        mesh, x = hex_mesh(assembly, ops.volume.dtype), jnp.asarray(assembly.particles.X, ops.volume.dtype)
+    dt_crit = thermal.critical_step(ops, capacity, float(params.conductivity), arrays["convection"], arrays["fixed"],
+                                    mesh=mesh, x=x)
     dt_physical = time_scale(scene) * dt
     auto_substeps, auto_interval = thermal.conduction_plan(dt_physical, dt_crit)
     th = scene["thermal"]
@@ -752,7 +757,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     substeps, interval, dt_thermal = 0, 0, math.inf
     if scene["thermal"]["enabled"]:
         thermal_ctx = thermal_arrays(scene, ps, float(params.T_room))
-        substeps, interval, dt_thermal = thermal_plan(scene, ops, thermal_ctx, params, ps.volume, dt)
+        substeps, interval, dt_thermal = thermal_plan(scene, ops, thermal_ctx, params, assembly, dt)
         bc["thermal"] = thermal_ctx
     model = Model(
         material=scene["material"]["model"], jc_options=jc_options(scene),
@@ -849,20 +854,20 @@ def make_static(problem: Problem, dt=None) -> Static:
                                                       for v in tool_curves(problem.scene)[name]),
         thermal=None if "thermal" not in a else thermal.ThermalSetup(
             **{k: jnp.asarray(v, d if v.dtype.kind == "f" else None) for k, v in a["thermal"].items()}),
-        fem=hex_mesh(problem) if problem.model.fem else None,
+        fem=hex_mesh(problem.assembly, d) if problem.model.fem else None,
         spg_share=None if problem.spg_added_mass is None else (
             jnp.asarray(problem.assembly.spg_volume, d), jnp.asarray(problem.spg_added_mass, d)),
     )
 
 
-def hex_mesh(problem: Problem) -> hexahedron.HexMesh:
-    """The run's ``hexahedron.HexMesh`` of the problem's fem parts."""
-    asm, d = problem.assembly, problem.dtype
-    X = jnp.asarray(problem.particles.X, d)
+def hex_mesh(asm: parts_mod.Assembly, d) -> hexahedron.HexMesh:
+    """The ``hexahedron.HexMesh`` of an assembly's fem parts, in precision d."""
+    X = jnp.asarray(asm.particles.X, d)
+    n = X.shape[0]
     elements = jnp.asarray(asm.elements, jnp.int32)
-    return hexahedron.HexMesh(elements=elements, node_slots=hexahedron.node_slots(asm.elements, problem.n),
+    return hexahedron.HexMesh(elements=elements, node_slots=hexahedron.node_slots(asm.elements, n),
                               length0=hexahedron.characteristic_length(X[elements]),
-                              spg_node=jnp.arange(problem.n) < asm.n_spg)
+                              spg_node=jnp.arange(n) < asm.n_spg, volume0=hexahedron.volumes(X[elements]))
 
 
 def run_params(problem: Problem, material=None) -> RunParams:

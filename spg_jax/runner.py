@@ -20,7 +20,8 @@ import numpy as np
 from . import output, run_folder
 from .d3plot import D3plotWriter
 from .devices import batch_devices, fetch, padded, place
-from .integrate import State, end_reached, masses, node_plastic_strain, node_stress, run_chunk, voigt_stress
+from .integrate import (State, end_reached, masses, node_plastic_strain, node_stress, node_temperature, run_chunk,
+                        voigt_stress)
 from .kernel_update import damage as kernel_damage, pad_kernel
 from .neighbors import GridSpec
 from .contact import swept_candidates
@@ -64,8 +65,9 @@ class RunResult:
 
 
 def frame_fields(problem: Problem, state: State) -> dict:
-    """Per-node fields for a ParaView frame (SI units); at a node only hexahedra use, stress and
-    plastic strain are the mean of its elements' (``integrate.node_stress``)."""
+    """Per-node fields for a ParaView frame (SI units); at a node only hexahedra use, stress,
+    plastic strain and an adiabatic temperature are the mean of its elements'
+    (``integrate.node_stress``; with heat conduction the temperature is a nodal field)."""
     static = make_static(problem) if problem.model.fem else None
     sigma = node_stress(static, state) if static is not None else state.sigma
     s = voigt_stress(sigma)
@@ -87,7 +89,8 @@ def frame_fields(problem: Problem, state: State) -> dict:
     if problem.model.kernel is not None and problem.model.kernel.idam:
         fields["damage"] = node_values(kernel_damage(kernel_geometry(problem), state.kernel), problem.n, float)
     if "T" in state.history:
-        fields["temperature_K"] = np.asarray(state.history["T"], float)
+        fields["temperature_K"] = np.asarray(node_temperature(static, state) if static is not None
+                                             else state.history["T"], float)
     return fields
 
 

@@ -95,6 +95,7 @@ SPG = {
     "FS": declared(FailureParams)["FS"][1],
     "failure_band": declared(FailureParams)["failure_band"][1],
     "STRETCH": declared(FailureParams)["STRETCH"][1],
+    "failure_thermal": declared(FailureParams)["failure_thermal"][1],
     "plastic_stabilization": Field("tangent", "-", "the stabilization in Johnson-Cook plastic flow: tangent = stiffness scaled by the J2 tangent H / (3G + H) (soft: particles can slide past their neighbours in large plastic flow); shared_yield = elastic stiffness, its equivalent shear stress |q| / sqrt(V kappa_geo) shares the particle's yield surface and is returned with the stress (docs/benchmarks.md, Taylor bar)", str, one_of("tangent", "shared_yield")),
     "capacity_headroom": Field(1.5, "-", "neighbour-array capacity over the initial widest row when the kernel is rebuilt in the loop (overflow regrows it)", float, in_range(1.0)),
 }
@@ -303,8 +304,6 @@ def _check_fem(out: dict) -> None:
     bodies = [out["geometry"]] + out["part"]
     if not any(g["section"] == "fem" or g["fem_cells"] for g in bodies):
         return
-    if out["thermal"]["enabled"]:
-        raise SceneError("thermal.enabled with fem parts: heat conduction in the hexahedra is not implemented yet")
     if out["fem"]["EFFEPS"] > 0 and out["material"]["model"] != "johnson_cook":
         raise SceneError(f"fem.EFFEPS = {out['fem']['EFFEPS']:g} erodes on the effective plastic strain: it needs "
                          f"material.model = 'johnson_cook', got {out['material']['model']!r}")

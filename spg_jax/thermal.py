@@ -17,6 +17,12 @@ one displacement component). K is symmetric positive semi-definite and K 1 = 0 (
 has no gradient and A reproduces it), so 1^T K T = 0: conduction conserves the heat of an
 insulated body exactly (to round-off). Without conduction terms on a face the face is insulated.
 
+With finite-element parts the temperature is a nodal field over every node (the SPG particles
+first, ``integrate.Static``): K is the sum of the SPG particles' K above on their rows and the
+hexahedra's conductance (``hexahedron.conduction``, full integration), which meet at the shared
+interface nodes; a node's heat capacity is rho c_p times its whole nodal volume (its SPG share
+plus 1/8 of each element's). Both parts are symmetric with K 1 = 0, so the sum is too.
+
 Time stepping, operator split after each mechanical step (``integrate.heat_update``):
 
 1. sources, as energies of the step: the plastic work's Taylor–Quinney share (already in T from
@@ -52,6 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import hexahedron
 from .linalg3 import det3, inv3
 from .smoothing import SPGOperators, resisting_force
 from .timestep import LANCZOS_MARGIN, krylov_top, lanczos_steps
@@ -123,6 +130,22 @@ def conduction(ops: SPGOperators, F, T, conductivity):
     return resisting_force(ops, (conductivity * g)[:, None, :], r[:, None])[:, 0]
 
 
+def body_conduction(ops: SPGOperators, F, T, conductivity, mesh: hexahedron.HexMesh | None = None, x=None,
+                    eroded=None):
+    """K T [N] (W) of the whole body: the SPG particles' ``conduction`` on the first n nodes (n
+    the rows of ops; F [n or N, 3, 3] relative to X^, or None) plus, with a mesh, the
+    hexahedra's (``hexahedron.conduction`` at positions x [N, 3] m, deleted elements eroded [E]
+    bool conducting none). T: [N] K; conductivity: W/(m K)."""
+    if mesh is None:
+        return conduction(ops, F, T, conductivity)
+    out = hexahedron.conduction(mesh, x, T, conductivity, eroded)
+    n = ops.volume.shape[0]
+    if not n:  # finite elements alone
+        return out
+    spg = conduction(ops, None if F is None else F[:n], T[:n], conductivity)
+    return out + jnp.concatenate([spg, jnp.zeros(out.shape[0] - n, out.dtype)])
+
+
 def conduction_plan(dt_physical: float, dt_critical: float) -> tuple[int, int]:
     """(sub-steps, interval): how conduction follows mechanical steps of dt_physical (s,
     physical time) at a stable conduction step dt_critical (s; inf: nothing conducts). A step
@@ -136,37 +159,40 @@ def conduction_plan(dt_physical: float, dt_critical: float) -> tuple[int, int]:
     return 1, max(1, math.floor(limit / dt_physical * (1 + 1e-12)))
 
 
-def _normalized_operator(ops, capacity, conductivity, convection, fixed):
-    """y -> C^-1/2 (K + H) C^-1/2 y on the free particles (fixed [N] bool: zero in and out)."""
+def _normalized_operator(ops, capacity, conductivity, convection, fixed, mesh, x):
+    """y -> C^-1/2 (K + H) C^-1/2 y on the free nodes (fixed [N] bool: zero in and out)."""
     inv_sqrt_c = jax.lax.rsqrt(capacity)
 
     def apply(y):
         z = inv_sqrt_c * jnp.where(fixed, 0.0, y)
-        out = conduction(ops, None, z, conductivity) + convection * z
+        out = body_conduction(ops, None, z, conductivity, mesh, x) + convection * z
         return jnp.where(fixed, 0.0, inv_sqrt_c * out)
 
     return apply
 
 
 @partial(jax.jit, static_argnames=("n_steps",))
-def _top_eigenvalue(ops, capacity, conductivity, convection, fixed, y0, n_steps):
-    return krylov_top(_normalized_operator(ops, capacity, conductivity, convection, fixed), y0, n_steps)[0]
+def _top_eigenvalue(ops, capacity, conductivity, convection, fixed, mesh, x, y0, n_steps):
+    return krylov_top(_normalized_operator(ops, capacity, conductivity, convection, fixed, mesh, x), y0, n_steps)[0]
 
 
-def critical_step(ops: SPGOperators, capacity, conductivity, convection, fixed, seed: int = 0) -> float:
+def critical_step(ops: SPGOperators, capacity, conductivity, convection, fixed, seed: int = 0,
+                  mesh: hexahedron.HexMesh | None = None, x=None) -> float:
     """Lower bound of the forward-Euler stability limit 2 / lambda_max(C^-1 (K + H)) (s, physical
     time) at the reference state: 2 (1 - LANCZOS_MARGIN) / theta, theta the top Ritz value of
     ``timestep.lanczos_steps`` Lanczos steps (at most the free particles: the Krylov space
     closes there) from a random start (the mechanics' margin and
     failure probability; a first-order system's limit is 2 / lambda, not 2 / sqrt(lambda)). capacity [N] (J/K),
-    conductivity (W/(m K)), convection [N] h A (W/K), fixed [N] bool; inf when nothing conducts."""
+    conductivity (W/(m K)), convection [N] h A (W/K), fixed [N] bool; mesh, x: the hexahedra
+    and the nodes' positions [N, 3] (m) with finite-element parts (``body_conduction``); inf
+    when nothing conducts."""
     fixed = jnp.asarray(fixed)
     n_free = int(np.asarray(~fixed).sum())
     if n_free == 0:
         return math.inf
     y0 = jnp.asarray(np.random.default_rng(seed).standard_normal(fixed.shape[0]), ops.volume.dtype)
     ritz = float(_top_eigenvalue(ops, jnp.asarray(capacity, ops.volume.dtype), conductivity,
-                                 jnp.asarray(convection, ops.volume.dtype), fixed, y0,
+                                 jnp.asarray(convection, ops.volume.dtype), fixed, mesh, x, y0,
                                  n_steps=min(lanczos_steps(n_free), n_free)))
     if not ritz > 0:
         return math.inf
@@ -174,15 +200,16 @@ def critical_step(ops: SPGOperators, capacity, conductivity, convection, fixed, 
 
 
 def heat_step(ops: SPGOperators, boundary: ThermalSetup, F, T, capacity, conductivity, dt_physical,
-              n_substeps: int):
+              n_substeps: int, mesh: hexahedron.HexMesh | None = None, x=None, eroded=None):
     """Conduction and convection over dt_physical (s) in n_substeps forward-Euler sub-steps, the
-    fixed temperatures reset after each. T [N] (K, after the step's sources); capacity [N] (J/K).
+    fixed temperatures reset after each. T [N] (K, after the step's sources); capacity [N] (J/K);
+    mesh, x, eroded: the hexahedra with finite-element parts (``body_conduction``).
     Returns (T [N] K, heat that left through the boundary conditions, J)."""
     h = dt_physical / n_substeps
 
     def sub(_, carry):
         t, out = carry
-        flow = boundary.convection * (boundary.ambient - t) - conduction(ops, F, t, conductivity)
+        flow = boundary.convection * (boundary.ambient - t) - body_conduction(ops, F, t, conductivity, mesh, x, eroded)
         free = t + h * flow / capacity
         held = jnp.where(boundary.fixed, boundary.fixed_temperature, free)
         # heat out: convection's loss plus what resetting the fixed particles removed
@@ -192,5 +219,5 @@ def heat_step(ops: SPGOperators, boundary: ThermalSetup, F, T, capacity, conduct
     return jax.lax.fori_loop(0, n_substeps, sub, (T, jnp.zeros((), jnp.float64)))
 
 
-__all__ = ["SAFETY", "HeatState", "ThermalSetup", "conduction", "conduction_plan", "critical_step", "heat_capacity",
+__all__ = ["SAFETY", "HeatState", "ThermalSetup", "body_conduction", "conduction", "conduction_plan", "critical_step", "heat_capacity",
            "heat_step"]

@@ -32,7 +32,7 @@ def distorted_block(cells=3, h=1.0e-3, fraction=0.25, seed=0):
 
 def mesh_of(X, hexes):
     return hx.HexMesh(jnp.asarray(hexes, jnp.int32), hx.node_slots(hexes, len(X)), jnp.ones(len(hexes)),
-                      jnp.zeros(len(X), bool))
+                      jnp.zeros(len(X), bool), hx.volumes(jnp.asarray(X)[hexes]))
 
 
 def test_patch_test_uniform_stress_and_linear_field_on_a_distorted_mesh():

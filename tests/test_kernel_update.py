@@ -236,6 +236,58 @@ def test_fading_weight_is_a_c1_ramp_over_the_band():
     assert float(fading_weight(kp, jnp.asarray(0.0))) == 0.0
 
 
+def hot_stretched_block(d5, band=0.0):
+    """(problem, params, static, state, T_room, T_melt) of the block with a temperature field
+    (material.heating), the failure's temperature term D5 = d5 and band b = band, every bond
+    stretched by 1 %."""
+    problem = setup(block(material={**BLOCK["material"], "heating": True},
+                          spg={**BLOCK["spg"], "FS": 0.3, "failure_thermal": d5, "failure_band": band}))
+    params = run_params(problem)
+    s = initial_state(problem, params, jnp.zeros((problem.n, 3)))
+    s = dataclasses.replace(s, x=1.01 * s.x)
+    return problem, params, make_static(problem), s, float(params.material.T_room), float(params.material.T_melt)
+
+
+def test_bond_failure_sees_the_temperature_through_d5():
+    """With failure_thermal = D5 a bond fails at FS (1 + D5 T*) of the pair: every stretched
+    bond of a block at a uniform effective plastic strain breaks at a kernel update when the
+    strain is 0.1 % above FS (1 + D5 T*), none when it is 0.1 % below (T* = 0, 1/2, 1; D5 = 1 and
+    -1/2), and D5 = 0 leaves the room-temperature rule at any temperature."""
+    fs = 0.3
+    for d5 in (1.0, -0.5, 0.0):
+        problem, params, static, s, t_room, t_melt = hot_stretched_block(d5)
+        total = int(np.sum(problem.kernel_build.mask)) - problem.n  # the bonds, self slots excluded
+        for t_star in (0.0, 0.5, 1.0):
+            threshold = fs * (1.0 + d5 * t_star)
+            for factor, broken in ((0.999, 0), (1.001, total)):
+                history = {"eps_p": jnp.full(problem.n, factor * threshold),
+                           "T": jnp.full(problem.n, t_room + t_star * (t_melt - t_room))}
+                new = update_kernel(problem.model, static, params, dataclasses.replace(s, history=history))
+                assert int(np.sum(np.asarray(new.kernel.n_broken))) == broken, (d5, t_star, factor)
+
+
+def test_graded_failure_has_gradients_in_d5_and_the_temperature():
+    """Graded failure (b = 0.5) with D5 = 1: the bond weights left after a kernel update of the
+    stretched block at eps_p = FS, T* = 0.3 (inside the band), differentiated in D5 and in the
+    temperature: jvp against central differences in float64, 1e-6."""
+    problem, params, static, s, t_room, t_melt = hot_stretched_block(1.0, band=0.5)
+    update = jax.jit(update_kernel, static_argnums=0)
+
+    def kept(x):
+        d5, temperature = x
+        p = dataclasses.replace(params, failure=dataclasses.replace(params.failure, fs_thermal=d5))
+        history = {"eps_p": jnp.full(problem.n, 0.3), "T": jnp.full(problem.n, temperature)}
+        return jnp.sum(update(problem.model, static, p, dataclasses.replace(s, history=history)).kernel.bond)
+
+    x0 = jnp.asarray([1.0, t_room + 0.3 * (t_melt - t_room)])
+    for i, step in ((0, 1e-6), (1, 1e-3)):
+        e = jnp.zeros(2).at[i].set(1.0)
+        _, tangent = jax.jvp(kept, (x0,), (e,))
+        fd = (kept(x0 + step * e) - kept(x0 - step * e)) / (2 * step)
+        assert abs(float(tangent)) > 0
+        np.testing.assert_allclose(float(tangent), float(fd), rtol=1e-6)
+
+
 def test_a_narrow_failure_band_reproduces_the_sharp_rule():
     """b = 1e-9: a pair mean falls inside the band FS (1 -/+ 5e-10) only by accident, so the graded
     rule must break the same bonds at the same checks as the sharp one and give the same motion

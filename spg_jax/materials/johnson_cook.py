@@ -151,12 +151,17 @@ def smooth_rate_ratio(eps_rate, eps_dot0):
     return 1.0 + w * jax.nn.softplus((eps_rate / eps_dot0 - 1.0) / w)
 
 
+def homologous_temperature(params, T):
+    """``T* = clip((T - T_room)/(T_melt - T_room), 0, 1)`` [...] (-) of temperatures T [...] (K)."""
+    return jnp.clip((T - params.T_room) / (params.T_melt - params.T_room), 0.0, 1.0)
+
+
 def thermal_factor(params, T):
-    """``1 - T*^m`` with ``T* = clip((T - T_room)/(T_melt - T_room), 0, 1)``; T [...] in K.
+    """``1 - T*^m`` with T* the ``homologous_temperature``; T [...] in K.
 
     Exactly 1 (with finite gradients in m and T) for T <= T_room; 0 for T >= T_melt.
     """
-    t = jnp.clip((T - params.T_room) / (params.T_melt - params.T_room), 0.0, 1.0)
+    t = homologous_temperature(params, T)
     hot = t > 0
     return jnp.where(hot, 1.0 - jnp.power(jnp.where(hot, t, 1.0), params.m), 1.0)
 
