@@ -344,6 +344,36 @@ def test_levenberg_marquardt_noisy_fit_covers_the_truth_within_its_standard_erro
     assert all(abs(res.params[n] - TRUE[n]) < 3 * se[n] for n in TRUE), (errors(res.params), se)
 
 
+def rough_toy_forward(p):
+    """The toy with a forward's roughness: its thrust scaled by 1 + 3e-3 sin(...) of a phase that
+    turns several times per 0.2 % change of any parameter, outside the derivative (as the
+    simulator's step ladder and kernel rebuilds are: ``stop_gradient``)."""
+    out = toy_forward(p)
+    phase = 3e4 * p["chain.E"] / TRUE["chain.E"] + 2e4 * p["chain.A"] / TRUE["chain.A"] + 1e4 * p["contact.mu"]
+    jitter = 1.0 + 3e-3 * jax.lax.stop_gradient(jnp.sin(phase))
+    travel, thrust = out["thrust"]
+    return {"thrust": (travel, thrust * jitter), "torque": out["torque"]}
+
+
+def test_standard_errors_include_the_forward_roughness(folder):
+    """A Levenberg-Marquardt fit of the noise-free target with the rough toy lands off the truth
+    by what the roughness makes of it, which the residuals' standard errors alone do not cover.
+    With ``uncertainty.forward_noise`` the report adds the roughness's (ECnoise along each
+    parameter's line, 9 stations 0.2 % apart: 3 x 8 more runs): standard_error =
+    sqrt(data^2 + roughness^2), and the truth lies within 3 of it."""
+    raw = toy_job(folder, method="levenberg_marquardt")
+    raw["uncertainty"] = {"forward_noise": True, "noise_step": 2e-3, "noise_points": 9}
+    job = load_job(raw, folder=folder)
+    res = calibrate(job, rough_toy_forward, progress=False)
+    ident = res.identifiability
+    data, rough, total = (ident[k] for k in ("standard_error_data", "standard_error_forward_noise", "standard_error"))
+    for n in TRUE:
+        assert total[n] == pytest.approx(math.hypot(data[n], rough[n]), rel=1e-12)
+        assert abs(res.params[n] - TRUE[n]) < 3 * total[n], (n, errors(res.params), total)
+    assert any(abs(res.params[n] - TRUE[n]) > 3 * data[n] for n in TRUE)  # the data's alone miss it
+    assert len(ident["forward_noise"]["lines"]) == len(TRUE)
+
+
 def test_levenberg_marquardt_needs_the_mse_loss_and_forward_mode(folder):
     with pytest.raises(JobError, match="needs loss.metric = 'mse', got 'shape'"):
         load_job(toy_job(folder, method="levenberg_marquardt", metric="shape"), folder=folder)

@@ -165,3 +165,61 @@ def test_report_takes_the_blocks_and_filter_reach_from_the_terms():
     for key in ("standard_error", "standard_error_independent", "relative_standard_error"):
         assert all(np.isfinite(v) and v > 0 for v in rep[key].values())
     assert 0 < rep["effective_points"] <= 100
+
+
+# ----------------------------------------------------------------------------- the forward's roughness
+
+def test_ecnoise_recovers_the_level_of_white_noise_on_a_smooth_function():
+    """noise_level on 9 stations 1e-3 apart of exp(x) sin(3x) + N(0, sigma^2), sigma = 1e-6 (the
+    smooth part's second differences, 1e-5, exceed it; its third, 3e-8, do not): over 500 draws
+    the median estimate is sigma within 15 % and 90 % lie within [0.3, 2.5] sigma (Moré & Wild
+    report estimates within a factor of a few from 7-9 stations); a constant gives 0, and a
+    steep smooth function without noise is reported as "smooth", not as noise."""
+    rng = np.random.default_rng(0)
+    x = 0.3 + 1e-3 * np.arange(9)
+    sigma = 1e-6
+    found = [identifiability.noise_level(np.exp(x) * np.sin(3 * x) + sigma * rng.standard_normal(9))
+             for _ in range(500)]
+    ratio = np.array([s for s, _, _ in found]) / sigma
+    assert all(status == "ok" for _, _, status in found)
+    assert 0.85 < np.median(ratio) < 1.15
+    assert 0.3 < np.quantile(ratio, 0.05) and np.quantile(ratio, 0.95) < 2.5
+    assert identifiability.noise_level(np.ones(9)) == (0.0, 0, "constant")
+    assert identifiability.noise_level(np.exp(np.arange(9)))[2] == "smooth"
+
+
+def _rough_linear_model(amplitude, cell=1e-4, m=200):
+    """(J [m, 2], residuals_at): r(z) = J z - y + amplitude n(z), n a standard normal vector that
+    jumps at every cell of z (piecewise constant: events that move with the parameters)."""
+    jac = np.stack([np.linspace(0, 1, m), np.sin(np.linspace(0, 3, m))], 1)
+    y = jac @ np.array([0.4, 0.6])
+
+    def residuals_at(z):
+        key = np.floor(np.asarray(z) / cell).astype(np.int64) % 100003
+        return jac @ np.asarray(z) - y + amplitude * np.random.default_rng(key.tolist()).standard_normal(m)
+
+    return jac, residuals_at
+
+
+def test_forward_noise_measures_the_fit_error_a_rough_model_gives():
+    """A linear model whose residuals jump by amplitude a x n (n standard normal, new at every
+    1e-4 cell of z): a fit there is off by A a n, A = (JᵀJ)⁻¹Jᵀ, of standard deviation
+    a sqrt(diag(A Aᵀ)). forward_noise (9 stations 1e-3 apart along each line) estimates it:
+    median over 40 fits within 20 %; without the jumps, and with a smooth curvature, it reads
+    no noise (1e-12)."""
+    jac, rough = _rough_linear_model(1e-3)
+    pinv = np.linalg.pinv(jac)
+    truth = 1e-3 * np.sqrt(np.diag(pinv @ pinv.T))
+    rng = np.random.default_rng(1)
+    ratios = []
+    for _ in range(40):
+        z0 = np.array([0.4, 0.6]) + 1e-2 * rng.standard_normal(2)
+        out = identifiability.forward_noise(rough, z0, jac, rough(z0), np.full(2, 1e-3), 9)
+        ratios.append(np.asarray(out["sigma"]) / truth)
+    assert np.all(np.abs(np.median(ratios, axis=0) - 1) < 0.2), np.median(ratios, axis=0)
+    _, smooth = _rough_linear_model(0.0)
+    curved = lambda z: smooth(z) + 0.3 * float(np.dot(z, z)) * jac[:, 0]
+    for model in (smooth, curved):
+        z0 = np.array([0.41, 0.62])
+        out = identifiability.forward_noise(model, z0, jac, model(z0), np.full(2, 1e-3), 9)
+        assert max(out["sigma"]) < 1e-12, out

@@ -108,6 +108,11 @@ def job_text(overrides: dict, range_m: tuple, second: tuple | None = None) -> st
         "[loss]",
         'metric = "mse"',
         'normalize = "rms"',
+        "",
+        "[uncertainty]",
+        "forward_noise = true   # the forward's roughness in the standard errors: its loss jumps at the 0.3 % level",
+        "noise_step = 2.0e-3    # of the parameters (the step schedule and kernel rebuilds move with them); 16 runs",
+        "noise_points = 9",
     ]
     for n in TRUE:
         lines += ["", "[[parameter]]", f'name = "{n}"', f"start = {START[n]!r}",

@@ -19,7 +19,8 @@ import numpy as np
 
 from .gradients import jacobian
 
-__all__ = ["analyze", "report", "CORRELATION_LIMIT", "INSENSITIVE_RTOL", "EIGEN_FLOOR", "WINDOW_FACTOR"]
+__all__ = ["analyze", "report", "noise_level", "forward_noise", "combine", "CORRELATION_LIMIT", "INSENSITIVE_RTOL",
+           "EIGEN_FLOOR", "WINDOW_FACTOR", "NOISE_AGREEMENT"]
 
 CORRELATION_LIMIT = 0.95
 INSENSITIVE_RTOL = 1e-3
@@ -54,6 +55,100 @@ WINDOW_FACTOR = 2.0  # lag window K >= WINDOW_FACTOR × the residuals' integrate
 # * Limits: with few effective points the SE is itself uncertain and 2 SE cover less (line fits,
 #   measured: 0.93-0.95 at M_eff 20-90, 0.90-0.92 at M_eff 11-13, 0.83 at M_eff 10 for AR(1)
 #   noise of ρ = 0.95); a smooth misfit of the model reads as noise correlated over the term.
+
+
+# ECnoise (Moré & Wild, SIAM J. Sci. Comput. 33(3):1292-1314, 2011): three consecutive orders'
+# levels within this factor of each other, with the differences changing sign, make an estimate
+NOISE_AGREEMENT = 4.0
+
+# The forward model's own roughness. A simulation with adaptive steps on a ladder, kernel rebuilds
+# and bond failure is piecewise smooth in its parameters: small jumps where an event (a step
+# level, a broken bond) moves, at a scale of 0.1-1 % of a parameter in the drilling scene. A fit
+# lands where those jumps leave it, so its error is not only the data noise the residuals show.
+# ``forward_noise`` measures the jitter of the Gauss-Newton estimate g(z) = z - A r(z),
+# A = (JᵀJ)⁻¹Jᵀ (the fit's linearization), at stations z* + i h e_j along each parameter's line:
+# for a smooth model g is flat there up to curvature terms, which differences of order k >= 2
+# remove; its jitter is the error the roughness gives the fitted parameters. ECnoise estimates
+# that jitter's standard deviation per parameter from the difference table; the variances of the
+# P lines are pooled (each line samples the same roughness) and added to the data's.
+
+
+def noise_level(values, agreement: float = NOISE_AGREEMENT) -> tuple[float, int, str]:
+    """ECnoise on values [m + 1] at equally spaced stations: (sigma, order k, status). sigma_k =
+    sqrt(gamma_k mean (Delta^k f)^2), gamma_k = (k!)^2 / (2k)!; the estimate is sigma_k of the
+    lowest k whose sigma_k, sigma_k+1, sigma_k+2 agree within ``agreement`` and whose k-th
+    differences change sign. status: "ok"; "constant" (no difference at all: no noise at this
+    resolution, sigma 0); "smooth" (no order qualifies: the smooth part dominates at this
+    spacing, sigma the smallest level, an upper bound)."""
+    f = np.asarray(values, float)
+    m = f.size - 1
+    if m < 3:
+        raise ValueError(f"noise_level: give at least 4 stations, got {f.size}")
+    levels, signs = np.zeros(m), np.zeros(m, bool)
+    gamma, d = 1.0, f.copy()
+    for k in range(1, m + 1):
+        d = np.diff(d)
+        if k == 1 and not np.any(d != 0):
+            return 0.0, 0, "constant"
+        gamma *= 0.5 * k / (2 * k - 1)
+        levels[k - 1] = np.sqrt(gamma * np.mean(d * d))
+        signs[k - 1] = d.min() * d.max() < 0
+    for k in range(1, m - 1):
+        window = levels[k - 1:k + 2]
+        if window.max() <= agreement * window.min() and signs[k - 1]:
+            return float(levels[k - 1]), k, "ok"
+    return float(levels.min()), int(np.argmin(levels)) + 1, "smooth"
+
+
+def forward_noise(residuals_at, z_fit, jac, res_fit, step, points: int) -> dict:
+    """The fitted parameters' standard deviation from the forward's roughness (bound-fraction
+    units; comment above). residuals_at: z [P] -> r [M] (NaN where the run failed); z_fit [P],
+    J [M, P] and r [M] at the fit; step [P]: station spacing along each parameter (fraction
+    units); points: stations per line, odd, the fit at the centre. Returns {"sigma": [P],
+    "lines": per parameter line {order, status, sigma [P]}}; a line with a failed run is left
+    out, and sigma is NaN when every line is."""
+    jac, res_fit, z_fit = (np.asarray(a, float) for a in (jac, res_fit, z_fit))
+    w, v = np.linalg.eigh(jac.T @ jac)
+    floor = max(float(w.max()) * EIGEN_FLOOR, np.finfo(float).tiny)
+    pinv = (v / np.maximum(w, floor)) @ v.T @ jac.T  # A [P, M]
+    p = z_fit.size
+    half = points // 2
+    lines, variances = [], []
+    for j in range(p):
+        estimates = []
+        for i in range(-half, half + 1):
+            z = z_fit.copy()
+            z[j] += i * step[j]
+            r = res_fit if i == 0 else np.asarray(residuals_at(z), float)
+            estimates.append(z - pinv @ r)
+        g = np.array(estimates)  # [points, P]
+        if not np.all(np.isfinite(g)):
+            lines.append({"order": 0, "status": "failed run", "sigma": [float("nan")] * p})
+            continue
+        found = [noise_level(g[:, q]) for q in range(p)]
+        lines.append({"order": [k for _, k, _ in found], "status": [st for _, _, st in found],
+                      "sigma": [float(sg) for sg, _, _ in found]})
+        variances.append([sg * sg for sg, _, _ in found])
+    sigma = np.sqrt(np.mean(variances, axis=0)) if variances else np.full(p, np.nan)
+    return {"sigma": [float(x) for x in sigma], "lines": lines}
+
+
+def combine(out: dict, noise: dict, names, span, step, points: int, theta) -> dict:
+    """The report ``out`` (``analyze``) with the forward's roughness (``forward_noise``, fraction
+    units; span [P] = upper - lower) added: standard_error becomes sqrt(data^2 + roughness^2),
+    the data's alone stays as standard_error_data, the roughness's as
+    standard_error_forward_noise, with the estimate's settings and lines under forward_noise."""
+    rough = np.asarray(noise["sigma"], float) * np.asarray(span, float)
+    data = np.array([out["standard_error"][n] for n in names])
+    total = np.sqrt(data ** 2 + np.where(np.isfinite(rough), rough, 0.0) ** 2)
+    return {
+        **out,
+        "standard_error": {n: float(x) for n, x in zip(names, total)},
+        "standard_error_data": {n: float(x) for n, x in zip(names, data)},
+        "standard_error_forward_noise": {n: float(x) for n, x in zip(names, rough)},
+        "forward_noise": {"relative_step": float(step), "points": int(points), "lines": noise["lines"],
+                          "at": {n: float(t) for n, t in zip(names, np.asarray(theta, float))}},
+    }
 
 
 def _lag_window(r, floor: int, cap: int) -> int:
@@ -230,13 +325,22 @@ def _jacobian_and_residuals(obj, mode: str, data, z):
     return jacobian(f, mode, has_aux=True)(z)
 
 
-def report(objective, data, theta, mode: str = "forward", evaluated=None) -> dict:
+@partial(jax.jit, static_argnums=0)
+def _residuals(obj, data, z):
+    return obj.residuals_fraction(z, data)
+
+
+def report(objective, data, theta, mode: str = "forward", evaluated=None, uncertainty=None,
+           residuals_at=None) -> dict:
     """``analyze`` at physical parameters theta [P] of an ``optimize.Objective`` with its target
     data; J by ``gradients.jacobian`` in ``mode`` (forward: P tangents, the cheap choice while
     P < M; reverse: M cotangents), or ``evaluated`` = (J [M, P] w.r.t. the bound fractions z,
     r [M]) where the caller has them at theta already. The blocks are the objective's terms
-    (``points`` residuals each, in order), their least lag windows the filters' reach. Adds
-    relative standard errors (SE / |θ|)."""
+    (``points`` residuals each, in order), their least lag windows the filters' reach.
+    uncertainty: a ``job.UncertaintySpec``; with forward_noise the forward's roughness is
+    estimated (``forward_noise``, stations noise_step x |θ| apart) and added (``combine``);
+    residuals_at: z -> r [M] for its runs (default the objective's, compiled). Adds relative
+    standard errors (SE / |θ|)."""
     space = objective.space
     if evaluated is None:
         jac, res = _jacobian_and_residuals(objective, mode, data, jnp.asarray(space.fraction(theta)))
@@ -245,6 +349,13 @@ def report(objective, data, theta, mode: str = "forward", evaluated=None) -> dic
     terms = objective.terms
     out = analyze(jac, res, space.names, space.lower, space.upper,
                   blocks=[t.points for t in terms], min_lags=[filter_reach(t) for t in terms])
+    if uncertainty is not None and uncertainty.forward_noise:
+        if residuals_at is None:
+            residuals_at = lambda z: _residuals(objective, data, jnp.asarray(z))
+        span = np.asarray(space.upper, float) - np.asarray(space.lower, float)
+        step = uncertainty.noise_step * np.abs(np.asarray(theta, float)) / span
+        noise = forward_noise(residuals_at, space.fraction(theta), jac, res, step, uncertainty.noise_points)
+        out = combine(out, noise, space.names, span, uncertainty.noise_step, uncertainty.noise_points, theta)
     out["relative_standard_error"] = {
         n: (se / abs(t) if t != 0 else float("inf")) for (n, se), t in zip(out["standard_error"].items(), np.asarray(theta, float))
     }

@@ -30,6 +30,13 @@ A job file::
     normalize = "rms"   # rms | range of each target curve
     shape_gamma = 1.0   # shape: soft-min temperature, in squared (normalized) sample spacings
 
+    [uncertainty]
+    forward_noise = false  # also estimate the forward model's own roughness (ECnoise) and add its
+                           # parameter error to the standard errors: P x (noise_points - 1)
+                           # forward runs after the fit (P parameters)
+    noise_step = 2.0e-3    # station spacing of that estimate, relative to each fitted value
+    noise_points = 9       # stations along each parameter's line, centred on the fit (odd, 7-15)
+
     [[parameter]]
     name = "material.A" # a scene field path, or tool.COF (sets tool.FS = tool.FD; see calibration.forward)
     start = 2.8e8
@@ -80,6 +87,7 @@ import numpy as np
 
 __all__ = [
     "JobError", "Job", "ParameterSpec", "TargetSpec", "FilterSpec", "LossSpec", "OptimizerSpec", "GradientSpec",
+    "UncertaintySpec",
     "load_job", "read_curve_csv", "parse_unit", "UNITS", "CURVE_UNITS",
 ]
 
@@ -264,6 +272,17 @@ class GradientSpec:
 
 
 @dataclasses.dataclass(frozen=True)
+class UncertaintySpec:
+    """forward_noise: estimate the forward's roughness (``identifiability.forward_noise``) and add
+    its parameter error to the standard errors; noise_step: station spacing relative to each
+    fitted value (-); noise_points: stations per parameter line, odd (centre: the fit)."""
+
+    forward_noise: bool = False
+    noise_step: float = 2.0e-3
+    noise_points: int = 9
+
+
+@dataclasses.dataclass(frozen=True)
 class Job:
     """A validated calibration job (``load_job``). ``folder``: where relative paths are taken from."""
 
@@ -277,6 +296,7 @@ class Job:
     optimizer: OptimizerSpec
     gradient: GradientSpec
     folder: Path | None
+    uncertainty: UncertaintySpec = UncertaintySpec()
 
     def __post_init__(self):
         if self.optimizer.method == "levenberg_marquardt":
@@ -379,7 +399,25 @@ def _parse_loss(raw: dict, where: str) -> LossSpec:
     )
 
 
-_SECTION_PARSERS = {"gradient": _parse_gradient, "optimizer": _parse_optimizer, "loss": _parse_loss}
+def _parse_uncertainty(raw: dict, where: str) -> UncertaintySpec:
+    raw = _table(where, raw)
+    _keys(where, raw, ("forward_noise", "noise_step", "noise_points"))
+    d = UncertaintySpec()
+    flag = raw.get("forward_noise", d.forward_noise)
+    if not isinstance(flag, bool):
+        raise JobError(f"{where}.forward_noise must be true or false, got {flag!r}")
+    points = _number(f"{where}.noise_points", raw.get("noise_points", d.noise_points), lo=7, hi=15, integer=True)
+    if points % 2 == 0:
+        raise JobError(f"{where}.noise_points = {points}: give an odd number (the fit is the centre station), 7-15")
+    return UncertaintySpec(
+        forward_noise=flag,
+        noise_step=_number(f"{where}.noise_step", raw.get("noise_step", d.noise_step), lo=0, hi=0.1, lo_open=True),
+        noise_points=points,
+    )
+
+
+_SECTION_PARSERS = {"gradient": _parse_gradient, "optimizer": _parse_optimizer, "loss": _parse_loss,
+                    "uncertainty": _parse_uncertainty}
 
 
 # parameter names that are no scene field but a shorthand the forward model expands -> the scene
@@ -543,7 +581,8 @@ def _parse_target(raw, where: str, folder: Path | None) -> TargetSpec:
                       {c: curves_raw[c] for c in curves})
 
 
-TOP_KEYS = ("name", "scene", "preset", "overrides", "gradient", "optimizer", "loss", "parameter", "target")
+TOP_KEYS = ("name", "scene", "preset", "overrides", "gradient", "optimizer", "loss", "uncertainty", "parameter",
+            "target")
 
 
 def load_job(source, folder: str | Path | None = None) -> Job:
@@ -597,4 +636,5 @@ def load_job(source, folder: str | Path | None = None) -> Job:
         optimizer=_parse_optimizer(raw.get("optimizer", {}), "optimizer"),
         gradient=_parse_gradient(raw.get("gradient", {}), "gradient"),
         folder=base,
+        uncertainty=_parse_uncertainty(raw.get("uncertainty", {}), "uncertainty"),
     )

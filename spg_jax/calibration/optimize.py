@@ -557,6 +557,12 @@ def _value_and_grad(obj: Objective, mode: str, data, u):
 
 
 @partial(jax.jit, static_argnums=0)
+def _residuals(obj: Objective, data, u):
+    """r [M] at u (``Objective.residuals``), compiled."""
+    return obj.residuals(u, data)
+
+
+@partial(jax.jit, static_argnums=0)
 def _residuals_and_jacobian(obj: Objective, data, u):
     """(r [M], dr/du [M, P]) at u, the Jacobian in forward mode (the P tangents at once)."""
     jac, res = jacobian(lambda v: (lambda r: (r, r))(obj.residuals(v, data)), "forward", has_aux=True)(u)
@@ -665,7 +671,17 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
     ident = {}
     if report_identifiability:
         at_best = evaluated.get(best["iteration"]) if evaluated else None
-        ident = identifiability.report(obj, data, theta_best, "forward", evaluated=at_best)
+        noise = job.uncertainty
+        if noise.forward_noise:
+            say(f"uncertainty: the forward's roughness from {len(space.names) * (noise.noise_points - 1)} runs "
+                f"{noise.noise_step:g} x the fitted values apart (ECnoise)")
+
+        def residuals_at(z):  # regrown and evaluated again where a run overflows
+            u = jnp.asarray(space.scaled(space.from_fraction(jnp.asarray(z))))
+            return recovering(lambda o, v: (_residuals(o, data, v),), u)[0]
+
+        ident = identifiability.report(obj, data, theta_best, "forward", evaluated=at_best, uncertainty=noise,
+                                       residuals_at=residuals_at)
     result = FitResult(
         params=dict(best["params"]), start=dict(history[0]["params"]), loss=best["loss"],
         initial_loss=history[0]["loss"], iterations=k, best_iteration=best["iteration"], status=status,
