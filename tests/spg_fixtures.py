@@ -7,6 +7,7 @@ import os
 import signal
 from functools import lru_cache
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -146,3 +147,17 @@ def signal_at_chunk(monkeypatch, chunk: int, signum=signal.SIGINT):
         return original(problem, state, rows, chunks)
 
     monkeypatch.setattr(runner, "running_summary", reporting)
+
+
+def assert_relative_jvps_match_central_differences(f, x0, names, step=1e-5, rtol=1e-5):
+    """For each parameter i of x0 [P]: the jvp of f (x [P] -> outputs [K]) along x0_i e_i against
+    the central difference of relative step ``step``, within rtol, and non-zero (the output
+    does depend on it)."""
+    x0 = np.asarray(x0, float)
+    for i, name in enumerate(names):
+        e = np.zeros(x0.size)
+        e[i] = x0[i]
+        _, tangent = jax.jvp(f, (jnp.asarray(x0),), (jnp.asarray(e),))
+        fd = (f(jnp.asarray(x0 + step * e)) - f(jnp.asarray(x0 - step * e))) / (2 * step)
+        np.testing.assert_allclose(np.asarray(tangent), np.asarray(fd), rtol=rtol, err_msg=name)
+        assert np.all(np.abs(np.asarray(tangent)) > 0), name

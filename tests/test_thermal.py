@@ -13,6 +13,7 @@ from spg_jax.parameters import with_values
 from spg_jax.problem import run_params, setup
 from spg_jax.runner import run, simulate
 from spg_jax.scene import SceneError
+from spg_fixtures import assert_relative_jvps_match_central_differences
 
 H = 1.0e-3  # m, particle spacing of the conduction scenes
 T_ROOM = 293.15
@@ -245,17 +246,9 @@ def test_gradients_through_the_thermal_coupling():
         T = state.history["T"]
         return jnp.stack([rec["heat_J"][-1], jnp.sum(T * jax.nn.softmax(T))])
 
-    f = jax.jit(outputs)
-    for i in range(len(names)):
-        e = np.zeros(len(names))
-        e[i] = x0[i]
-        _, tangent = jax.jvp(f, (jnp.asarray(x0),), (jnp.asarray(e),))
-        # relative step 1e-5: at 1e-4 the difference of the plastic heat crosses kinks of the
-        # piecewise-smooth yield (a particle yielding a step earlier): 2e-4 off for A
-        step = 1e-5
-        fd = (f(jnp.asarray(x0 + step * e)) - f(jnp.asarray(x0 - step * e))) / (2 * step)
-        np.testing.assert_allclose(np.asarray(tangent), np.asarray(fd), rtol=1e-5, err_msg=names[i])
-        assert np.all(np.abs(np.asarray(tangent)) > 0), names[i]
+    # relative step 1e-5: at 1e-4 the difference of the plastic heat crosses kinks of the
+    # piecewise-smooth yield (a particle yielding a step earlier): 2e-4 off for A
+    assert_relative_jvps_match_central_differences(jax.jit(outputs), x0, names, step=1e-5, rtol=1e-5)
 
 
 # ----------------------------------------------------------------------------- scene checks

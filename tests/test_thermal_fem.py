@@ -11,6 +11,7 @@ from spg_jax.integrate import node_temperature, run_chunk
 from spg_jax.parameters import with_values
 from spg_jax.problem import hex_mesh, initial_state, make_static, run_params, setup
 from spg_jax.runner import run
+from spg_fixtures import assert_relative_jvps_match_central_differences
 
 H = 1.0e-3  # m, node spacing
 T_ROOM = 293.15
@@ -166,12 +167,4 @@ def test_gradients_through_conduction_and_plastic_heat_in_a_mixed_body():
         T = state.history["T"]
         return jnp.stack([rec["heat_J"][-1], jnp.sum(T * jax.nn.softmax(T)), rec["boundary_heat_J"][-1]])
 
-    f = jax.jit(outputs)
-    for i in range(len(names)):
-        e = np.zeros(len(names))
-        e[i] = x0[i]
-        _, tangent = jax.jvp(f, (jnp.asarray(x0),), (jnp.asarray(e),))
-        step = 1e-5
-        fd = (f(jnp.asarray(x0 + step * e)) - f(jnp.asarray(x0 - step * e))) / (2 * step)
-        np.testing.assert_allclose(np.asarray(tangent), np.asarray(fd), rtol=1e-5, err_msg=names[i])
-        assert np.all(np.abs(np.asarray(tangent)) > 0), names[i]
+    assert_relative_jvps_match_central_differences(jax.jit(outputs), x0, names, step=1e-5, rtol=1e-5)
