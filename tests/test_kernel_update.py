@@ -254,15 +254,17 @@ def test_bond_failure_sees_the_temperature_through_d5():
     strain is 0.1 % above FS (1 + D5 T*), none when it is 0.1 % below (T* = 0, 1/2, 1; D5 = 1 and
     -1/2), and D5 = 0 leaves the room-temperature rule at any temperature."""
     fs = 0.3
+    problem, params, static, s, t_room, t_melt = hot_stretched_block(0.0)
+    total = int(np.sum(problem.kernel_build.mask)) - problem.n  # the bonds, self slots excluded
+    update = jax.jit(update_kernel, static_argnums=0)
     for d5 in (1.0, -0.5, 0.0):
-        problem, params, static, s, t_room, t_melt = hot_stretched_block(d5)
-        total = int(np.sum(problem.kernel_build.mask)) - problem.n  # the bonds, self slots excluded
+        p = dataclasses.replace(params, failure=dataclasses.replace(params.failure, fs_thermal=jnp.asarray(d5)))
         for t_star in (0.0, 0.5, 1.0):
             threshold = fs * (1.0 + d5 * t_star)
             for factor, broken in ((0.999, 0), (1.001, total)):
                 history = {"eps_p": jnp.full(problem.n, factor * threshold),
                            "T": jnp.full(problem.n, t_room + t_star * (t_melt - t_room))}
-                new = update_kernel(problem.model, static, params, dataclasses.replace(s, history=history))
+                new = update(problem.model, static, p, dataclasses.replace(s, history=history))
                 assert int(np.sum(np.asarray(new.kernel.n_broken))) == broken, (d5, t_star, factor)
 
 

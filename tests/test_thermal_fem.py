@@ -91,9 +91,8 @@ def test_mixed_conduction_conserves_heat_is_symmetric_and_its_stable_step_holds(
     inner = (np.arange(p.n) >= n_spg) & np.all((X[:, :2] > 0.5 * H) & (X[:, :2] < 2.5 * H), axis=1) & (X[:, 2] < 5.5 * H)
     assert inner.sum() == 8 and np.abs(K_lin[inner]).max() < 1e-12 * np.abs(K_lin).max()
     capacity = 8000.0 * 500.0 * p.particles.volume
-    columns = [np.asarray(thermal.body_conduction(p.ops, None, jnp.asarray(e), 16.2, mesh, jnp.asarray(X)))
-               for e in np.eye(p.n)]
-    op = np.stack(columns, 1) / np.sqrt(np.outer(capacity, capacity))
+    column = jax.jit(jax.vmap(lambda e: thermal.body_conduction(p.ops, None, e, 16.2, mesh, jnp.asarray(X))))
+    op = np.asarray(column(jnp.eye(p.n))).T / np.sqrt(np.outer(capacity, capacity))
     lam = np.linalg.eigvalsh(0.5 * (op + op.T)).max()
     assert 0.985 < p.dt_thermal_critical / (2.0 / lam) <= 0.99 + 1e-9
 
