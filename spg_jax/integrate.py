@@ -710,14 +710,14 @@ def hex_update(model: Model, static: Static, params: RunParams, s: State, du, dt
     live = ~hs.eroded
     de_int = jnp.sum(jnp.where(live, vol * jnp.sum(0.5 * (hs.sigma + sigma) * d_eps, axis=(-1, -2)), 0.0))
     de_hg = jnp.sum(jnp.where(live[:, None, None], 0.5 * (hs.hourglass + q_new) * dg, 0.0))
+    heated = None
+    if T_elements is not None:  # the temperature lives at the nodes: the elements keep none
+        heated = history["T"] - T_elements
+        history = {k: history[k] for k in hs_history}
     new = hexahedron.HexState(sigma=sigma, history=history, hourglass=q_new, eroded=eroded,
                               e_hourglass=hs.e_hourglass + de_hg.astype(jnp.float64), eroded_mass=eroded_mass,
                               eroded_momentum=eroded_momentum)
     bad = ~jnp.all(jnp.isfinite(sigma), axis=(-1, -2))
-    heated = None
-    if T_elements is not None:  # the temperature lives at the nodes
-        heated = history.pop("T") - T_elements
-        new = dataclasses.replace(new, history={k: history[k] for k in hs_history})
     return new, de_int, bad, live & ~(vol > 0), heated
 
 
@@ -907,13 +907,21 @@ def _norm(y):
     return jnp.where(n > 0, n, 1.0)
 
 
+def _at_nodes(static: Static, s: State, own, element_values):
+    """A node field [N, ...]: own [N, ...] (the particles'), replaced at the nodes only hexahedra
+    use by the volume-weighted mean of their live elements' element_values [E, ...]
+    (``hexahedron.nodal_average``)."""
+    mean = hexahedron.nodal_average(static.fem, s.fem, element_values, s.x)
+    spg = static.fem.spg_node.reshape(static.fem.spg_node.shape + (1,) * (own.ndim - 1))
+    return jnp.where(spg, own, mean)
+
+
 def node_stress(static: Static, s: State):
     """Cauchy stress at the nodes [N, 3, 3] (Pa): an SPG particle's own; at a node only
     hexahedra use, the volume-weighted mean of its live elements' (``hexahedron.nodal_average``)."""
     if s.fem is None:
         return s.sigma
-    mean = hexahedron.nodal_average(static.fem, s.fem, s.fem.sigma, s.x)
-    return jnp.where(static.fem.spg_node[:, None, None], s.sigma, mean)
+    return _at_nodes(static, s, s.sigma, s.fem.sigma)
 
 
 def node_plastic_strain(static: Static, s: State):
@@ -921,7 +929,7 @@ def node_plastic_strain(static: Static, s: State):
     eps = s.history.get("eps_p", jnp.zeros(s.x.shape[0], s.x.dtype))
     if s.fem is None or "eps_p" not in s.fem.history:
         return eps
-    return jnp.where(static.fem.spg_node, eps, hexahedron.nodal_average(static.fem, s.fem, s.fem.history["eps_p"], s.x))
+    return _at_nodes(static, s, eps, s.fem.history["eps_p"])
 
 
 def node_temperature(static: Static, s: State):
@@ -931,7 +939,7 @@ def node_temperature(static: Static, s: State):
     T = s.history["T"]
     if s.fem is None or "T" not in s.fem.history:
         return T
-    return jnp.where(static.fem.spg_node, T, hexahedron.nodal_average(static.fem, s.fem, s.fem.history["T"], s.x))
+    return _at_nodes(static, s, T, s.fem.history["T"])
 
 
 def _probe(quantity, comp, reduce, members, s: State, reaction, x_initial, sigma=None, temperature=None):
