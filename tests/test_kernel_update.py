@@ -268,6 +268,7 @@ def test_bond_failure_sees_the_temperature_through_d5():
                 assert int(np.sum(np.asarray(new.kernel.n_broken))) == broken, (d5, t_star, factor)
 
 
+@pytest.mark.slow  # the default suite's 15-minute budget (about 12 s)
 def test_graded_failure_has_gradients_in_d5_and_the_temperature():
     """Graded failure (b = 0.5) with D5 = 1: the bond weights left after a kernel update of the
     stretched block at eps_p = FS, T* = 0.3 (inside the band), differentiated in D5 and in the

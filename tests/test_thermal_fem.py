@@ -4,6 +4,7 @@ the elements' plastic heat, and gradients through a mixed body."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scipy.special import erf
 
 from spg_jax import thermal
@@ -146,6 +147,7 @@ def test_plastic_heat_of_particles_and_elements_meets_at_the_shared_nodes():
     assert abs(h["heat_balance_J"][-1]) < 1e-10 * h["heat_J"][-1]
 
 
+@pytest.mark.slow  # the default suite's 15-minute budget (about 12 s)
 def test_gradients_through_conduction_and_plastic_heat_in_a_mixed_body():
     """d(heat content, hottest node, heat out through the base) / d(conductivity, yield A, heat
     capacity) over the run (34 steps) of the mixed cube compressed by 2 % at 5 1/s on a base
