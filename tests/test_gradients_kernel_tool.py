@@ -100,6 +100,7 @@ def test_gradient_through_graded_bond_failure_matches_finite_differences():
     np.testing.assert_allclose(float(g), float(fd), rtol=1e-5)
 
 
+@pytest.mark.slow  # 19 s: the suite's time budget; the friction gradient through the same tool stays
 def test_gradients_with_respect_to_the_tool_spin_and_feed_match_finite_differences():
     """d(torque)/d(tool.rpm) and d(thrust)/d(tool.feed): the spindle speed and the plunge speed
     are run parameters (``MotionParams``, physical values, the step applies time_scale), so the

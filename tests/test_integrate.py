@@ -495,8 +495,8 @@ def test_heating_is_a_scene_switch():
 
 
 @pytest.mark.parametrize("stabilization, wall", [  # the third combination: slow, for the suite's time
-    ("tangent", "penalty"), ("shared_yield", "kinematic"),
-    pytest.param("shared_yield", "penalty", marks=pytest.mark.slow)])
+    ("shared_yield", "kinematic"),
+    *(pytest.param(*c, marks=pytest.mark.slow) for c in (("tangent", "penalty"), ("shared_yield", "penalty")))])
 def test_gradients_through_plasticity_and_wall_contact(stabilization, wall):
     """d(output)/dA and d(output)/d(impact speed) of a short Johnson–Cook impact on the wall.
 

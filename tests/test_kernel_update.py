@@ -138,7 +138,7 @@ def test_reproduction_holds_for_particles_that_lost_bonds():
 
 
 # the total-Lagrangian case is slow (about 25 s); default-suite time
-@pytest.mark.parametrize("kernel", [0, 1, 2, pytest.param("total", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("kernel", [0, *(pytest.param(k, marks=pytest.mark.slow) for k in (1, 2, "total"))])
 def test_broken_pairs_stay_broken_through_updates_and_recontact(kernel):
     spg = {"KERNEL": 0, "total_lagrangian": True} if kernel == "total" else {"KERNEL": kernel}
     problem = setup(block(spg={**spg, "FS": 0.0, "STRETCH": 1.0}))

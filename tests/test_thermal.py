@@ -229,6 +229,7 @@ def test_heat_flows_over_physical_time_at_any_time_scale(drilled):
         assert abs(at(faster, column) / at(fast, column) - 1) < 0.05, column
 
 
+@pytest.mark.slow  # 37 s: the suite's time budget; the friction-limit gradient test stays in the default suite
 def test_gradients_through_the_thermal_coupling():
     """d(heat content, hottest temperature) / d(conductivity, heat partition, yield A, friction
     FS) after 30 steps of drilling (the tip 50 um deep from the start, kernel updates every 15

@@ -34,23 +34,25 @@ def bar(length, thermal_bc, end_time, time_scale, **geometry):
     }
 
 
-def test_conduction_into_elements_and_across_an_interface_matches_erfc():
+# the bar as hexahedra alone: slow, for the suite's time budget (the interface case covers the elements too)
+@pytest.mark.parametrize("overrides", [
+    {"geometry.fem_cells": {"box": [[-1.0, -1.0, -1.0], [1.0, 1.0, 10.0e-3]]}},
+    pytest.param({"geometry.section": "fem"}, marks=pytest.mark.slow)], ids=["first_10mm_fem", "all_fem"])
+def test_conduction_into_elements_and_across_an_interface_matches_erfc(overrides):
     """The ``conduction`` scene (surface held 100 K above from t = 0, 40 nodes through the
-    depth, 6 s) with the bar as hexahedra, and with its first 10 mm as hexahedra on SPG
-    particles: T = T_s + (T_0 - T_s) erf(z / (2 sqrt(alpha t))) at every node within 2 % of the
-    step (the acceptance bar of the SPG bar; measured 0.12 % and 0.56 %), and the heat the bar
+    depth, 6 s) with its first 10 mm as hexahedra on SPG particles, and with the bar as
+    hexahedra: T = T_s + (T_0 - T_s) erf(z / (2 sqrt(alpha t))) at every node within 2 % of the
+    step (the acceptance bar of the SPG bar; measured 0.56 % and 0.12 %), and the heat the bar
     holds is the heat that came in through the face, to round-off."""
-    first_10mm = {"box": [[-1.0, -1.0, -1.0], [1.0, 1.0, 10.0e-3]]}
-    for overrides in ({"geometry.section": "fem"}, {"geometry.fem_cells": first_10mm}):
-        p = setup("conduction", overrides)
-        assert p.model.fem and p.n_elements > 0
-        res = run(p, progress=False)
-        z = p.particles.X[:, 2]
-        exact = T_ROOM + 100.0 + (-100.0) * erf(z / (2.0 * np.sqrt(ALPHA_304 * 6.0)))
-        error = np.abs(np.asarray(res.state.history["T"]) - exact).max() / 100.0
-        assert error < 0.02, (overrides, error)
-        h = res.history
-        np.testing.assert_allclose(h["heat_J"][-1], -h["boundary_heat_J"][-1], rtol=1e-12)
+    p = setup("conduction", overrides)
+    assert p.model.fem and p.n_elements > 0
+    res = run(p, progress=False)
+    z = p.particles.X[:, 2]
+    exact = T_ROOM + 100.0 + (-100.0) * erf(z / (2.0 * np.sqrt(ALPHA_304 * 6.0)))
+    error = np.abs(np.asarray(res.state.history["T"]) - exact).max() / 100.0
+    assert error < 0.02, error
+    h = res.history
+    np.testing.assert_allclose(h["heat_J"][-1], -h["boundary_heat_J"][-1], rtol=1e-12)
 
 
 def test_steady_linear_profile_in_elements_is_exact_with_held_end_faces():
