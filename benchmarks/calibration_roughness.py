@@ -6,7 +6,8 @@ Takes the best iterate, its residuals and Jacobian from ``DIR/FIT/state.npz`` of
 ``benchmarks/calibration_recovery.py FIT`` run (default DIR ``/tmp/calibration_recovery``) and
 runs ``identifiability.report`` with ``[uncertainty]`` forward_noise at stations STEP x the
 fitted values apart (9 per parameter line: 16 forward runs). Writes the standard errors (total,
-data, roughness), the ECnoise lines, |fitted - true| / SE, for the noisy fit how far its
+data and roughness from the secant Jacobian; the data's from the derivative), the secant's
+agreement with the derivative, the ECnoise lines, |fitted - true| / SE, for the noisy fit how far its
 target's noise alone moves the linearized fit, and the wall time into the JSON file
 (default ``docs/data/calibration_roughness.json``, one entry per FIT and STEP, the others kept).
 """
@@ -70,9 +71,12 @@ def main(argv=None) -> int:
                                  uncertainty=UncertaintySpec(True, args.step, 9))
     names = obj.space.names
     entry = {k: rep[k] for k in ("standard_error", "standard_error_data", "standard_error_forward_noise",
-                                 "forward_noise")}
+                                 "standard_error_derivative", "forward_noise", "flags")}
     entry["error_over_standard_error"] = {n: abs(theta[i] - TRUE[n]) / rep["standard_error"][n]
                                           for i, n in enumerate(names)}
+    entry["error_over_standard_error_derivative"] = {n: abs(theta[i] - TRUE[n]) / rep["standard_error_derivative"][n]
+                                                     for i, n in enumerate(names)}
+    entry["relative_error"] = {n: theta[i] / TRUE[n] - 1 for i, n in enumerate(names)}
     if args.fit == "noise5":  # what the target's noise alone moves the linearized fit by (relative)
         entry["linearized_noise_effect"] = dict(zip(names, noise_effect(job, obj, data, u, jac, theta)))
     entry.update(wall_s=time.perf_counter() - t0, device=device_description(), precision="f64",

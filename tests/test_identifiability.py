@@ -223,3 +223,34 @@ def test_forward_noise_measures_the_fit_error_a_rough_model_gives():
         z0 = np.array([0.41, 0.62])
         out = identifiability.forward_noise(model, z0, jac, model(z0), np.full(2, 1e-3), 9)
         assert max(out["sigma"]) < 1e-12, out
+
+
+def test_the_secant_jacobian_gives_the_response_a_chattering_derivative_overstates():
+    """A linear model r = J z - y (y with white noise) plus a chatter a sin(w z_0) u (a = 1e-5,
+    w = 1e6, u random): over a station step (1e-3) the chatter changes r by 1 % of J's response,
+    but its derivative a w cos(w z_0) u is up to 10 x J's first column (10 x at the fit) and
+    points elsewhere, as the tangent of a chattering contact does. forward_noise's secant Jacobian (9 stations along
+    each line) is J to 1 % (the chatter's share over the stations, 1.4e-4 / (1e-3 sqrt(60))
+    against |J_j| = 14), it flags the first column as disagreeing with the derivative and leaves
+    the second; the standard errors from the secant are those of the true J within 5 %, those
+    from the derivative under a third of the first's."""
+    rng = np.random.default_rng(3)
+    m, a, w = 200, 1e-5, 1e6
+    jac = rng.standard_normal((m, 2))
+    u = rng.standard_normal(m)
+    y = jac @ np.array([0.4, 0.6]) + 1e-2 * rng.standard_normal(m)
+    z_fit = np.linalg.lstsq(jac, y, rcond=None)[0]
+    residuals_at = lambda z: jac @ np.asarray(z) - y + a * np.sin(w * (z[0] - z_fit[0])) * u
+    derivative = jac.copy()
+    derivative[:, 0] += a * w * u  # the chatter's derivative at the fit, where its phase is 0
+    out = identifiability.forward_noise(residuals_at, z_fit, derivative, residuals_at(z_fit), np.full(2, 1e-3), 9)
+    secant = out["secant_jacobian"]
+    np.testing.assert_allclose(np.linalg.norm(secant - jac, axis=0) / np.linalg.norm(jac, axis=0), 0.0, atol=0.01)
+    (first, second) = out["agreement"]
+    assert first["cosine"] < 0.2 and first["norm_ratio"] < 0.2
+    assert second["cosine"] > 0.999 and abs(second["norm_ratio"] - 1) < 1e-3
+    se = {name: np.array(list(identifiability.analyze(j, residuals_at(z_fit), ["z0", "z1"], [0, 0], [1, 1])
+                              ["standard_error"].values())) for name, j in
+          (("true", jac), ("secant", secant), ("derivative", derivative))}
+    np.testing.assert_allclose(se["secant"], se["true"], rtol=0.05)
+    assert se["derivative"][0] < se["true"][0] / 3

@@ -20,7 +20,7 @@ import numpy as np
 from .gradients import jacobian
 
 __all__ = ["analyze", "report", "noise_level", "forward_noise", "combine", "CORRELATION_LIMIT", "INSENSITIVE_RTOL",
-           "EIGEN_FLOOR", "WINDOW_FACTOR", "NOISE_AGREEMENT"]
+           "EIGEN_FLOOR", "WINDOW_FACTOR", "NOISE_AGREEMENT", "DERIVATIVE_COSINE", "DERIVATIVE_NORM_RATIO"]
 
 CORRELATION_LIMIT = 0.95
 INSENSITIVE_RTOL = 1e-3
@@ -60,17 +60,33 @@ WINDOW_FACTOR = 2.0  # lag window K >= WINDOW_FACTOR × the residuals' integrate
 # ECnoise (Moré & Wild, SIAM J. Sci. Comput. 33(3):1292-1314, 2011): three consecutive orders'
 # levels within this factor of each other, with the differences changing sign, make an estimate
 NOISE_AGREEMENT = 4.0
+# the secant and the derivative agree when their columns have a cosine of at least this and norms
+# within this factor of each other
+DERIVATIVE_COSINE = 0.9
+DERIVATIVE_NORM_RATIO = 2.0
 
 # The forward model's own roughness. A simulation with adaptive steps on a ladder, kernel rebuilds
 # and bond failure is piecewise smooth in its parameters: small jumps where an event (a step
 # level, a broken bond) moves, at a scale of 0.1-1 % of a parameter in the drilling scene. A fit
 # lands where those jumps leave it, so its error is not only the data noise the residuals show.
-# ``forward_noise`` measures the jitter of the Gauss-Newton estimate g(z) = z - A r(z),
-# A = (JᵀJ)⁻¹Jᵀ (the fit's linearization), at stations z* + i h e_j along each parameter's line:
-# for a smooth model g is flat there up to curvature terms, which differences of order k >= 2
-# remove; its jitter is the error the roughness gives the fitted parameters. ECnoise estimates
-# that jitter's standard deviation per parameter from the difference table; the variances of the
-# P lines are pooled (each line samples the same roughness) and added to the data's.
+# ``forward_noise`` runs the forward at stations z* + i h e_j along each parameter's line and
+# measures two things there:
+#
+# * The forward's response over the stations: the secant Jacobian, column j the least-squares
+#   slope of r along line j (curvature cancels on the symmetric stations). For a smooth forward
+#   it is the derivative J. Along a rough one the derivative can describe something the forward
+#   does not do at any finite step: in the whole-plunge drilling fit the forward-mode J of COF
+#   is 3-8 x the residuals' change over 0.5-1 % steps and nearly orthogonal to it (cosine about
+#   0.1; a contact that chatters amplifies tangents, not the response). A fit whose J overstates
+#   the response stops early (its steps look small) and its standard errors are too small by the
+#   same factor. So with the stations run, the data's standard errors and the roughness below use
+#   the secant Jacobian, and the agreement of the two is reported.
+# * The jitter of the Gauss-Newton estimate g(z) = z - A r(z), A = (J_sᵀJ_s)⁻¹J_sᵀ of the secant
+#   J_s, along each line: for a smooth model g is flat there up to curvature terms, which
+#   differences of order k >= 2 remove; its jitter is the error the roughness gives the fitted
+#   parameters. ECnoise estimates that jitter's standard deviation per parameter from the
+#   difference table; the variances of the P lines are pooled (each line samples the same
+#   roughness) and added to the data's.
 
 
 def noise_level(values, agreement: float = NOISE_AGREEMENT) -> tuple[float, int, str]:
@@ -101,53 +117,83 @@ def noise_level(values, agreement: float = NOISE_AGREEMENT) -> tuple[float, int,
 
 
 def forward_noise(residuals_at, z_fit, jac, res_fit, step, points: int) -> dict:
-    """The fitted parameters' standard deviation from the forward's roughness (bound-fraction
-    units; comment above). residuals_at: z [P] -> r [M] (NaN where the run failed); z_fit [P],
-    J [M, P] and r [M] at the fit; step [P]: station spacing along each parameter (fraction
-    units); points: stations per line, odd, the fit at the centre. Returns {"sigma": [P],
-    "lines": per parameter line {order, status, sigma [P]}}; a line with a failed run is left
-    out, and sigma is NaN when every line is."""
+    """The forward's response and roughness at stations around the fit (bound-fraction units;
+    comment above). residuals_at: z [P] -> r [M] (NaN where the run failed); z_fit [P], J [M, P]
+    (the derivative) and r [M] at the fit; step [P]: station spacing along each parameter
+    (fraction units); points: stations per line, odd, the fit at the centre. Returns
+    {"sigma": [P] the roughness's standard deviation, "secant_jacobian": J_s [M, P],
+    "agreement": per parameter {cosine, norm_ratio} of J_s's column against J's, "secant_step":
+    [P] -A r of the fit's residuals, "lines": per parameter line {order, status, sigma [P]}}.
+    A line with a failed run keeps J's column and is left out of sigma; sigma is NaN when every
+    line is."""
     jac, res_fit, z_fit = (np.asarray(a, float) for a in (jac, res_fit, z_fit))
-    w, v = np.linalg.eigh(jac.T @ jac)
-    floor = max(float(w.max()) * EIGEN_FLOOR, np.finfo(float).tiny)
-    pinv = (v / np.maximum(w, floor)) @ v.T @ jac.T  # A [P, M]
     p = z_fit.size
     half = points // 2
-    lines, variances = [], []
+    offsets = np.arange(-half, half + 1)
+    stations, runs, secant = [], [], jac.copy()
     for j in range(p):
-        estimates = []
-        for i in range(-half, half + 1):
-            z = z_fit.copy()
-            z[j] += i * step[j]
-            r = res_fit if i == 0 else np.asarray(residuals_at(z), float)
-            estimates.append(z - pinv @ r)
-        g = np.array(estimates)  # [points, P]
-        if not np.all(np.isfinite(g)):
+        zs = np.repeat(z_fit[None, :], offsets.size, axis=0)
+        zs[:, j] += offsets * step[j]
+        rs = np.array([res_fit if i == 0 else np.asarray(residuals_at(z), float) for i, z in zip(offsets, zs)])
+        stations.append(zs)
+        runs.append(rs)
+        if np.all(np.isfinite(rs)):
+            secant[:, j] = offsets @ rs / (step[j] * float(offsets @ offsets))
+    pinv = _pseudo_inverse(secant)
+    lines, variances = [], []
+    for zs, rs in zip(stations, runs):
+        if not np.all(np.isfinite(rs)):
             lines.append({"order": 0, "status": "failed run", "sigma": [float("nan")] * p})
             continue
+        g = zs - rs @ pinv.T  # [points, P] the Gauss-Newton estimate from each station
         found = [noise_level(g[:, q]) for q in range(p)]
         lines.append({"order": [k for _, k, _ in found], "status": [st for _, _, st in found],
                       "sigma": [float(sg) for sg, _, _ in found]})
         variances.append([sg * sg for sg, _, _ in found])
     sigma = np.sqrt(np.mean(variances, axis=0)) if variances else np.full(p, np.nan)
-    return {"sigma": [float(x) for x in sigma], "lines": lines}
+    norms = np.linalg.norm(jac, axis=0), np.linalg.norm(secant, axis=0)
+    agreement = [{"cosine": float(secant[:, j] @ jac[:, j] / max(norms[0][j] * norms[1][j], np.finfo(float).tiny)),
+                  "norm_ratio": float(norms[1][j] / norms[0][j]) if norms[0][j] > 0 else float("inf")}
+                 for j in range(p)]
+    return {"sigma": [float(x) for x in sigma], "secant_jacobian": secant, "agreement": agreement,
+            "secant_step": [float(x) for x in -(pinv @ res_fit)], "lines": lines}
 
 
-def combine(out: dict, noise: dict, names, span, step, points: int, theta) -> dict:
-    """The report ``out`` (``analyze``) with the forward's roughness (``forward_noise``, fraction
-    units; span [P] = upper - lower) added: standard_error becomes sqrt(data^2 + roughness^2),
-    the data's alone stays as standard_error_data, the roughness's as
-    standard_error_forward_noise, with the estimate's settings and lines under forward_noise."""
-    rough = np.asarray(noise["sigma"], float) * np.asarray(span, float)
+def _pseudo_inverse(jac):
+    """(JᵀJ)⁻¹Jᵀ [P, M] through JᵀJ's eigenvalues floored at EIGEN_FLOOR x the largest."""
+    w, v = np.linalg.eigh(jac.T @ jac)
+    floor = max(float(w.max()) * EIGEN_FLOOR, np.finfo(float).tiny)
+    return (v / np.maximum(w, floor)) @ v.T @ jac.T
+
+
+def combine(out: dict, derivative: dict, noise: dict, names, span, step, points: int, theta) -> dict:
+    """The report ``out`` (``analyze`` with the secant Jacobian of ``forward_noise``) with the
+    forward's roughness added: standard_error becomes sqrt(data^2 + roughness^2), the data's
+    alone stays as standard_error_data, the roughness's as standard_error_forward_noise; the
+    data's standard errors with the derivative (``derivative``: ``analyze`` with J) as
+    standard_error_derivative; under forward_noise the settings, the lines, the agreement of the
+    secant and the derivative per parameter and the secant Gauss-Newton step from the fit
+    (physical units); flags.derivative_disagrees lists the parameters whose secant column has a
+    cosine under DERIVATIVE_COSINE with the derivative's or a norm off by more than
+    DERIVATIVE_NORM_RATIO either way."""
+    span = np.asarray(span, float)
+    rough = np.asarray(noise["sigma"], float) * span
     data = np.array([out["standard_error"][n] for n in names])
     total = np.sqrt(data ** 2 + np.where(np.isfinite(rough), rough, 0.0) ** 2)
+    agreement = dict(zip(names, noise["agreement"]))
+    disagree = [n for n, a in agreement.items()
+                if not (a["cosine"] >= DERIVATIVE_COSINE and 1 / DERIVATIVE_NORM_RATIO <= a["norm_ratio"] <= DERIVATIVE_NORM_RATIO)]
     return {
         **out,
         "standard_error": {n: float(x) for n, x in zip(names, total)},
         "standard_error_data": {n: float(x) for n, x in zip(names, data)},
         "standard_error_forward_noise": {n: float(x) for n, x in zip(names, rough)},
+        "standard_error_derivative": dict(derivative["standard_error"]),
         "forward_noise": {"relative_step": float(step), "points": int(points), "lines": noise["lines"],
-                          "at": {n: float(t) for n, t in zip(names, np.asarray(theta, float))}},
+                          "at": {n: float(t) for n, t in zip(names, np.asarray(theta, float))},
+                          "agreement": agreement,
+                          "secant_step": {n: float(x) for n, x in zip(names, np.asarray(noise["secant_step"]) * span)}},
+        "flags": {**out["flags"], "derivative_disagrees": disagree},
     }
 
 
@@ -337,8 +383,9 @@ def report(objective, data, theta, mode: str = "forward", evaluated=None, uncert
     P < M; reverse: M cotangents), or ``evaluated`` = (J [M, P] w.r.t. the bound fractions z,
     r [M]) where the caller has them at theta already. The blocks are the objective's terms
     (``points`` residuals each, in order), their least lag windows the filters' reach.
-    uncertainty: a ``job.UncertaintySpec``; with forward_noise the forward's roughness is
-    estimated (``forward_noise``, stations noise_step x |θ| apart) and added (``combine``);
+    uncertainty: a ``job.UncertaintySpec``; with forward_noise the forward runs at stations
+    noise_step x |θ| apart (``forward_noise``): the standard errors then use its response there
+    (the secant Jacobian) and add its roughness (``combine``);
     residuals_at: z -> r [M] for its runs (default the objective's, compiled). Adds relative
     standard errors (SE / |θ|)."""
     space = objective.space
@@ -347,15 +394,17 @@ def report(objective, data, theta, mode: str = "forward", evaluated=None, uncert
     else:
         jac, res = evaluated
     terms = objective.terms
-    out = analyze(jac, res, space.names, space.lower, space.upper,
-                  blocks=[t.points for t in terms], min_lags=[filter_reach(t) for t in terms])
+    at_fit = partial(analyze, res=res, names=space.names, lower=space.lower, upper=space.upper,
+                     blocks=[t.points for t in terms], min_lags=[filter_reach(t) for t in terms])
+    out = at_fit(jac)
     if uncertainty is not None and uncertainty.forward_noise:
         if residuals_at is None:
             residuals_at = lambda z: _residuals(objective, data, jnp.asarray(z))
         span = np.asarray(space.upper, float) - np.asarray(space.lower, float)
         step = uncertainty.noise_step * np.abs(np.asarray(theta, float)) / span
         noise = forward_noise(residuals_at, space.fraction(theta), jac, res, step, uncertainty.noise_points)
-        out = combine(out, noise, space.names, span, uncertainty.noise_step, uncertainty.noise_points, theta)
+        out = combine(at_fit(noise["secant_jacobian"]), out, noise, space.names, span, uncertainty.noise_step,
+                      uncertainty.noise_points, theta)
     out["relative_standard_error"] = {
         n: (se / abs(t) if t != 0 else float("inf")) for (n, se), t in zip(out["standard_error"].items(), np.asarray(theta, float))
     }
