@@ -372,6 +372,8 @@ def test_standard_errors_include_the_forward_roughness(folder):
         assert abs(res.params[n] - TRUE[n]) < 3 * total[n], (n, errors(res.params), total)
     assert any(abs(res.params[n] - TRUE[n]) > 3 * data[n] for n in TRUE)  # the data's alone miss it
     assert len(ident["forward_noise"]["lines"]) == len(TRUE)
+    # the jitter is outside the derivative: the stations' secant agrees with it
+    assert ident["flags"]["derivative_disagrees"] == [] and set(ident["standard_error_derivative"]) == set(TRUE)
 
 
 def test_levenberg_marquardt_needs_the_mse_loss_and_forward_mode(folder):

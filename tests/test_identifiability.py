@@ -254,3 +254,11 @@ def test_the_secant_jacobian_gives_the_response_a_chattering_derivative_overstat
           (("true", jac), ("secant", secant), ("derivative", derivative))}
     np.testing.assert_allclose(se["secant"], se["true"], rtol=0.05)
     assert se["derivative"][0] < se["true"][0] / 3
+    names, r = ["z0", "z1"], residuals_at(z_fit)
+    rep = identifiability.combine(identifiability.analyze(secant, r, names, [0, 0], [1, 1]),
+                                  identifiability.analyze(derivative, r, names, [0, 0], [1, 1]), out, names,
+                                  np.ones(2), 1e-3, 9, z_fit)
+    assert rep["flags"]["derivative_disagrees"] == ["z0"]
+    np.testing.assert_allclose(list(rep["standard_error_derivative"].values()), se["derivative"])
+    # at the least-squares fit of the smooth model the secant Gauss-Newton step is the chatter's share
+    assert rep["flags"]["secant_step_exceeds_standard_error"] == []

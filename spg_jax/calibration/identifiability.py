@@ -175,11 +175,14 @@ def combine(out: dict, derivative: dict, noise: dict, names, span, step, points:
     secant and the derivative per parameter and the secant Gauss-Newton step from the fit
     (physical units); flags.derivative_disagrees lists the parameters whose secant column has a
     cosine under DERIVATIVE_COSINE with the derivative's or a norm off by more than
-    DERIVATIVE_NORM_RATIO either way."""
+    DERIVATIVE_NORM_RATIO either way, flags.secant_step_exceeds_standard_error those the secant
+    Gauss-Newton step would move by more than their standard error (the fit has not settled at
+    the stations' scale)."""
     span = np.asarray(span, float)
     rough = np.asarray(noise["sigma"], float) * span
     data = np.array([out["standard_error"][n] for n in names])
     total = np.sqrt(data ** 2 + np.where(np.isfinite(rough), rough, 0.0) ** 2)
+    secant_step = np.asarray(noise["secant_step"], float) * span
     agreement = dict(zip(names, noise["agreement"]))
     disagree = [n for n, a in agreement.items()
                 if not (a["cosine"] >= DERIVATIVE_COSINE and 1 / DERIVATIVE_NORM_RATIO <= a["norm_ratio"] <= DERIVATIVE_NORM_RATIO)]
@@ -192,8 +195,9 @@ def combine(out: dict, derivative: dict, noise: dict, names, span, step, points:
         "forward_noise": {"relative_step": float(step), "points": int(points), "lines": noise["lines"],
                           "at": {n: float(t) for n, t in zip(names, np.asarray(theta, float))},
                           "agreement": agreement,
-                          "secant_step": {n: float(x) for n, x in zip(names, np.asarray(noise["secant_step"]) * span)}},
-        "flags": {**out["flags"], "derivative_disagrees": disagree},
+                          "secant_step": {n: float(x) for n, x in zip(names, secant_step)}},
+        "flags": {**out["flags"], "derivative_disagrees": disagree,
+                  "secant_step_exceeds_standard_error": [n for n, x, se in zip(names, secant_step, total) if abs(x) > se]},
     }
 
 

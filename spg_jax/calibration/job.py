@@ -31,9 +31,9 @@ A job file::
     shape_gamma = 1.0   # shape: soft-min temperature, in squared (normalized) sample spacings
 
     [uncertainty]
-    forward_noise = false  # also estimate the forward model's own roughness (ECnoise) and add its
-                           # parameter error to the standard errors: P x (noise_points - 1)
-                           # forward runs after the fit (P parameters)
+    forward_noise = false  # also run the forward at stations around the fit: the standard errors
+                           # then use its response there (secant Jacobian) and add its roughness
+                           # (ECnoise): P x (noise_points - 1) forward runs after the fit (P parameters)
     noise_step = 2.0e-3    # station spacing of that estimate, relative to each fitted value
     noise_points = 9       # stations along each parameter's line, centred on the fit (odd, 7-15)
 
@@ -273,8 +273,8 @@ class GradientSpec:
 
 @dataclasses.dataclass(frozen=True)
 class UncertaintySpec:
-    """forward_noise: estimate the forward's roughness (``identifiability.forward_noise``) and add
-    its parameter error to the standard errors; noise_step: station spacing relative to each
+    """forward_noise: run the forward at stations around the fit (``identifiability.forward_noise``):
+    the standard errors use its secant Jacobian there and add its roughness; noise_step: station spacing relative to each
     fitted value (-); noise_points: stations per parameter line, odd (centre: the fit)."""
 
     forward_noise: bool = False
