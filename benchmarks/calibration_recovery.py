@@ -12,8 +12,10 @@ regenerate with ``calibration/drilling_quick/generate.py``): stale ones are refu
 Writes, into the JSON file (default ``docs/data/calibration_recovery.json``, one entry per FIT,
 the others kept): status, iterations (trial evaluations), accepted steps, the fitted values and
 their relative errors against the true values the targets were made at, standard errors (SE)
-and |fitted - true| / SE (with the job's ``[uncertainty] forward_noise``: SE includes the
-forward's roughness, and its two parts are recorded beside it), the wall time of the whole fit and of each iteration (each is one
+and |fitted - true| / SE (with the job's ``[uncertainty] forward_noise``: SE comes from the
+secant Jacobian over the stations and includes the forward's roughness; its two parts, the SE
+of the derivative's Jacobian, the two Jacobians' agreement and the report's flags are recorded
+beside it), the wall time of the whole fit and of each iteration (each is one
 residual Jacobian: a forward run with one tangent per parameter), with the machine, device,
 precision and load.
 """
@@ -73,8 +75,13 @@ def main(argv=None) -> int:
         "relative_error": {n: res.params[n] / v - 1 for n, v in gen.TRUE.items()},
         "standard_error": se,
         "error_over_standard_error": {n: abs(res.params[n] - v) / se[n] for n, v in gen.TRUE.items() if se.get(n)},
+        "error_over_standard_error_derivative": {
+            n: abs(res.params[n] - v) / res.identifiability["standard_error_derivative"][n] for n, v in gen.TRUE.items()
+            if res.identifiability.get("standard_error_derivative", {}).get(n)},
         # with [uncertainty] forward_noise: the residuals' part and the forward roughness's part of se
-        **{k: res.identifiability[k] for k in ("standard_error_data", "standard_error_forward_noise", "forward_noise")
+        # (from the secant Jacobian), the data's se from the derivative, the two Jacobians' agreement
+        **{k: res.identifiability[k] for k in ("standard_error_data", "standard_error_forward_noise",
+                                               "standard_error_derivative", "forward_noise", "flags")
            if k in res.identifiability},
         "loss": res.loss, "initial_loss": res.initial_loss,
         "setup_and_check_s": setup_s, "fit_wall_s": res.wall_s,

@@ -256,14 +256,16 @@ def _study(args) -> int:
         return 2
     import jax
 
+    statuses = {r["status"] for r in study.rows}
+    code = 0 if statuses == {"completed"} else INTERRUPTED if "interrupted" in statuses else 3
     if jax.process_index() != 0:  # process 0 reports and writes
-        return 0 if all(r["status"] == "completed" for r in study.rows) else 3
+        return code
     cols = [k for k, _ in varies] + ["status"] + [f"peak_{o}" for o in study.outputs] + ["wall_s"]
     print("  ".join(f"{c:>22s}" for c in cols))
     for r in study.rows:
         print("  ".join(f"{(f'{r[c]:.4g}' if isinstance(r[c], float) else str(r[c])[:22]):>22s}" for c in cols))
     print(f"spg-jax: wrote {out}/study.csv, study.json, " + ", ".join(f"{o}.png" for o in study.outputs))
-    return 0 if all(r["status"] == "completed" for r in study.rows) else 3
+    return code
 
 
 def _bench(args) -> int:

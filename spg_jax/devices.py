@@ -10,7 +10,8 @@ starts) splits the host into N devices.
 Several processes (hosts) share one batch after ``initialize_processes`` (``jax.distributed``):
 every process sets up the same batch, the mesh spans the devices of all of them, each process
 feeds the members on its own devices (``place``) and every process gets every member's results
-(``fetch``), so the host checks run alike everywhere.
+(``fetch``), so the host checks run alike everywhere; a stop requested in one process (SIGINT /
+SIGTERM) stops all of them at the same chunk boundary (``any_process``).
 """
 from __future__ import annotations
 
@@ -80,6 +81,15 @@ def fetch(tree):
     """Every member's values of a batch's results, on this process's host (with several
     processes, gathered from all of them)."""
     return tree if jax.process_count() == 1 else multihost_utils.process_allgather(tree, tiled=True)
+
+
+def any_process(flag: bool) -> bool:
+    """Whether ``flag`` holds in any process (host side). With several processes this is a
+    collective: every process calls it at the same point of the same loop, so that all of them
+    take the same branch (e.g. all stop when one of them got SIGINT)."""
+    if jax.process_count() == 1:
+        return bool(flag)
+    return bool(np.any(multihost_utils.process_allgather(np.asarray([flag], np.int32))))
 
 
 def constrain(tree, devices: list):

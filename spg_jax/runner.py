@@ -19,7 +19,7 @@ import numpy as np
 
 from . import output, run_folder
 from .d3plot import D3plotWriter
-from .devices import batch_devices, fetch, padded, place
+from .devices import any_process, batch_devices, fetch, padded, place
 from .integrate import (State, end_reached, masses, node_plastic_strain, node_stress, node_temperature, run_chunk,
                         voigt_stress)
 from .kernel_update import damage as kernel_damage, pad_kernel
@@ -590,6 +590,7 @@ def run_batch(problems, out_dirs=None, devices: int | None = None) -> list:
     done = [False] * len(problems)
     outs = [Path(d) if d is not None else None for d in (out_dirs or [None] * len(problems))]
     member = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
+    stopping = False
     with StopRequest() as stop:
         for chunk in range(max(_max_chunks(p) for p in problems)):
             state, rec = compiled(static, param, state)
@@ -608,7 +609,9 @@ def run_batch(problems, out_dirs=None, devices: int | None = None) -> list:
                 if outs[i] is not None:  # each member's history and running summary, as ``run`` writes them
                     _write_chunk(outs[i], p, s_i, rows, chunk + 1)
                 done[i] = _reached(p, float(s_i.time))
-            if all(d or f is not None for d, f in zip(done, failed)) or stop.signal_name is not None:
+            # with several processes every one takes this branch alike: a signal to one stops all
+            stopping = any_process(stop.signal_name is not None)
+            if all(d or f is not None for d, f in zip(done, failed)) or stopping:
                 break
     wall = time.perf_counter() - t_run
     results = []
@@ -616,8 +619,9 @@ def run_batch(problems, out_dirs=None, devices: int | None = None) -> list:
         s_i = member(seen, i)
         status, msg = "completed", None
         if failed[i] is None and not done[i]:
-            if stop.signal_name is not None:
-                status, msg = "interrupted", f"stopped by {stop.signal_name} (a batch is not resumable: run it again)"
+            if stopping:
+                by = stop.signal_name or "a signal to another process of the study"
+                status, msg = "interrupted", f"stopped by {by} (a batch is not resumable: run it again)"
             else:
                 failed[i] = _collapsed(p, s_i)
         if failed[i] is not None:

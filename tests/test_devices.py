@@ -137,3 +137,40 @@ def test_a_study_shared_by_two_processes_gives_the_one_process_table(tmp_path):
     same_table(shared, one, 1e-12)
     runs = json.loads((tmp_path / "p0" / "study.json").read_text())["runs"]
     assert {r["summary"]["batch_devices"] for r in runs} == {4}
+
+
+@pytest.mark.slow  # about 1 min: two processes start JAX, set up and compile the batch
+def test_a_signal_to_one_process_of_a_shared_study_stops_them_all(tmp_path):
+    """SIGINT to process 1 of a two-process study stops both at the same chunk boundary: each
+    exits with the interrupted code (130) and process 0 writes the table with every member
+    ``interrupted``. (Were only process 1 to stop, process 0 would wait for it in the next
+    collective until the timeout.)"""
+    import signal
+    import time
+
+    vary = '--vary=bc.0.velocity=[0.5,"free","free"],[1.0,"free","free"],[1.5,"free","free"],[2.0,"free","free"]'
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    port = free_port()
+    cmd = lambda i: [sys.executable, "-m", "spg_jax", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                     "--process-id", str(i), "study", "bar_wave", vary, "--set", "time.end_time=1.6e-3",
+                     "--out", str(tmp_path / f"p{i}"), "--quiet"]
+    procs = [subprocess.Popen(cmd(i), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in (0, 1)]
+    try:
+        first_chunk = tmp_path / "p0" / "runs" / "00" / "history.csv"  # process 0 writes after each chunk
+        deadline = time.monotonic() + 300
+        while not first_chunk.is_file() and time.monotonic() < deadline and procs[0].poll() is None:
+            time.sleep(0.2)
+        assert first_chunk.is_file(), "process 0 wrote no chunk"
+        procs[1].send_signal(signal.SIGINT)
+        outs = [p.communicate(timeout=120) for p in procs]
+    finally:  # a process left waiting is killed
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert [p.returncode for p in procs] == [130, 130], [o[1][-2000:] for o in outs]
+    rows = list(csv.DictReader(open(tmp_path / "p0" / "study.csv")))
+    assert len(rows) == 4 and {r["status"] for r in rows} == {"interrupted"}
+    ends = [float(json.loads((tmp_path / "p0" / "runs" / f"{i:02d}" / "summary.json").read_text())["physical_end_time_s"])
+            for i in range(4)]
+    assert max(ends) < 1.6e-3  # stopped before the end
