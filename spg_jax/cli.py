@@ -331,7 +331,10 @@ def main(argv=None) -> int:
                    help="with NAME: list the scene's run parameters (what a study can vary and a calibration fit), "
                         "with value and unit")
     s.set_defaults(func=_scenes)
-    st = sub.add_parser("study", help="run every combination of varied scene fields; overlaid plots and a table of peaks")
+    st = sub.add_parser("study", help="run every combination of varied scene fields; overlaid plots and a table of peaks",
+                        description="Run every combination of varied scene fields. Exit codes: 0 every run completed, "
+                                    "2 bad input or output folder, 3 a run failed (study.csv says why), "
+                                    "130 interrupted (a signal to any of its processes stops all).")
     st.add_argument("scene")
     st.add_argument("--vary", action="append", default=[], required=True, metavar="FIELD=V1,V2,...",
                     help="a scene field and its values, e.g. material.library=aisi304_m1,aisi304_m2 (repeatable: all combinations run)")
