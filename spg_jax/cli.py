@@ -197,14 +197,18 @@ def parameter_table(scene: dict) -> str:
     """The run parameters of a validated scene: scalar name, value, unit, whether a calibration
     job can fit it, meaning (``parameters.scalar_names``)."""
     from .calibration.forward import fittable_fields
-    from .parameters import AXES, locate, scalar_names
+    from .parameters import AXES, locate, material_part, scalar_names
+    from .scene import material_tables, part_materials
 
     fit = set(fittable_fields(scene))
     rows = []
     for name in scalar_names(scene):
         _, _, index, field = locate(name, scene["material"]["model"])
         section, _, rest = name.partition(".")
-        if len(index) == 2:  # bc.I.velocity.AXIS
+        part = material_part(name)
+        if part is not None:  # part.I.material.FIELD
+            value = material_tables(scene)[part_materials(scene)[part]][name.rpartition(".")[2]]
+        elif len(index) == 2:  # bc.I.velocity.AXIS
             value = scene["bc"][index[0]]["velocity"][index[1]]
         else:
             value = scene[section][rest.rpartition(".")[0] if index else rest]

@@ -208,38 +208,34 @@ def hourglass_viscosity(qm, lame_lambda, shear_modulus, density0, vol0, vol):
 
 def element_stiffness(xe, lame_lambda, shear_modulus, qm):
     """Linear stiffness [E, 24, 24] (N/m) of one-point hexahedra xe [E, 8, 3] (m) about their
-    unstressed state: V b^T C b of the isotropic elastic moduli (Pa) plus the hourglass
-    stiffness k gamma gamma^T on each component; rows and columns (node a, component i) as 3a + i."""
+    unstressed state: V b^T C b of the isotropic elastic moduli (Pa; scalars or [E]) plus the
+    hourglass stiffness k gamma gamma^T on each component; rows and columns (node a, component
+    i) as 3a + i."""
     vol, b = uniform_gradient(xe)
     gamma = hourglass_vectors(xe, b)
     k = hourglass_stiffness(qm, lame_lambda, shear_modulus, vol, b)
     eye = jnp.eye(3, dtype=xe.dtype)
     bb = jnp.einsum("eak,ebk->eab", b, b)
-    K = (lame_lambda * jnp.einsum("eai,ebj->eaibj", b, b) + shear_modulus * jnp.einsum("eaj,ebi->eaibj", b, b)
-         + shear_modulus * jnp.einsum("eab,ij->eaibj", bb, eye)) * vol[:, None, None, None, None]
+    lam = jnp.reshape(lame_lambda, jnp.shape(lame_lambda) + (1,) * 4)  # [E] -> [E, 1, 1, 1, 1]
+    mu = jnp.reshape(shear_modulus, jnp.shape(shear_modulus) + (1,) * 4)
+    K = (lam * jnp.einsum("eai,ebj->eaibj", b, b) + mu * jnp.einsum("eaj,ebi->eaibj", b, b)
+         + mu * jnp.einsum("eab,ij->eaibj", bb, eye)) * vol[:, None, None, None, None]
     K = K + jnp.einsum("e,eah,ebh,ij->eaibj", k, gamma, gamma, eye)
     return K.reshape(xe.shape[0], 24, 24)
-
-
-def element_max_eigenvalues(xe, lame_lambda, shear_modulus, qm) -> np.ndarray:
-    """lambda_max [E] (N/m): the largest eigenvalue of each element's stiffness
-    (``element_stiffness``) for corners xe [E, 8, 3] (m); host, float64. With a lumped share m
-    per node its stable step is 2 sqrt(m / lambda_max)."""
-    K = np.asarray(element_stiffness(jnp.asarray(xe, jnp.float64), float(lame_lambda), float(shear_modulus),
-                                     float(qm)))
-    return np.linalg.eigvalsh(K)[:, -1]
 
 
 def element_rates(xe, density, lame_lambda, shear_modulus, qm, ihq: int = 4, elements=None
                   ) -> tuple[np.ndarray, np.ndarray]:
     """(lambda_K [E] N/m, lambda_C [E] kg/s): the largest eigenvalues of each element's stiffness and
     of its hourglass damping matrix a_h gamma gamma^T (zero for the stiffness form) over its
-    distinct nodes, for corners xe [E, 8, 3] (m) at rest; host, float64. elements [E, 8]: the
-    corners' node indices (``corner_merge``: the corners of a collapsed element add up), default
-    eight distinct nodes. The viscous form adds no stiffness."""
+    distinct nodes, for corners xe [E, 8, 3] (m) at rest; host, float64; density (kg/m^3) and the
+    moduli (Pa) scalars or [E]. elements [E, 8]: the corners' node indices (``corner_merge``: the
+    corners of a collapsed element add up), default eight distinct nodes. The viscous form adds
+    no stiffness."""
     xe = np.asarray(xe, np.float64)
     viscous = ihq in VISCOUS_METHODS
-    K = np.asarray(element_stiffness(jnp.asarray(xe), float(lame_lambda), float(shear_modulus), 0.0 if viscous else float(qm)))
+    lame_lambda, shear_modulus = np.asarray(lame_lambda, np.float64), np.asarray(shear_modulus, np.float64)
+    K = np.asarray(element_stiffness(jnp.asarray(xe), lame_lambda, shear_modulus, 0.0 if viscous else float(qm)))
     merge = np.broadcast_to(np.eye(8), (xe.shape[0], 8, 8)) if elements is None else corner_merge(elements)
     merge3 = np.einsum("eaj,ik->eaijk", merge, np.eye(3)).reshape(xe.shape[0], 24, 24)
     lam_k = np.linalg.eigvalsh(np.einsum("eaj,eab,ebk->ejk", merge3, K, merge3))[:, -1]
@@ -247,7 +243,8 @@ def element_rates(xe, density, lame_lambda, shear_modulus, qm, ihq: int = 4, ele
         return lam_k, np.zeros_like(lam_k)
     vol, b = uniform_gradient(jnp.asarray(xe))
     gamma = np.einsum("eaj,eah->ejh", merge, np.asarray(hourglass_vectors(jnp.asarray(xe), b)))
-    a_h = np.asarray(hourglass_viscosity(float(qm), float(lame_lambda), float(shear_modulus), float(density), vol, vol))
+    a_h = np.asarray(hourglass_viscosity(float(qm), lame_lambda, shear_modulus, np.asarray(density, np.float64), vol,
+                                         vol))
     return lam_k, a_h * np.linalg.eigvalsh(np.einsum("eah,eag->ehg", gamma, gamma))[:, -1]
 
 
@@ -280,7 +277,7 @@ def element_stable_steps(xe, density, lame_lambda, shear_modulus, qm, ihq: int =
     hexahedron, V / 4 of a tetrahedron (host, float64; ``element_rates``, ``stable_steps``):
     2 / omega_e for the stiffness form. elements [E, 8]: as for ``element_rates``."""
     fraction = 0.125 if elements is None else node_shares(elements)
-    share = float(density) * hex_volumes(np.asarray(xe, np.float64)) * fraction
+    share = np.asarray(density, np.float64) * hex_volumes(np.asarray(xe, np.float64)) * fraction
     return stable_steps(share, *element_rates(xe, density, lame_lambda, shear_modulus, qm, ihq, elements))
 
 
@@ -456,7 +453,7 @@ def length_factor(mesh: HexMesh, x, eroded):
 
 __all__ = [
     "HexMesh", "HexParams", "HexState", "volumes", "uniform_gradient", "hourglass_vectors", "characteristic_length",
-    "element_stiffness", "element_max_eigenvalues", "element_rates", "stable_steps", "share_for_step",
+    "element_stiffness", "element_rates", "stable_steps", "share_for_step",
     "element_stable_steps", "hourglass_viscosity", "VISCOUS_METHODS", "TETRA_CORNERS", "tetrahedra_as_hexahedra",
     "corner_merge", "corner_shares", "node_shares", "node_slots", "init_hex_state", "resisting_force", "kinematics",
     "hourglass_increment", "hourglass_shear_sq", "conduction", "live_nodes", "nodal_average", "length_factor", "HOURGLASS_METHODS",

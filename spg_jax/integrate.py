@@ -44,6 +44,7 @@ from .smoothing import SPGOperators, resisting_force
 from .status import (CONTACT_OVERFLOW, CONTACT_UNRESOLVED, ELEMENT_INVERTED, NONFINITE, NONFINITE_STRESS,
                      NONFINITE_TEMPERATURE, NONFINITE_VELOCITY)
 from . import hexahedron, thermal
+from .materials import assignment
 
 
 PROBE_QUANTITIES = ("velocity", "displacement", "position", "radial", "stress", "pressure", "reaction_force",
@@ -112,7 +113,7 @@ class Model:
         "ops", "volume", "added_mass", "dt", "bc_mask", "bc_entry", "bc_ramp_s", "bc_stop_s", "bc_curves", "f_ext",
         "probe_sets",
         "time_scale", "rate_scale", "wall_point", "wall_normal", "end_time", "x_initial", "safety", "kernel_geometry",
-        "tool_geometry", "tool_origin", "tool_rotation", "tool_curves", "thermal", "fem", "spg_share",
+        "tool_geometry", "tool_origin", "tool_rotation", "tool_curves", "thermal", "fem", "spg_share", "materials",
     ],
     meta_fields=[],
 )
@@ -141,7 +142,8 @@ class Static:
     thermal: ``thermal.ThermalSetup`` (boundary conditions, initial temperatures), None without
     heat conduction; fem: ``hexahedron.HexMesh`` of the fem parts (None without); spg_share:
     (volume [n] m^3, added mass [n] kg) the SPG particles' own shares, with fem parts (None
-    without: the nodes' are theirs). With fem parts
+    without: the nodes' are theirs); materials: ``assignment.MaterialMap`` with parts of their
+    own material (``RunParams.material`` then has [M] leaves; None with one material). With fem parts
     the node arrays [N] hold every node: the n SPG particles first (a node on an SPG/FEM interface
     is one of them), then the nodes only elements use; ``ops`` (and a kernel state) cover the n
     particles alone (``spg_rows``).
@@ -173,11 +175,14 @@ class Static:
     thermal: thermal.ThermalSetup | None = None
     fem: hexahedron.HexMesh | None = None
     spg_share: tuple | None = None
+    materials: assignment.MaterialMap | None = None
 
 
 def masses(static: Static, params: RunParams):
-    """Particle masses [N] (kg): density x volume, plus the mass-scaling mass."""
-    return params.material.density * static.volume + static.added_mass
+    """Particle masses [N] (kg): density x volume (of each material's share), plus the
+    mass-scaling mass."""
+    volume = static.volume if static.materials is None else static.materials.volume
+    return assignment.share_sum(volume, params.material.density) + static.added_mass
 
 
 def spg_masses(static: Static, params: RunParams, ops: SPGOperators):
@@ -188,7 +193,27 @@ def spg_masses(static: Static, params: RunParams, ops: SPGOperators):
     if static.spg_share is None:
         return spg_rows(masses(static, params), ops)
     volume, added = static.spg_share
-    return params.material.density * volume + added
+    if static.materials is not None:
+        volume = static.materials.spg_volume
+    return assignment.share_sum(volume, params.material.density) + added
+
+
+def point_material(static: Static, params: RunParams, ops: SPGOperators):
+    """The material parameters at the SPG particles (leaves [n] with several materials, else
+    ``params.material``); ops: the operators in use (n their rows)."""
+    if static.materials is None:
+        return params.material
+    return assignment.at(params.material, spg_rows(static.materials.node, ops))
+
+
+def node_material(static: Static, params: RunParams):
+    """The material parameters at the nodes (leaves [N] with several materials)."""
+    return params.material if static.materials is None else assignment.at(params.material, static.materials.node)
+
+
+def element_material(static: Static, params: RunParams):
+    """The material parameters at the hexahedra (leaves [E] with several materials)."""
+    return params.material if static.materials is None else assignment.at(params.material, static.materials.element)
 
 
 def tool_motion(static: Static, params: RunParams) -> ToolMotion:
@@ -250,18 +275,20 @@ class State:
 
 
 def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64, kernel=None, temperature=None,
-               n_elements: int = 0) -> State:
+               n_elements: int = 0, materials: assignment.MaterialMap | None = None) -> State:
     """Initial state at rest stress-free: x0 [N, 3] (m), v0 [N, 3] (m/s, taken as v^{-1/2});
     kernel: the initial ``KernelState`` when ``model.kernel`` is set; temperature: [N] K where
     a temperature is carried (default the material's T_room); n_elements: the hexahedra of the
-    fem parts (``model.fem``)."""
+    fem parts (``model.fem``); materials: ``Static.materials`` (where each material is)."""
     n = x0.shape[0]
     x0 = jnp.asarray(x0, dtype)
     history = {}
+    at_nodes = assignment.at(material_params, None if materials is None else materials.node)
+    at_elements = assignment.at(material_params, None if materials is None else materials.element)
     if model.material == "johnson_cook":
         history["eps_p"] = jnp.zeros(n, dtype)
         if model.jc_options.heating:
-            t0 = material_params.T_room if temperature is None else temperature
+            t0 = at_nodes.T_room if temperature is None else temperature
             history["T"] = jnp.broadcast_to(jnp.asarray(t0, dtype), (n,))
     if model.kernel is not None and model.kernel.idam == 3:
         history["strain"] = jnp.zeros((n, 3, 3), dtype)
@@ -275,7 +302,7 @@ def init_state(model: Model, x0, v0, material_params=None, dtype=jnp.float64, ke
         heat=thermal.HeatState.zero() if model.thermal_substeps else None,
         # with heat conduction an element's temperature is its corners' mean (``hex_update``)
         fem=hexahedron.init_hex_state(n_elements, model.material, dtype,
-                                      material_params.T_room if "T" in history and not model.thermal_substeps
+                                      at_elements.T_room if "T" in history and not model.thermal_substeps
                                       else None) if model.fem else None,
     )
 
@@ -595,11 +622,11 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
         q_c = jnp.einsum("nab,nb->na", rotation_matrix(d_omega), kernel.q_carried)
         q_trial = q_c + (rows(s.q) - kernel.q_carried) + kernel.kappa[:, None] * r_inc
     else:
-        kappa = ops.kappa_geo * params.material.shear_modulus
+        kappa = ops.kappa_geo * point_material(static, params, ops).shear_modulus
         q_trial = rows(s.q) + kappa[:, None] * r_inc  # the elastic predictor; "tangent" scales it below
     tau_sq = stabilization_shear_sq(ops, q_trial) if shared else None
     sigma_new, history, stab_factor = material_update(
-        model, params.material, rows(s.sigma), {k: rows(v) for k, v in s.history.items()}, d_eps, d_omega, dt,
+        model, point_material(static, params, ops), rows(s.sigma), {k: rows(v) for k, v in s.history.items()}, d_eps, d_omega, dt,
         static.rate_scale, tau_sq
     )
     if "strain" in s.history:  # objectively integrated total strain (bond failure IDAM 3)
@@ -674,7 +701,7 @@ def hex_update(model: Model, static: Static, params: RunParams, s: State, du, dt
     Returns (new ``HexState``, internal energy increment (J), [E] bool non-finite stress, [E]
     bool inverted, [E] the elements' adiabatic temperature rise (K) with heat conduction, else
     None)."""
-    mesh, hs, mat = static.fem, s.fem, params.material
+    mesh, hs, mat = static.fem, s.fem, element_material(static, params)
     hs_history = hs.history
     T_elements = None
     if model.thermal_substeps:
@@ -752,7 +779,7 @@ def friction_limit(model: Model, static: Static, params: RunParams, s: State):
         return None
     limit = params.contact.vc * static.volume ** (2.0 / 3.0)
     if "T" in s.history:
-        limit = limit * thermal_factor(params.material, s.history["T"])
+        limit = limit * thermal_factor(node_material(static, params), s.history["T"])
     return limit
 
 
@@ -867,11 +894,13 @@ def update_kernel(model: Model, static: Static, params: RunParams, s: State) -> 
     rows = lambda a: spg_rows(a, s.kernel.ops)  # the SPG particles (nodes beyond: finite elements')
     failure_scale = None
     if model.kernel.idam and "T" in s.history:  # the failure's temperature term, 1 + D5 T*
-        failure_scale = 1.0 + params.failure.fs_thermal * homologous_temperature(params.material, rows(s.history["T"]))
+        failure_scale = 1.0 + params.failure.fs_thermal * homologous_temperature(
+            point_material(static, params, s.kernel.ops), rows(s.history["T"]))
     ks, x_ref, F, overflow = kernel_update(model.kernel, static.kernel_geometry, params.failure, s.kernel, rows(s.x),
                                            rows(s.x_ref), rows(s.F), {k: rows(v) for k, v in s.history.items()},
                                            failure_scale)
-    mu, lam = params.material.shear_modulus, params.material.lame_lambda
+    at_points = point_material(static, params, s.kernel.ops)
+    mu, lam = at_points.shear_modulus, at_points.lame_lambda
     mass = spg_masses(static, params, s.kernel.ops)
     fixed = rows(static.bc_mask)
     q = jnp.where(ks.ops.weight[:, None] > 0, rows(s.q), 0.0)  # no stabilization at inactive particles

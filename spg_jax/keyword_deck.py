@@ -34,8 +34,14 @@ Keywords understood (others are listed as not understood):
   along -z and the spin about z of ``*BOUNDARY_PRESCRIBED_MOTION_RIGID`` (DOF 3 and 7,
   constant curves), and the friction FS, FD, DC of one ``*CONTACT_...`` card.
 
-Finite-element parts (``*SECTION_SOLID`` with a deformable material) are refused, with the part
-named: spg-jax runs SPG parts and a rigid tool.
+* ``*PART`` with ``*SECTION_SOLID`` (ELFORM 1) and a deformable material: hexahedral finite
+  elements (a [[part]] of section fem next to the SPG parts, sharing the interface nodes; the
+  body itself without SPG parts), with ``*HOURGLASS`` / ``*CONTROL_HOURGLASS`` (IHQ, QM) and
+  ``*MAT_ADD_EROSION`` (EFFEPS).
+
+The SPG parts share one section and material, and so do the finite-element parts; the two groups
+may have different materials of the same model (the fem [[part]] then has its own material
+table).
 """
 from __future__ import annotations
 
@@ -160,7 +166,8 @@ class ImportedDeck:
     (the rigid tool's boundary triangles in the tool frame, SI; None without a tool),
     ``fem_mesh`` (the finite-element parts' hexahedra, SI, with the same point data, when the
     deck has SPG parts too: a [[part]] of section fem sharing the interface nodes; a deck of
-    finite elements alone has them in ``mesh``, geometry.section = fem)."""
+    finite elements alone has them in ``mesh``, geometry.section = fem); ``fem_material`` (that
+    part's own material fields, SI, when its *MAT differs from the SPG parts'; None: theirs)."""
 
     scene: dict
     mesh: object
@@ -171,6 +178,7 @@ class ImportedDeck:
     element_ids: np.ndarray
     tool_mesh: object = None
     fem_mesh: object = None
+    fem_material: dict | None = None
 
     def report(self) -> str:
         """What was understood, the notes and the keywords not understood, as text."""
@@ -546,8 +554,21 @@ def _poisson_and_young(card: str, g: float, bulk: float):
     return e, nu
 
 
+def _part_material(parts: dict, pid: int, materials: dict, eoses: dict, units: UnitSystem, notes: list) -> dict:
+    """material.* (SI) of *PART pid's MID and EOSID (``_material``)."""
+    _, mid, eosid, _, _ = parts[pid]
+    mat = materials[mid]
+    eos = eoses.get(eosid) if eosid else None
+    if eosid and eos is None:
+        raise DeckError(f"*PART {pid}: EOSID = {eosid} has no *EOS_LINEAR_POLYNOMIAL")
+    if type(mat).__name__ not in ("MatJohnsonCook", "Mat015") and eos is not None:
+        raise DeckError(f"*PART {pid}: EOSID = {eosid} with *{_keyword_name(mat)}: only *MAT_JOHNSON_COOK "
+                        f"takes an equation of state here")
+    return _material(mat, eos, units, notes)
+
+
 def _material(mat, eos, units: UnitSystem, notes: list) -> dict:
-    """material.* of the SPG parts' material (SI)."""
+    """material.* of a part's material (SI)."""
     name = type(mat).__name__
     mid = int(mat.mid)
     rho = float(_value(mat, "ro", 0.0)) * units.density
@@ -723,37 +744,36 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
     if len(rigid_parts) > 1:
         raise DeckError(f"*PART {rigid_parts[0]} and {rigid_parts[1]}: several rigid parts; spg-jax has one tool")
     deformable = spg_parts + fem_parts
-    for group, what, same in ((spg_parts, "SPG", (0,)), (fem_parts, "finite-element", (0, 3)), (deformable, "", (1, 2))):
+    for group, what, same in ((spg_parts, "SPG", (0, 1, 2)), (fem_parts, "finite-element", (0, 1, 2, 3))):
         for p in group[1:]:
             if any(parts[p][i] != parts[group[0]][i] for i in same):
                 fields = ", ".join(("SECID", "MID", "EOSID", "HGID")[i] for i in same)
-                raise DeckError(f"*PART {p} and *PART {group[0]}: different {fields}; the "
-                                + (f"{what} parts of a scene share one section" if what else
-                                   "deformable parts of a scene share one material")
-                                + f" (give them the same {fields})")
-    _, mid, eosid, _, _ = parts[deformable[0]]
+                raise DeckError(f"*PART {p} and *PART {group[0]}: different {fields}; the {what} parts of a scene "
+                                f"share one section and material (give them the same {fields}; the SPG and the "
+                                f"finite-element parts may differ)")
     section = _section(sections[parts[spg_parts[0]][0]], system, notes) if spg_parts else None
     fem = None
     if fem_parts:
         erosions = _by_id(keywords, ("MatAddErosion",), "mid", "*MAT_ADD_EROSION")
         hourglasses = _by_id(keywords, ("Hourglass",), "hgid", "hourglass")
-        secid, _, _, hgid, heading = parts[fem_parts[0]]
+        secid, fem_mid, _, hgid, heading = parts[fem_parts[0]]
         if hgid and hgid not in hourglasses:
             raise DeckError(f"*PART {fem_parts[0]} ({heading or 'untitled'}): HGID = {hgid} has no *HOURGLASS")
         control = [kw for kw in keywords if type(kw).__name__ == "ControlHourglass"]
         fem = _fem_section(sections[secid], hourglasses.get(hgid) if hgid else None, control[0] if control else None,
-                           erosions.get(mid), notes)
+                           erosions.get(fem_mid), notes)
     elif any(type(kw).__name__ in ("MatAddErosion", "Hourglass", "ControlHourglass") for kw in keywords):
         notes.append("*MAT_ADD_EROSION and *HOURGLASS act on finite elements; the deck has none (SPG parts fail "
                      "by bond failure, spg.FS): not used")
-    mat = materials[mid]
-    eos = eoses.get(eosid) if eosid else None
-    if eosid and eos is None:
-        raise DeckError(f"*PART {deformable[0]}: EOSID = {eosid} has no *EOS_LINEAR_POLYNOMIAL")
-    if type(mat).__name__ not in ("MatJohnsonCook", "Mat015") and eos is not None:
-        raise DeckError(f"*PART {deformable[0]}: EOSID = {eosid} with *{_keyword_name(mat)}: only *MAT_JOHNSON_COOK "
-                        f"takes an equation of state here")
-    material = _material(mat, eos, system, notes)
+    material = _part_material(parts, deformable[0], materials, eoses, system, notes)
+    fem_material = None
+    if spg_parts and fem_parts and parts[fem_parts[0]][1:3] != parts[spg_parts[0]][1:3]:
+        own = _part_material(parts, fem_parts[0], materials, eoses, system, notes)
+        if own["model"] != material["model"]:
+            raise DeckError(f"*PART {fem_parts[0]} (finite elements) and *PART {spg_parts[0]} (SPG): materials of "
+                            f"different models ({own['model']}, {material['model']}); a scene's parts share one "
+                            f"material model")
+        fem_material = {k: v for k, v in own.items() if k not in ("model", "heating", "return_mapping")}
 
     # the deformable parts' nodes, in node-id order
     use = np.isin(pid, deformable)
@@ -818,7 +838,8 @@ def import_deck(path, units: str | None = None, strict: bool = False) -> Importe
         mesh, node_ids, element_ids = body(fem_parts)
         scene["geometry"]["section"] = "fem"
         fem_mesh = None
-    return ImportedDeck(scene, mesh, system, tuple(notes), unknown, node_ids, element_ids, tool_mesh, fem_mesh)
+    return ImportedDeck(scene, mesh, system, tuple(notes), unknown, node_ids, element_ids, tool_mesh, fem_mesh,
+                        fem_material if fem_mesh is not None else None)
 
 
 def _split(element_ids, cells):
@@ -1195,6 +1216,8 @@ def write_scene(imported: ImportedDeck, out_toml) -> list:
         fem_path = out_toml.with_name(out_toml.stem + "_fem.vtu")
         meshio.write(str(fem_path), imported.fem_mesh, binary=True)
         scene["part"] = [{"name": FEM_PART, "section": "fem", "shape": "mesh", "path": fem_path.name}]
+        if imported.fem_material:
+            scene["part"][0]["material"] = dict(imported.fem_material)
         written.append(fem_path)
     if imported.tool_mesh is not None:
         tool_path = out_toml.with_name(out_toml.stem + "_tool.stl")

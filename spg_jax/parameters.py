@@ -14,7 +14,9 @@ speed before ``time.time_scale`` (the step applies it).
 
 Scalar names address one number: a declared scalar by its scene key (``material.A``,
 ``tool.FS``, ``tool.feed``), a component of a vector by the key and an axis
-(``initial.velocity.z``), a prescribed bc velocity by entry and axis (``bc.0.velocity.z``).
+(``initial.velocity.z``), a prescribed bc velocity by entry and axis (``bc.0.velocity.z``), a
+field of the own material of [[part]] I by ``part.I.material.A`` (the material pytree's leaves
+are then [M] arrays, ``materials.assignment``; ``material.A`` is material 0, the scene's).
 """
 from __future__ import annotations
 
@@ -99,13 +101,27 @@ def scalar_names(scene: dict) -> list[str]:
             out += [f"{name}.{a}" for a in AXES]
         else:
             out.append(name)
+    materials = [n for n in out if n.startswith("material.")]
+    for i, p in enumerate(scene.get("part", [])):
+        if p.get("material"):
+            out += [f"part.{i}.{n}" for n in materials]
     return out
+
+
+def material_part(name: str) -> int | None:
+    """The part index I of a name part.I.material.FIELD, else None."""
+    bits = name.split(".")
+    if len(bits) == 4 and bits[0] == "part" and bits[1].isdigit() and bits[2] == "material":
+        return int(bits[1])
+    return None
 
 
 def locate(name: str, material_model: str):
     """(group, pytree field, index, Field of the scalar) of a scalar name; index () for a scalar,
     (axis,) for a vector component, (entry, axis) for a bc velocity. KeyError when the name is
     no run parameter."""
+    if material_part(name) is not None:  # part.I.material.FIELD: that part's material (``with_values``)
+        return locate(name.split(".", 2)[2], material_model)
     fields = scene_fields(material_model)
     parts = name.split(".")
     if len(parts) == 4 and parts[0] == "bc" and parts[1].isdigit() and parts[3] in AXES:
@@ -129,8 +145,10 @@ def _component(f: Field, name: str) -> Field:
     return Field(0.0, f.unit, f"{name.rpartition('.')[2]} component: {f.doc}", float, check)
 
 
-def with_values(params: RunParams, values: dict, material_model: str) -> RunParams:
-    """``params`` with the scalars ``values`` {scalar name: value (traced)} set (``locate``)."""
+def with_values(params: RunParams, values: dict, material_model: str, part_materials: tuple = ()) -> RunParams:
+    """``params`` with the scalars ``values`` {scalar name: value (traced)} set (``locate``);
+    part_materials: the material index of each [[part]] (``scene.part_materials``), for the
+    names part.I.material.FIELD."""
     groups = {}
     for name, v in values.items():
         group, field, index, _ = locate(name, material_model)
@@ -138,6 +156,14 @@ def with_values(params: RunParams, values: dict, material_model: str) -> RunPara
         if tree is None:
             raise KeyError(f"{name}: the run has no {group} parameters")
         old = getattr(tree, field)
+        part = material_part(name)
+        if group == "material" and jnp.ndim(old) == 1:  # several materials: [M] leaves
+            m = 0 if part is None else (part_materials[part] if part < len(part_materials) else 0)
+            if part is not None and m == 0:
+                raise KeyError(f"{name}: part {part} has no material of its own (part.{part}.material)")
+            index = (m,) + index
+        elif part is not None:
+            raise KeyError(f"{name}: the run has one material; part {part} has none of its own")
         new = jnp.asarray(v, old.dtype) if not index else old.at[index].set(v)
         groups[group] = dataclasses.replace(tree, **{field: new})
     return dataclasses.replace(params, **groups)

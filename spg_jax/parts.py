@@ -29,11 +29,12 @@ SECTIONS = ("spg", "fem")
 @dataclasses.dataclass(frozen=True)
 class Part:
     """One body: name, section ("spg" | "fem"), its nodes as a ParticleSet (its cells in its own
-    node indices)."""
+    node indices), material: its material's index (``materials.assignment``; 0 the scene's)."""
 
     name: str
     section: str
     particles: ParticleSet
+    material: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,7 +46,9 @@ class Assembly:
     every part's sets plus ``part:NAME`` for each part; cells: every part's cells);
     n_spg: the SPG particles, nodes [0, n_spg); spg_volume: [n_spg] their SPG nodal volumes (m^3);
     elements: [E, 8] int64 the hexahedra of the fem parts (VTK order); element_part: [E] their part
-    indices; names: the part names in order.
+    indices; names: the part names in order; part_volume: [N, P] each node's volume per part
+    (m^3; its row sums to the node's volume); part_material: [P] int each part's material index;
+    part_spg: [P] bool the SPG parts.
     """
 
     particles: ParticleSet
@@ -54,6 +57,33 @@ class Assembly:
     elements: np.ndarray
     element_part: np.ndarray
     names: tuple
+    part_volume: np.ndarray
+    part_material: np.ndarray
+    part_spg: np.ndarray
+
+    @classmethod
+    def single(cls, ps: ParticleSet) -> Assembly:
+        """The assembly of one SPG body ("body", material 0)."""
+        return cls(ps, ps.n, ps.volume, np.zeros((0, 8), np.int64), np.zeros(0, np.int64), ("body",),
+                   ps.volume[:, None], np.zeros(1, np.int64), np.ones(1, bool))
+
+    @property
+    def n_materials(self) -> int:
+        return int(self.part_material.max()) + 1
+
+    def material_volumes(self) -> tuple[np.ndarray, np.ndarray]:
+        """([N, M], [n_spg, M]) m^3: each node's volume per material, and the SPG particles' own
+        shares per material."""
+        onehot = np.eye(self.n_materials)[self.part_material]  # [P, M]
+        return self.part_volume @ onehot, (self.part_volume[:self.n_spg] * self.part_spg) @ onehot
+
+    def node_material(self) -> np.ndarray:
+        """[N] int the material of each node's first part (an SPG part where one is)."""
+        return self.part_material[self.particles.part]
+
+    def element_material(self) -> np.ndarray:
+        """[E] int the material of each hexahedron."""
+        return self.part_material[self.element_part]
 
     @property
     def n(self) -> int:
@@ -112,6 +142,8 @@ def merge(parts: list[Part], tolerance: float) -> Assembly:
     volume = np.bincount(node, np.concatenate([p.particles.volume for p in parts]), n)
     spg_volume = np.bincount(node, np.where(spg_part[owner], np.concatenate([p.particles.volume for p in parts]), 0.0),
                              n)[:n_spg]
+    part_volume = np.zeros((n, len(parts)))
+    np.add.at(part_volume, (node, owner), np.concatenate([p.particles.volume for p in parts]))
     # spacing and part of the first copy, an SPG one where the node has one
     by_node = np.lexsort((np.arange(node.size), ~spg_part[owner], node))
     first = by_node[np.unique(node[by_node], return_index=True)[1]]
@@ -136,7 +168,8 @@ def merge(parts: list[Part], tolerance: float) -> Assembly:
                          cells={k: np.concatenate(v) for k, v in cells.items()})
     el = np.concatenate(elements) if elements else np.zeros((0, 8), np.int64)
     ep = np.concatenate(element_part) if element_part else np.zeros(0, np.int64)
-    return Assembly(merged, n_spg, spg_volume, el, ep, tuple(names))
+    return Assembly(merged, n_spg, spg_volume, el, ep, tuple(names), part_volume,
+                    np.array([p.material for p in parts], np.int64), spg_part)
 
 
 def _find(root: np.ndarray, i: int) -> int:

@@ -26,7 +26,8 @@ from .fields import declared, declared_names
 from .materials.johnson_cook import JohnsonCookOptions
 from .materials.library import MATERIAL_CLASSES, make_params
 from .neighbors import GridSpec, build_neighbors, build_transpose, row_cell_capacity
-from .scene import SceneError, load_scene
+from .materials import assignment
+from .scene import SceneError, load_scene, material_tables, part_materials
 from .smoothing import SPGOperators, build_operators, empty_operators, interior_second_moment
 from .timestep import critical_step, lanczos_steps, mass_scaling
 from .window import support_shape
@@ -87,14 +88,20 @@ class Problem:
 
 
 def material_params(scene: dict, dtype):
-    """Material parameter pytree (ElasticParams | JohnsonCookParams) of the scene, in dtype."""
-    m = scene["material"]
-    d = {k: m[k] for k in MATERIAL_FIELDS[m["model"]]}
-    d["model"] = m["model"]
-    try:
-        return make_params(d, dtype)
-    except ValueError as e:
-        raise SceneError(f"material: {e}") from None
+    """Material parameter pytree (ElasticParams | JohnsonCookParams) of the scene, in dtype:
+    scalar leaves with one material, [M] leaves with parts of their own
+    (``scene.material_tables``, ``materials.assignment``)."""
+    model = scene["material"]["model"]
+    out = []
+    for i, m in enumerate(material_tables(scene)):
+        d = {k: m[k] for k in MATERIAL_FIELDS[model]}
+        d["model"] = model
+        try:
+            out.append(make_params(d, dtype))
+        except ValueError as e:
+            where = "material" if i == 0 else f"part.{part_materials(scene).index(i)}.material"
+            raise SceneError(f"{where}: {e}") from None
+    return assignment.stack(out)
 
 
 def jc_options(scene: dict):
@@ -114,15 +121,16 @@ def build_assembly(scene: dict) -> parts_mod.Assembly:
     bodies = [("body", scene["geometry"], "geometry")] + [(p["name"], p, f"part.{i}") for i, p in enumerate(scene["part"])]
     g0 = scene["geometry"]
     if len(bodies) == 1 and g0["section"] == "spg" and not g0["fem_cells"]:  # the common case: nothing to merge
-        ps = build_particles(scene)
-        return parts_mod.Assembly(ps, ps.n, ps.volume, np.zeros((0, 8), np.int64), np.zeros(0, np.int64), ("body",))
+        return parts_mod.Assembly.single(build_particles(scene))
     found = []
-    for name, g, where in bodies:
+    materials = (0,) + part_materials(scene)
+    for (name, g, where), material in zip(bodies, materials):
         if g["fem_cells"]:  # one mesh, two parts: its cells outside the region SPG, inside finite elements
-            found.append(parts_mod.Part(name, "spg", body_particles(g, where, len(found), cells_of="spg")))
-            found.append(parts_mod.Part(f"{name}_fem", "fem", body_particles(g, where, len(found), cells_of="fem")))
+            found.append(parts_mod.Part(name, "spg", body_particles(g, where, len(found), cells_of="spg"), material))
+            found.append(parts_mod.Part(f"{name}_fem", "fem", body_particles(g, where, len(found), cells_of="fem"),
+                                        material))
         else:
-            found.append(parts_mod.Part(name, g["section"], body_particles(g, where, len(found))))
+            found.append(parts_mod.Part(name, g["section"], body_particles(g, where, len(found)), material))
     try:
         return parts_mod.merge(found, scene["fem"]["merge_tolerance"])
     except ValueError as e:
@@ -711,12 +719,11 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
             broken_capacity=K if kernel_cfg.idam else 1, cell_capacity=kb.cell_capacity, grid_dims=kb.grid.dims,
         )
     params = material_params(scene, dtype)
-    base_mass = ps.volume * scene["material"]["density"]
+    base_mass = np.asarray(assignment.share_sum(shares(assembly)[0], host_material(params).density))
     n_elements = assembly.elements.shape[0]
     bc, members = _bc_arrays(scene, ps.X, n, ps.sets)
     probes, probe_w = _probe_arrays(scene, ps.X, n, ps.sets)
-    mu = float(params.shear_modulus)
-    kappa = ops.kappa_geo * mu
+    kappa = ops.kappa_geo * host_material(params, point_material(assembly), dtype).shear_modulus
     t = scene["time"]
     fixed = jnp.asarray(bc["bc_mask"])
     mass, spg_mass, dt_crit, what = _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixed,
@@ -775,8 +782,51 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
         end_time=float(model_end_time), n_steps=int(n_steps), chunk_steps=int(chunk), dtype=dtype, ctx_arrays=ctx_arrays,
         degenerate=int(np.asarray(ops.degenerate).sum()), neighbor_capacity=K, kernel_build=kb,
         dt_thermal_critical=float(dt_thermal), assembly=assembly,
-        spg_added_mass=spg_mass - assembly.spg_volume * scene["material"]["density"] if n_elements and n_spg else None,
+        spg_added_mass=(spg_mass - assignment.share_sum(shares(assembly)[1], host_material(params).density)
+                        if n_elements and n_spg else None),
     )
+
+
+def shares(assembly: parts_mod.Assembly) -> tuple[np.ndarray, np.ndarray]:
+    """(nodes [N], SPG particles' own shares [n_spg]) volumes in m^3, or with several materials
+    ([N, M], [n_spg, M]) each material's share (``parts.Assembly.material_volumes``):
+    what ``assignment.share_sum`` turns into masses."""
+    if assembly.n_materials == 1:
+        return assembly.particles.volume, assembly.spg_volume
+    return assembly.material_volumes()
+
+
+def point_material(assembly: parts_mod.Assembly):
+    """[n_spg] the SPG particles' material indices, None with one material."""
+    return None if assembly.n_materials == 1 else assembly.node_material()[:assembly.n_spg]
+
+
+def element_material(assembly: parts_mod.Assembly):
+    """[E] the hexahedra's material indices, None with one material."""
+    return None if assembly.n_materials == 1 else assembly.element_material()
+
+
+def host_material(params, index=None, dtype=None):
+    """The material pytree params on the host (``assignment.at`` index: per point; None: the
+    leaves as they are): a scalar leaf as a Python float, an array leaf as a float64 numpy array,
+    or with dtype as a JAX array of that precision (for the run's jitted estimates)."""
+    def host(leaf):
+        if np.ndim(leaf) == 0:
+            return float(leaf)
+        return np.asarray(leaf, np.float64) if dtype is None else jnp.asarray(leaf, dtype)
+
+    return jax.tree_util.tree_map(host, assignment.at(params, index))
+
+
+def material_map(problem: Problem, d) -> assignment.MaterialMap | None:
+    """The ``assignment.MaterialMap`` of a scene with several materials (precision d), else None."""
+    asm = problem.assembly
+    if asm.n_materials == 1:
+        return None
+    volume, spg_volume = asm.material_volumes()
+    return assignment.MaterialMap(node=jnp.asarray(asm.node_material(), jnp.int32),
+                                  element=jnp.asarray(asm.element_material(), jnp.int32),
+                                  volume=jnp.asarray(volume, d), spg_volume=jnp.asarray(spg_volume, d))
 
 
 def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixed, dtype):
@@ -790,14 +840,15 @@ def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixe
     is short: the SPG particles' as ``timestep.mass_scaling``, an element's share uniformly to
     the share whose step is dt_target / safety (``hexahedron.share_for_step``)."""
     t = scene["time"]
-    lam, mu = float(params.lame_lambda), float(params.shear_modulus)
-    rho, target = scene["material"]["density"], t["mass_scaling_dt"]
+    target = t["mass_scaling_dt"]
     n_spg, elements = assembly.n_spg, assembly.elements
     mass = np.zeros_like(base_mass)
     spg_mass = np.zeros(n_spg)
     dt_spg, what = math.inf, ""
     if n_spg:
-        spg_mass = assembly.spg_volume * rho  # the particles' own share
+        at_points = host_material(params, point_material(assembly), dtype)
+        lam, mu = at_points.lame_lambda, at_points.shear_modulus
+        spg_mass = np.asarray(assignment.share_sum(shares(assembly)[1], host_material(params).density))  # own share
         fixed_spg = jnp.asarray(fixed)[:n_spg]
         if target > 0:
             spg_mass, crit = mass_scaling(ops, spg_mass, lam, mu, kappa, target, t["safety"], fixed_spg,
@@ -810,7 +861,10 @@ def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixe
     if not elements.shape[0]:
         return mass, spg_mass, dt_spg, what
     X = assembly.particles.X[elements]
-    lam_k, lam_c = hexahedron.element_rates(X, rho, lam, mu, scene["fem"]["QM"], scene["fem"]["IHQ"], elements)
+    at_elements = host_material(params, element_material(assembly))
+    rho = at_elements.density
+    lam_k, lam_c = hexahedron.element_rates(X, rho, at_elements.lame_lambda, at_elements.shear_modulus,
+                                            scene["fem"]["QM"], scene["fem"]["IHQ"], elements)
     fraction = hexahedron.node_shares(elements)  # a node's share of its element: 1/8, a tetrahedron's 1/4
     share = rho * particles_mod.hex_volumes(X) * fraction
     if target > 0:
@@ -858,6 +912,7 @@ def make_static(problem: Problem, dt=None) -> Static:
         fem=hex_mesh(problem.assembly, d) if problem.model.fem else None,
         spg_share=None if problem.spg_added_mass is None else (
             jnp.asarray(problem.assembly.spg_volume, d), jnp.asarray(problem.spg_added_mass, d)),
+        materials=material_map(problem, d),
     )
 
 
@@ -946,12 +1001,15 @@ def initial_state(problem: Problem, params: RunParams, v0=None) -> State:
     if v0 is None:
         v0 = jnp.broadcast_to(params.motion.initial_velocity * time_scale(problem.scene), (problem.n, 3))
     kernel = None
+    materials = material_map(problem, problem.dtype)
     if problem.model.kernel is not None:
         kb = problem.kernel_build
+        index = point_material(problem.assembly)
         kernel = initial_kernel(problem.model.kernel, problem.ops, X[:kb.idx.shape[0]], kb.idx, kb.mask,
-                                params.material.shear_modulus)
+                                assignment.at(params.material, None if index is None else jnp.asarray(index)
+                                              ).shear_modulus)
     temperature = None
     if "thermal" in problem.ctx_arrays:
         temperature = jnp.asarray(problem.ctx_arrays["thermal"]["initial"], problem.dtype)
     return init_state(problem.model, X, v0, params.material, problem.dtype, kernel=kernel, temperature=temperature,
-                      n_elements=problem.n_elements)
+                      n_elements=problem.n_elements, materials=materials)

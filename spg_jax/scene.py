@@ -74,7 +74,11 @@ MATERIAL = {
 PART = {
     "name": Field("part", "-", "part name, unique; sets select its nodes with {part = \"NAME\"} (the first body, [geometry], is \"body\")", str),
     **GEOMETRY,
+    "material": Field({}, "-", "the part's own material: material fields (as in [material], its model) that replace the scene's, e.g. {E = 7.0e10, density = 2700.0}; the fields it leaves out are the scene's, or with library = \"NAME\" that set's; {} = the scene's [material]. Run parameters part.I.material.FIELD (I the part's index); model, heating and return_mapping are the scene's", dict),
 }
+
+# material fields that hold for the whole scene (a part's own material cannot change them)
+SCENE_WIDE_MATERIAL = ("heating", "return_mapping")
 
 FEM = {
     "IHQ": Field(4, "-", "hourglass control of the hexahedra (LS-DYNA IHQ): 4 = Flanagan-Belytschko stiffness form (a force that accumulates with the hourglass displacement, rotated with the element); 1, 2, 3 = viscous form (a force a_h = QM rho c V^(2/3) / 4 times the hourglass rate; the three coincide here: Flanagan-Belytschko vectors of the exact uniform gradient)", int, one_of(*HOURGLASS_METHODS)),
@@ -236,7 +240,7 @@ def _fill(where: str, schema: dict, given: dict) -> dict:
     return out
 
 
-def _with_library(given):
+def _with_library(given, where="material"):
     """material table with the fields of its named library set (material.library) filled in
     underneath the fields the scene gives."""
     if not isinstance(given, dict) or not given.get("library"):
@@ -245,7 +249,7 @@ def _with_library(given):
 
     name = given["library"]
     if not isinstance(name, str) or name not in list_materials():
-        raise SceneError(f"material.library = {name!r} is not a named material set; available: {list_materials()}")
+        raise SceneError(f"{where}.library = {name!r} is not a named material set; available: {list_materials()}")
     base = {k: v for k, v in load_material(name).items() if k in MATERIAL}
     return {**base, **given}
 
@@ -297,6 +301,44 @@ def _check_geometry(where: str, g: dict) -> None:
         what = "jitter" if g["jitter"] > 0 else "curved_volume"
         raise SceneError(f"{where}.{what} is for SPG particles; a fem part's nodes are its elements' corners "
                          f"(section = 'fem'): leave {where}.{what} at its default")
+
+
+def part_material(scene: dict, i: int) -> dict:
+    """The whole material table of [[part]] i's own material (validated): [material] with the
+    part's fields in place (or, with its own library set, that set under its fields); model,
+    heating and return_mapping are the scene's. SceneError for a field it cannot set."""
+    where = f"part.{i}.material"
+    given = scene["part"][i]["material"]
+    unknown = sorted(set(given) - set(MATERIAL))
+    if unknown:
+        raise SceneError(f"unknown key {where}.{unknown[0]}; allowed keys: "
+                         f"{sorted(k for k in MATERIAL if k not in SCENE_WIDE_MATERIAL)}")
+    model = scene["material"]["model"]
+    if given.get("model", model) != model:
+        raise SceneError(f"{where}.model = {given['model']!r}: every part has the scene's material model "
+                         f"(material.model = {model!r}); give the part its own values of that model's fields")
+    for key in SCENE_WIDE_MATERIAL:
+        if key in given:
+            raise SceneError(f"{where}.{key} is a setting of the whole scene: set material.{key} instead")
+    options = {k: scene["material"][k] for k in ("model", *SCENE_WIDE_MATERIAL)}
+    base = _with_library({**options, **given}, where) if given.get("library") else {**scene["material"], **given}
+    return _fill(where, MATERIAL, {**base, **options})
+
+
+def material_tables(scene: dict) -> list[dict]:
+    """The scene's materials in order: [material] (material 0), then the own material of each
+    [[part]] that gives one, in part order (``part_material``)."""
+    return [scene["material"]] + [part_material(scene, i) for i, p in enumerate(scene["part"]) if p["material"]]
+
+
+def part_materials(scene: dict) -> tuple[int, ...]:
+    """The material index (into ``material_tables``) of each [[part]]: 0 for a part with the
+    scene's [material], else its own."""
+    out, own = [], 0
+    for p in scene["part"]:
+        own += bool(p["material"])
+        out.append(own if p["material"] else 0)
+    return tuple(out)
 
 
 def _check_fem(out: dict) -> None:
@@ -372,6 +414,12 @@ def validate(raw: dict) -> dict:
     if len(set(names)) != len(names):
         raise SceneError(f"part names must be unique and not 'body' (the [geometry] body): got {names[1:]}")
     _check_fem(out)
+    material_tables(out)  # every part's own material is a valid table
+    if len(material_tables(out)) > 1 and out["thermal"]["enabled"]:
+        raise SceneError("thermal.enabled with parts of their own material is not supported yet: heat conduction "
+                         "takes one conductivity and heat capacity; give the parts the scene's [material] (drop "
+                         "part.I.material) or run without conduction (material.heating heats each part "
+                         "adiabatically with its own cp)")
     presets = raw.get("preset", {})
     if not isinstance(presets, dict) or not all(isinstance(v, dict) for v in presets.values()):
         raise SceneError(f"preset = {presets!r}: presets must be named tables, e.g. [preset.quick] with time.end_time = 1e-6")

@@ -46,13 +46,19 @@ LANCZOS_MARGIN = 0.01
 LANCZOS_FAILURE = 1.0e-6
 
 
+def per_point(modulus, trailing: int):
+    """A modulus (scalar, or [N] per point) shaped to broadcast against [N, *trailing axes]."""
+    return jnp.reshape(modulus, jnp.shape(modulus) + (1,) * trailing) if jnp.ndim(modulus) else modulus
+
+
 def stiffness_product(ops: SPGOperators, lam, mu, kappa, u):
-    """K u for the linear-elastic stabilized SPG system at the reference state, [N, 3] (N)."""
+    """K u for the linear-elastic stabilized SPG system at the reference state, [N, 3] (N);
+    lam, mu (Pa): scalars or [N] per point; kappa [N] (N/m)."""
     pu = ops.P.apply(u)  # shared by G u = D (P u) and A u = P (P u)
     H = ops.D.apply(pu)
     eps = 0.5 * (H + jnp.swapaxes(H, -1, -2))
     tr = jnp.trace(eps, axis1=-2, axis2=-1)
-    sig = lam * tr[:, None, None] * jnp.eye(3, dtype=u.dtype) + 2.0 * mu * eps
+    sig = per_point(lam, 2) * tr[:, None, None] * jnp.eye(3, dtype=u.dtype) + 2.0 * per_point(mu, 2) * eps
     r = kappa[:, None] * (u - ops.P.apply(pu))
     return resisting_force(ops, sig, r)  # the small-strain stress is its own Piola stress at F = I
 
@@ -137,7 +143,8 @@ def _abs(e: Ell) -> Ell:
 
 @jax.jit
 def gerschgorin_rows(ops: SPGOperators, lam, mu, kappa):
-    """Upper bound of sum_J |K_NJ| for each particle and component, [N, 3] (N/m)."""
+    """Upper bound of sum_J |K_NJ| for each particle and component, [N, 3] (N/m); lam, mu (Pa):
+    scalars or [N] per point; kappa [N] (N/m)."""
     a = dataclasses.replace(ops, P=_abs(ops.P), D=_abs(ops.D))
     P, D = a.P, a.D
     n = ops.volume.shape[0]
@@ -146,13 +153,15 @@ def gerschgorin_rows(ops: SPGOperators, lam, mu, kappa):
     p = P.apply(ones)  # sum_J |P_IJ|
     y = D.apply(p)  # [N, 3(e)]: sum_J |g_PJe| bound
     eye = jnp.eye(3, dtype=dtype)
-    # S[a, c, e] = sum_b |C_acbe| for isotropic C
+    lam, mu = per_point(lam, 3), per_point(mu, 3)
+    # S[(p,) a, c, e] = sum_b |C_acbe| for isotropic C
     S = jnp.where(
         eye[:, :, None] > 0,
         lam + 2.0 * mu * eye[:, None, :],  # a == c: lam + 2 mu delta_ae
         mu * (eye[None, :, :] + eye[:, None, :]),  # a != c: mu (delta_ce + delta_ae)
     )
-    z = jnp.einsum("ace,pe->pac", S, y) * ops.quadrature_volume[:, None, None]
+    z = (jnp.einsum("ace,pe->pac", S, y) if S.ndim == 3 else jnp.einsum("pace,pe->pac", S, y)
+         ) * ops.quadrature_volume[:, None, None]
     rows_dni = apply_PT(a, apply_DT(a, z))  # [N, 3(a)]
     u = kappa * (1.0 + P.apply(P.apply(ones)))
     rows_stab = u + apply_PT(a, apply_PT(a, u))
@@ -193,7 +202,8 @@ class CriticalStep:
 
 def critical_step(ops, mass, lam, mu, kappa, fixed_mask=None, method="lanczos", seed=0) -> CriticalStep:
     """Lower bound (``CriticalStep``) of the stability limit 2/omega_max (s), without safety
-    factor; see the module docstring for the two methods. mass [N] (kg), lam, mu (Pa), kappa
+    factor; see the module docstring for the two methods. mass [N] (kg), lam, mu (Pa, scalars
+    or [N] per point), kappa
     [N] (N/m), fixed_mask [N, 3] constrained dofs (left out of the operator; with every dof
     held, the free body's bound, which the constraints can only raise)."""
     mass = jnp.asarray(mass)

@@ -652,3 +652,26 @@ def test_a_prescribed_motion_curve_becomes_the_bc_velocity_history(tmp_path):
     bc = bcs["motion_set_2_z"]
     assert bc["velocity"] == ["free", "free", pytest.approx(2.0)] and bc["ramp"] == 0.0
     assert bc["curve"] == [[0.0, 0.0], [pytest.approx(1e-6), 1.0], [pytest.approx(2e-6), -0.5]]
+
+
+def test_a_finite_element_part_with_its_own_material_becomes_a_part_material(tmp_path):
+    """The Taylor deck's upper half as finite elements with *MAT_JOHNSON_COOK 2 (steel-like
+    density and yield) instead of the SPG part's copper: the [[part]] gets the mapped fields as
+    its own material, and each half's nodes carry their own density."""
+    deck = _taylor_deck_with_finite_elements(tmp_path, upper_half=True)
+    text = deck.read_text().replace("*PART\nupper half\n2,2,1,1,1", "*PART\nupper half\n2,2,2,1,1")
+    card = text[text.index("*MAT_JOHNSON_COOK"):text.index("*EOS_LINEAR_POLYNOMIAL")]
+    steel = card.replace("1,8.930000000000001e-06,", "2,7.85e-06,").replace("\n0.4,0.1,", "\n0.35,0.1,")
+    deck.write_text(text.replace("*EOS_LINEAR_POLYNOMIAL", steel + "*EOS_LINEAR_POLYNOMIAL"))
+    imported = import_deck(deck)
+    assert imported.fem_material["density"] == pytest.approx(7850.0, rel=1e-12)
+    assert imported.fem_material["A"] == pytest.approx(3.5e8, rel=1e-12)
+    assert imported.scene["material"]["density"] == pytest.approx(8930.0, rel=1e-12)
+    problem = setup(str(write_scene(imported, tmp_path / "two.toml")[0]), ["time.end_time=2e-7"])
+    assert problem.assembly.n_materials == 2
+    density = problem.base_mass / problem.particles.volume
+    only_elements = np.arange(problem.n) >= problem.assembly.n_spg
+    np.testing.assert_allclose(density[only_elements], 7850.0, rtol=1e-12)
+    # a particle away from the interface is all copper
+    interface = np.isin(np.arange(problem.n), problem.assembly.elements.reshape(-1))
+    np.testing.assert_allclose(density[~interface], 8930.0, rtol=1e-12)

@@ -90,10 +90,10 @@ from ..fields import declared
 from ..integrate import end_reached, run_chunk
 from ..kernel_update import NO_FAILURE_FS, FailureParams, pad_kernel
 from ..materials.library import MATERIAL_CLASSES
-from ..parameters import locate, scalar_names, with_values
+from ..parameters import locate, material_part, scalar_names, with_values
 from ..problem import initial_state, make_static, run_params, setup, time_scale
 from ..runner import SimulationError, batch_model, check_status, regrow, slotless_model, with_contact_capacity
-from ..scene import SECTIONS, SceneError, flatten_keys, load_scene
+from ..scene import SECTIONS, SceneError, flatten_keys, load_scene, part_materials
 from .gradients import checkpointed_scan
 from .job import PARAMETER_ALIASES, Job, JobError
 
@@ -124,6 +124,8 @@ class ForwardCheckError(JobError):
 def fittable_fields(scene: dict) -> list[str]:
     """Sorted parameter names the forward can fit for a validated scene dict."""
     out = list(MATERIAL_FIELDS_OF[scene["material"]["model"]])
+    out += [f"part.{i}.{n}" for i, p in enumerate(scene["part"]) if p["material"] for n in MATERIAL_FIELDS_OF[
+        scene["material"]["model"]]]
     if scene["tool"]["enabled"]:
         out += CONTACT_FIELDS + TOOL_MOTION_FIELDS
     if scene["wall"]["enabled"] and scene["wall"]["method"] == "penalty":
@@ -158,15 +160,20 @@ def _setup_values(parameters, scene: dict) -> dict:
             vals[key] = vec
         elif p.name == COF_ALIAS:
             vals["tool.FS"] = vals["tool.FD"] = p.start
-        elif p.name == "material.E":
+        elif material_field(p.name) == "material.E":
             vals[p.name] = p.upper
-        elif p.name == "material.density":
+        elif material_field(p.name) == "material.density":
             vals[p.name] = p.lower
-        elif p.name == "material.nu":
+        elif material_field(p.name) == "material.nu":
             vals[p.name] = max((p.lower, p.upper), key=lambda nu: _p_wave_modulus(1.0, nu))
         else:
             vals[p.name] = p.start
     return vals
+
+
+def material_field(name: str) -> str:
+    """material.FIELD of a name part.I.material.FIELD; other names as they are."""
+    return name if material_part(name) is None else name.split(".", 2)[2]
 
 
 def _check_parameters(parameters, scene: dict) -> None:
@@ -293,7 +300,8 @@ class SimulatorForward:
         for n in self.names:
             for target in (("tool.FS", "tool.FD") if n == COF_ALIAS else (n,)):
                 values[target] = theta[n]
-        return with_values(self._base, values, self.problem.scene["material"]["model"])
+        return with_values(self._base, values, self.problem.scene["material"]["model"],
+                           part_materials(self.problem.scene))
 
     def inputs(self, theta: dict):
         """(Static, RunParams, initial State) of the run at theta {name: scalar} (traced)."""

@@ -1,0 +1,188 @@
+"""Parts with their own material: the scene's [[part]] material table, the masses of interface
+nodes between materials, the stable step, a wave crossing an impedance jump against the
+reflection coefficient of elastic waves, gradients through a part's material, the parameter
+names."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from spg_jax.calibration.forward import fittable_fields
+from spg_jax.integrate import run_chunk
+from spg_jax.parameters import locate, scalar_names, with_values
+from spg_jax.problem import initial_state, make_static, run_params, setup
+from spg_jax.runner import run
+from spg_jax.scene import SceneError, load_scene, material_tables, part_materials
+
+L, H, WIDTH = 0.078, 2.0e-3, 0.004  # the bar_wave scene's half length, spacing, width (m)
+RHO, E = 8000.0, 193.0e9  # its material (kg/m^3, Pa)
+
+
+def _bar(section: str, material: dict, extra: dict | None = None):
+    """The bar_wave scene with a second bar [L, 2L] (section, own material) sharing the
+    interface nodes, a 6 us pulse from the piston (the SPG/FEM interface test's set-up)."""
+    over = {"bc.0.ramp": 3.0e-6, "bc.0.stop": 6.0e-6, "time.end_time": 22.0e-6, "time.dt": 2.3e-7, "probe": [],
+            "part": [{"name": "far", "section": section, "shape": "box", "lo": [L, 0.0, 0.0],
+                      "hi": [2 * L, WIDTH, WIDTH], "spacing": H, "material": material}], **(extra or {})}
+    problem = setup("bar_wave", over)
+    return problem, run(problem, None, progress=False, write_frames=False)
+
+
+def test_a_part_material_replaces_the_scenes_fields_and_keeps_the_rest():
+    scene = load_scene("bar_wave", {"part": [
+        {"name": "a", "shape": "box", "lo": [L, 0, 0], "hi": [2 * L, WIDTH, WIDTH], "spacing": H},
+        {"name": "b", "shape": "box", "lo": [2 * L, 0, 0], "hi": [3 * L, WIDTH, WIDTH], "spacing": H,
+         "material": {"E": 7.0e10, "density": 2700.0}}]})
+    tables = material_tables(scene)
+    assert part_materials(scene) == (0, 1) and len(tables) == 2
+    assert tables[1]["E"] == 7.0e10 and tables[1]["density"] == 2700.0 and tables[1]["nu"] == tables[0]["nu"]
+    assert "part.1.material.E" in scalar_names(scene) and "part.0.material.E" not in scalar_names(scene)
+    assert "part.1.material.density" in fittable_fields(scene)
+    assert locate("part.1.material.E", "elastic")[:3] == ("material", "E", ())
+
+
+@pytest.mark.parametrize("material, words", [
+    ({"model": "johnson_cook"}, "every part has the scene's material model"),
+    ({"heating": True}, "setting of the whole scene"),
+    ({"Young": 1.0}, "unknown key part.0.material.Young"),
+    ({"E": -1.0}, "part.0.material.E"),
+    ({"library": "nonesuch"}, "part.0.material.library"),
+])
+def test_a_part_material_the_scene_cannot_take_is_refused_with_the_reason(material, words):
+    with pytest.raises(SceneError, match=words):
+        load_scene("bar_wave", {"part": [{"name": "a", "shape": "box", "lo": [L, 0, 0], "hi": [2 * L, WIDTH, WIDTH],
+                                          "spacing": H, "material": material}]})
+
+
+def test_heat_conduction_with_several_materials_is_refused():
+    with pytest.raises(SceneError, match="thermal.enabled with parts of their own material"):
+        load_scene("bar_wave", {"material.model": "johnson_cook", "thermal.enabled": True, "part": [
+            {"name": "a", "shape": "box", "lo": [L, 0, 0], "hi": [2 * L, WIDTH, WIDTH], "spacing": H,
+             "material": {"cp": 900.0}}]})
+
+
+@pytest.mark.parametrize("section", ["fem", "spg"])
+def test_interface_nodes_carry_each_materials_share_and_the_stiffer_part_sets_the_step(section):
+    """A node on the interface of two materials has rho_1 V_1 + rho_2 V_2 (its shares); a far
+    bar four times stiffer has waves twice as fast, so (at equal spacing) half the stable step."""
+    over = {"probe": [], "part": [{"name": "far", "section": section, "shape": "box", "lo": [L, 0, 0],
+                                   "hi": [2 * L, WIDTH, WIDTH], "spacing": H, "material": {"density": 3 * RHO}}]}
+    p = setup("bar_wave", over)
+    x = p.particles.X[:, 0]
+    near, far, shared = x < L - 1e-9, x > L + 1e-9, np.abs(x - L) < 1e-9
+    np.testing.assert_allclose(p.base_mass.sum(), (RHO + 3 * RHO) * L * WIDTH ** 2, rtol=1e-12)
+    half = p.particles.volume[shared] / 2  # each side's share of an interface node
+    np.testing.assert_allclose(p.base_mass[shared], (RHO + 3 * RHO) * half, rtol=1e-12)
+    np.testing.assert_allclose(p.base_mass[far].sum() + 0.75 * p.base_mass[shared].sum(),
+                               3 * RHO * L * WIDTH ** 2, rtol=1e-12)
+    np.testing.assert_allclose(p.base_mass[near] / p.particles.volume[near], RHO, rtol=1e-12)
+    np.testing.assert_allclose(p.base_mass[far] / p.particles.volume[far], 3 * RHO, rtol=1e-12)
+    same = setup("bar_wave", {**over, "part": [{**over["part"][0], "material": {}}]})
+    stiff = setup("bar_wave", {**over, "part": [{**over["part"][0], "material": {"E": 4 * E}}]})
+    ratio = stiff.dt_critical / same.dt_critical
+    # the step of the stiffer part, halved; for SPG the interface particles' mixed rows (half
+    # of each material's mass share next to a stiff row) lower it a little further
+    assert 0.40 < ratio <= 0.5 * (1 + 1e-6), ratio
+
+
+@pytest.mark.parametrize("section", ["fem", "spg"])
+def test_a_wave_crossing_an_impedance_jump_reflects_the_elastic_share(section):
+    """A pulse in the bar (impedance Z1 = rho c) meets a bar of twice the density and twice the
+    modulus (same wave speed, Z2 = 2 Z1), sharing the interface nodes. Plane elastic waves reflect
+    the fraction R^2 = ((Z2 - Z1) / (Z2 + Z1))^2 = 1/9 of the energy that reaches the interface
+    and transmit 1 - R^2. The reflected wave is the velocity of the run minus that of the same
+    bars in one material (linearity), its energy twice its kinetic energy (a travelling wave);
+    the transmitted energy is twice the far bar's kinetic energy. The share of the reflection
+    in what reached the interface (the dispersive tail of the 6 us pulse, about 5 % of the work,
+    has not yet) is within 2 % of R^2: the same interface between equal materials reflects
+    under 2 % of the energy (test_hexahedron), an amplitude the few-percent error bounds."""
+    ratio = 2.0
+    coupled, res_c = _bar(section, {"density": ratio * RHO, "E": ratio * E})
+    reference, res_r = _bar(section, {})
+    near = coupled.particles.X[:, 0] < L - 1e-9
+    m = np.asarray(coupled.base_mass)
+    dv = np.asarray(res_c.state.v) - np.asarray(res_r.state.v)
+    reflected = np.sum(m[near] * np.sum(dv[near] ** 2, axis=1))
+    v = np.asarray(res_c.state.v)
+    transmitted = np.sum(m[~near] * np.sum(v[~near] ** 2, axis=1))
+    work = res_c.history["external_work_J"][-1]
+    assert 0.9 * work < reflected + transmitted <= work  # most of the pulse has met the interface
+    r2 = ((ratio - 1) / (ratio + 1)) ** 2
+    share = reflected / (reflected + transmitted)
+    assert abs(share / r2 - 1) < 0.02, (share, r2)
+    # the piston work is the same: the reflection has not come back to it
+    np.testing.assert_allclose(work, res_r.history["external_work_J"][-1], rtol=1e-9)
+
+
+def _two_material_impact(**spg):
+    """A Johnson-Cook block hitting a rigid wall: an SPG lower half and a hexahedral upper half
+    of its own (stiffer, lighter, softer-yielding) material, sharing the nodes of the plane
+    between them; spg: the SPG settings (default: the initial kernel throughout)."""
+    h = 1.0e-3
+    box = lambda z0, z1: {"shape": "box", "lo": [0, 0, z0 * h], "hi": [3 * h, 3 * h, z1 * h], "spacing": h}
+    return {
+        "name": "impact", "geometry": box(0, 2),
+        "part": [{"name": "top", "section": "fem", **box(2, 4),
+                  "material": {"density": 7800.0, "E": 2.0e11, "A": 3.0e8}}],
+        "material": {"model": "johnson_cook", "density": 8960.0, "E": 1.17e11, "nu": 0.35, "A": 4.0e8, "B": 1.0e8,
+                     "n": 1.0, "C": 0.0},
+        "initial": {"velocity": [0.0, 0.0, -150.0]}, "spg": spg or {"total_lagrangian": True},
+        "wall": {"enabled": True, "method": "kinematic"}, "time": {"end_time": 4.0e-6},
+    }
+
+
+def _energy_gradient(scene: dict, name: str, value: float, n_steps: int):
+    """(jvp, central difference) of the internal + hourglass energy after n_steps fixed steps
+    with respect to the scalar name at value (float64, relative step 1e-4)."""
+    problem = setup(scene)
+    problem = dataclasses.replace(problem, model=dataclasses.replace(problem.model, adaptive_dt=False))
+    assert problem.n_elements == 18 and problem.assembly.n_materials == 2
+    static, params = make_static(problem), run_params(problem)
+    state0 = initial_state(problem, params)
+    layout = part_materials(problem.scene)
+
+    @jax.jit
+    def energy(v):
+        p = with_values(params, {name: v}, "johnson_cook", layout)
+        _, rec = run_chunk(problem.model, static, p, state0, n_steps)
+        return rec["internal_energy_J"][-1] + rec["hourglass_energy_J"][-1]
+
+    x0 = jnp.asarray(value)
+    _, tangent = jax.jit(lambda v: jax.jvp(energy, (v,), (jnp.ones_like(v),)))(x0)
+    step = 1e-4 * value
+    return float(tangent), float((energy(x0 + step) - energy(x0 - step)) / (2 * step))
+
+
+@pytest.mark.parametrize("name, value", [("material.A", 4.0e8), ("part.0.material.A", 3.0e8),
+                                         ("part.0.material.density", 7800.0), ("part.0.material.E", 2.0e11)])
+def test_gradient_through_a_parts_own_material_matches_central_differences(name, value):
+    """d(internal + hourglass energy after 40 steps of a plastic impact)/d(a field of one of the
+    two materials): jvp against central differences in float64."""
+    tangent, fd = _energy_gradient(_two_material_impact(), name, value, 40)
+    assert abs(fd) > 0
+    np.testing.assert_allclose(tangent, fd, rtol=1e-5)
+
+
+def test_gradient_through_two_materials_with_kernel_updates_matches_central_differences():
+    """As above with the SPG half's kernel rebuilt every 5 steps (updated Lagrangian; the step
+    re-estimate sees each particle's moduli): d(energy after 20 steps)/d(the element part's E)."""
+    tangent, fd = _energy_gradient(_two_material_impact(KERNEL=0, SMSTEP=5), "part.0.material.E", 2.0e11, 20)
+    assert abs(fd) > 0
+    np.testing.assert_allclose(tangent, fd, rtol=1e-5)
+
+
+def test_names_of_a_parts_material_address_its_own_values():
+    problem = setup(_two_material_impact())
+    params = run_params(problem)
+    layout = part_materials(problem.scene)
+    np.testing.assert_array_equal(params.material.A, [4.0e8, 3.0e8])
+    changed = with_values(params, {"part.0.material.A": 3.5e8, "material.B": 2.0e8}, "johnson_cook", layout)
+    np.testing.assert_array_equal(changed.material.A, [4.0e8, 3.5e8])
+    np.testing.assert_array_equal(changed.material.B, [2.0e8, 1.0e8])
+    with pytest.raises(KeyError, match="part 1"):
+        with_values(params, {"part.1.material.A": 1.0}, "johnson_cook", layout)
+    one = run_params(setup("bar_wave", {"probe": []}))
+    with pytest.raises(KeyError, match="one material"):
+        with_values(one, {"part.0.material.E": 1.0}, "elastic", ())
