@@ -387,14 +387,18 @@ def kinematics(mesh: HexMesh, x_mid, du):
     return d_eps, d_omega, vol, hourglass_vectors(xe, b), b
 
 
-def hourglass_increment(hs: HexState, params: HexParams, lame_lambda, shear_modulus, du, mesh: HexMesh, d_omega,
-                        vol, gamma, b):
-    """(R Q^n [E, 3, 4] N, dg [E, 3, 4] m, k [E] N/m): the generalized hourglass force rotated by
-    the element's spin (Hughes–Winget), the step's hourglass displacement sum_a du_a gamma_a and
-    the elastic hourglass stiffness; Q^{n+1} = R Q^n + k dg elastically."""
-    dg = jnp.einsum("eai,eah->eih", du[mesh.elements], gamma)
+def hourglass_displacement(mesh: HexMesh, du, gamma):
+    """dg [E, 3, 4] (m): the step's hourglass displacement sum_a du_a gamma_a of the nodes'
+    increments du [N, 3] (m) on the hourglass vectors gamma [E, 8, 4]."""
+    return jnp.einsum("eai,eah->eih", du[mesh.elements], gamma)
+
+
+def hourglass_increment(hs: HexState, params: HexParams, lame_lambda, shear_modulus, d_omega, vol, b):
+    """(R Q^n [E, 3, 4] N, k [E] N/m): the stiffness form's generalized hourglass force rotated
+    by the element's spin (Hughes–Winget) and the elastic hourglass stiffness; Q^{n+1} =
+    R Q^n + k dg elastically (``hourglass_displacement``)."""
     k = hourglass_stiffness(params.qm, lame_lambda, shear_modulus, vol, b)
-    return jnp.einsum("eij,ejh->eih", rotation_matrix(d_omega), hs.hourglass), dg, k
+    return jnp.einsum("eij,ejh->eih", rotation_matrix(d_omega), hs.hourglass), k
 
 
 def hourglass_shear_sq(q, k, vol, shear_modulus):
@@ -407,7 +411,8 @@ def hourglass_shear_sq(q, k, vol, shear_modulus):
 
 def conduction(mesh: HexMesh, x, T, conductivity, eroded=None):
     """K T [N] (W): the heat each node loses by conduction through the elements (module
-    docstring), at positions x [N, 3] (m), temperatures T [N] (K) and conductivity (W/(m K));
+    docstring), at positions x [N, 3] (m), temperatures T [N] (K) and conductivity (W/(m K),
+    a scalar or [E] per element);
     deleted elements (eroded [E] bool) conduct none. grad N = adj(J)^T dN/dxi / det J, so the
     Gauss point's weight det J divides once: w det J grad N_a . grad T = (adj^T dN_a) . (adj^T
     dN T) / det J (an inverted element, det J <= 0, conducts none; the mechanics flags it)."""
@@ -418,7 +423,8 @@ def conduction(mesh: HexMesh, x, T, conductivity, eroded=None):
     g = jnp.einsum("eqki,qak->eqai", adjugate3(jac), jnp.asarray(GAUSS_GRADIENTS, xe.dtype))
     gT = jnp.einsum("eqai,ea->eqi", g, T[mesh.elements])
     ok = det > 0
-    w = jnp.where(ok, conductivity / jnp.where(ok, det, 1.0), 0.0)
+    k = conductivity[:, None] if jnp.ndim(conductivity) else conductivity
+    w = jnp.where(ok, k / jnp.where(ok, det, 1.0), 0.0)
     if eroded is not None:
         w = jnp.where(eroded[:, None], 0.0, w)
     flux = jnp.einsum("eq,eqai,eqi->ea", w, g, gT)
@@ -456,5 +462,5 @@ __all__ = [
     "element_stiffness", "element_rates", "stable_steps", "share_for_step",
     "element_stable_steps", "hourglass_viscosity", "VISCOUS_METHODS", "TETRA_CORNERS", "tetrahedra_as_hexahedra",
     "corner_merge", "corner_shares", "node_shares", "node_slots", "init_hex_state", "resisting_force", "kinematics",
-    "hourglass_increment", "hourglass_shear_sq", "conduction", "live_nodes", "nodal_average", "length_factor", "HOURGLASS_METHODS",
+    "hourglass_displacement", "hourglass_increment", "hourglass_shear_sq", "conduction", "live_nodes", "nodal_average", "length_factor", "HOURGLASS_METHODS",
 ]

@@ -663,7 +663,7 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
     first = ((s.status & NONFINITE) == 0) & (code != 0)
     history = {k: into_rows(s.history[k], v) for k, v in history.items()}
     if model.fem and model.thermal_substeps:  # the nodal temperature: both parts' plastic heat
-        history["T"] = nodal_plastic_heating(static, s.history["T"], history["T"], heated)
+        history["T"] = nodal_plastic_heating(static, params, s.history["T"], history["T"], heated)
     new = State(
         x=s.x + du, x_ref=s.x_ref, v=v_new, F=into_rows(s.F, rows(s.F) + dF), sigma=into_rows(s.sigma, sigma_new),
         q=into_rows(s.q, q_new), history=history,
@@ -678,18 +678,27 @@ def advance(model: Model, static: Static, params: RunParams, s: State, v_new, ap
     return new, dw_ext
 
 
-def nodal_plastic_heating(static: Static, T, T_spg, heated):
+def nodal_plastic_heating(static: Static, params: RunParams, T, T_spg, heated):
     """The nodal temperatures [N] (K) after the plastic heat of a step, with fem parts and heat
     conduction: from T [N] (K) at the step's start, the SPG particles' rows of T_spg [N] (K,
-    their adiabatic update) and the elements' temperature rises heated [E] (K), each part's heat
-    rho c_p V dT spread over the node's whole heat capacity (its SPG share plus its corner shares of each
-    element, ``Static.volume``)."""
+    their adiabatic update, each with its own material) and the elements' temperature rises
+    heated [E] (K), each part's heat rho c_p V dT spread over the node's whole heat capacity
+    (its SPG share plus its corner shares of each element, ``heat_capacities``; with one
+    material rho c_p cancels: volumes, m^3 K over m^3)."""
     mesh = static.fem
-    heat = mesh.node_slots.sum(mesh.corner_share * mesh.volume0[:, None] * heated[:, None])  # [N] m^3 K
+    per_element, per_particle, capacity = 1.0, 1.0, static.volume
+    if static.materials is not None:
+        at_elements = element_material(static, params)
+        per_element = at_elements.density * at_elements.cp
+        capacity = heat_capacities(static, params)
+    heat = mesh.node_slots.sum(mesh.corner_share * (per_element * mesh.volume0)[:, None] * heated[:, None])
     if static.spg_share is not None:  # SPG and elements: the particles' own volume share
         n = static.spg_share[0].shape[0]
-        heat = heat.at[:n].add(static.spg_share[0] * (T_spg[:n] - T[:n]))
-    return T + heat / static.volume
+        if static.materials is not None:
+            at_points = assignment.at(params.material, static.materials.node[:n])
+            per_particle = at_points.density * at_points.cp
+        heat = heat.at[:n].add(per_particle * static.spg_share[0] * (T_spg[:n] - T[:n]))
+    return T + heat / capacity
 
 
 def hex_update(model: Model, static: Static, params: RunParams, s: State, du, dt):
@@ -708,9 +717,10 @@ def hex_update(model: Model, static: Static, params: RunParams, s: State, du, dt
         T_elements = jnp.sum(mesh.corner_share * s.history["T"][mesh.elements], axis=1)
         hs = dataclasses.replace(hs, history={**hs.history, "T": T_elements})
     d_eps, d_omega, vol, gamma, b = hexahedron.kinematics(mesh, s.x + 0.5 * du, du)
-    q_rot, dg, k = hexahedron.hourglass_increment(hs, params.fem, mat.lame_lambda, mat.shear_modulus, du, mesh,
-                                                  d_omega, vol, gamma, b)
+    dg = hexahedron.hourglass_displacement(mesh, du, gamma)
     plastic = model.hourglass_plastic if model.material == "johnson_cook" else "elastic"
+    if not model.hourglass_viscous:  # the stiffness form: a force that accumulates, rotated with the element
+        q_rot, k = hexahedron.hourglass_increment(hs, params.fem, mat.lame_lambda, mat.shear_modulus, d_omega, vol, b)
     if model.hourglass_viscous:  # the damping of this step's hourglass rate, no memory
         elastic = dataclasses.replace(model, plastic_stabilization="tangent")  # its factor is unused
         sigma, history, _ = material_update(elastic, mat, hs.sigma, hs.history, d_eps, d_omega, dt,
@@ -789,8 +799,7 @@ def heat_update(model: Model, static: Static, params: RunParams, s: State, new: 
     the friction heat heat_partition x friction_power [N] (W, model time; None without a tool)
     x dt (s) added; conduction and convection act every ``model.thermal_interval`` steps (and at
     the end time) over the physical time since their last action (time_scale x the steps)."""
-    mat = params.material
-    capacity = thermal.heat_capacity(static.volume, mat.density, mat.cp)
+    capacity = heat_capacities(static, params)
     T = new.history["T"]
     plastic = jnp.sum(capacity * (T - s.history["T"]))
     friction = jnp.zeros((), T.dtype)
@@ -802,7 +811,8 @@ def heat_update(model: Model, static: Static, params: RunParams, s: State, new: 
 
     def conduct(T):
         fem = dict(mesh=static.fem, x=new.x, eroded=new.fem.eroded if model.erosion else None) if model.fem else {}
-        return thermal.heat_step(operators(static, new), static.thermal, new.F, T, capacity, mat.conductivity,
+        return thermal.heat_step(operators(static, new), static.thermal, new.F, T, capacity,
+                                 body_conductivity(static, params, operators(static, new)),
                                  pending.astype(T.dtype), model.thermal_substeps, **fem)
 
     if model.thermal_interval == 1:
@@ -824,12 +834,27 @@ def heat_update(model: Model, static: Static, params: RunParams, s: State, new: 
         error_particle=jnp.where(first, jnp.argmax(bad), new.error_particle).astype(jnp.int32))
 
 
+def heat_capacities(static: Static, params: RunParams):
+    """The nodes' heat capacities [N] (J/K): rho c_p of each material's share of the volume."""
+    volume = static.volume if static.materials is None else static.materials.volume
+    return thermal.heat_capacity(volume, params.material.density, params.material.cp)
+
+
+def body_conductivity(static: Static, params: RunParams, ops: SPGOperators):
+    """The conductivity of ``thermal.body_conduction`` (W/(m K)): the material's, or with several
+    materials (at the SPG particles [n], at the hexahedra [E])."""
+    if static.materials is None:
+        return params.material.conductivity
+    at_elements = element_material(static, params).conductivity if static.fem is not None else None
+    return point_material(static, params, ops).conductivity, at_elements
+
+
 def heat_records(static: Static, params: RunParams, s: State) -> dict:
     """The heat columns of a step's record (float64): heat_J, the heat content sum C (T - T0)
     (J); the ledger's plastic_heat_J, friction_heat_J, boundary_heat_J (J, since t = 0);
     heat_balance_J = heat_J - (plastic + friction - boundary), zero up to round-off (conduction
     conserves heat); surface_max_temperature_K on the tool's entry face (when it has one)."""
-    capacity = thermal.heat_capacity(static.volume, params.material.density, params.material.cp)
+    capacity = heat_capacities(static, params)
     heat = jnp.sum(capacity * (s.history["T"] - static.thermal.initial)).astype(jnp.float64)
     out = {"heat_J": heat, "plastic_heat_J": s.heat.plastic, "friction_heat_J": s.heat.friction,
            "boundary_heat_J": s.heat.boundary,

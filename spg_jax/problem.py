@@ -399,24 +399,26 @@ def bc_curves(scene: dict) -> tuple[np.ndarray, np.ndarray]:
     return times, factors
 
 
-def thermal_arrays(scene: dict, ps, T_room: float) -> dict:
+def thermal_arrays(scene: dict, ps, T_room) -> dict:
     """The scene's ``thermal.ThermalSetup`` fields as host arrays: the initial temperatures and
     the [[thermal_bc]] conditions (a later entry overrides an earlier one on shared particles),
     and the tool's entry face (particles within half a spacing of the body's extreme along the
-    tool axis). T_room: material.T_room (K), what a temperature of 0 stands for."""
+    tool axis). T_room: material.T_room (K; a float, or [N] each node's material's), what a
+    temperature of 0 stands for."""
     n = ps.X.shape[0]
+    T_room = np.broadcast_to(np.asarray(T_room, float), (n,))
     t0 = scene["thermal"]["initial_temperature"] or T_room
     fixed = np.zeros(n, bool)
-    fixed_t = np.full(n, t0)
+    fixed_t = np.broadcast_to(np.asarray(t0, float), (n,)).copy()
     convection = np.zeros(n)
-    ambient = np.full(n, T_room)
+    ambient = T_room.copy()
     area = None
     for i, tb in enumerate(scene["thermal_bc"]):
         try:
             idx = particles_mod.select(ps.X, tb["set"], sets=ps.sets)
         except ValueError as e:
             raise SceneError(f"thermal_bc.{i} ({tb['name']}).set: {e}") from None
-        temperature = tb["temperature"] or T_room
+        temperature = tb["temperature"] or T_room[idx]
         if tb["kind"] == "temperature":
             fixed[idx], fixed_t[idx], convection[idx] = True, temperature, 0.0
             continue
@@ -439,13 +441,17 @@ def thermal_plan(scene: dict, ops, arrays: dict, params, assembly: parts_mod.Ass
     time; ``thermal.conduction_plan``) for the base step dt (s, model time) of the assembly's
     nodes (SPG particles, and hexahedra conducting with them); SceneError when
     thermal.substeps or thermal.interval leave a conduction step above the critical step."""
-    volume = assembly.particles.volume
-    capacity = thermal.heat_capacity(np.asarray(volume), float(params.density), float(params.cp))
+    d = ops.volume.dtype
+    host = host_material(params)
+    capacity = thermal.heat_capacity(shares(assembly)[0], host.density, host.cp)
     mesh = x = None
     if assembly.elements.shape[0]:
-        mesh, x = hex_mesh(assembly, ops.volume.dtype), jnp.asarray(assembly.particles.X, ops.volume.dtype)
-    dt_crit = thermal.critical_step(ops, capacity, float(params.conductivity), arrays["convection"], arrays["fixed"],
-                                    mesh=mesh, x=x)
+        mesh, x = hex_mesh(assembly, d), jnp.asarray(assembly.particles.X, d)
+    conductivity = host.conductivity
+    if assembly.n_materials > 1:  # at the SPG particles and at the hexahedra (``thermal.body_conduction``)
+        conductivity = (host_material(params, point_material(assembly), d).conductivity,
+                        host_material(params, element_material(assembly), d).conductivity if mesh is not None else None)
+    dt_crit = thermal.critical_step(ops, capacity, conductivity, arrays["convection"], arrays["fixed"], mesh=mesh, x=x)
     dt_physical = time_scale(scene) * dt
     auto_substeps, auto_interval = thermal.conduction_plan(dt_physical, dt_crit)
     th = scene["thermal"]
@@ -761,7 +767,8 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
                                                      model_end_time))
     substeps, interval, dt_thermal = 0, 0, math.inf
     if scene["thermal"]["enabled"]:
-        thermal_ctx = thermal_arrays(scene, ps, float(params.T_room))
+        thermal_ctx = thermal_arrays(scene, ps, host_material(params, None if assembly.n_materials == 1
+                                                              else assembly.node_material()).T_room)
         substeps, interval, dt_thermal = thermal_plan(scene, ops, thermal_ctx, params, assembly, dt)
         bc["thermal"] = thermal_ctx
     model = Model(

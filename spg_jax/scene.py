@@ -415,11 +415,6 @@ def validate(raw: dict) -> dict:
         raise SceneError(f"part names must be unique and not 'body' (the [geometry] body): got {names[1:]}")
     _check_fem(out)
     material_tables(out)  # every part's own material is a valid table
-    if len(material_tables(out)) > 1 and out["thermal"]["enabled"]:
-        raise SceneError("thermal.enabled with parts of their own material is not supported yet: heat conduction "
-                         "takes one conductivity and heat capacity; give the parts the scene's [material] (drop "
-                         "part.I.material) or run without conduction (material.heating heats each part "
-                         "adiabatically with its own cp)")
     presets = raw.get("preset", {})
     if not isinstance(presets, dict) or not all(isinstance(v, dict) for v in presets.values()):
         raise SceneError(f"preset = {presets!r}: presets must be named tables, e.g. [preset.quick] with time.end_time = 1e-6")

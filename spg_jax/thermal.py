@@ -59,6 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import hexahedron
+from .materials import assignment
 from .linalg3 import det3, inv3
 from .smoothing import SPGOperators, resisting_force
 from .timestep import LANCZOS_MARGIN, krylov_top, lanczos_steps
@@ -112,14 +113,17 @@ class HeatState:
 
 
 def heat_capacity(volume, density, cp):
-    """C_I = rho c_p V_I [N] (J/K) of volumes [N] (m^3), density (kg/m^3), cp (J/(kg K))."""
-    return density * cp * volume
+    """C_I = rho c_p V_I [N] (J/K) of volumes [N] (m^3), density (kg/m^3), cp (J/(kg K)); with
+    several materials volumes [N, M] (each material's share) and density, cp [M]: the sum over
+    the shares (``assignment.share_sum``)."""
+    return assignment.share_sum(volume, density * cp)
 
 
 def conduction(ops: SPGOperators, F, T, conductivity):
     """K T [N] (W): the heat each particle loses by conduction, per K T as in the module
     docstring. ops: the kernel's operators (reference X^); F: [N, 3, 3] deformation gradient
-    relative to X^ (None: F = I, the small-strain operator); T: [N] K; conductivity: W/(m K)."""
+    relative to X^ (None: F = I, the small-strain operator); T: [N] K; conductivity: W/(m K),
+    a scalar or [N] per particle (its quadrature point's material)."""
     pt = ops.P.apply(T)
     g = ops.D.apply(pt)
     if F is not None:  # J C^-1 g = J F^-1 F^-T g
@@ -127,7 +131,8 @@ def conduction(ops: SPGOperators, F, T, conductivity):
         g = det3(F)[:, None] * jnp.einsum("nab,ncb,nc->na", f_inv, f_inv, g)
     r = conductivity * ops.kappa_geo * (T - ops.P.apply(pt))
     # the force's transpose passes on a one-component field: flux [N, 1, 3], stabilization [N, 1]
-    return resisting_force(ops, (conductivity * g)[:, None, :], r[:, None])[:, 0]
+    flux = (conductivity[:, None] if jnp.ndim(conductivity) else conductivity) * g
+    return resisting_force(ops, flux[:, None, :], r[:, None])[:, 0]
 
 
 def body_conduction(ops: SPGOperators, F, T, conductivity, mesh: hexahedron.HexMesh | None = None, x=None,
@@ -135,14 +140,16 @@ def body_conduction(ops: SPGOperators, F, T, conductivity, mesh: hexahedron.HexM
     """K T [N] (W) of the whole body: the SPG particles' ``conduction`` on the first n nodes (n
     the rows of ops; F [n or N, 3, 3] relative to X^, or None) plus, with a mesh, the
     hexahedra's (``hexahedron.conduction`` at positions x [N, 3] m, deleted elements eroded [E]
-    bool conducting none). T: [N] K; conductivity: W/(m K)."""
+    bool conducting none). T: [N] K; conductivity: W/(m K), a scalar, or with several materials
+    the pair (at the SPG particles [n], at the hexahedra [E]) (``body_conductivity``)."""
+    k_points, k_elements = conductivity if isinstance(conductivity, tuple) else (conductivity, conductivity)
     if mesh is None:
-        return conduction(ops, F, T, conductivity)
-    out = hexahedron.conduction(mesh, x, T, conductivity, eroded)
+        return conduction(ops, F, T, k_points)
+    out = hexahedron.conduction(mesh, x, T, k_elements, eroded)
     n = ops.volume.shape[0]
     if not n:  # finite elements alone
         return out
-    spg = conduction(ops, None if F is None else F[:n], T[:n], conductivity)
+    spg = conduction(ops, None if F is None else F[:n], T[:n], k_points)
     return out + jnp.concatenate([spg, jnp.zeros(out.shape[0] - n, out.dtype)])
 
 
@@ -183,7 +190,7 @@ def critical_step(ops: SPGOperators, capacity, conductivity, convection, fixed, 
     ``timestep.lanczos_steps`` Lanczos steps (at most the free particles: the Krylov space
     closes there) from a random start (the mechanics' margin and
     failure probability; a first-order system's limit is 2 / lambda, not 2 / sqrt(lambda)). capacity [N] (J/K),
-    conductivity (W/(m K)), convection [N] h A (W/K), fixed [N] bool; mesh, x: the hexahedra
+    conductivity (W/(m K), as for ``body_conduction``), convection [N] h A (W/K), fixed [N] bool; mesh, x: the hexahedra
     and the nodes' positions [N, 3] (m) with finite-element parts (``body_conduction``); inf
     when nothing conducts."""
     fixed = jnp.asarray(fixed)

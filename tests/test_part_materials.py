@@ -10,11 +10,13 @@ import numpy as np
 import pytest
 
 from spg_jax.calibration.forward import fittable_fields
+from spg_jax.cli import parameter_table
 from spg_jax.integrate import run_chunk
 from spg_jax.parameters import locate, scalar_names, with_values
 from spg_jax.problem import initial_state, make_static, run_params, setup
 from spg_jax.runner import run
 from spg_jax.scene import SceneError, load_scene, material_tables, part_materials
+from spg_fixtures import assert_relative_jvps_match_central_differences
 
 L, H, WIDTH = 0.078, 2.0e-3, 0.004  # the bar_wave scene's half length, spacing, width (m)
 RHO, E = 8000.0, 193.0e9  # its material (kg/m^3, Pa)
@@ -54,13 +56,6 @@ def test_a_part_material_the_scene_cannot_take_is_refused_with_the_reason(materi
     with pytest.raises(SceneError, match=words):
         load_scene("bar_wave", {"part": [{"name": "a", "shape": "box", "lo": [L, 0, 0], "hi": [2 * L, WIDTH, WIDTH],
                                           "spacing": H, "material": material}]})
-
-
-def test_heat_conduction_with_several_materials_is_refused():
-    with pytest.raises(SceneError, match="thermal.enabled with parts of their own material"):
-        load_scene("bar_wave", {"material.model": "johnson_cook", "thermal.enabled": True, "part": [
-            {"name": "a", "shape": "box", "lo": [L, 0, 0], "hi": [2 * L, WIDTH, WIDTH], "spacing": H,
-             "material": {"cp": 900.0}}]})
 
 
 @pytest.mark.parametrize("section", ["fem", "spg"])
@@ -183,6 +178,75 @@ def test_names_of_a_parts_material_address_its_own_values():
     np.testing.assert_array_equal(changed.material.B, [2.0e8, 1.0e8])
     with pytest.raises(KeyError, match="part 1"):
         with_values(params, {"part.1.material.A": 1.0}, "johnson_cook", layout)
+    row = next(line for line in parameter_table(problem.scene).splitlines() if line.startswith("part.0.material.A "))
+    assert "3e+08" in row and "Pa" in row and "yes" in row  # value, unit, fittable
     one = run_params(setup("bar_wave", {"probe": []}))
     with pytest.raises(KeyError, match="one material"):
         with_values(one, {"part.0.material.E": 1.0}, "elastic", ())
+
+
+T_ROOM, K_304 = 293.15, 16.2  # K; W/(m K), aisi304_m2's conductivity
+
+
+def _two_material_bar(section: str, end_time: float):
+    """A 3 x 3 x 12 mm AISI 304 bar, its lower half of section (material 0), its upper half a
+    hexahedral part of its own material (k2 = 3 k1, density 4000 kg/m^3, cp 900 J/(kg K)), end
+    faces held 100 K apart, conduction only (time_scale 2e6)."""
+    h, length = 1.0e-3, 12.0e-3
+    box = lambda z0, z1: {"shape": "box", "lo": [0.0, 0.0, z0], "hi": [3 * h, 3 * h, z1], "spacing": h}
+    ends = [{"name": f"z{z:g}", "set": {"plane": {"axis": "z", "value": z}}, "kind": "temperature",
+             "temperature": T_ROOM + 100.0 * (1.0 - z / length)} for z in (0.0, length)]
+    return {"name": "two_material_bar", "geometry": {**box(0.0, length / 2), "section": section},
+            "part": [{"name": "upper", "section": "fem", **box(length / 2, length),
+                      "material": {"conductivity": 3 * K_304, "density": 4000.0, "cp": 900.0}}],
+            "material": {"model": "johnson_cook", "library": "aisi304_m2"},
+            "spg": {"FS": 1e11, "total_lagrangian": True}, "thermal": {"enabled": True}, "thermal_bc": ends,
+            "time": {"end_time": end_time, "time_scale": 2e6}, "output": {"frames": 0}}
+
+
+@pytest.mark.parametrize("section, tolerance", [("fem", 1e-8), ("spg", 2e-2)])
+def test_steady_conduction_through_two_materials_meets_at_the_series_temperature(section, tolerance):
+    """A 3 x 3 x 12 mm AISI 304 bar (k1 = 16.2 W/(m K)) whose upper half is a part of its own
+    material (k2 = 3 k1, and another density and heat capacity), end faces held 100 K apart:
+    the steady flux is continuous, so each half is linear and the interface sits at
+    T_i = (k1 T_0 + k2 T_L) / (k1 + k2), 25 K above the cold end. Hexahedra in both halves hold
+    linear fields exactly (1e-8 of the difference after 25 decay times of the slowest mode, as
+    the single-material bar in test_thermal_fem); with the lower half as SPG particles, the
+    SPG/FEM interface's own defect (the particles' support ends there as at a free surface:
+    1.6 % of the difference at the interface nodes with k2 = k1, 1.3 % here) is held to the 2 %
+    of the conduction tests across an interface. The heat ledger closes to round-off."""
+    length, k1 = 12.0e-3, K_304
+    scene = _two_material_bar(section, 90.0)
+    p = setup(scene)
+    assert p.assembly.n_materials == 2
+    res = run(p, progress=False)
+    z = p.particles.X[:, 2]
+    t_i = T_ROOM + 100.0 * k1 / (k1 + 3 * k1)
+    exact = np.where(z < length / 2, T_ROOM + 100.0 + (t_i - T_ROOM - 100.0) * z / (length / 2),
+                     t_i + (T_ROOM - t_i) * (z - length / 2) / (length / 2))
+    T = np.asarray(res.state.history["T"])
+    assert np.abs(T - exact).max() / 100.0 < tolerance, np.abs(T - exact).max() / 100.0
+    hist = res.history
+    assert abs(hist["heat_balance_J"][-1]) < 1e-9 * np.abs(hist["boundary_heat_J"]).max()
+
+
+def test_gradients_through_conduction_in_two_materials():
+    """d(heat content, temperature at mid-height of the upper half, heat out through the held
+    faces) after 5 s of the two-material bar (SPG lower half) / d(each half's conductivity, the
+    upper half's cp and density): jvp against central differences in float64 (1e-5)."""
+    p = setup(_two_material_bar("spg", 5.0))
+    base, static = run_params(p), make_static(p)
+    state0 = initial_state(p, base)
+    layout = part_materials(p.scene)
+    names = ("material.conductivity", "part.0.material.conductivity", "part.0.material.cp",
+             "part.0.material.density")
+    x0 = np.array([K_304, 3 * K_304, 900.0, 4000.0])
+    probe = jnp.asarray(np.abs(p.particles.X[:, 2] - 9.0e-3) < 1e-9)
+
+    def outputs(x):
+        params = with_values(base, dict(zip(names, x)), "johnson_cook", layout)
+        state, rec = run_chunk(p.model, static, params, state0, p.n_steps)
+        T = state.history["T"]
+        return jnp.stack([rec["heat_J"][-1], jnp.sum(jnp.where(probe, T, 0.0)), rec["boundary_heat_J"][-1]])
+
+    assert_relative_jvps_match_central_differences(jax.jit(outputs), x0, names, step=1e-5, rtol=1e-5)
