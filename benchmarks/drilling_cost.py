@@ -3,14 +3,22 @@ for the drilling presets, next to the bare dense-gather step of the same shape (
 
 For each preset: set up, advance the state by ``--advance`` kernel intervals (so the tool is in
 contact and the kernel has been rebuilt), then time each piece, jitted alone, as the median of
-``--repeat`` calls after a warm-up:
+``--repeat`` calls after a warm-up. Every piece returns its whole output (state and records),
+so that XLA computes all of it: a piece returning part of its output lets the compiler drop the
+rest (an interval returning the positions alone skips its records and the last rebuild's step
+re-estimate).
 
-* step: one drilling step (``integrate.make_step``), timed over SMSTEP steps (one interval);
+* step: one drilling step (``integrate.make_step``) with its records, timed over SMSTEP steps
+  (one interval);
 * step without contact: the same model with the tool off (the contact share is the difference);
 * contact: ``contact.tool.tool_contact`` alone on the state, with the step's broad-phase slots;
 * step size: ``integrate.stable_step`` alone;
 * rebuild: ``integrate.update_kernel`` (search, shape functions, operators, Lanczos re-estimate);
-* interval: ``run_chunk`` of SMSTEP steps (SMSTEP steps and one rebuild), the unit a run repeats.
+* kernel: ``kernel_update.update`` alone (search, shape functions, operators, bonds: the rebuild
+  without the step re-estimate, and without the bonds' temperature factor);
+* interval: ``run_chunk`` of SMSTEP steps (SMSTEP steps and one rebuild) with its records, the
+  unit a run repeats; interval without records: its state alone (the records' share is the
+  difference).
 
 It prints particle-steps/s, ns per particle-cycle (LS-DYNA's "time per zone cycle": wall time
 per particle per step, rebuilds included), the shares, and the whole run's estimated wall time
@@ -33,6 +41,7 @@ import jax.numpy as jnp
 
 from spg_jax.contact.tool import tool_contact
 from spg_jax.integrate import make_step, masses, run_chunk, stable_step, tool_motion, update_kernel
+from spg_jax.kernel_update import update as kernel_update
 from spg_jax.output import device_description
 from spg_jax.problem import initial_state, make_static, run_params, setup
 
@@ -64,22 +73,32 @@ def measure(preset: str, advance: int, repeat: int, overrides: dict | None = Non
         state, _ = chunk(ctx, state)
     step = make_step(model)
     bare = make_step(dataclasses.replace(model, tool=False))
-    steps = jax.jit(lambda c, s: jax.lax.scan(lambda q, _: step(*c, q), s, None, length=m)[0].x)
-    steps_bare = jax.jit(lambda c, s: jax.lax.scan(lambda q, _: bare(*c, q), s, None, length=m)[0].x)
+    steps = jax.jit(lambda c, s: jax.lax.scan(lambda q, _: step(*c, q), s, None, length=m))
+    steps_bare = jax.jit(lambda c, s: jax.lax.scan(lambda q, _: bare(*c, q), s, None, length=m))
     pose = lambda c, s: tool_motion(*c).pose(s.time)
     slots = model.contact_capacity
     contact = jax.jit(lambda c, s: tool_contact(s.x, s.v, masses(*c), c[0].dt, c[0].tool_geometry, pose(c, s),
                                                 c[1].contact, slots).force)
     step_size = jax.jit(lambda c, s: stable_step(c[0], s))
-    rebuild = jax.jit(lambda c, s: update_kernel(model, *c, s).kernel.ops.weight)
-    interval = jax.jit(lambda c, s: run_chunk(model, *c, s, m)[0].x)
+    rebuild = jax.jit(lambda c, s: update_kernel(model, *c, s))
+
+    def kernel_alone(c, s):
+        static_, params_ = c
+        n = s.kernel.ops.volume.shape[0]  # the SPG particles, the first nodes
+        return kernel_update(model.kernel, static_.kernel_geometry, params_.failure, s.kernel, s.x[:n], s.x_ref[:n],
+                             s.F[:n], {k: v[:n] for k, v in s.history.items()}, None)
+
+    interval = jax.jit(lambda c, s: run_chunk(model, *c, s, m))
+    interval_state = jax.jit(lambda c, s: run_chunk(model, *c, s, m)[0])
     t = {
         "step_s": timed(steps, ctx, state, repeat=repeat) / m,
         "step_without_contact_s": timed(steps_bare, ctx, state, repeat=repeat) / m,
         "contact_s": timed(contact, ctx, state, repeat=repeat),
         "step_size_s": timed(step_size, ctx, state, repeat=repeat),
         "rebuild_s": timed(rebuild, ctx, state, repeat=repeat),
+        "kernel_s": timed(jax.jit(kernel_alone), ctx, state, repeat=repeat),
         "interval_s": timed(interval, ctx, state, repeat=repeat),
+        "interval_without_records_s": timed(interval_state, ctx, state, repeat=repeat),
     }
     n, k = problem.n, problem.model.kernel.capacity
     per_step = t["interval_s"] / m
@@ -96,6 +115,8 @@ def measure(preset: str, advance: int, repeat: int, overrides: dict | None = Non
         "step_vs_bare_gather": (n / t["step_s"]) / bare_rate,
         "share_step": m * t["step_s"] / t["interval_s"],
         "share_rebuild": t["rebuild_s"] / t["interval_s"],
+        "share_step_reestimate": (t["rebuild_s"] - t["kernel_s"]) / t["interval_s"],
+        "share_records": (t["interval_s"] - t["interval_without_records_s"]) / t["interval_s"],
         "share_contact": m * t["contact_s"] / t["interval_s"],
         "share_step_size": m * t["step_size_s"] / t["interval_s"],
         "planned_steps": problem.n_steps,
@@ -118,11 +139,13 @@ def main():
         rows.append(r)
         print(f"{preset}: N {r['n_particles']}, K {r['K']}, SMSTEP {r['smstep']}, {r['contacts']} in contact; "
               f"step {1e3 * r['step_s']:.2f} ms (without contact {1e3 * r['step_without_contact_s']:.2f}, contact "
-              f"{1e3 * r['contact_s']:.2f}, step size {1e3 * r['step_size_s']:.2f}), rebuild {1e3 * r['rebuild_s']:.0f} ms; "
+              f"{1e3 * r['contact_s']:.2f}, step size {1e3 * r['step_size_s']:.2f}), rebuild {1e3 * r['rebuild_s']:.0f} ms "
+              f"(kernel alone {1e3 * r['kernel_s']:.0f} ms, the rest the step re-estimate); "
               f"{r['particle_steps_per_s'] / 1e3:.0f} k particle-steps/s, {r['ns_per_particle_cycle']:.0f} ns per "
               f"particle-cycle; step alone {r['step_vs_bare_gather']:.2f}x the bare gather "
               f"({r['bare_gather_particle_steps_per_s'] / 1e6:.2f} M/s); shares: steps {r['share_step']:.0%}, "
-              f"rebuild {r['share_rebuild']:.0%} (contact {r['share_contact']:.0%}, step size {r['share_step_size']:.0%} "
+              f"rebuild {r['share_rebuild']:.0%} (its step re-estimate {r['share_step_reestimate']:.0%}), records "
+              f"{r['share_records']:.0%} (contact {r['share_contact']:.0%}, step size {r['share_step_size']:.0%} "
               f"of the interval); time loop {r['time_loop_at_initial_step_s']:.0f} s for the {r['planned_steps']} steps at the initial step (adaptive steps take more)",
               flush=True)
     machine["load_after"] = os.getloadavg()[0]

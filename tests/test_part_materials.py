@@ -150,8 +150,10 @@ def _energy_gradient(scene: dict, name: str, value: float, n_steps: int):
     return float(tangent), float((energy(x0 + step) - energy(x0 - step)) / (2 * step))
 
 
-@pytest.mark.parametrize("name, value", [("material.A", 4.0e8), ("part.0.material.A", 3.0e8),
-                                         ("part.0.material.density", 7800.0), ("part.0.material.E", 2.0e11)])
+# the scene's material.A and the part's E run as slow tests (the default suite's 15-minute budget)
+@pytest.mark.parametrize("name, value", [
+    pytest.param("material.A", 4.0e8, marks=pytest.mark.slow), ("part.0.material.A", 3.0e8),
+    ("part.0.material.density", 7800.0), pytest.param("part.0.material.E", 2.0e11, marks=pytest.mark.slow)])
 def test_gradient_through_a_parts_own_material_matches_central_differences(name, value):
     """d(internal + hourglass energy after 40 steps of a plastic impact)/d(a field of one of the
     two materials): jvp against central differences in float64."""
@@ -160,6 +162,7 @@ def test_gradient_through_a_parts_own_material_matches_central_differences(name,
     np.testing.assert_allclose(tangent, fd, rtol=1e-5)
 
 
+@pytest.mark.slow  # about 15 s: the in-loop rebuild compiled for the primal and the tangent
 def test_gradient_through_two_materials_with_kernel_updates_matches_central_differences():
     """As above with the SPG half's kernel rebuilt every 5 steps (updated Lagrangian; the step
     re-estimate sees each particle's moduli): d(energy after 20 steps)/d(the element part's E)."""
@@ -204,7 +207,8 @@ def _two_material_bar(section: str, end_time: float):
             "time": {"end_time": end_time, "time_scale": 2e6}, "output": {"frames": 0}}
 
 
-@pytest.mark.parametrize("section, tolerance", [("fem", 1e-8), ("spg", 2e-2)])
+@pytest.mark.parametrize("section, tolerance", [("fem", 1e-8),
+                                                pytest.param("spg", 2e-2, marks=pytest.mark.slow)])
 def test_steady_conduction_through_two_materials_meets_at_the_series_temperature(section, tolerance):
     """A 3 x 3 x 12 mm AISI 304 bar (k1 = 16.2 W/(m K)) whose upper half is a part of its own
     material (k2 = 3 k1, and another density and heat capacity), end faces held 100 K apart:
