@@ -38,6 +38,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from spg_jax.contact.tool import tool_contact
 from spg_jax.integrate import make_step, masses, run_chunk, stable_step, tool_motion, update_kernel
@@ -45,15 +46,24 @@ from spg_jax.kernel_update import update as kernel_update
 from spg_jax.output import device_description
 from spg_jax.problem import initial_state, make_static, run_params, setup
 
-from kernel_updates import best_ms
 from step_throughput import bare_gather_step
 
 OUT = Path(__file__).resolve().parents[1] / "docs" / "data" / "drilling_cost.json"
 
 
-def timed(fn, *args, repeat: int) -> float:
-    """Median wall time (s) of ``fn(*args)`` after one warm-up call (``kernel_updates.best_ms``)."""
-    return best_ms(fn, *args, repeat=repeat)[1] / 1e3
+def timed_together(pieces: dict, args: tuple, repeat: int) -> dict:
+    """{name: median wall time (s)} of each piece ``fn(*args)`` of pieces {name: fn}, after one
+    warm-up call each, the pieces called in turn ``repeat`` times: a machine whose speed drifts
+    (other load, clock changes) then slows every piece alike instead of the ones timed last."""
+    for fn in pieces.values():
+        jax.block_until_ready(fn(*args))
+    times = {name: [] for name in pieces}
+    for _ in range(repeat):
+        for name, fn in pieces.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(t)) for name, t in times.items()}
 
 
 def measure(preset: str, advance: int, repeat: int, overrides: dict | None = None) -> dict:
@@ -90,16 +100,11 @@ def measure(preset: str, advance: int, repeat: int, overrides: dict | None = Non
 
     interval = jax.jit(lambda c, s: run_chunk(model, *c, s, m))
     interval_state = jax.jit(lambda c, s: run_chunk(model, *c, s, m)[0])
-    t = {
-        "step_s": timed(steps, ctx, state, repeat=repeat) / m,
-        "step_without_contact_s": timed(steps_bare, ctx, state, repeat=repeat) / m,
-        "contact_s": timed(contact, ctx, state, repeat=repeat),
-        "step_size_s": timed(step_size, ctx, state, repeat=repeat),
-        "rebuild_s": timed(rebuild, ctx, state, repeat=repeat),
-        "kernel_s": timed(jax.jit(kernel_alone), ctx, state, repeat=repeat),
-        "interval_s": timed(interval, ctx, state, repeat=repeat),
-        "interval_without_records_s": timed(interval_state, ctx, state, repeat=repeat),
-    }
+    t = timed_together({"step_s": steps, "step_without_contact_s": steps_bare, "contact_s": contact,
+                        "step_size_s": step_size, "rebuild_s": rebuild, "kernel_s": jax.jit(kernel_alone),
+                        "interval_s": interval, "interval_without_records_s": interval_state}, (ctx, state), repeat)
+    t["step_s"] /= m
+    t["step_without_contact_s"] /= m
     n, k = problem.n, problem.model.kernel.capacity
     per_step = t["interval_s"] / m
     bare_rate = bare_gather_step(n, k, problem.dtype, 50)

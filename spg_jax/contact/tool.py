@@ -292,6 +292,13 @@ def _axial_coordinates(x, origin, axis, xp=jnp):
     return xp.sum(d * d, axis=1) - z * z, z
 
 
+@jax.jit
+def _origins(motion: ToolMotion, times):
+    """[T, 3] (m) the tool tip's positions at times [T] (s): one compiled program (evaluated
+    eagerly, each operation of ``ToolMotion.pose`` would compile on its own)."""
+    return jax.vmap(motion.pose)(times).origin
+
+
 def swept_candidates(x, geom, motion: ToolMotion, t0: float, t1: float, intervals: int = SWEEP_INTERVALS) -> int:
     """Host: the most of the points x [N, 3] (m, held in place) inside the tool's bounding
     cylinders during one of ``intervals`` equal parts of the time [t0, t1] (s), each counted
@@ -299,7 +306,7 @@ def swept_candidates(x, geom, motion: ToolMotion, t0: float, t1: float, interval
     of it, up to the curvature of the travel within a part of a feed table)."""
     x = np.asarray(x, np.float64)
     cylinders = np.asarray(geom.bounding_cylinders(), np.float64)
-    origins = np.asarray(jax.vmap(motion.pose)(jnp.linspace(t0, t1, intervals + 1)).origin, np.float64)
+    origins = np.asarray(_origins(motion, jnp.linspace(t0, t1, intervals + 1)), np.float64)
     axis = np.asarray(motion.rotation[:, 2], np.float64)
     r2, z = _axial_coordinates(x[np.all(np.isfinite(x), axis=1)], origins[0], axis, np)
     travel = (origins[0] - origins) @ axis  # the feed moves the tool along -axis: z grows by it
