@@ -144,8 +144,8 @@ class FailureParams:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class KernelGeometry:
-    """What the set-up fixes for the updates (pytree): grid_origin [3] (m), cell_size (m) of the
-    search grid; support0 [N, 3] initial half-widths (m); spacing0 [N, 3] (m); volume0 [N] (m^3);
+    """What the set-up fixes for the updates (pytree): grid_origin [3] (m), cell_size [3] (m,
+    the cell edges along x, y, z) of the search grid; support0 [N, 3] initial half-widths (m); spacing0 [N, 3] (m); volume0 [N] (m^3);
     m_interior [3] (-, see ``smoothing.interior_second_moment``); bonds0 [N] initial number of
     bonds per particle (the self slot excluded), for the damage fraction."""
 

@@ -12,8 +12,10 @@ dropped silently: ``count`` holds the true list length and ``overflow`` is set w
 may be incomplete (a row longer than K, a cell row over capacity, a centre outside the grid, or
 a support wider than a cell).
 
-Algorithm: centres are sorted by cell (cells at least as wide as the widest half-width, so the
-27 cells around y_n hold every candidate). The three x-adjacent cells of each of the 9 (y, z)
+Algorithm: centres are sorted by cell (cells at least as wide as the widest half-width along
+each axis, so the 27 cells around y_n hold every candidate; the cells are boxes, as flat as the
+supports: a disk whose supports are 3x wider than thick has 3x fewer candidates per cell than
+with cubes). The three x-adjacent cells of each of the 9 (y, z)
 cell columns around y_n are contiguous in that order, so candidates are read as 9 fixed-length
 windows, tested, and packed into 32-bit masks; the K output slots are filled by selecting set
 bits, then ordered by a rank sort.
@@ -91,12 +93,13 @@ class GridSpec:
     """Uniform cell grid (hashable, static).
 
     origin: lower corner of cell (0, 0, 0) (m).
-    cell_size: edge of the cubic cells (m); must exceed the widest support half-width.
+    cell_size: edges of the box cells along x, y, z (m); each must exceed the widest support
+        half-width along its axis.
     dims: number of cells per axis.
     """
 
     origin: tuple[float, float, float]
-    cell_size: float
+    cell_size: tuple[float, float, float]
     dims: tuple[int, int, int]
 
     @classmethod
@@ -106,13 +109,14 @@ class GridSpec:
 
         margin: padding on each side as a fraction of the largest bounding-box extent (one cell
             more is always added), so that moderate motion keeps the centres inside.
-        cell_slack: relative headroom of the cell size over max(a), so that supports may grow.
+        cell_slack: relative headroom of the cell edges over the widest half-width along each
+            axis, so that supports may grow.
         max_cells: cap on the number of cells (default 16 N + 4096); cells grow to respect it.
         Dims are rounded up to multiples of 4 so that small changes reuse compiled searches.
         """
         x = np.asarray(x, np.float64).reshape(-1, 3)
-        amax = float(np.max(a))
-        if not (np.all(np.isfinite(x)) and np.isfinite(amax) and amax > 0.0):
+        amax = np.max(np.asarray(a, np.float64).reshape(-1, 3), axis=0)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(amax)) and np.all(amax > 0.0)):
             raise ValueError("GridSpec.for_points needs finite centres and positive half-widths")
         if max_cells is None:
             max_cells = 16 * x.shape[0] + 4096
@@ -121,12 +125,12 @@ class GridSpec:
         cell = amax * (1.0 + _GUARD) * (1.0 + cell_slack)
         while True:
             span = (hi - lo) + 2.0 * (margin * float(np.max(hi - lo)) + cell)
-            dims = tuple(_round_up(s / cell, 4) for s in span)
+            dims = tuple(_round_up(s / c, 4) for s, c in zip(span, cell))
             if math.prod(dims) <= max_cells:
                 break
-            cell *= (math.prod(dims) / max_cells) ** (1.0 / 3.0) * 1.01
+            cell = cell * (math.prod(dims) / max_cells) ** (1.0 / 3.0) * 1.01
         origin = centre - 0.5 * cell * np.asarray(dims)
-        return cls(tuple(float(o) for o in origin), float(cell), dims)
+        return cls(tuple(float(o) for o in origin), tuple(float(c) for c in cell), dims)
 
     @property
     def num_cells(self) -> int:
@@ -134,13 +138,15 @@ class GridSpec:
 
     def fits(self, x, a) -> bool:
         """Host check that centres x [N,3] lie inside and half-widths a [N,3] fit the cells."""
-        u = (np.asarray(x, np.float64) - np.asarray(self.origin)) / self.cell_size
+        cell = np.asarray(self.cell_size)
+        u = (np.asarray(x, np.float64) - np.asarray(self.origin)) / cell
         inside = np.all((u >= 0.0) & (u < np.asarray(self.dims)))
-        return bool(inside and float(np.max(a)) * (1.0 + _GUARD) <= self.cell_size)
+        widest = np.max(np.asarray(a, np.float64).reshape(-1, 3), axis=0)
+        return bool(inside and np.all(widest * (1.0 + _GUARD) <= cell))
 
     def cell_index(self, p) -> np.ndarray:
         """Host cell coordinates [P,3] int64 of points p [P,3] (m), clipped into the grid."""
-        u = np.floor((np.asarray(p, np.float64) - np.asarray(self.origin)) / self.cell_size)
+        u = np.floor((np.asarray(p, np.float64) - np.asarray(self.origin)) / np.asarray(self.cell_size))
         return np.clip(u, 0, np.asarray(self.dims) - 1).astype(np.int64)
 
     def cell_sums(self, x, weights=None) -> np.ndarray:
@@ -202,7 +208,7 @@ def _rank_sort(keys):
 
 @partial(jax.jit, static_argnames=("dims", "capacity", "cell_capacity", "shape"))
 def cell_list_search(y, x, a, origin, cell_size, *, dims, capacity, cell_capacity, shape):
-    """One cell-list search of the centres y in the points x, the body of ``make_search`` (origin [3] and cell_size in m; traced, so the grid may move)."""
+    """One cell-list search of the centres y in the points x, the body of ``make_search`` (origin [3] and cell_size [3] in m; traced, so the grid may move)."""
     dtype = jnp.result_type(y, x, a)
     y, x, a = (jnp.asarray(v, dtype) for v in (y, x, a))
     m_pts, n_pts = y.shape[0], x.shape[0]
@@ -292,7 +298,7 @@ def make_search(grid: GridSpec, capacity: int, cell_capacity: int, shape: str = 
     if capacity < 1 or cell_capacity < 1:
         raise ValueError("capacity and cell_capacity must be positive")
     origin = np.asarray(grid.origin, np.float64)
-    cell = np.float64(grid.cell_size)
+    cell = np.asarray(grid.cell_size, np.float64)
 
     def search(y, x, a) -> NeighborList:
         return cell_list_search(y, x, a, origin, cell, dims=grid.dims, capacity=int(capacity),
@@ -320,7 +326,7 @@ def _estimate_capacity(y, x, a, grid: GridSpec, shape: str, safety: float) -> in
     block = sum(vol[i:i + nx, j:j + ny, k:k + nz]
                 for i in range(3) for j in range(3) for k in range(3))
     c = grid.cell_index(y)
-    expected = block[c[:, 0], c[:, 1], c[:, 2]].max() / (27.0 * grid.cell_size**3)
+    expected = block[c[:, 0], c[:, 1], c[:, 2]].max() / (27.0 * math.prod(grid.cell_size))
     return _round_up(safety * expected, 8)
 
 
@@ -361,7 +367,7 @@ def build_neighbors(y, x, a, shape: str = "cubical", capacity: int | None = None
             capacity, cell_capacity = _round_up(1.5 * capacity, 8), cell_capacity + 1
     raise RuntimeError(
         f"neighbour search still overflows after {max_tries} tries (capacity={capacity}, "
-        f"cell_capacity={cell_capacity}, grid dims={grid.dims}, cell={grid.cell_size:.3g} m)")
+        f"cell_capacity={cell_capacity}, grid dims={grid.dims}, cells {' x '.join(f'{c:.3g}' for c in grid.cell_size)} m)")
 
 
 def brute_force_neighbors(y, x, a, shape: str = "cubical") -> list[np.ndarray]:

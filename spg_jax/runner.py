@@ -346,7 +346,7 @@ def capacity_record(problem: Problem) -> dict | None:
         g = kb.grid
         record.update(capacity=cfg.capacity, transpose_capacity=cfg.transpose_capacity,
                       broken_capacity=cfg.broken_capacity, cell_capacity=cfg.cell_capacity,
-                      grid={"origin": list(g.origin), "cell_size": g.cell_size, "dims": list(g.dims)})
+                      grid={"origin": list(g.origin), "cell_size": list(g.cell_size), "dims": list(g.dims)})
     return record or None
 
 
@@ -358,7 +358,9 @@ def restore_capacity(problem: Problem, record: dict | None) -> Problem:
         problem = with_contact_capacity(problem, record["contact_capacity"])
     if "grid" not in record:
         return problem
-    grid = GridSpec(tuple(record["grid"]["origin"]), record["grid"]["cell_size"], tuple(record["grid"]["dims"]))
+    cell = record["grid"]["cell_size"]  # [3] m; a single edge (cubic cells) in checkpoints before box cells
+    grid = GridSpec(tuple(record["grid"]["origin"]), tuple(cell) if isinstance(cell, list) else (cell,) * 3,
+                    tuple(record["grid"]["dims"]))
     cfg = dataclasses.replace(problem.model.kernel, capacity=record["capacity"], transpose_capacity=record["transpose_capacity"],
                               broken_capacity=record["broken_capacity"], cell_capacity=record["cell_capacity"],
                               grid_dims=grid.dims)
