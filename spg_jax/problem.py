@@ -449,8 +449,8 @@ def thermal_plan(scene: dict, ops, arrays: dict, params, assembly: parts_mod.Ass
         mesh, x = hex_mesh(assembly, d), jnp.asarray(assembly.particles.X, d)
     conductivity = host.conductivity
     if assembly.n_materials > 1:  # at the SPG particles and at the hexahedra (``thermal.body_conduction``)
-        conductivity = (host_material(params, point_material(assembly), d).conductivity,
-                        host_material(params, element_material(assembly), d).conductivity if mesh is not None else None)
+        conductivity = (host_material(params, point_material_index(assembly), d).conductivity,
+                        host_material(params, element_material_index(assembly), d).conductivity if mesh is not None else None)
     dt_crit = thermal.critical_step(ops, capacity, conductivity, arrays["convection"], arrays["fixed"], mesh=mesh, x=x)
     dt_physical = time_scale(scene) * dt
     auto_substeps, auto_interval = thermal.conduction_plan(dt_physical, dt_crit)
@@ -729,7 +729,7 @@ def setup(scene: dict | str, overrides=None, preset=None, precision: str | None 
     n_elements = assembly.elements.shape[0]
     bc, members = _bc_arrays(scene, ps.X, n, ps.sets)
     probes, probe_w = _probe_arrays(scene, ps.X, n, ps.sets)
-    kappa = ops.kappa_geo * host_material(params, point_material(assembly), dtype).shear_modulus
+    kappa = ops.kappa_geo * host_material(params, point_material_index(assembly), dtype).shear_modulus
     t = scene["time"]
     fixed = jnp.asarray(bc["bc_mask"])
     mass, spg_mass, dt_crit, what = _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixed,
@@ -803,12 +803,12 @@ def shares(assembly: parts_mod.Assembly) -> tuple[np.ndarray, np.ndarray]:
     return assembly.material_volumes()
 
 
-def point_material(assembly: parts_mod.Assembly):
+def point_material_index(assembly: parts_mod.Assembly):
     """[n_spg] the SPG particles' material indices, None with one material."""
     return None if assembly.n_materials == 1 else assembly.node_material()[:assembly.n_spg]
 
 
-def element_material(assembly: parts_mod.Assembly):
+def element_material_index(assembly: parts_mod.Assembly):
     """[E] the hexahedra's material indices, None with one material."""
     return None if assembly.n_materials == 1 else assembly.element_material()
 
@@ -853,7 +853,7 @@ def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixe
     spg_mass = np.zeros(n_spg)
     dt_spg, what = math.inf, ""
     if n_spg:
-        at_points = host_material(params, point_material(assembly), dtype)
+        at_points = host_material(params, point_material_index(assembly), dtype)
         lam, mu = at_points.lame_lambda, at_points.shear_modulus
         spg_mass = np.asarray(assignment.share_sum(shares(assembly)[1], host_material(params).density))  # own share
         fixed_spg = jnp.asarray(fixed)[:n_spg]
@@ -868,7 +868,7 @@ def _mass_and_critical_step(scene, assembly, ops, params, base_mass, kappa, fixe
     if not elements.shape[0]:
         return mass, spg_mass, dt_spg, what
     X = assembly.particles.X[elements]
-    at_elements = host_material(params, element_material(assembly))
+    at_elements = host_material(params, element_material_index(assembly))
     rho = at_elements.density
     lam_k, lam_c = hexahedron.element_rates(X, rho, at_elements.lame_lambda, at_elements.shear_modulus,
                                             scene["fem"]["QM"], scene["fem"]["IHQ"], elements)
@@ -1011,7 +1011,7 @@ def initial_state(problem: Problem, params: RunParams, v0=None) -> State:
     materials = material_map(problem, problem.dtype)
     if problem.model.kernel is not None:
         kb = problem.kernel_build
-        index = point_material(problem.assembly)
+        index = point_material_index(problem.assembly)
         kernel = initial_kernel(problem.model.kernel, problem.ops, X[:kb.idx.shape[0]], kb.idx, kb.mask,
                                 assignment.at(params.material, None if index is None else jnp.asarray(index)
                                               ).shear_modulus)
