@@ -25,7 +25,9 @@ per particle per step, rebuilds included), the shares, and the whole run's estim
 (the time loop at the initial step: its step count x the interval cost per step; adaptive steps take more). Results go to
 ``docs/data/drilling_cost.json``.
 
-    python benchmarks/drilling_cost.py [--presets quick paper] [--advance 4] [--repeat 5]
+    python benchmarks/drilling_cost.py [--presets quick paper] [--advance 4] [--repeat 5] [--out FILE]
+
+The preset name ``default`` is the scene without a preset (0.4 mm, 8,005 particles).
 """
 from __future__ import annotations
 
@@ -69,7 +71,7 @@ def timed_together(pieces: dict, args: tuple, repeat: int) -> dict:
 def measure(preset: str, advance: int, repeat: int, overrides: dict | None = None) -> dict:
     """The pieces' costs for one preset of the drilling scene (with scene ``overrides``)."""
     t0 = time.perf_counter()
-    problem = setup("drilling", overrides, preset=preset)
+    problem = setup("drilling", overrides, preset=None if preset == "default" else preset)
     setup_s = time.perf_counter() - t0
     model, m = problem.model, problem.model.kernel.smstep
     static, params = make_static(problem), run_params(problem)
@@ -134,6 +136,7 @@ def main():
     ap.add_argument("--presets", nargs="+", default=["quick", "paper"])
     ap.add_argument("--advance", type=int, default=4, help="kernel intervals run before timing")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--out", type=Path, default=OUT, help="where the JSON goes")
     args = ap.parse_args()
     machine = {"device": device_description(), "jax": jax.__version__, "load_before": os.getloadavg()[0],
                "date": time.strftime("%Y-%m-%d")}
@@ -154,9 +157,9 @@ def main():
               f"of the interval); time loop {r['time_loop_at_initial_step_s']:.0f} s for the {r['planned_steps']} steps at the initial step (adaptive steps take more)",
               flush=True)
     machine["load_after"] = os.getloadavg()[0]
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps({"machine": machine, "presets": rows}, indent=1) + "\n")
-    print(f"wrote {OUT}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"machine": machine, "presets": rows}, indent=1) + "\n")
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -286,6 +286,23 @@ def _bench(args) -> int:
     return 0
 
 
+def _cache(args) -> int:
+    from .compilation_cache import CACHE_ENV, MAX_SIZE_BYTES, clear, directory, usage
+
+    path = directory()
+    if path is None:
+        print(f"spg-jax: the compilation cache is off ({CACHE_ENV}=off)")
+        return 0
+    if args.clear:
+        freed = clear(path)
+        print(f"spg-jax: cleared the compilation cache {path} ({freed / 1e6:.1f} MB)")
+        return 0
+    programs, size = usage(path)
+    print(f"spg-jax: compilation cache {path}: {programs} compiled programs, {size / 1e6:.1f} MB "
+          f"(at most {MAX_SIZE_BYTES / 2**30:.0f} GiB, the least recently used go first; {CACHE_ENV}=off turns it off)")
+    return 0
+
+
 def main(argv=None) -> int:
     from . import __version__
 
@@ -364,7 +381,18 @@ def main(argv=None) -> int:
     t.set_defaults(func=_bench)
     from .calibration.cli import add_parser as add_calibrate
     add_calibrate(sub)
+    c = sub.add_parser("cache", help="where the compiled programs are kept, and how much; --clear removes them",
+                       description="Every command keeps the programs it compiles on disk (JAX's persistent "
+                                   "compilation cache), so that later commands with the same shapes skip their "
+                                   "compilation. Location: $SPG_JAX_CACHE_DIR, else $XDG_CACHE_HOME/spg-jax/xla "
+                                   "(~/.cache/spg-jax/xla); SPG_JAX_CACHE_DIR=off turns it off.")
+    c.add_argument("--clear", action="store_true", help="remove the compiled programs")
+    c.set_defaults(func=_cache)
     args = parser.parse_args(argv)
+    if args.command != "cache":
+        from .compilation_cache import enable
+
+        enable()  # before the first compile
     if args.coordinator is not None or args.num_processes is not None or args.process_id is not None:
         if None in (args.coordinator, args.num_processes, args.process_id):
             print("spg-jax: error: a multi-process run needs --coordinator, --num-processes and --process-id",

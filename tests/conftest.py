@@ -1,9 +1,13 @@
 import gc
+import os
 
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# the suite compiles afresh (``spg-jax`` commands called in-process would otherwise keep their
+# programs in the user's cache); tests of the cache give their own directory
+os.environ["SPG_JAX_CACHE_DIR"] = "off"
 
 
 def _memory_maps():
