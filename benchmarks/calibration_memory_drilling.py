@@ -1,7 +1,7 @@
 """Peak memory of one calibration gradient through the real simulator, by gradient mode and run length.
 
 The forward model is the one ``spg-jax calibrate`` uses (``calibration.forward.make_scene_forward``)
-for the quick drilling preset at the base step of the former 2 mm data set (time.dt = 8e-7 s),
+for the quick_uniform drilling preset at the base step of the former 2 mm data set (time.dt = 8e-7 s),
 fitting material.A and tool.COF, with as many scan units as the base step needs (the set-up's
 count, unchecked: an adaptive run may need more); the loss is the mean
 square of the thrust and torque curves over their start-value RMS (the shape of the job's MSE).
@@ -73,14 +73,14 @@ def main():
     ap.add_argument("--end-times", type=float, nargs="+", default=[0.3, 1.2, 4.8], help="physical s (1.2 s = 2 mm)")
     ap.add_argument("--run", action="store_true", help="also time each mode at the shortest length")
     args = ap.parse_args()
-    print(f"calibration gradient memory, real simulator: drilling --preset quick, time.dt 8e-7 s, P = 2 "
+    print(f"calibration gradient memory, real simulator: drilling --preset quick_uniform, time.dt 8e-7 s, P = 2 "
           f"(material.A, tool.COF), float64, {device_description()}, jax {jax.__version__}")
     print("MiB = XLA compiled temp_size_in_bytes (+ arguments and outputs in the last column)\n")
     print("| end_time s | travel mm | steps | intervals | segment | state MiB | primal MiB | forward MiB | "
           "forward batched MiB | reverse MiB | fwd/primal | compile s (p/f/b/r) | run s (p/f/b/r) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for k, end in enumerate(args.end_times):
-        fwd = make_scene_forward("drilling", PARAMS, ["thrust", "torque"], "travel", "quick",
+        fwd = make_scene_forward("drilling", PARAMS, ["thrust", "torque"], "travel", "quick_uniform",
                                  {"time.end_time": end, "time.dt": 8e-7}, check=False)
         p = jnp.asarray([s.start for s in PARAMS])
         loss = loss_of(fwd)

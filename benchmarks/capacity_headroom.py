@@ -4,7 +4,7 @@ The drilling scene's Eulerian kernel keeps its rows about as wide as at the star
 capacity over the widest initial row buys little but wider gathers. Side by side in one
 process, for each headroom:
 
-* the quick preset's whole time loop (``runner.run``, no output folder), alternating the
+* the quick_uniform preset's whole time loop (``runner.run``, no output folder), alternating the
   headrooms ``--repeat`` times: wall time, the capacities K / KT, the widest row and transposed
   column the run reached (``neighbor_row_max``, ``transpose_row_max``) and the filtered peaks
   (the same to round-off: padded slots hold zeros);
@@ -36,8 +36,8 @@ KEYS = ("peak_thrust_filtered_N", "mean_thrust_filtered_N", "peak_torque_filtere
 
 
 def quick_runs(headrooms, repeat: int) -> list:
-    """The quick preset's time loop at each headroom, alternating, ``repeat`` times."""
-    problems = {h: setup("drilling", {"spg.capacity_headroom": h}, preset="quick") for h in headrooms}
+    """The quick_uniform preset's time loop at each headroom, alternating, ``repeat`` times."""
+    problems = {h: setup("drilling", {"spg.capacity_headroom": h}, preset="quick_uniform") for h in headrooms}
     rows = []
     for rep in range(repeat):
         for h, problem in problems.items():

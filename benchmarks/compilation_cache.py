@@ -1,10 +1,10 @@
 """What the persistent compilation cache saves: the quick drilling command run with the cache off,
 with an empty cache (it compiles and keeps its programs) and with the cache filled, interleaved
 (off, cold, warm, off, warm) so that a drifting machine slows them alike. Each is the whole
-``spg-jax run drilling --preset quick --no-frames`` in a subprocess; its summary gives the
+``spg-jax run drilling --preset quick_uniform --no-frames`` in a subprocess; its summary gives the
 time loop and the time-loop compile. Results go to ``docs/data/compilation_cache.json``.
 
-    python benchmarks/compilation_cache.py [--preset quick] [--out FILE]
+    python benchmarks/compilation_cache.py [--preset quick_uniform] [--out FILE]
 """
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def command(preset: str, run_dir: Path, cache: str) -> dict:
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--preset", default="quick_uniform")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     machine = {"device": device_description(), "jax": jax.__version__, "load_before": os.getloadavg()[0],

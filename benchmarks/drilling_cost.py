@@ -133,7 +133,7 @@ def measure(preset: str, advance: int, repeat: int, overrides: dict | None = Non
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--presets", nargs="+", default=["quick", "paper"])
+    ap.add_argument("--presets", nargs="+", default=["quick_uniform", "paper"])
     ap.add_argument("--advance", type=int, default=4, help="kernel intervals run before timing")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--out", type=Path, default=OUT, help="where the JSON goes")

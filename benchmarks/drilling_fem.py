@@ -5,12 +5,12 @@ Two studies of the built-in ``drilling`` scene, whole 6 mm plunges, each run as 
 a subprocess into ``--out``/NAME (a folder that holds a completed run of the same resolved scene is
 reused):
 
-* ``erosion``: the SPG ``quick`` preset, ``fem_erosion`` (the disk as one-point hexahedra at the
+* ``erosion``: the SPG ``quick_uniform`` preset, ``fem_erosion`` (the disk as one-point hexahedra at the
   same spacing and scaling, deleted at an effective plastic strain of 0.4) and ``fem_erosion`` at
   0.7. Writes ``docs/data/drilling_erosion.json`` and ``docs/figures/drilling_erosion.png``.
-* ``layout``: the whole-disk SPG presets ``quick`` and ``paper`` against the same discretizations
+* ``layout``: the whole-disk SPG presets ``quick_uniform`` and ``paper`` against the same discretizations
   with the cells beyond r = 3.5 mm as hexahedra sharing the nodes with the SPG core
-  (``quick_layout``, ``paper_layout``). Writes ``docs/data/drilling_layout.json`` and
+  (``quick_uniform_layout``, ``paper_layout``). Writes ``docs/data/drilling_layout.json`` and
   ``docs/figures/drilling_layout.png``.
 
 The JSON holds the summaries (filtered peaks and means of thrust and torque, the eroded elements
@@ -37,10 +37,10 @@ ROOT = Path(__file__).resolve().parents[1]
 RING = {"geometry.fem_cells": {"cylinder": {"axis": "z", "center": [0.0, 0.0], "r_min": 3.5e-3}}}
 # study: (its variants {name: (preset, overrides)}, the run its table is relative to, figure title)
 STUDIES = {
-    "erosion": ({"quick": ("quick", {}), "fem_erosion": ("fem_erosion", {}),
-                 "fem_erosion_0.7": ("fem_erosion", {"fem.EFFEPS": 0.7})}, "quick",
+    "erosion": ({"quick_uniform": ("quick_uniform", {}), "fem_erosion": ("fem_erosion", {}),
+                 "fem_erosion_0.7": ("fem_erosion", {"fem.EFFEPS": 0.7})}, "quick_uniform",
                 "friction drilling: SPG against finite elements with erosion (0.5 mm, S = 1600)"),
-    "layout": ({"quick": ("quick", {}), "quick_layout": ("quick", RING), "paper": ("paper", {}),
+    "layout": ({"quick_uniform": ("quick_uniform", {}), "quick_uniform_layout": ("quick_uniform", RING), "paper": ("paper", {}),
                 "paper_layout": ("paper", RING)}, None,
                "friction drilling: whole-disk SPG against an SPG core in elements (r > 3.5 mm)"),
 }

@@ -1,7 +1,7 @@
-"""The paper's friction-drilling findings (docs/drilling.md) on the quick preset, the effect
+"""The paper's friction-drilling findings (docs/drilling.md) on the quick_uniform preset, the effect
 of time and mass scaling, and of the modelled outer boundary; writes a markdown report.
 
-Each variant is one run of ``drilling --preset quick`` with overrides; results are kept in
+Each variant is one run of ``drilling --preset quick_uniform`` with overrides; results are kept in
 ``--out`` (default runs/drilling_findings/NAME) and a finished variant is not run again, so the
 script can be stopped and resumed. The report (``--report``, default docs/drilling_findings.md)
 lists peak and mean filtered thrust and torque, their change against the base run, run times,
@@ -27,11 +27,11 @@ from spg_jax.runner import SimulationError, run
 from spg_jax.problem import setup
 
 
-# name -> (overrides, group, label). The quick preset: the whole 18 mm disk clamped at its rim,
+# name -> (overrides, group, label). The quick_uniform preset: the whole 18 mm disk clamped at its rim,
 # 0.5 mm, SMSTEP 30, time_scale 1600, mass_scaling_dt 1.2e-6 s, m2, COF 0.2 (DC = 0: mu =
 # tool.FS), FS 0.4, DX 1.6.
 VARIANTS = {
-    "base": ({}, "all", "quick preset (m2, COF 0.2)"),
+    "base": ({}, "all", "quick_uniform preset (m2, COF 0.2)"),
     "m1": ({"material.library": "aisi304_m1"}, "material/COF", "m1 (E 207.8 GPa, yield 280 MPa)"),
     "cof015": ({"tool.FS": 0.15, "tool.FD": 0.15}, "material/COF", "COF 0.15"),
     "cof030": ({"tool.FS": 0.3, "tool.FD": 0.3}, "material/COF", "COF 0.30"),
@@ -68,7 +68,7 @@ def run_variant(name: str, root: Path) -> dict | None:
     if (out / "summary.json").is_file():
         return json.loads((out / "summary.json").read_text())
     overrides, _, _ = VARIANTS[name]
-    problem = setup("drilling", overrides=overrides, preset="quick")
+    problem = setup("drilling", overrides=overrides, preset="quick_uniform")
     t0 = time.perf_counter()
     try:
         with warnings.catch_warnings():
@@ -105,9 +105,9 @@ def report(root: Path, path: Path, summaries: dict) -> None:
     base = summaries.get("base")
     failures = []
     lines = [
-        "# Friction drilling: the paper's findings, scaling and boundary effects (quick preset)",
+        "# Friction drilling: the paper's findings, scaling and boundary effects (quick_uniform preset)",
         "",
-        f"Machine: {device_description()}; float64; `drilling --preset quick` (the whole 18 mm disk clamped at its "
+        f"Machine: {device_description()}; float64; `drilling --preset quick_uniform` (the whole 18 mm disk clamped at its "
         "rim, 0.5 mm spacing, 4,580 particles, Eulerian kernel, SMSTEP 30, time_scale 1600, mass_scaling_dt 1.2 us, "
         "6 mm of travel) with the overrides "
         "listed. Peaks and means are of the filtered curves (0.1 mm travel moving average). Produced by "
@@ -204,7 +204,7 @@ def report(root: Path, path: Path, summaries: dict) -> None:
             series = {k: np.interp(grid, h["tool_travel_m"] * 1e3, h[col]) for k, h in hists.items()}
             slug = re.sub(r"[^A-Za-z0-9.]+", "_", group).strip("_")
             plot_history(path.parent / "figures" / f"drilling_{slug}_{col.split('_')[0]}.png", grid, series,
-                         xlabel="tool travel [mm]", ylabel=ylabel, title=f"drilling, quick preset: {group}")
+                         xlabel="tool travel [mm]", ylabel=ylabel, title=f"drilling, quick_uniform preset: {group}")
 
 
 def main():

@@ -35,7 +35,7 @@ from spg_jax.scene import load_scene, scene_digest
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "docs" / "data" / "drilling_grading.json"
 REPORT = ROOT / "docs" / "drilling_grading.md"
-QUICK_SPACING, QUICK_DT = 0.5e-3, 1.2e-6  # m, s: the quick preset's spacing and mass-scaling step
+QUICK_SPACING, QUICK_DT = 0.5e-3, 1.2e-6  # m, s: the quick_uniform preset's spacing and mass-scaling step
 SCALING = {"time.time_scale": 1600.0, "spg.SMSTEP": 30, "spg.capacity_headroom": 1.25}
 MEASURES = ("peak_thrust_filtered_N", "mean_thrust_filtered_N", "peak_torque_filtered_Nm", "mean_torque_filtered_Nm")
 REFERENCE = "u02"  # the uniform 0.2 mm disk: the answer the graded runs must reproduce

@@ -1,6 +1,6 @@
 """Friction drilling with heat against the isothermal run, and the heat's time-scaling check.
 
-Runs the built-in ``drilling`` scene over the whole 6 mm plunge (``VARIANTS``: the ``quick``
+Runs the built-in ``drilling`` scene over the whole 6 mm plunge (``VARIANTS``: the ``quick_uniform``
 preset, ``quick_thermal``, ``quick_thermal`` at time_scale 800 instead of 1600 and without
 its friction limit, and ``paper_thermal``), each as
 ``spg-jax run`` in a subprocess (its whole-command wall time measured) into ``--out``/NAME. A
@@ -10,7 +10,7 @@ torque, the peak temperatures, the heat by source, cost; the curves every 0.05 m
 and ``docs/figures/drilling_heat.png`` (thrust, torque and the entry face's peak temperature
 against travel), and prints the comparison as markdown.
 
-    python benchmarks/drilling_heat.py [--only quick quick_thermal ...] [--out runs/heat] [--report-only]
+    python benchmarks/drilling_heat.py [--only quick_uniform quick_thermal ...] [--out runs/heat] [--report-only]
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ DATA = ROOT / "docs" / "data" / "drilling_heat.json"
 FIGURE = ROOT / "docs" / "figures" / "drilling_heat.png"
 # name: (preset, overrides)
 VARIANTS = {
-    "quick": ("quick", {}),
+    "quick_uniform": ("quick_uniform", {}),
     "quick_thermal": ("quick_thermal", {}),
     "quick_thermal_s800": ("quick_thermal", {"time.time_scale": 800.0}),
     "quick_thermal_no_limit": ("quick_thermal", {"tool.VC": 0.0}),
@@ -96,8 +96,8 @@ def report(results: dict) -> list[str]:
             f"{r['mean_thrust_filtered_N']:.0f} | {r['peak_torque_filtered_Nm']:.3f} | {r['mean_torque_filtered_Nm']:.3f} | "
             + (f"{c(r['surface_max_temperature_K']):.0f} | {c(r['max_temperature_K']):.0f} | {r['friction_heat_J']:.0f} | "
                f"{r['plastic_heat_J']:.0f} | {r['boundary_heat_J']:.1f} |" if hot else "– | – | – | – | – |"))
-    if "quick" in results and "quick_thermal" in results:
-        base, hot = results["quick"], results["quick_thermal"]
+    if "quick_uniform" in results and "quick_thermal" in results:
+        base, hot = results["quick_uniform"], results["quick_thermal"]
         lines += ["", "Heat against the isothermal run: " + ", ".join(
             f"{k.replace('_filtered_Nm', '').replace('_filtered_N', '').replace('_', ' ')} {hot[k] / base[k] - 1:+.1%}"
             for k in MEASURES) + f"; the entry face peaks at {c(hot['surface_max_temperature_K']):.0f} °C (the test: "

@@ -2,10 +2,10 @@
 change peak thrust and torque by less than 10 %) against the particle spacing; writes a markdown
 report.
 
-Every run is ``drilling --preset quick`` (the whole 18 mm disk, m2, COF 0.2, SMSTEP 30, time_scale
+Every run is ``drilling --preset quick_uniform`` (the whole 18 mm disk, m2, COF 0.2, SMSTEP 30, time_scale
 1600) at spacing h with the mass-scaling step scaled with it, ``mass_scaling_dt`` = 1.2 us x h /
 0.5 mm: the critical step scales with h, so the mass-scaling factor, hence the inertia, stays
-close to the quick preset's (103 at 0.3 mm, 110 at 0.2 mm; each run's ``mass_scale`` is in its
+close to the quick_uniform preset's (103 at 0.3 mm, 110 at 0.2 mm; each run's ``mass_scale`` is in its
 summary), and mostly the discretization changes. At each spacing: the base (FS 0.4,
 DX 1.6), FS 0.7 and DX 1.8. Runs are kept in ``--out`` (shared with ``drilling_findings.py``: the
 0.5 mm runs are its ``base``, ``fs07`` and ``dx18``) and a finished run is not run again, so the
@@ -32,7 +32,7 @@ import numpy as np
 import drilling_findings as findings
 from spg_jax.output import device_description, plot_panels, read_history_csv
 
-QUICK_SPACING, QUICK_DT = 0.5e-3, 1.2e-6  # m, s: the quick preset's
+QUICK_SPACING, QUICK_DT = 0.5e-3, 1.2e-6  # m, s: the quick_uniform preset's
 KINDS = {
     "base": ({}, "FS 0.4, DX 1.6"),
     "fs07": ({"spg.FS": 0.7}, "FS 0.7"),
@@ -44,7 +44,7 @@ MEASURES = (("peak_thrust_filtered_N", "peak thrust"), ("peak_torque_filtered_Nm
 
 
 def run_name(kind: str, spacing: float) -> str:
-    """Directory name of a run; at 0.5 mm the quick preset's own (drilling_findings' names); the
+    """Directory name of a run; at 0.5 mm the quick_uniform preset's own (drilling_findings' names); the
     0.4 mm runs are "_h04s" (scaled dt) to keep them apart from drilling_findings' "_h04" (1.2 us)."""
     if np.isclose(spacing, QUICK_SPACING):
         return kind
@@ -93,7 +93,7 @@ def report(root: Path, path: Path, spacings, results: dict) -> None:
     lines = [
         "# Friction drilling: the FS and DX findings against the spacing",
         "",
-        f"Machine: {device_description()}; float64. Every run is `drilling --preset quick` (the whole 18 mm disk "
+        f"Machine: {device_description()}; float64. Every run is `drilling --preset quick_uniform` (the whole 18 mm disk "
         "clamped at its rim, m2, COF 0.2, Eulerian kernel, SMSTEP 30, time_scale 1600, 6 mm of travel) at the "
         "spacing of the row, with `time.mass_scaling_dt` = 1.2 us x spacing / 0.5 mm (nearly the same "
         "mass-scaling factor at every spacing: mostly the discretization changes). Peaks and means are of the filtered "

@@ -1,6 +1,6 @@
 """Write the LS-DYNA keyword decks of this folder from spg-jax's built-in scenes.
 
-    python decks/make_decks.py [--preset quick] [--out decks]
+    python decks/make_decks.py [--preset quick_uniform] [--out decks]
 
 ``taylor_bar.k`` (with its mesh in ``taylor_bar_mesh.k``, read by ``*INCLUDE``): the built-in
 ``taylor_bar`` scene as an LS-DYNA user would write it, in the unit system mm, ms, kg (kN, GPa;
@@ -31,7 +31,7 @@ GPA = KG / (MM * MS ** 2)              # their stress unit (1e9 Pa)
 # The drilling deck's speed-up of the process (the scene's time.time_scale is 1600). A triangle
 # tool is no surface of revolution: spinning, its facets sweep at the rim speed, which must stay
 # below a particle spacing per step for the contact to see every particle (spg-jax refuses the
-# run otherwise): at the quick preset's step (1.2 us) and spacing that allows about 300 x.
+# run otherwise): at the quick_uniform preset's step (1.2 us) and spacing that allows about 300 x.
 DRILLING_SPEEDUP = 100.0
 
 
@@ -242,7 +242,7 @@ def drilling(preset: str, out: Path) -> list:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--preset", default="quick", help="the scene preset the decks are written at ('' for none)")
+    ap.add_argument("--preset", default="quick_uniform", help="the scene preset the decks are written at ('' for none)")
     ap.add_argument("--out", default=str(HERE))
     args = ap.parse_args(argv)
     for p in taylor_bar(args.preset, Path(args.out)) + drilling(args.preset, Path(args.out)):

@@ -109,12 +109,12 @@ BAR_WAVE = Plan(
 
 _DRILL_REF = ("geometry.spacing=0.4e-3", "time.time_scale=800.0", "time.mass_scaling_dt=0.6e-6", "spg.SMSTEP=15")
 DRILLING = Plan(
-    scene="drilling", preset="quick", base=(),
-    description="friction drilling, quick preset (the 18 mm disk, 0.5 mm, 4,580 particles, time_scale 1600, mass_scaling_dt "
-                "1.2 us, SMSTEP 30, DX 1.6), errors against the reference run",
+    scene="drilling", preset="quick_uniform", base=(),
+    description="friction drilling, quick_uniform preset (the 18 mm disk uniform at 0.5 mm, 4,580 particles, time_scale "
+                "1600, mass_scaling_dt 1.2 us, SMSTEP 30, DX 1.6), errors against the reference run",
     reference=Point("reference", "reference", "0.4 mm, time_scale 800, mass dt 0.6 us, SMSTEP 15", _DRILL_REF),
     points=(
-        Point("base", "base", "quick preset"),
+        Point("base", "base", "quick_uniform preset"),
         Point("h0.6", "spacing", "0.6 mm", ("geometry.spacing=0.6e-3",)),
         Point("h0.4", "spacing", "0.4 mm", ("geometry.spacing=0.4e-3",)),
         Point("dx1.4", "DX", "1.4", _dx(1.4)),

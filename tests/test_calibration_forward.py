@@ -3,7 +3,7 @@
 Default suite (float64, conftest):
 
 * d(mean torque)/d(COF) and d(mean thrust)/d(yield A) of a short drilling run (the
-  quick preset, tip started just clear of the plate's particles, 0.3 mm of travel, 210 fixed
+  quick_uniform preset, tip started just clear of the plate's particles, 0.3 mm of travel, 210 fixed
   steps in 7 Eulerian kernel intervals with bond checks) in forward mode, against central
   finite differences;
 * the gradient of a calibration loss (thrust and torque, mse) with respect to A and
@@ -78,7 +78,7 @@ def theta(values):
 
 # ----------------------------------------------------------------------------- scenes
 
-# Short drilling run: the quick preset with the settings the test relies on pinned (the preset
+# Short drilling run: the quick_uniform preset with the settings the test relies on pinned (the preset
 # is being tuned), on the 12 x 12 mm plate clamped on its lateral faces that the scene had before
 # it became the whole disk (the data set's geometry, calibration/drilling_quick). The
 # plate is a box lattice with a particle on the tool axis; the
@@ -139,7 +139,7 @@ def folder(tmp_path_factory):
 @pytest.fixture(scope="module")
 def drill():
     """(forward, jitted primal) of the short drilling run, parameters A and COF."""
-    fwd = make_scene_forward("drilling", specs(TRUE), ["thrust", "torque"], "travel", "quick", DRILL_OVERRIDES)
+    fwd = make_scene_forward("drilling", specs(TRUE), ["thrust", "torque"], "travel", "quick_uniform", DRILL_OVERRIDES)
     return fwd, jax.jit(fwd)
 
 
@@ -451,7 +451,7 @@ def test_forward_gives_the_run_history_step_for_step(drill):
     fwd, f = drill
     assert fwd.model.adaptive_dt and fwd.model.kernel.idam == 1 and fwd.unit_steps == 30
     problem = setup("drilling", {**DRILL_OVERRIDES, "material.A": TRUE["material.A"], "tool.FS": TRUE["tool.COF"],
-                                 "tool.FD": TRUE["tool.COF"]}, "quick")
+                                 "tool.FD": TRUE["tool.COF"]}, "quick_uniform")
     hist = run(problem, progress=False, write_frames=False).history
     state, rec = jax.jit(fwd.run)(theta(TRUE))
     moved = np.asarray(fwd.genuine(rec))
@@ -560,15 +560,15 @@ def test_joint_recovery_on_two_process_conditions(dataset_forward):
 
 
 @pytest.mark.slow
-def test_forward_gives_the_quick_preset_history_step_for_step():
-    """The built-in drilling scene at its quick preset, the whole plunge: ``spg-jax run``'s
+def test_forward_gives_the_quick_uniform_preset_history_step_for_step():
+    """The built-in drilling scene at its quick_uniform preset (the data set's disk), the whole plunge: ``spg-jax run``'s
     history and the calibration forward's records agree step for step to 1e-12 (float64)."""
     from spg_jax.problem import setup
     from spg_jax.runner import run
 
-    fwd = make_scene_forward("drilling", specs(TRUE), ["thrust", "torque"], "travel", "quick")
+    fwd = make_scene_forward("drilling", specs(TRUE), ["thrust", "torque"], "travel", "quick_uniform")
     problem = setup("drilling", {"material.A": TRUE["material.A"], "tool.FS": TRUE["tool.COF"],
-                                 "tool.FD": TRUE["tool.COF"]}, "quick")
+                                 "tool.FD": TRUE["tool.COF"]}, "quick_uniform")
     hist = run(problem, progress=False, write_frames=False).history
     _, rec = jax.jit(fwd.run)(theta(TRUE))
     n = int(np.asarray(fwd.genuine(rec)).sum())

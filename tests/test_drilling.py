@@ -13,8 +13,9 @@ from spg_jax.problem import setup
 FEED = 100e-3 / 60  # m/s, the scene's physical plunge speed
 
 
-def test_quick_preset_is_the_paper_process_sped_up():
-    p = setup("drilling", preset="quick")
+@pytest.mark.parametrize("preset, fine_radius", [("quick", 3.5e-3), ("quick_uniform", 0.0)])
+def test_quick_presets_are_the_paper_process_sped_up(preset, fine_radius):
+    p = setup("drilling", preset=preset)
     s, t = p.scene, p.scene["tool"]
     # the paper's process and SPG settings (docs/drilling.md)
     assert t["rpm"] == 3000.0 and t["feed"] == pytest.approx(FEED, rel=1e-4) and t["FS"] == t["FD"] == 0.2
@@ -23,7 +24,7 @@ def test_quick_preset_is_the_paper_process_sped_up():
     # the test's plate: the whole disk, 18 mm across and 1.5 mm thick, top face at z = 0
     g = s["geometry"]
     assert g["shape"] == "cylinder" and g["radius"] == 9.0e-3 and g["length"] == 1.5e-3
-    assert g["base"][2] + g["length"] == 0.0 and g["fine_radius"] == 0.0
+    assert g["base"][2] + g["length"] == 0.0 and g["fine_radius"] == fine_radius  # quick: graded beyond 3.5 mm
     # the tip starts above the plate; the feed per revolution is kept by the time scaling
     assert t["origin"][2] > 0.0 and t["origin"][:2] == g["base"][:2]
     ts = s["time"]["time_scale"]
@@ -122,6 +123,28 @@ def test_quick_preset_thrust_and_torque_have_the_shape_of_a_drilling_test(tmp_pa
     assert s["max_eps_p"] > 0.7
     assert s["mass_error"] == 0.0 and s["broken_bonds"] > 0
     # quasi-static despite the scaling: no scaling warning (the others it may carry: the
-    # stabilization share, 0.235 here, and the torque still rising at the end of the plunge)
+    # stabilization share, 0.21 here, and the torque still rising at the end of the plunge)
     assert s["kinetic_to_internal_max"] < 0.1 and not [w for w in s["warnings"] if "too aggressive" in w]
     assert any("torque_filtered_Nm lies at the end" in w for w in s["warnings"]) == (int(np.argmax(torque)) == torque.size - 1)
+
+
+@pytest.mark.parametrize("preset, variant", [("quick", "q04g35s"), ("quick_uniform", "u05")])
+def test_quick_presets_are_the_discretizations_whose_errors_are_documented(preset, variant):
+    """docs/drilling_grading.md measured each disk against the uniform 0.2 mm one; the presets are
+    exactly those runs (so the errors the docs give for them hold)."""
+    import importlib.util
+    from pathlib import Path
+
+    from spg_jax.scene import load_scene
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "drilling_grading.py"
+    spec = importlib.util.spec_from_file_location("drilling_grading", path)
+    grading = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(grading)
+    def physics(scene):  # spg.capacity_headroom only sizes the neighbour arrays (same results)
+        scene = {k: v for k, v in scene.items() if k != "preset"}
+        return {**scene, "spg": {k: v for k, v in scene["spg"].items() if k != "capacity_headroom"}}
+
+    assert physics(load_scene("drilling", preset=preset)) == physics(grading.resolved(variant))
+    if preset == "quick":  # the very run, its headroom included
+        assert {k: v for k, v in load_scene("drilling", preset=preset).items() if k != "preset"} == grading.resolved(variant)

@@ -467,11 +467,11 @@ FEED = 100e-3 / 60  # m/s, the paper's plunge
 
 
 def drilling_engage(**over):
-    """The drilling scene at its quick preset's scaling, coarsened to 1 mm (the whole disk in 795
+    """The drilling scene at its quick_uniform preset's scaling, coarsened to 1 mm (the whole disk in 795
     particles, 3 layers) and stopped after 0.6 mm of travel: the tip (starting 0.1 mm above the plate) is
     0.5 mm into it, the first contact with bond failure and kernel updates."""
     base = {"geometry.spacing": 1.0e-3, "time.end_time": 0.6e-3 / FEED, "output.frames": 0}
-    return load_scene("drilling", preset="quick", overrides={**base, **over})
+    return load_scene("drilling", preset="quick_uniform", overrides={**base, **over})
 
 
 @lru_cache(maxsize=None)

@@ -139,7 +139,7 @@ def test_drilling_deck_imports_its_rigid_tool_motion_and_friction(tmp_path):
     from spg_jax.scene import load_scene
 
     got = import_deck(DRILL)
-    scene = load_scene("drilling", preset="quick")
+    scene = load_scene("drilling", preset="quick_uniform")  # the preset decks/drilling.k was written at
     speedup = 100.0  # decks/make_decks.py DRILLING_SPEEDUP
     tool = got.scene["tool"]
     assert tool["rpm"] == pytest.approx(scene["tool"]["rpm"] * speedup, rel=1e-12)

@@ -1,7 +1,7 @@
 """Generate the synthetic drilling targets of this folder with spg-jax itself.
 
 Runs the calibration forward model (``spg_jax.calibration.forward``: the run ``spg-jax run
-drilling --preset quick`` makes, adaptive steps and kernel updates included) of the built-in
+drilling --preset quick_uniform`` makes, adaptive steps and kernel updates included) of the built-in
 ``drilling`` scene at the true values ``TRUE`` over the whole 6 mm plunge, and writes
 
 * ``target.csv``: travel_mm, time_s (physical), thrust_N, torque_N_m at every time step;
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-SCENE, PRESET = "drilling", "quick"
+SCENE, PRESET = "drilling", "quick_uniform"
 # the scene as users run it, with one override: graded bond failure over FS 0.4 x (1 -/+ 0.25).
 # With the sharp rule which bonds break at which kernel update changes with the parameters, so
 # the curves jump (+0.5 % of A moved the mean torque by -3.3 %); with the graded rule they are
@@ -88,7 +88,7 @@ def job_text(overrides: dict, range_m: tuple, second: tuple | None = None) -> st
     ov = ", ".join(f'"{k}" = {_toml_value(v)}' for k, v in overrides.items())
     lines = [
         "# Written by generate.py (edits here are lost when it runs again): fit material.A and tool.COF",
-        "# of the quick drilling preset over the whole plunge, started 30 % off, to targets spg-jax generated at",
+        "# of the quick_uniform drilling preset (the uniform 0.5 mm disk) over the whole plunge, started 30 % off, to targets spg-jax generated at",
         f"# material.A = {TRUE['material.A']:g} Pa, tool.COF = {TRUE['tool.COF']:g} (see README.md)"
         + (f"; jointly with the test at {second[1]}." if second else "."),
         f'name = "drilling_quick{"_joint" if second else ""}"',
@@ -138,7 +138,7 @@ def job_text(overrides: dict, range_m: tuple, second: tuple | None = None) -> st
 
 def write_csv(path: Path, travel, t, thrust, torque, note: str) -> None:
     table = np.stack([np.asarray(travel) * 1e3, np.asarray(t), np.asarray(thrust), np.asarray(torque)], axis=1)
-    header = (f"# {note}\n# spg-jax drilling --preset quick (spg.failure_band 0.5), calibration forward at "
+    header = (f"# {note}\n# spg-jax drilling --preset quick_uniform (spg.failure_band 0.5), calibration forward at "
               f"material.A = {TRUE['material.A']:g} Pa, tool.COF = {TRUE['tool.COF']:g}\n"
               "travel_mm,time_s,thrust_N,torque_N_m")
     np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.10e")
