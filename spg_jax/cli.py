@@ -309,7 +309,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="spg-jax", description="Smoothed Particle Galerkin simulations on JAX")
     parser.add_argument("--version", action="version", version=f"spg-jax {__version__}")
     parser.add_argument("--coordinator", metavar="HOST:PORT",
-                        help="several processes (hosts) share a study's batches: the address of process 0")
+                        help="several processes (hosts) share a study's or a calibration's batches: the address of process 0")
     parser.add_argument("--num-processes", type=int, metavar="N", help="with --coordinator: how many processes")
     parser.add_argument("--process-id", type=int, metavar="I", help="with --coordinator: this process, 0 .. N-1")
     sub = parser.add_subparsers(dest="command", required=True)

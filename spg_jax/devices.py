@@ -11,7 +11,9 @@ Several processes (hosts) share one batch after ``initialize_processes`` (``jax.
 every process sets up the same batch, the mesh spans the devices of all of them, each process
 feeds the members on its own devices (``place``) and every process gets every member's results
 (``fetch``), so the host checks run alike everywhere; a stop requested in one process (SIGINT /
-SIGTERM) stops all of them at the same chunk boundary (``any_process``).
+SIGTERM) stops all of them at the same chunk boundary (``any_process``). A calibration's batch
+of process conditions returns its curves on every device (``replicate``), and process 0 shares
+what its output folder holds (``share_bytes``).
 """
 from __future__ import annotations
 
@@ -90,6 +92,26 @@ def any_process(flag: bool) -> bool:
     if jax.process_count() == 1:
         return bool(flag)
     return bool(np.any(multihost_utils.process_allgather(np.asarray([flag], np.int32))))
+
+
+def share_bytes(payload: bytes) -> bytes:
+    """Process 0's ``payload`` in every process (host side; a collective: every process calls
+    it at the same point, each with its own payload, which only process 0's replaces)."""
+    if jax.process_count() == 1:
+        return payload
+    size = multihost_utils.broadcast_one_to_all(np.asarray(len(payload), np.int64))
+    buffer = np.zeros(int(size), np.uint8)
+    if jax.process_index() == 0:
+        buffer[:] = np.frombuffer(payload, np.uint8)
+    return np.asarray(multihost_utils.broadcast_one_to_all(buffer)).tobytes()
+
+
+def replicate(tree, devices: list):
+    """Inside a traced function: every device of ``devices`` holds all of ``tree`` (the results
+    of a batch split over them, so that each process can read them)."""
+    if len(devices) == 1:
+        return tree
+    return jax.lax.with_sharding_constraint(tree, NamedSharding(Mesh(np.array(devices), (BATCH_AXIS,)), PartitionSpec()))
 
 
 def constrain(tree, devices: list):

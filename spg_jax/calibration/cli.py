@@ -74,10 +74,9 @@ def main(args, make_forward=None) -> int:
 
     import jax
 
-    if jax.process_count() > 1:
-        print("spg-jax calibrate: error: a fit runs in one process (several devices: --devices); "
-              "--coordinator is for studies", file=sys.stderr)
-        return 2
+    from ..devices import share_bytes
+
+    first = jax.process_index() == 0  # with several processes (--coordinator) process 0 reports and writes
     try:
         job = load_job(args.job)
         changes = {}
@@ -87,7 +86,17 @@ def main(args, make_forward=None) -> int:
             changes["gradient"] = {"mode": args.gradient}
         job = job.replace(**changes)
         out = Path(args.out or Path("runs") / "calibrate" / job.name)
-        check_out_dir(out, job, resume=not args.restart)  # before the forward's set-up, which can take minutes
+        # before the forward's set-up, which can take minutes; with several processes process 0's
+        # folder decides for all (the others write nothing)
+        refusal = b""
+        if first:
+            try:
+                check_out_dir(out, job, resume=not args.restart)
+            except CalibrationError as e:
+                refusal = str(e).encode()
+        refusal = share_bytes(refusal).decode()
+        if refusal:
+            raise CalibrationError(refusal)
         split = {} if args.devices is None else {"devices": args.devices}
         forward = (make_forward or default_make_forward)(job, **split)
     except (JobError, ForwardNotAvailable, CalibrationError) as e:
@@ -98,6 +107,8 @@ def main(args, make_forward=None) -> int:
     except CalibrationError as e:
         print(f"spg-jax calibrate: stopped: {e}", file=sys.stderr)
         return 3
+    if not first:
+        return 3 if res.status == "failed" else 0
     print(f"spg-jax calibrate: {res.status} after {res.iterations} iterations ({res.reason}); "
           f"loss {res.initial_loss:.4g} -> {res.loss:.4g}")
     for name, value in res.params.items():

@@ -84,7 +84,7 @@ import jax
 import jax.numpy as jnp
 
 from ..contact.tool import ContactParams
-from ..devices import batch_devices, constrain, padded
+from ..devices import batch_devices, constrain, padded, replicate
 from ..contact.wall import WallParams
 from ..fields import declared
 from ..integrate import end_reached, run_chunk
@@ -503,8 +503,11 @@ class JointForward:
                 states, recs = jax.vmap(group[0][1].run_from)(*inputs)
                 member = lambda tree, i: jax.tree_util.tree_map(lambda a: a[i], tree)
                 runs = [(member(states, i), member(recs, i)) for i in range(len(group))]
+            curves = {}
             for (prefix, f), (state, rec) in zip(group, runs):
-                out.update({prefix + c: v for c, v in f.curves_of(state, rec).items()})
+                curves.update({prefix + c: v for c, v in f.curves_of(state, rec).items()})
+            # every device (and so every process) holds every condition's curves
+            out.update(curves if len(group) == 1 else replicate(curves, devs))
         return out
 
     def batches(self, theta: dict) -> list:

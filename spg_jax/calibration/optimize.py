@@ -43,8 +43,11 @@ another job or without its job.json, and a folder of other files are refused. re
 """
 from __future__ import annotations
 
+import base64
+import contextlib
 import dataclasses
 import hashlib
+import io
 import json
 import math
 import os
@@ -58,7 +61,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..devices import any_process, share_bytes
 from ..output import device_description, format_si, write_summary
+from ..runner import StopRequest
 from . import identifiability
 from . import levenberg_marquardt as lm
 from .gradients import choose_mode, jacobian, value_and_grad, with_mode
@@ -312,11 +317,12 @@ def _save_state(path: Path, iteration: int, x, value, grad, state) -> None:
     os.replace(tmp, path)
 
 
-def _load_state(path: Path, iteration: int, template):
-    """(x, value, grad, state) saved for ``iteration``, or None when absent or not matching."""
-    if not path.is_file():
+def _load_state(source, iteration: int, template):
+    """(x, value, grad, state) saved for ``iteration``, or None when absent or not matching;
+    source: the ``state.npz`` path, its bytes (``io.BytesIO``) or None."""
+    if source is None or (isinstance(source, Path) and not source.is_file()):
         return None
-    with np.load(path) as d:
+    with np.load(source) as d:
         if int(d["iteration"]) != iteration:
             return None
         leaves, treedef = jax.tree_util.tree_flatten(template)
@@ -490,6 +496,26 @@ def _prepare_dir(out: Path, job: Job, resume: bool, data) -> list:
     return records
 
 
+def _prepare_shared(out: Path, job: Job, resume: bool, data) -> tuple[list, io.BytesIO | None]:
+    """With several processes: process 0 checks and sets up ``out`` (``_prepare_dir``) and every
+    process gets its log's records and saved optimizer state -> (records, state bytes or None).
+    A folder process 0 refuses is refused in every process (CalibrationError)."""
+    payload = b""
+    if jax.process_index() == 0:
+        try:
+            records = _prepare_dir(out, job, resume, data)
+            state = out / STATE_NAME
+            saved = base64.b64encode(state.read_bytes()).decode() if records and state.is_file() else None
+            payload = json.dumps({"records": records, "state": saved}).encode()
+        except CalibrationError as e:
+            payload = json.dumps({"error": str(e)}).encode()
+    shared = json.loads(share_bytes(payload))
+    if "error" in shared:
+        raise CalibrationError(shared["error"])
+    state = shared["state"]
+    return shared["records"], None if state is None else io.BytesIO(base64.b64decode(state))
+
+
 # --------------------------------------------------------------------------- loop
 
 
@@ -602,6 +628,9 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
     out_dir: folder for log.jsonl, state.npz, job.json, fit.json and fit.png (None: nothing
     written, no resume); resume: continue a run of the same job logged in out_dir (False: remove
     the fit's files there and start over; see ``check_out_dir`` for what out_dir may hold);
+    with several processes (``devices.initialize_processes``) every process runs the fit with
+    the same arguments, process 0 alone reads and writes out_dir and shares its log and state
+    for a resume, and SIGINT / SIGTERM to any of them stops all after the current iteration;
     report_identifiability: False skips the sensitivity analysis (P extra tangent runs, none
     for levenberg_marquardt, which has the Jacobian at its best iterate).
     """
@@ -614,13 +643,20 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
     marquardt = spec.method == "levenberg_marquardt"
     if marquardt:
         mode = "forward"
-    out = Path(out_dir) if out_dir is not None else None
-    records = _prepare_dir(out, job, resume, data) if out is not None else []
+    folder = Path(out_dir) if out_dir is not None else None
+    shared = jax.process_count() > 1
+    out = folder if jax.process_index() == 0 else None  # the process that writes the folder
+    if folder is None:
+        records, state_source = [], None
+    elif shared:
+        records, state_source = _prepare_shared(folder, job, resume, data)
+    else:
+        records, state_source = _prepare_dir(out, job, resume, data), out / STATE_NAME
     u_start = jnp.asarray(space.scaled([p.start for p in job.parameters]))
     precision = check_forward(obj, u_start, f"the start ({space.describe(space.physical(u_start))})")
 
     def say(text):
-        if progress:
+        if progress and jax.process_index() == 0:
             print(text, file=sys.stderr, flush=True)
 
     def recovering(fn, x):
@@ -659,12 +695,17 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
             _save_state(out / STATE_NAME, k, x, value, grad, state)
         note = "" if rec.get("accepted", True) else "  (rejected)"
         say(f"iter {k:4d}  loss {rec['loss']:.6e}  |grad| {rec['grad_norm']:.3e}  {space.describe(theta)}{note}")
+        # with several processes every one asks here, after each iteration: a signal to one stops all
+        if shared and any_process(stop.signal_name is not None):
+            raise KeyboardInterrupt(f"stopped after iteration {k} (logged; the same call resumes)")
 
     say(f"calibrate {job.name}: {len(space.names)} parameters, {len(obj.terms)} curve terms, "
         f"{spec.method}, {mode}-mode gradients, {precision}" + (f" -> {out}" if out is not None else ""))
     fit = _fit_marquardt if marquardt else _fit_optax
-    k, stop, resumed_from, evaluated = fit(obj, data, spec, mode, u_start, records, out, recovering, log, say)
-    status, reason = stop
+    with StopRequest() if shared else contextlib.nullcontext(StopRequest()) as stop:
+        k, stopped, resumed_from, evaluated = fit(obj, data, spec, mode, u_start, records, state_source, recovering,
+                                                  log, say)
+    status, reason = stopped
     say(f"stop: {reason}")
     best = min((r for r in history if math.isfinite(r["loss"])), key=lambda r: r["loss"])
     theta_best = np.array([best["params"][n] for n in space.names])
@@ -688,22 +729,25 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
         reason=reason, wall_s=wall_before + time.perf_counter() - t0, gradient_mode=mode,
         identifiability=ident, history=tuple(history), out_dir=out,
     )
-    if out is not None:
+    if folder is not None:  # every process evaluates (a batch across processes is a collective), one writes
         def outcome(record):  # Levenberg–Marquardt has the residuals of its accepted iterates
             known = evaluated.get(record["iteration"]) if evaluated else None
             if known is not None:
                 return _from_residuals(obj, data, np.asarray(known[1]))
             return _evaluate_all(obj, data, jnp.asarray(record["scaled"]))
 
-        _write_outputs(out, job, obj, data, result, outcome(history[0]), outcome(best), precision, resumed_from)
+        start, final = outcome(history[0]), outcome(best)
+        if out is not None:
+            _write_outputs(out, job, obj, data, result, start, final, precision, resumed_from)
     for flag, items in ident.get("flags", {}).items():
         if items:
             say(f"identifiability: {flag}: {items}")
     return result
 
 
-def _fit_optax(obj, data, spec, mode, u_start, records, out, recovering, log, say):
-    """The adam / lbfgs loop -> (iterations, (status, reason), resumed_from, {})."""
+def _fit_optax(obj, data, spec, mode, u_start, records, state_source, recovering, log, say):
+    """The adam / lbfgs loop -> (iterations, (status, reason), resumed_from, {}); state_source:
+    where the saved optimizer state of a resume is (``_load_state``)."""
     opt = build_optimizer(spec)
     update_key = _update_key(spec)
     space = obj.space
@@ -718,7 +762,7 @@ def _fit_optax(obj, data, spec, mode, u_start, records, out, recovering, log, sa
     if records:
         k = resumed_from = len(records) - 1
         x = jnp.asarray(records[-1]["scaled"])
-        restored = _load_state(out / STATE_NAME, k, _init(opt, x))
+        restored = _load_state(state_source, k, _init(opt, x))
         if restored is not None:
             x, value, grad, state = restored
             say(f"resuming after iteration {k} with the saved optimizer state")
@@ -745,7 +789,7 @@ def _fit_optax(obj, data, spec, mode, u_start, records, out, recovering, log, sa
         losses.append(float(value))
 
 
-def _fit_marquardt(obj, data, spec, mode, u_start, records, out, recovering, log, say):
+def _fit_marquardt(obj, data, spec, mode, u_start, records, state_source, recovering, log, say):
     """The Levenberg–Marquardt loop (``levenberg_marquardt``): one residual Jacobian per
     iteration, each trial logged with ``accepted``, ``gain_ratio`` and the trust ``radius`` ->
     (iterations, (status, reason), resumed_from, {iteration: (J w.r.t. z, r)} of the accepted
@@ -774,7 +818,7 @@ def _fit_marquardt(obj, data, spec, mode, u_start, records, out, recovering, log
     resumed_from = None
     if records:
         k = resumed_from = len(records) - 1
-        restored = _load_state(out / STATE_NAME, k, template())
+        restored = _load_state(state_source, k, template())
         if restored is not None:
             state = lm.LMState(*(np.asarray(a, float) for a in restored[3]))
             say(f"resuming after iteration {k} with the saved trust region and Jacobian")
