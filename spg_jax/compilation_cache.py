@@ -15,6 +15,7 @@ turn it on with ``enable()`` before their first computation.
 """
 from __future__ import annotations
 
+import importlib.util
 import os
 from pathlib import Path
 
@@ -62,7 +63,10 @@ def enable() -> Path | None:
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
-    jax.config.update("jax_compilation_cache_max_size", MAX_SIZE_BYTES)
+    # JAX bounds the cache with file locks; without the package it would drop the cache unsaid, so
+    # a partial install (filelock is a dependency) gets an unbounded cache instead
+    if importlib.util.find_spec("filelock") is not None:
+        jax.config.update("jax_compilation_cache_max_size", MAX_SIZE_BYTES)
     return path
 
 

@@ -214,14 +214,9 @@ overrides = { "tool.rpm" = 2000.0 }
 """
 
 
-@pytest.mark.slow  # about 4 min: three launches, each setting up and compiling the batch's Jacobian
-def test_a_calibration_shared_by_two_processes_gives_the_one_process_fit_and_resumes(tmp_path):
-    """A job of two process conditions (the small plate at its rpm and at 2000 rpm: one batch)
-    fitted by two processes on this machine (``spg-jax --coordinator ... calibrate``, one host
-    device each: one condition per device), first for one Levenberg–Marquardt iteration, then
-    resumed for the second: process 0 writes the log and fit.json, equal to those of one
-    process on two devices to 1e-12 (the same program on each device), and process 1 writes
-    nothing. The targets are made-up curves: the test is of the iterates, not of a recovery."""
+def calibration_folder(tmp_path, job_text: str = CALIBRATION_JOB) -> Path:
+    """The small plate's scene, two made-up target curves (thrust rising with travel, the second
+    condition's 0.8 x the first's) and the job in tmp_path; returns the job file."""
     from test_calibration_forward import PLATE_TOML
 
     (tmp_path / "plate.toml").write_text(PLATE_TOML)
@@ -230,17 +225,37 @@ def test_a_calibration_shared_by_two_processes_gives_the_one_process_fit_and_res
         rows = [f"{x:.4f},{scale * (50.0 + 4.0e3 * x):.6f},{scale * (1.0 + 20.0 * x):.6f}" for x in travel]
         (tmp_path / f"{name}.csv").write_text("travel_mm,thrust_N,torque_N_mm\n" + "\n".join(rows) + "\n")
     job = tmp_path / "job.toml"
-    job.write_text(CALIBRATION_JOB)
-    base = {**os.environ, "JAX_PLATFORMS": "cpu", "SPG_JAX_CACHE_DIR": "off"}
+    job.write_text(job_text)
+    return job
+
+
+CALIBRATION_ENV = {"JAX_PLATFORMS": "cpu", "SPG_JAX_CACHE_DIR": "off"}
+
+
+def shared_calibration(tmp_path, job: Path, *options: str) -> list:
+    """Start ``spg-jax calibrate JOB`` in two processes on this machine (one host device each),
+    process I writing into tmp_path/pI; returns the two Popen objects."""
+    env = {**os.environ, **CALIBRATION_ENV, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    port = free_port()
+    cmd = lambda i: [sys.executable, "-m", "spg_jax", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                     "--process-id", str(i), "calibrate", str(job), "--out", str(tmp_path / f"p{i}"), "--quiet",
+                     *options]
+    return [subprocess.Popen(cmd(i), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for i in (0, 1)]
+
+
+@pytest.mark.slow  # about 2 min: three launches, each setting up and compiling the batch's Jacobian
+def test_a_calibration_shared_by_two_processes_gives_the_one_process_fit_and_resumes(tmp_path):
+    """A job of two process conditions (the small plate at its rpm and at 2000 rpm: one batch)
+    fitted by two processes on this machine (``spg-jax --coordinator ... calibrate``, one host
+    device each: one condition per device), first for one Levenberg-Marquardt iteration, then
+    resumed for the second: process 0 writes the log and fit.json, equal to those of one
+    process on two devices to 1e-12 (the same program on each device), and process 1 writes
+    nothing. The targets are made-up curves: the test is of the iterates, not of a recovery."""
+    job = calibration_folder(tmp_path)
 
     def shared(max_iter: int):
-        port = free_port()
-        env = {**base, "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
-        cmd = lambda i: [sys.executable, "-m", "spg_jax", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                         "--process-id", str(i), "calibrate", str(job), "--out", str(tmp_path / f"p{i}"), "--quiet",
-                         "--max-iter", str(max_iter)]
-        procs = [subprocess.Popen(cmd(i), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                 for i in (0, 1)]
+        procs = shared_calibration(tmp_path, job, "--max-iter", str(max_iter))
         outs = [p.communicate(timeout=900) for p in procs]
         assert [p.returncode for p in procs] == [0, 0], [o[1][-3000:] for o in outs]
         return [o[0] for o in outs]
@@ -250,8 +265,9 @@ def test_a_calibration_shared_by_two_processes_gives_the_one_process_fit_and_res
     assert "spg-jax calibrate:" in reports[0] and "spg-jax" not in reports[1]  # process 0 reports (gloo talks too)
     assert not (tmp_path / "p1").exists()  # process 0 writes
     one = subprocess.run([sys.executable, "-m", "spg_jax", "calibrate", str(job), "--out", str(tmp_path / "one"),
-                          "--quiet"], env={**base, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}, cwd=REPO,
-                         capture_output=True, text=True, timeout=900)
+                          "--quiet"], env={**os.environ, **CALIBRATION_ENV,
+                                           "XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
+                         cwd=REPO, capture_output=True, text=True, timeout=900)
     assert one.returncode == 0, one.stderr[-3000:]
     logs = {d: [json.loads(line) for line in (tmp_path / d / "log.jsonl").read_text().splitlines()] for d in ("p0", "one")}
     assert [r["iteration"] for r in logs["p0"]] == [r["iteration"] for r in logs["one"]] == [0, 1, 2]
@@ -265,7 +281,7 @@ def test_a_calibration_shared_by_two_processes_gives_the_one_process_fit_and_res
         assert fits["p0"]["fitted"][n] == pytest.approx(v, rel=1e-12)
 
 
-@pytest.mark.slow  # about 1.5 min: two processes set up and compile the batch's Jacobian
+@pytest.mark.slow  # about 45 s: two processes set up and compile the batch's Jacobian
 def test_a_signal_to_one_process_of_a_shared_calibration_stops_them_all(tmp_path):
     """SIGINT to process 1 of a two-process calibration: both stop after the iteration under
     way (the interrupted code, 130), and process 0's log holds the iterations done so far, from
@@ -274,21 +290,8 @@ def test_a_signal_to_one_process_of_a_shared_calibration_stops_them_all(tmp_path
     import signal
     import time
 
-    from test_calibration_forward import PLATE_TOML
-
-    (tmp_path / "plate.toml").write_text(PLATE_TOML)
-    rows = "\n".join(f"{0.02 * i:.4f},{50.0 + 80.0 * i:.6f},{1.0 + 0.4 * i:.6f}" for i in range(11))
-    for name in ("press", "slow"):
-        (tmp_path / f"{name}.csv").write_text("travel_mm,thrust_N,torque_N_mm\n" + rows + "\n")
-    job = tmp_path / "job.toml"
-    job.write_text(CALIBRATION_JOB.replace("max_iter = 2", "max_iter = 20"))
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "SPG_JAX_CACHE_DIR": "off",
-           "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
-    port = free_port()
-    cmd = lambda i: [sys.executable, "-m", "spg_jax", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                     "--process-id", str(i), "calibrate", str(job), "--out", str(tmp_path / f"p{i}"), "--quiet"]
-    procs = [subprocess.Popen(cmd(i), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for i in (0, 1)]
+    job = calibration_folder(tmp_path, CALIBRATION_JOB.replace("max_iter = 2", "max_iter = 20"))
+    procs = shared_calibration(tmp_path, job)
     log = tmp_path / "p0" / "log.jsonl"
     try:
         deadline = time.monotonic() + 600
@@ -313,22 +316,10 @@ def test_a_folder_process_0_refuses_stops_every_process_of_a_shared_calibration(
     """Process 0's output folder holds someone else's file: every process exits with the bad-input
     code (2) before the set-up, process 1 with process 0's reason (it would otherwise wait for
     process 0 in the fit's first collective)."""
-    from test_calibration_forward import PLATE_TOML
-
-    (tmp_path / "plate.toml").write_text(PLATE_TOML)
-    for name in ("press", "slow"):
-        (tmp_path / f"{name}.csv").write_text("travel_mm,thrust_N,torque_N_mm\n0,1,1\n0.2,2,2\n")
-    job = tmp_path / "job.toml"
-    job.write_text(CALIBRATION_JOB)
+    job = calibration_folder(tmp_path)
     (tmp_path / "p0").mkdir()
     (tmp_path / "p0" / "notes.txt").write_text("mine")
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "SPG_JAX_CACHE_DIR": "off",
-           "XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
-    port = free_port()
-    cmd = lambda i: [sys.executable, "-m", "spg_jax", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                     "--process-id", str(i), "calibrate", str(job), "--out", str(tmp_path / f"p{i}"), "--quiet"]
-    procs = [subprocess.Popen(cmd(i), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for i in (0, 1)]
+    procs = shared_calibration(tmp_path, job)
     outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [2, 2], [o[1][-2000:] for o in outs]
     assert all("is not empty" in o[1] and "notes.txt" in o[1] for o in outs)
