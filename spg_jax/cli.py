@@ -25,8 +25,8 @@ def _run(args) -> int:
     import jax
 
     if jax.process_count() > 1:
-        print("spg-jax: error: one run is not split across processes; --coordinator is for studies (their batches)",
-              file=sys.stderr)
+        print("spg-jax: error: one run is not split across processes; --coordinator is for the batches of studies "
+              "and calibrations", file=sys.stderr)
         return 2
     if args.resume is not None:
         if args.scene is not None or args.set or args.preset or args.precision or args.out or args.overwrite:
