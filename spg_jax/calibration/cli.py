@@ -70,11 +70,9 @@ def main(args, make_forward=None) -> int:
     ``default_make_forward``; called with ``devices=N`` when --devices is given). Returns the
     exit code."""
     from .job import JobError, load_job
-    from .optimize import CalibrationError, calibrate, check_out_dir
+    from .optimize import CalibrationError, calibrate, check_out_dir, on_process_0
 
     import jax
-
-    from ..devices import share_bytes
 
     first = jax.process_index() == 0  # with several processes (--coordinator) process 0 reports and writes
     try:
@@ -88,15 +86,7 @@ def main(args, make_forward=None) -> int:
         out = Path(args.out or Path("runs") / "calibrate" / job.name)
         # before the forward's set-up, which can take minutes; with several processes process 0's
         # folder decides for all (the others write nothing)
-        refusal = b""
-        if first:
-            try:
-                check_out_dir(out, job, resume=not args.restart)
-            except CalibrationError as e:
-                refusal = str(e).encode()
-        refusal = share_bytes(refusal).decode()
-        if refusal:
-            raise CalibrationError(refusal)
+        on_process_0(lambda: check_out_dir(out, job, resume=not args.restart))
         split = {} if args.devices is None else {"devices": args.devices}
         forward = (make_forward or default_make_forward)(job, **split)
     except (JobError, ForwardNotAvailable, CalibrationError) as e:

@@ -71,7 +71,7 @@ from .job import Job, JobError, load_job, parse_unit
 from .loss import build_terms, make_loss, processed, residuals
 
 __all__ = ["ParameterSpace", "Objective", "make_objective", "check_forward", "build_optimizer", "FitResult",
-           "CalibrationError", "calibrate", "read_log", "check_out_dir", "fingerprint", "LOG_NAME", "STATE_NAME",
+           "CalibrationError", "calibrate", "read_log", "check_out_dir", "on_process_0", "fingerprint", "LOG_NAME", "STATE_NAME",
            "JOB_NAME", "OUTPUT_NAMES"]
 
 LOG_NAME = "log.jsonl"
@@ -319,8 +319,8 @@ def _save_state(path: Path, iteration: int, x, value, grad, state) -> None:
 
 def _load_state(source, iteration: int, template):
     """(x, value, grad, state) saved for ``iteration``, or None when absent or not matching;
-    source: the ``state.npz`` path, its bytes (``io.BytesIO``) or None."""
-    if source is None or (isinstance(source, Path) and not source.is_file()):
+    source: the bytes of ``state.npz`` (``io.BytesIO``, ``_prepare_folder``) or None."""
+    if source is None:
         return None
     with np.load(source) as d:
         if int(d["iteration"]) != iteration:
@@ -496,24 +496,34 @@ def _prepare_dir(out: Path, job: Job, resume: bool, data) -> list:
     return records
 
 
-def _prepare_shared(out: Path, job: Job, resume: bool, data) -> tuple[list, io.BytesIO | None]:
-    """With several processes: process 0 checks and sets up ``out`` (``_prepare_dir``) and every
-    process gets its log's records and saved optimizer state -> (records, state bytes or None).
-    A folder process 0 refuses is refused in every process (CalibrationError)."""
+def on_process_0(fn):
+    """``fn()`` run by process 0 alone, its JSON-able result returned in every process; a
+    CalibrationError it raises is raised in every process (one process: just ``fn()``). A
+    collective: with several processes every one calls it at the same point."""
+    if jax.process_count() == 1:
+        return fn()
     payload = b""
     if jax.process_index() == 0:
         try:
-            records = _prepare_dir(out, job, resume, data)
-            state = out / STATE_NAME
-            saved = base64.b64encode(state.read_bytes()).decode() if records and state.is_file() else None
-            payload = json.dumps({"records": records, "state": saved}).encode()
+            payload = json.dumps({"result": fn()}).encode()
         except CalibrationError as e:
             payload = json.dumps({"error": str(e)}).encode()
     shared = json.loads(share_bytes(payload))
     if "error" in shared:
         raise CalibrationError(shared["error"])
-    state = shared["state"]
-    return shared["records"], None if state is None else io.BytesIO(base64.b64decode(state))
+    return shared["result"]
+
+
+def _prepare_folder(out: Path, job: Job, resume: bool, data) -> tuple[list, io.BytesIO | None]:
+    """``_prepare_dir`` by process 0 -> (the log's records, the saved optimizer state's bytes or
+    None) in every process."""
+    def prepare():
+        records = _prepare_dir(out, job, resume, data)
+        state = out / STATE_NAME
+        return records, base64.b64encode(state.read_bytes()).decode() if records and state.is_file() else None
+
+    records, state = on_process_0(prepare)
+    return records, None if state is None else io.BytesIO(base64.b64decode(state))
 
 
 # --------------------------------------------------------------------------- loop
@@ -646,12 +656,7 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
     folder = Path(out_dir) if out_dir is not None else None
     shared = jax.process_count() > 1
     out = folder if jax.process_index() == 0 else None  # the process that writes the folder
-    if folder is None:
-        records, state_source = [], None
-    elif shared:
-        records, state_source = _prepare_shared(folder, job, resume, data)
-    else:
-        records, state_source = _prepare_dir(out, job, resume, data), out / STATE_NAME
+    records, state_source = _prepare_folder(folder, job, resume, data) if folder is not None else ([], None)
     u_start = jnp.asarray(space.scaled([p.start for p in job.parameters]))
     precision = check_forward(obj, u_start, f"the start ({space.describe(space.physical(u_start))})")
 
@@ -681,6 +686,7 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
     t0 = time.perf_counter()
     wall_before = records[-1]["wall_s"] if records else 0.0
     history = list(records)
+    stop = StopRequest()  # listens only with several processes (below)
 
     def log(k, x, value, grad, state, extra=None):
         theta = space.physical(x)
@@ -702,7 +708,7 @@ def calibrate(job, forward, out_dir=None, progress: bool = True, resume: bool = 
     say(f"calibrate {job.name}: {len(space.names)} parameters, {len(obj.terms)} curve terms, "
         f"{spec.method}, {mode}-mode gradients, {precision}" + (f" -> {out}" if out is not None else ""))
     fit = _fit_marquardt if marquardt else _fit_optax
-    with StopRequest() if shared else contextlib.nullcontext(StopRequest()) as stop:
+    with stop if shared else contextlib.nullcontext():
         k, stopped, resumed_from, evaluated = fit(obj, data, spec, mode, u_start, records, state_source, recovering,
                                                   log, say)
     status, reason = stopped
