@@ -24,9 +24,10 @@ def _run(args) -> int:
 
     import jax
 
-    if jax.process_count() > 1:
-        print("spg-jax: error: one run is not split across processes; --coordinator is for the batches of studies "
-              "and calibrations", file=sys.stderr)
+    shared = jax.process_count() > 1  # one run shared by processes: process 0 writes the folder
+    if shared and (args.resume is not None or (args.scene and is_deck(args.scene))):
+        print("spg-jax: error: a run of several processes starts from a scene: resume it in one process, and "
+              "import a deck first (spg-jax import)", file=sys.stderr)
         return 2
     if args.resume is not None:
         if args.scene is not None or args.set or args.preset or args.precision or args.out or args.overwrite:
@@ -51,17 +52,29 @@ def _run(args) -> int:
             mode = "new"  # the folder is claimed, holding only the imported scene
         if out is None:
             out = Path("runs") / load_scene(scene, args.set, args.preset)["name"]
-        claim(out, mode, create=False)  # before the set-up: a folder that cannot be used fails now
+        # before the set-up: a folder that cannot be used fails now (in every process)
+        refused = _process_0_error(lambda: claim(out, mode, create=False), RunFolderError)
+        if refused:
+            raise RunFolderError(refused)
         problem = setup(scene, overrides=args.set, preset=args.preset, precision=args.precision)
     except (SceneError, RunFolderError, DeckError) as e:
         print(f"spg-jax: error: {e}", file=sys.stderr)
         return 2
+    if shared or (args.devices is not None and args.devices != 1):
+        from .partition import particle_devices, supported
+        try:
+            particle_devices(args.devices)
+            supported(problem.model)
+        except ValueError as e:
+            print(f"spg-jax: error: --devices {args.devices}: {e}", file=sys.stderr)
+            return 2
     print(f"spg-jax: {problem.scene['name']}: {problem.n} particles, {_steps_line(problem)}, "
           f"{problem.scene['output']['precision']} -> {out}", file=sys.stderr)
     try:
         with warnings.catch_warnings():  # the warnings are printed in the report below
             warnings.simplefilter("ignore", RunWarning)
-            result = run(problem, out, progress=not args.quiet, write_frames=not args.no_frames, mode=mode)
+            result = run(problem, out, progress=not args.quiet, write_frames=not args.no_frames, mode=mode,
+                         devices=args.devices)
     except SimulationError as e:
         print(f"spg-jax: run stopped: {e}", file=sys.stderr)
         print(f"spg-jax: wrote {out}/summary.json, history.csv (up to the stop)", file=sys.stderr)
@@ -70,6 +83,8 @@ def _run(args) -> int:
         print(f"spg-jax: error: {e}", file=sys.stderr)
         return 2
     summary = result.summary
+    if jax.process_index() != 0:  # process 0 reports and writes
+        return INTERRUPTED if summary["status"] == "interrupted" else 0
     kind = problem.scene["analysis"]
     if result.history:
         if kind in PLOTS:
@@ -82,6 +97,22 @@ def _run(args) -> int:
     frames = "" if args.no_frames else ", particles.pvd (open in ParaView)"
     print(f"spg-jax: wrote {out}/summary.json, history.csv, history.png, scene.toml, run.json{frames}")
     return 0
+
+
+def _process_0_error(check, error: type) -> str | None:
+    """Run ``check()`` in process 0 alone; the message of the ``error`` it raised (None if none),
+    in every process (a collective with several processes; one process: just the check)."""
+    import jax
+
+    from .devices import share_bytes
+
+    message = ""
+    if jax.process_index() == 0:
+        try:
+            check()
+        except error as e:
+            message = str(e)
+    return share_bytes(message.encode()).decode() or None
 
 
 def _import_into(deck: Path, out: Path, mode: str, args) -> Path:
@@ -331,6 +362,9 @@ def main(argv=None) -> int:
     r.add_argument("--precision", choices=["f32", "f64"])
     r.add_argument("--no-frames", action="store_true", help="skip the ParaView frames")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--devices", type=int, metavar="N",
+                   help="split the particles over N of the visible devices (default 1; GPUs, or a CPU split with "
+                        "XLA_FLAGS=--xla_force_host_platform_device_count=N); a fixed kernel without a tool")
     r.set_defaults(func=_run)
     im = sub.add_parser("import", help="turn an LS-DYNA keyword deck into a scene (TOML and mesh)",
                         description="Import an LS-DYNA keyword deck: writes the scene (TOML) and its mesh (VTU, with "

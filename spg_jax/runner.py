@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import output, run_folder
+from . import output, partition, run_folder
 from .d3plot import D3plotWriter
 from .devices import any_process, batch_devices, fetch, padded, place
 from .integrate import (State, end_reached, masses, node_plastic_strain, node_stress, node_temperature, run_chunk,
@@ -400,7 +400,7 @@ def _restored_state(template: State, arrays: dict, where: Path) -> State:
 
 
 def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = True, write_frames: bool = True,
-        mode: str = "new", command: list | None = None) -> RunResult:
+        mode: str = "new", command: list | None = None, devices: int | None = None) -> RunResult:
     """Chunked run with host checks between chunks; writes outputs when ``out_dir`` is given.
 
     mode: what to do with ``out_dir`` (``run_folder.claim``): ``new`` (refuses a non-empty
@@ -410,10 +410,24 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     chunks. SIGINT / SIGTERM stop the run at the next chunk boundary with status ``interrupted``
     (a checkpoint is written; ``mode="resume"`` continues it to the uninterrupted result).
     command: the command line recorded in ``run.json`` (default ``sys.argv``).
+    devices: split the particles over this many of the visible devices (``partition``; None or
+    1: one device); the records and states are those of one device, to round-off. With several
+    processes (``devices.initialize_processes``) every process calls ``run`` alike, the run
+    spans the devices of all of them and process 0 alone writes ``out_dir``.
     Returns a RunResult; raises SimulationError when a host check stops the run.
     """
     if out_dir is None and mode == "resume":
         raise ValueError("mode = 'resume' needs the out_dir of the run to resume")
+    split_devices = None  # checked before the output folder is claimed
+    if jax.process_count() > 1 or (devices is not None and devices != 1):
+        split_devices = partition.particle_devices(devices)
+        partition.supported(problem.model)
+    if jax.process_count() > 1:  # one run shared by processes: process 0 writes, every process computes
+        if mode == "resume":
+            raise ValueError("a run of several processes does not resume: resume it in one process (the "
+                             "checkpoint holds the whole state)")
+        if jax.process_index() != 0:
+            out_dir, progress = None, False
     out = run_folder.claim(out_dir, mode) if out_dir is not None else None
     resume = out is not None and mode == "resume"
     params = run_params(problem)
@@ -453,14 +467,25 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
             if hist:
                 output.write_history_csv(out / "history.csv", hist)
     chunks = {}  # the compiled chunk function and its static arrays, per capacity set-up
+    # a run split over devices: (Partition, the particle at which its padding sits, its Static)
+    split = None
+
+    def compile_chunk(problem, static, before):
+        if split is not None:  # the model of a split run has no capacity to regrow
+            static, before = split[2], split_state(before)
+        return run_chunk.lower(problem.model, static, params, before, n_steps=problem.chunk_steps).compile(), static
+
+    def split_state(before):
+        return partition.split_state(split[0], before, split[1])
 
     def attempt(problem, before):
         if problem.model not in chunks:
-            c = make_static(problem)
-            chunks[problem.model] = (run_chunk.lower(problem.model, c, params, before, n_steps=problem.chunk_steps).compile(),
-                                     c)
+            chunks[problem.model] = compile_chunk(problem, make_static(problem), before)
         compiled, c = chunks[problem.model]
-        return compiled(c, params, before)
+        if split is None:
+            return compiled(c, params, before)
+        after, rec = compiled(c, params, split_state(before))
+        return partition.gather_state(split[0], after, before), fetch(rec)
 
     def checkpoint():
         arrays, meta = monitor.snapshot()
@@ -472,8 +497,10 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
 
     t0 = time.perf_counter()
     static = make_static(problem)
-    chunks[problem.model] = (run_chunk.lower(problem.model, static, params, state, n_steps=problem.chunk_steps).compile(),
-                             static)
+    if split_devices is not None:
+        split = partition.build(static, state, problem.model, split_devices)
+        params = split[0].place(params)  # on every device (with several processes, a global array)
+    chunks[problem.model] = compile_chunk(problem, static, state)
     compile_s = time.perf_counter() - t0
     bar = output.Progress(problem.end_time * ts, disable=not progress, start_time_s=float(state.time) * ts)
     every = problem.scene["output"]["checkpoint_chunks"]
@@ -499,8 +526,9 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
                     next_frame = (math.floor(t / frame_interval * (1 + 1e-9)) + 1) * frame_interval
                 if _reached(problem, t):
                     break
-                if stop.signal_name is not None:
-                    status, error_msg = "interrupted", f"stopped by {stop.signal_name} at t = {t * ts:.4g} s (physical)"
+                if any_process(stop.signal_name is not None):  # with several processes: a signal to any
+                    by = stop.signal_name or "a signal to another process of the run"
+                    status, error_msg = "interrupted", f"stopped by {by} at t = {t * ts:.4g} s (physical)"
                     break
                 if out is not None and every and chunks_done % every == 0:
                     checkpoint()

@@ -333,8 +333,9 @@ def test_graded_failure_fades_bonds_irreversibly_and_conserves_mass_and_momentum
     assert np.abs(p1 - p0).max() < 1e-12 * np.sum(m * np.linalg.norm(np.asarray(s.v), axis=1))
 
 
-# KERNEL 1 and 2 elastic and the tangent-scaled Johnson-Cook: slow, for the default suite's time
-ROUGH = [("elastic", 0, 200, 2.0), pytest.param("elastic", 1, 200, 2.0, marks=pytest.mark.slow),
+# the elastic block and the tangent-scaled Johnson-Cook: slow, for the default suite's time
+ROUGH = [pytest.param("elastic", 0, 200, 2.0, marks=pytest.mark.slow),
+         pytest.param("elastic", 1, 200, 2.0, marks=pytest.mark.slow),
          pytest.param("elastic", 2, 200, 2.0, marks=pytest.mark.slow),
          pytest.param("johnson_cook", 1, 400, 20.0, marks=pytest.mark.slow),
          ("johnson_cook_shared_yield", 1, 400, 20.0)]

@@ -150,10 +150,11 @@ def _energy_gradient(scene: dict, name: str, value: float, n_steps: int):
     return float(tangent), float((energy(x0 + step) - energy(x0 - step)) / (2 * step))
 
 
-# the scene's material.A and the part's E run as slow tests (the default suite's 15-minute budget)
+# only the part's A runs in the default suite (its 15-minute budget); the others are slow tests
 @pytest.mark.parametrize("name, value", [
     pytest.param("material.A", 4.0e8, marks=pytest.mark.slow), ("part.0.material.A", 3.0e8),
-    ("part.0.material.density", 7800.0), pytest.param("part.0.material.E", 2.0e11, marks=pytest.mark.slow)])
+    pytest.param("part.0.material.density", 7800.0, marks=pytest.mark.slow),
+    pytest.param("part.0.material.E", 2.0e11, marks=pytest.mark.slow)])
 def test_gradient_through_a_parts_own_material_matches_central_differences(name, value):
     """d(internal + hourglass energy after 40 steps of a plastic impact)/d(a field of one of the
     two materials): jvp against central differences in float64."""
@@ -234,6 +235,7 @@ def test_steady_conduction_through_two_materials_meets_at_the_series_temperature
     assert abs(hist["heat_balance_J"][-1]) < 1e-9 * np.abs(hist["boundary_heat_J"]).max()
 
 
+@pytest.mark.slow  # about 28 s (eight runs for the differences): the default suite's time
 def test_gradients_through_conduction_in_two_materials():
     """d(heat content, temperature at mid-height of the upper half, heat out through the held
     faces) after 5 s of the two-material bar (SPG lower half) / d(each half's conductivity, the
