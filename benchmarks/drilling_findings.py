@@ -1,13 +1,15 @@
-"""The paper's friction-drilling findings (docs/drilling.md) on the quick_uniform preset, the effect
-of time and mass scaling, and of the modelled outer boundary; writes a markdown report.
+"""The paper's friction-drilling findings (docs/drilling.md) on the quick_uniform preset (or
+another), the effect of time and mass scaling, and of the modelled outer boundary; writes a
+markdown report.
 
-Each variant is one run of ``drilling --preset quick_uniform`` with overrides; results are kept in
-``--out`` (default runs/drilling_findings/NAME) and a finished variant is not run again, so the
-script can be stopped and resumed. The report (``--report``, default docs/drilling_findings.md)
-lists peak and mean filtered thrust and torque, their change against the base run, run times,
-and checks each finding. Machine, precision and device are stated in it.
+Each variant is one run of ``drilling --preset PRESET`` with overrides; results are kept in
+``--out`` (default runs/drilling_findings/NAME, runs/drilling_findings_PRESET/NAME for another
+preset) and a finished variant is not run again, so the script can be stopped and resumed. The
+report (``--report``, default docs/drilling_findings.md, docs/drilling_findings_PRESET.md for
+another preset) lists peak and mean filtered thrust and torque, their change against the base
+run, run times, and checks each finding. Machine, precision and device are stated in it.
 
-    python benchmarks/drilling_findings.py [--only base m1 ...] [--report docs/drilling_findings.md] [--report-only]
+    python benchmarks/drilling_findings.py [--preset paper] [--only base m1 ...] [--report FILE] [--report-only]
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ from spg_jax.problem import setup
 # 0.5 mm, SMSTEP 30, time_scale 1600, mass_scaling_dt 1.2e-6 s, m2, COF 0.2 (DC = 0: mu =
 # tool.FS), FS 0.4, DX 1.6.
 VARIANTS = {
-    "base": ({}, "all", "quick_uniform preset (m2, COF 0.2)"),
+    "base": ({}, "all", "base: the preset (m2, COF 0.2)"),
     "m1": ({"material.library": "aisi304_m1"}, "material/COF", "m1 (E 207.8 GPa, yield 280 MPa)"),
     "cof015": ({"tool.FS": 0.15, "tool.FD": 0.15}, "material/COF", "COF 0.15"),
     "cof030": ({"tool.FS": 0.3, "tool.FD": 0.3}, "material/COF", "COF 0.30"),
@@ -61,6 +63,14 @@ VARIANTS = {
     "ms24": ({"time.mass_scaling_dt": 2.4e-6}, "mass scaling", "mass_scaling_dt 2.4 us"),
 }
 OUTPUTS = (("thrust_filtered_N", "thrust [N]"), ("torque_filtered_Nm", "torque [N m]"))
+# what each preset runs (the report's header)
+PRESETS = {
+    "quick_uniform": "the whole 18 mm disk clamped at its rim, 0.5 mm spacing, 4,580 particles, Eulerian kernel, "
+                     "SMSTEP 30, time_scale 1600, mass_scaling_dt 1.2 us, 6 mm of travel",
+    "paper": "the whole 18 mm disk clamped at its rim, 0.2 mm spacing inside r = 3.5 mm and graded outside, 21,177 "
+             "particles, Eulerian kernel, SMSTEP 30, time_scale 1600, mass_scaling_dt 0.48 us, 6 mm of travel",
+}
+PRESET = "quick_uniform"  # the preset of this invocation (``--preset``)
 
 
 def run_variant(name: str, root: Path) -> dict | None:
@@ -68,7 +78,7 @@ def run_variant(name: str, root: Path) -> dict | None:
     if (out / "summary.json").is_file():
         return json.loads((out / "summary.json").read_text())
     overrides, _, _ = VARIANTS[name]
-    problem = setup("drilling", overrides=overrides, preset="quick_uniform")
+    problem = setup("drilling", overrides=overrides, preset=PRESET)
     t0 = time.perf_counter()
     try:
         with warnings.catch_warnings():
@@ -105,13 +115,12 @@ def report(root: Path, path: Path, summaries: dict) -> None:
     base = summaries.get("base")
     failures = []
     lines = [
-        "# Friction drilling: the paper's findings, scaling and boundary effects (quick_uniform preset)",
+        f"# Friction drilling: the paper's findings, scaling and boundary effects ({PRESET} preset)",
         "",
-        f"Machine: {device_description()}; float64; `drilling --preset quick_uniform` (the whole 18 mm disk clamped at its "
-        "rim, 0.5 mm spacing, 4,580 particles, Eulerian kernel, SMSTEP 30, time_scale 1600, mass_scaling_dt 1.2 us, "
-        "6 mm of travel) with the overrides "
+        f"Machine: {device_description()}; float64; `drilling --preset {PRESET}` ({PRESETS[PRESET]}) with the overrides "
         "listed. Peaks and means are of the filtered curves (0.1 mm travel moving average). Produced by "
-        "`python benchmarks/drilling_findings.py`. `run s` is the wall time of the time loop; the runs "
+        f"`python benchmarks/drilling_findings.py{'' if PRESET == 'quick_uniform' else ' --preset ' + PRESET}`. "
+        "`run s` is the wall time of the time loop; the runs "
         "shared the two cores with other jobs at times (load 1-3), so times compare only roughly. "
         "Measured with the scene's `spg.plastic_stabilization = \"shared_yield\"` (since 2026-12-18, "
         "docs/benchmarks.md), the stabilization force carried across kernel rebuilds, the rebuild's critical step "
@@ -203,18 +212,24 @@ def report(root: Path, path: Path, summaries: dict) -> None:
         for col, ylabel in OUTPUTS:
             series = {k: np.interp(grid, h["tool_travel_m"] * 1e3, h[col]) for k, h in hists.items()}
             slug = re.sub(r"[^A-Za-z0-9.]+", "_", group).strip("_")
-            plot_history(path.parent / "figures" / f"drilling_{slug}_{col.split('_')[0]}.png", grid, series,
-                         xlabel="tool travel [mm]", ylabel=ylabel, title=f"drilling, quick_uniform preset: {group}")
+            suffix = "" if PRESET == "quick_uniform" else f"_{PRESET}"
+            plot_history(path.parent / "figures" / f"drilling{suffix}_{slug}_{col.split('_')[0]}.png", grid, series,
+                         xlabel="tool travel [mm]", ylabel=ylabel, title=f"drilling, {PRESET} preset: {group}")
 
 
 def main():
+    global PRESET
     ap = argparse.ArgumentParser()
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="quick_uniform")
     ap.add_argument("--only", nargs="+", choices=sorted(VARIANTS), help="run only these variants")
-    ap.add_argument("--out", default="runs/drilling_findings")
-    ap.add_argument("--report", default="docs/drilling_findings.md")
+    ap.add_argument("--out", help="the runs' folder (default runs/drilling_findings[_PRESET])")
+    ap.add_argument("--report", help="the report (default docs/drilling_findings[_PRESET].md)")
     ap.add_argument("--report-only", action="store_true", help="write the report from the runs already in --out")
     args = ap.parse_args()
-    root = Path(args.out)
+    PRESET = args.preset
+    suffix = "" if PRESET == "quick_uniform" else f"_{PRESET}"
+    root = Path(args.out or f"runs/drilling_findings{suffix}")
+    args.report = args.report or f"docs/drilling_findings{suffix}.md"
     names = ["base"] + [n for n in (args.only or VARIANTS) if n != "base"]  # the reference first
     summaries = {}
     for name in names:

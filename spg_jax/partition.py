@@ -48,14 +48,17 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .devices import fetch
+from .devices import batch_devices, fetch
 from .shape import Ell, SlotTranspose
 
 PARTICLE_AXIS = "particles"
 
 
-def _split(*specs):
-    return tuple(PartitionSpec(PARTICLE_AXIS) if s else PartitionSpec() for s in specs)
+def _on_slabs(local, mesh: Mesh, *arrays):
+    """``local`` applied by every device of ``mesh`` to its rows of ``arrays`` (each split along
+    its first axis), the result split alike (``jax.shard_map``)."""
+    split = PartitionSpec(PARTICLE_AXIS)
+    return jax.shard_map(local, mesh=mesh, in_specs=(split,) * len(arrays), out_specs=split)(*arrays)
 
 
 def _exchange(local, send):
@@ -83,11 +86,8 @@ class HaloEll:
     mesh: Mesh
 
     def apply(self, f):
-        def local(cols, vals, send, f):
-            return Ell(cols, vals).apply(_exchange(f, send[0]))
-
-        return jax.shard_map(local, mesh=self.mesh, in_specs=_split(1, 1, 1, 1), out_specs=_split(1)[0])(
-            self.cols, self.vals, self.send, f)
+        return _on_slabs(lambda cols, vals, send, f: Ell(cols, vals).apply(_exchange(f, send[0])), self.mesh,
+                         self.cols, self.vals, self.send, f)
 
 
 @partial(jax.tree_util.register_dataclass, data_fields=["slot", "mask", "send"], meta_fields=["mesh"])
@@ -110,8 +110,7 @@ class HaloTranspose:
             flat = w.reshape((-1,) + w.shape[2:])
             return SlotTranspose(slot, mask).sum(_exchange(flat, send[0])[:, None])
 
-        return jax.shard_map(local, mesh=self.mesh, in_specs=_split(1, 1, 1, 1), out_specs=_split(1)[0])(
-            self.slot, self.mask, self.send, w)
+        return _on_slabs(local, self.mesh, self.slot, self.mask, self.send, w)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,18 +154,10 @@ def plan(targets, block: int, devices: int, unit: int = 1) -> Halo:
 
 
 def particle_devices(devices: int | None) -> list:
-    """The first ``devices`` visible devices (None: all) for one run; with several processes all
-    of them. ValueError for a count the machine does not have."""
-    visible = jax.devices()
-    count = len(visible) if devices is None else devices
-    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= len(visible):
-        raise ValueError(f"devices = {devices!r}: this process sees {len(visible)} {visible[0].platform} device(s); "
-                         f"give 1 to {len(visible)} (on a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N "
-                         f"before starting splits the host into N)")
-    if jax.process_count() > 1 and count != len(visible):
-        raise ValueError(f"devices = {devices!r}: with {jax.process_count()} processes a run spans all "
-                         f"{len(visible)} devices (leave the count out)")
-    return visible[:count]
+    """The first ``devices`` visible devices (None: all) for one run, checked as a batch's
+    (``devices.batch_devices``: with several processes all of them); ValueError for a count the
+    machine does not have."""
+    return batch_devices(len(jax.devices()), devices)
 
 
 def spatial_order(x) -> np.ndarray:
