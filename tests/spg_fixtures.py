@@ -161,3 +161,30 @@ def assert_relative_jvps_match_central_differences(f, x0, names, step=1e-5, rtol
         fd = (f(jnp.asarray(x0 + step * e)) - f(jnp.asarray(x0 - step * e))) / (2 * step)
         np.testing.assert_allclose(np.asarray(tangent), np.asarray(fd), rtol=rtol, err_msg=name)
         assert np.all(np.abs(np.asarray(tangent)) > 0), name
+
+
+def free_port() -> int:
+    """A TCP port free on localhost (for a coordinator of several processes)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def interrupt_when_written(procs: list, path, target: int = 1, wait_s: float = 300.0) -> list:
+    """Once ``path`` exists (process 0 wrote its first chunk), SIGINT to ``procs[target]``; returns
+    every process's (stdout, stderr). A process left waiting is killed."""
+    import time
+
+    try:
+        deadline = time.monotonic() + wait_s
+        while not path.is_file() and time.monotonic() < deadline and procs[0].poll() is None:
+            time.sleep(0.2)
+        assert path.is_file(), "process 0 wrote no chunk"
+        procs[target].send_signal(signal.SIGINT)
+        return [p.communicate(timeout=120) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()

@@ -17,6 +17,7 @@ import pytest
 from spg_jax.devices import batch_devices, padded
 from spg_jax.scene import SceneError
 from spg_jax.study import parse_vary, run_study
+from spg_fixtures import free_port, interrupt_when_written
 
 REPO = Path(__file__).resolve().parents[1]
 TIMES = {"wall_s", "compile_s"}  # measured, not computed
@@ -91,14 +92,6 @@ def test_process_conditions_split_over_two_devices_give_the_one_device_curves(tm
     assert worst < 1e-12 and "slow/thrust" in out
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def same_table(one: list, other: list, rtol: float) -> None:
     """Every computed column of two study tables equal to rtol (the energy error, a round-off
     quantity itself, to 1e-13 absolute)."""
@@ -145,9 +138,6 @@ def test_a_signal_to_one_process_of_a_shared_study_stops_them_all(tmp_path):
     exits with the interrupted code (130) and process 0 writes the table with every member
     ``interrupted``. (Were only process 1 to stop, process 0 would wait for it in the next
     collective until the timeout.)"""
-    import signal
-    import time
-
     vary = '--vary=bc.0.velocity=[0.5,"free","free"],[1.0,"free","free"],[1.5,"free","free"],[2.0,"free","free"]'
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
     port = free_port()
@@ -156,18 +146,8 @@ def test_a_signal_to_one_process_of_a_shared_study_stops_them_all(tmp_path):
                      "--out", str(tmp_path / f"p{i}"), "--quiet"]
     procs = [subprocess.Popen(cmd(i), env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for i in (0, 1)]
-    try:
-        first_chunk = tmp_path / "p0" / "runs" / "00" / "history.csv"  # process 0 writes after each chunk
-        deadline = time.monotonic() + 300
-        while not first_chunk.is_file() and time.monotonic() < deadline and procs[0].poll() is None:
-            time.sleep(0.2)
-        assert first_chunk.is_file(), "process 0 wrote no chunk"
-        procs[1].send_signal(signal.SIGINT)
-        outs = [p.communicate(timeout=120) for p in procs]
-    finally:  # a process left waiting is killed
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
+    # process 0 writes after each chunk
+    outs = interrupt_when_written(procs, tmp_path / "p0" / "runs" / "00" / "history.csv")
     assert [p.returncode for p in procs] == [130, 130], [o[1][-2000:] for o in outs]
     rows = list(csv.DictReader(open(tmp_path / "p0" / "study.csv")))
     assert len(rows) == 4 and {r["status"] for r in rows} == {"interrupted"}

@@ -5,7 +5,6 @@ A split run needs several devices, which the host is split into before JAX start
 import csv
 import json
 import os
-import socket
 import subprocess
 import sys
 import textwrap
@@ -18,6 +17,7 @@ from hypothesis import given, settings, strategies as st
 from spg_jax.integrate import Model
 from spg_jax.partition import plan, spatial_order, supported
 from spg_jax.problem import setup
+from spg_fixtures import free_port, interrupt_when_written
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -77,6 +77,7 @@ COMPARE = """
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     from spg_jax.problem import setup
+from spg_fixtures import free_port, interrupt_when_written
     from spg_jax.runner import run
 
     def compare(scene, overrides):
@@ -143,6 +144,15 @@ def history_columns(path: Path) -> dict:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 
+def same_history(got: dict, reference: dict) -> None:
+    """Every column to 1e-10 of the reference's largest value (energies: of the largest energy;
+    the energy error, itself round-off, to 1e-10)."""
+    energy = max(np.abs(v).max() for k, v in reference.items() if k.endswith("_J"))
+    for key, a in reference.items():
+        scale = energy if key.endswith("_J") else 1.0 if key == "energy_error" else max(np.abs(a).max(), 1e-300)
+        assert np.abs(got[key] - a).max() <= 1e-10 * scale, key
+
+
 @pytest.mark.slow  # about 40 s: two processes start JAX, set up and compile, and one run to compare
 def test_a_run_shared_by_two_processes_gives_the_one_process_history(tmp_path):
     """Two processes on this machine (``spg-jax --coordinator ... run``, localhost, one host
@@ -150,9 +160,7 @@ def test_a_run_shared_by_two_processes_gives_the_one_process_history(tmp_path):
     history equals a one-process run's to 1e-10 (energies against the largest energy)."""
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1", "JAX_PLATFORMS": "cpu",
            "SPG_JAX_CACHE_DIR": "off"}
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     cmd = lambda i: [sys.executable, "-m", "spg_jax", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
                      "--process-id", str(i), "run", "bar_wave", "--out", str(tmp_path / "shared"), "--quiet",
                      "--no-frames"]
@@ -165,9 +173,34 @@ def test_a_run_shared_by_two_processes_gives_the_one_process_history(tmp_path):
     assert one.returncode == 0, one.stderr[-2000:]
     shared, single = (history_columns(tmp_path / d / "history.csv") for d in ("shared", "one"))
     assert shared.keys() == single.keys() and len(shared["time_s"]) == len(single["time_s"])
-    energy = max(np.abs(v).max() for k, v in single.items() if k.endswith("_J"))
-    for key, a in single.items():
-        scale = energy if key.endswith("_J") else 1.0 if key == "energy_error" else max(np.abs(a).max(), 1e-300)
-        assert np.abs(shared[key] - a).max() <= 1e-10 * scale, key
+    same_history(shared, single)
     summary = json.loads((tmp_path / "shared" / "summary.json").read_text())
     assert summary["status"] == "completed"
+
+
+@pytest.mark.slow  # about 1 min: two processes start, are stopped, the run resumes, and one run to compare
+def test_a_signal_to_one_process_of_a_shared_run_stops_both_and_one_process_resumes_it(tmp_path):
+    """SIGINT to process 1 of a two-process run stops both at the same chunk (exit 130, process 0
+    writes the checkpoint); ``spg-jax run --resume`` in one process continues it to the history
+    of an uninterrupted one-process run (1e-10: the chunks before the stop were split)."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1", "JAX_PLATFORMS": "cpu",
+           "SPG_JAX_CACHE_DIR": "off"}
+    port = free_port()
+    long_run = ["--set", "time.end_time=1.6e-3", "--quiet", "--no-frames"]
+    cmd = lambda i: [sys.executable, "-m", "spg_jax", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                     "--process-id", str(i), "run", "bar_wave", "--out", str(tmp_path / "shared"), *long_run]
+    procs = [subprocess.Popen(cmd(i), env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for i in (0, 1)]
+    outs = interrupt_when_written(procs, tmp_path / "shared" / "history.csv")  # process 0 writes it per chunk
+    assert [p.returncode for p in procs] == [130, 130], [o[1][-2000:] for o in outs]
+    stopped = json.loads((tmp_path / "shared" / "summary.json").read_text())
+    assert stopped["status"] == "interrupted" and "another process" in stopped["error"]
+    resumed = subprocess.run([sys.executable, "-m", "spg_jax", "run", "--resume", str(tmp_path / "shared"), "--quiet",
+                              "--no-frames"], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    one = subprocess.run([sys.executable, "-m", "spg_jax", "run", "bar_wave", "--out", str(tmp_path / "one"), *long_run],
+                         env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert one.returncode == 0, one.stderr[-2000:]
+    shared, single = (history_columns(tmp_path / d / "history.csv") for d in ("shared", "one"))
+    assert len(shared["time_s"]) == len(single["time_s"])
+    same_history(shared, single)
