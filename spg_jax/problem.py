@@ -312,6 +312,10 @@ def check_tool_speed(scene: dict, dt: float, spacing: float, tool_ctx: dict) -> 
             f"time.mass_scaling_dt)")
 
 
+# capacity factor of the set-up's neighbour search over its support-volume estimate
+SETUP_SEARCH_SAFETY = 2.0
+
+
 def kernel_build(X, spacing, volume, spg: dict, dtype, headroom: float = 1.0, grid=None) -> KernelBuild:
     """Neighbour search and SPG operators at reference positions X [N, 3] (m), host side.
 
@@ -324,7 +328,10 @@ def kernel_build(X, spacing, volume, spg: dict, dtype, headroom: float = 1.0, gr
     shape = support_shape(spg["ISPLINE"])
     if grid is None and headroom > 1.0:
         grid = GridSpec.for_points(X, a, margin=0.25, cell_slack=0.1)
-    nl = build_neighbors(X, X, a, shape=shape, grid=grid)
+    # a generous first capacity: the lists are trimmed to their widest row below, and a search
+    # that overflows is compiled again (the support-volume estimate runs short on a graded disk,
+    # 32 slots for 33, which cost the quick preset a second 1-1.6 s compile)
+    nl = build_neighbors(X, X, a, shape=shape, grid=grid, safety=SETUP_SEARCH_SAFETY)
     if grid is None or not grid.fits(X, a):
         grid = GridSpec.for_points(X, a)
     k_need = int(np.asarray(nl.count).max())
@@ -334,11 +341,9 @@ def kernel_build(X, spacing, volume, spg: dict, dtype, headroom: float = 1.0, gr
         pad = np.repeat(np.arange(X.shape[0], dtype=idx.dtype)[:, None], k - k_need, axis=1)
         idx, mask = np.concatenate([idx, pad], 1), np.concatenate([mask, np.zeros_like(pad, bool)], 1)
     nl = dataclasses.replace(nl, idx=jnp.asarray(idx), mask=jnp.asarray(mask))
-    tr = build_transpose(nl, X.shape[0])
-    kt_need = int(np.asarray(tr.mask).sum(axis=1).max())
+    kt_need = int(np.bincount(idx[mask], minlength=X.shape[0]).max())  # the largest in-degree
     kt = kt_need if headroom <= 1.0 else round_capacity(headroom * kt_need)
-    tr = build_transpose(nl, X.shape[0], kt) if kt > tr.slot.shape[1] else tr
-    tr = dataclasses.replace(tr, slot=tr.slot[:, :kt], mask=tr.mask[:, :kt])
+    tr = build_transpose(nl, X.shape[0], kt)  # one transpose (one compile) at its final width
     m_int = interior_second_moment(tuple(float(d) for d in dil), spg["ISPLINE"])
     cast = lambda v: jnp.asarray(v, dtype)
     Xc = cast(X)
