@@ -6,7 +6,7 @@ Each variant is one run of ``drilling --preset PRESET`` with overrides; results 
 ``--out`` (default runs/drilling_findings/NAME, runs/drilling_findings_PRESET/NAME for another
 preset) and a finished variant is not run again, so the script can be stopped and resumed. The
 report (``--report``, default docs/drilling_findings.md, docs/drilling_findings_PRESET.md for
-another preset) lists peak and mean filtered thrust and torque, their change against the base
+another preset; its summaries in docs/data/ under the report's name, .json) lists peak and mean filtered thrust and torque, their change against the base
 run, run times, and checks each finding. Machine, precision and device are stated in it.
 
     python benchmarks/drilling_findings.py [--preset paper] [--only base m1 ...] [--report FILE] [--report-only]
@@ -202,6 +202,15 @@ def report(root: Path, path: Path, summaries: dict) -> None:
         lines.append(f"- Mass error of the base run: {base['mass_error']:g} (no particle is removed)")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
+    # the summaries behind the table (the run folders do not outlive the machine)
+    keys = ("status", "n_particles", "n_steps", "wall_s", "peak_thrust_filtered_N", "mean_thrust_filtered_N",
+            "peak_torque_filtered_Nm", "mean_torque_filtered_Nm", "max_eps_p", "kinetic_to_internal_max",
+            "energy_error", "mass_error")
+    data = path.parent / "data" / f"{path.stem}.json"
+    data.parent.mkdir(parents=True, exist_ok=True)
+    data.write_text(json.dumps({"machine": device_description(), "preset": PRESET, "variants": {
+        name: {"label": VARIANTS[name][2], "overrides": VARIANTS[name][0], **{k: s.get(k) for k in keys}}
+        for name, s in summaries.items() if s is not None}}, indent=1, default=str) + "\n")
     for group in dict.fromkeys(g for _, g, _ in VARIANTS.values()):
         names = ["base"] + [n for n, (_, g, _) in VARIANTS.items() if g == group and n != "base"]
         names = [n for n in names if (root / n / "history.csv").is_file()]
