@@ -77,7 +77,6 @@ COMPARE = """
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     from spg_jax.problem import setup
-from spg_fixtures import free_port, interrupt_when_written
     from spg_jax.runner import run
 
     def compare(scene, overrides):
