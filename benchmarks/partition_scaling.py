@@ -7,12 +7,14 @@ On a CPU the flag (set before JAX starts) splits the host into N devices; on a G
 visible GPUs are used. In one process, each case runs through ``runner.run`` with ``devices=n``
 for n = 1, 2, ... (interleaved: 1, 2, ..., then again, so that a drifting machine slows all
 alike); the time loop's particle-steps/s is reported against one device, with the largest
-difference of a history column from the one-device run (energies against the largest energy).
+difference of a history column from the one-device run (energies against the largest energy,
+lengths against the largest length).
 
 Communication: a step exchanges six halos (three row gathers of P and D, three transposed
 gathers of 3 values per entry). Their cost alone is timed in the same process: the six
 all_to_all exchanges of the run's halo plan over as many steps, without the step's arithmetic;
-its share is that time over the split run's time loop. Results: docs/data/partition_scaling.json;
+its share is that time over the split run's time loop (with kernel updates, at the set-up's
+halo widths, and without the re-planning after each rebuild). Results: docs/data/partition_scaling.json;
 table in docs/benchmarks.md ("One run across devices").
 """
 from __future__ import annotations
@@ -41,6 +43,11 @@ CASES = {
     "taylor bar 0.6 mm, 20 us": ("taylor_bar", {"geometry.spacing": 0.6e-3, "time.end_time": 2e-5}),
     # the elastic bar wave at 0.5 mm: 157 x 9 x 9 particles
     "bar wave 0.5 mm": ("bar_wave", {"geometry.spacing": 0.5e-3}),
+    # the Taylor bar's first 10 us at 0.6 mm with the Eulerian kernel (a search and rebuild every
+    # 5 steps, the halo planned again in the loop, the slabs redrawn every chunk) and bond failure
+    "taylor bar 0.6 mm, KERNEL 1, FS 0.05, 10 us": ("taylor_bar", {
+        "geometry.spacing": 0.6e-3, "time.end_time": 1e-5, "spg.total_lagrangian": False, "spg.KERNEL": 1,
+        "spg.IDAM": 1, "spg.FS": 0.05}),
 }
 
 
@@ -56,8 +63,11 @@ def measure(scene, overrides, devices):
 def exchange_time(problem, devices, steps: int) -> tuple[float, dict]:
     """Seconds of the six halo exchanges of ``steps`` steps alone, and the plan's sizes."""
     params = run_params(problem)
-    layout, _, static = partition.build(make_static(problem), initial_state(problem, params), problem.model, devices)
-    P, T = static.ops.P, static.ops.T
+    state = initial_state(problem, params)
+    layout, static = partition.build(make_static(problem), state, problem.model, devices)
+    # the operators in use: the set-up's, or with kernel updates the state's kernel (its initial lists)
+    ops = partition.split_state(layout, state).kernel.ops if layout.moves else static.ops
+    P, T = ops.P, ops.T
     k = P.cols.shape[1]
     f = layout.place(jnp.ones((layout.n_rows, 3), P.vals.dtype))
     w = layout.place(jnp.ones((layout.n_rows, k, 3), P.vals.dtype))
@@ -103,19 +113,23 @@ def main():
                 problem, r, steps = measure(scene, overrides, n)
                 runs.setdefault(n, []).append(r)
         base = runs[1][0]
-        energy = max(float(np.max(np.abs(v))) for k, v in base.history.items() if k.endswith("_J"))
+        largest = lambda unit: max((float(np.max(np.abs(v))) for k, v in base.history.items() if k.endswith(unit)),
+                                   default=1.0)
+        energy, length = largest("_J"), largest("_m")  # a position near the wall is compared to the bar's length
         for n in counts:
             loop = min(r.summary["wall_s"] for r in runs[n])
             worst = 0.0
             for key, a in base.history.items():
                 a, b = np.asarray(a, float), np.asarray(runs[n][0].history[key], float)
-                scale = energy if key.endswith("_J") else 1.0 if key == "energy_error" else np.max(np.abs(a))
+                scale = (energy if key.endswith("_J") else length if key.endswith("_m") else 1.0 if key == "energy_error"
+                         else np.max(np.abs(a)))
                 worst = max(worst, float(np.max(np.abs(a - b)) / max(scale, 1e-300)))
             row = {"case": name, "particles": problem.n, "steps": steps, "devices": n, "loop_s": loop,
                    "particle_steps_per_s": problem.n * steps / loop, "largest_difference": worst}
             if n > 1:
                 t_ex, sizes = exchange_time(problem, jax.devices()[:n], steps)
-                row.update(exchange_s=t_ex, exchange_share=t_ex / loop, **sizes)
+                row.update(exchange_s=t_ex, exchange_share=t_ex / loop, final_halo_width=runs[n][0].summary["split"][
+                    "halo_width"], **sizes)
             rows.append(row)
             print(json.dumps(row), flush=True)
         one = next(r for r in rows if r["case"] == name and r["devices"] == 1)

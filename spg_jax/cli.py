@@ -60,14 +60,12 @@ def _run(args) -> int:
     except (SceneError, RunFolderError, DeckError) as e:
         print(f"spg-jax: error: {e}", file=sys.stderr)
         return 2
-    if shared or (args.devices is not None and args.devices != 1):
-        from .partition import particle_devices, supported
-        try:
-            particle_devices(args.devices)
-            supported(problem.model)
-        except ValueError as e:
-            print(f"spg-jax: error: --devices {args.devices}: {e}", file=sys.stderr)
-            return 2
+    from .partition import run_devices
+    try:
+        run_devices(problem.model, args.devices)
+    except ValueError as e:
+        print(f"spg-jax: error: --devices {args.devices}: {e}", file=sys.stderr)
+        return 2
     print(f"spg-jax: {problem.scene['name']}: {problem.n} particles, {_steps_line(problem)}, "
           f"{problem.scene['output']['precision']} -> {out}", file=sys.stderr)
     try:

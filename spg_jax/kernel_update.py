@@ -69,8 +69,9 @@ import jax.numpy as jnp
 from .fields import in_range, non_negative, parameter
 from .linalg3 import det3, sym3_eigvals
 from .neighbors import cell_list_search, transpose, NeighborList
+from .partition import like as halo_like
 from .smoothing import SPGOperators, build_operators, smoothed_gradient
-from .status import BROKEN_OVERFLOW, NEIGHBOR_OVERFLOW, SEARCH_OVERFLOW, TRANSPOSE_OVERFLOW
+from .status import BROKEN_OVERFLOW, HALO_OVERFLOW, NEIGHBOR_OVERFLOW, SEARCH_OVERFLOW, TRANSPOSE_OVERFLOW
 
 TOTAL_LAGRANGIAN, UPDATED_LAGRANGIAN, EULERIAN, PSEUDO_LAGRANGIAN = -1, 0, 1, 2
 DEFAULT_SMSTEP = {UPDATED_LAGRANGIAN: 15, EULERIAN: 5, PSEUDO_LAGRANGIAN: 30, TOTAL_LAGRANGIAN: 15}
@@ -303,7 +304,7 @@ def update(cfg: KernelConfig, geometry: KernelGeometry, failure: FailureParams |
     temperature field (``FailureParams.fs_thermal``), None = 1.
     Returns (KernelState, new X^ [N, 3], new F [N, 3, 3], status bits of the capacities that
     overflowed: ``status.NEIGHBOR_OVERFLOW``, ``SEARCH_OVERFLOW``, ``TRANSPOSE_OVERFLOW``,
-    ``BROKEN_OVERFLOW``).
+    ``BROKEN_OVERFLOW``, ``HALO_OVERFLOW``).
     """
     before = ks
     flags = jnp.zeros((), jnp.int32)
@@ -336,6 +337,9 @@ def update(cfg: KernelConfig, geometry: KernelGeometry, failure: FailureParams |
                      geometry.grid_origin, geometry.cell_size, dims=cfg.grid_dims, capacity=cfg.capacity,
                      cell_capacity=cfg.cell_capacity, shape=cfg.shape)
         n = nl.idx.shape[0]
+        # a split run's padding particle (zero support) is found by no search; its own row is emptied
+        present = jnp.any(geometry.support0 > 0, axis=1)
+        nl = dataclasses.replace(nl, mask=nl.mask & present[:, None])
         alive = nl.mask & ~_is_broken(ks.broken, nl.idx)
         # rest lengths: inherited from the old list (ascending over its valid slots), else now
         old_key = jnp.where(ks.valid, ks.idx, n)
@@ -352,6 +356,8 @@ def update(cfg: KernelConfig, geometry: KernelGeometry, failure: FailureParams |
         flags = (flags | jnp.where(long_row, NEIGHBOR_OVERFLOW, 0) | jnp.where(nl.overflow & ~long_row, SEARCH_OVERFLOW, 0)
                  | jnp.where(tr.overflow, TRANSPOSE_OVERFLOW, 0))
         new_ops = rebuilt_operators(cfg, geometry, X, volume, nl.idx, alive, bond, tr.slot, tr.mask, ks.n_broken)
+        new_ops, halo_overflow = halo_like(new_ops, ops)  # a split run: the halo planned for the new lists
+        flags = flags | jnp.where(halo_overflow, HALO_OVERFLOW, 0)
         ks = dataclasses.replace(ks, ops=new_ops, idx=nl.idx, valid=nl.mask, alive=alive, bond=bond, rest=rest)
     else:  # pseudo-Lagrangian: the initial neighbour set, functions at the current positions
         new_ops = rebuilt_operators(cfg, geometry, X, volume, ks.idx, ks.alive, ks.bond, ops.T.slot, ops.T.mask, ks.n_broken)

@@ -29,8 +29,8 @@ from .parameters import RunParams
 from .problem import (Problem, contact_capacity, initial_state, kernel_geometry, make_static, round_capacity, run_params,
                       time_scale, tool_fields)
 from .scene import scene_digest
-from .status import (BROKEN_OVERFLOW, CAPACITY, CONTACT_OVERFLOW, NEIGHBOR_OVERFLOW, NONFINITE, SEARCH_OVERFLOW,
-                     TRANSPOSE_OVERFLOW, describe)
+from .status import (BROKEN_OVERFLOW, CAPACITY, CONTACT_OVERFLOW, HALO_OVERFLOW, NEIGHBOR_OVERFLOW, NONFINITE,
+                     SEARCH_OVERFLOW, TRANSPOSE_OVERFLOW, describe)
 from .output import device_description
 from .summary import (ENERGY_CHECK_START, SeparationWarning, energy_error, energy_scale, filtered_tool_reactions,
                       physical_time, run_warnings, running_summary, separation_report, separation_warning,
@@ -418,10 +418,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     """
     if out_dir is None and mode == "resume":
         raise ValueError("mode = 'resume' needs the out_dir of the run to resume")
-    split_devices = None  # checked before the output folder is claimed
-    if jax.process_count() > 1 or (devices is not None and devices != 1):
-        split_devices = partition.particle_devices(devices)
-        partition.supported(problem.model)
+    split_devices = partition.run_devices(problem.model, devices)  # checked before the output folder is claimed
     if jax.process_count() > 1:  # one run shared by processes: process 0 writes, every process computes
         if mode == "resume":
             raise ValueError("a run of several processes does not resume: resume it in one process (the "
@@ -466,26 +463,34 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
             (out / "history.csv").unlink(missing_ok=True)
             if hist:
                 output.write_history_csv(out / "history.csv", hist)
-    chunks = {}  # the compiled chunk function and its static arrays, per capacity set-up
-    # a run split over devices: (Partition, the particle at which its padding sits, its Static)
-    split = None
+    chunks = {}  # the compiled chunk function per capacity set-up (and halo widths of a split run)
+    layout = None  # the partition of a run split over devices
 
     def compile_chunk(problem, static, before):
-        if split is not None:  # the model of a split run has no capacity to regrow
-            static, before = split[2], split_state(before)
-        return run_chunk.lower(problem.model, static, params, before, n_steps=problem.chunk_steps).compile(), static
-
-    def split_state(before):
-        return partition.split_state(split[0], before, split[1])
+        return run_chunk.lower(problem.model, static, params, before, n_steps=problem.chunk_steps).compile()
 
     def attempt(problem, before):
-        if problem.model not in chunks:
-            chunks[problem.model] = compile_chunk(problem, make_static(problem), before)
-        compiled, c = chunks[problem.model]
-        if split is None:
-            return compiled(c, params, before)
-        after, rec = compiled(c, params, split_state(before))
-        return partition.gather_state(split[0], after, before), fetch(rec)
+        nonlocal layout
+        if layout is None:
+            if problem.model not in chunks:
+                chunks[problem.model] = compile_chunk(problem, make_static(problem), before), make_static(problem)
+            compiled, static = chunks[problem.model]
+            return compiled(static, params, before)
+        static = make_static(problem)
+        layout = partition.repartition(layout, before, static)  # with kernel updates: from the positions now
+        static = partition.split_static(layout, static)
+        for _ in range(MAX_REGROW + 1):
+            split_before = partition.split_state(layout, before)
+            if not int(fetch(split_before.status)) & HALO_OVERFLOW:  # (else the lists now need a wider halo)
+                key = (problem.model, layout.halo_width)
+                if key not in chunks:
+                    chunks[key] = compile_chunk(problem, static, split_before)
+                after, rec = chunks[key](static, params, split_before)
+                if not int(fetch(after.status)) & HALO_OVERFLOW:
+                    return partition.gather_state(layout, after, before), fetch(rec)
+            layout = partition.widened(layout)  # a rebuilt list read more of another slab: repeat the chunk
+            static = partition.split_static(layout, make_static(problem))
+        raise SimulationError(f"the halo still overflows after {MAX_REGROW} widenings (widths {layout.halo_width})")
 
     def checkpoint():
         arrays, meta = monitor.snapshot()
@@ -497,10 +502,12 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
 
     t0 = time.perf_counter()
     static = make_static(problem)
-    if split_devices is not None:
-        split = partition.build(static, state, problem.model, split_devices)
-        params = split[0].place(params)  # on every device (with several processes, a global array)
-    chunks[problem.model] = compile_chunk(problem, static, state)
+    if split_devices is None:
+        chunks[problem.model] = compile_chunk(problem, static, state), static
+    else:
+        layout, static = partition.build(static, state, problem.model, split_devices)
+        params = layout.place(params)  # on every device (with several processes, a global array)
+        chunks[(problem.model, layout.halo_width)] = compile_chunk(problem, static, partition.split_state(layout, state))
     compile_s = time.perf_counter() - t0
     bar = output.Progress(problem.end_time * ts, disable=not progress, start_time_s=float(state.time) * ts)
     every = problem.scene["output"]["checkpoint_chunks"]
@@ -549,6 +556,9 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
     if out is not None and status == "interrupted":
         checkpoint()
     summary, hist = monitor.finish(state, wall_before + time.perf_counter() - t_run, compile_s, status, error_msg)
+    if layout is not None:
+        summary["split"] = {"devices": layout.devices, "rows_per_device": layout.n_local,
+                            "halo_width": list(layout.halo_width)}
     for category, text in monitor.warnings:
         warnings.warn(text, category, stacklevel=2)
     _write_outputs(out, summary, hist)

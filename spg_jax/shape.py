@@ -89,9 +89,11 @@ def _weights(d, a, valid, ispline, bond):
 
 
 def _basis_scale(a, valid):
-    """Mean half-width s [M, 3] (m) of the valid neighbours: H = [1, d / s] keeps M O(1)."""
+    """Mean half-width s [M, 3] (m) of the valid neighbours: H = [1, d / s] keeps M O(1); 1 for a
+    point with no neighbour (a split run's padding), whose functions are zero."""
     n_valid = jnp.maximum(jnp.sum(valid, axis=-1), 1)
-    return jnp.sum(jnp.where(valid[..., None], a, 0.0), axis=-2) / n_valid[..., None]
+    s = jnp.sum(jnp.where(valid[..., None], a, 0.0), axis=-2) / n_valid[..., None]
+    return jnp.where(s > 0, s, 1.0)
 
 
 def _moments(w, H):

@@ -148,7 +148,9 @@ def build_operators(d, a, volume, spacing, idx, mask, slot, slot_mask, ispline: 
     m_eff = jnp.maximum(m, m_floor)
     ell2 = volume ** (2.0 / 3.0)
     weight = jnp.ones_like(volume) if guard is None else jnp.where(guard & degenerate, 0.0, 1.0).astype(volume.dtype)
-    kappa_geo = weight * volume * ell2 / (3.0 * m_eff**2)
+    positive = m_eff > 0  # zero only for a point of no volume and no list (a split run's padding)
+    m_safe = jnp.where(positive, m_eff, 1.0)
+    kappa_geo = jnp.where(positive, weight * volume * ell2 / (3.0 * m_safe**2), 0.0)
     return SPGOperators(P, D, SlotTranspose(slot, slot_mask), volume, kappa_geo, degenerate, weight)
 
 

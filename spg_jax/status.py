@@ -18,9 +18,10 @@ SEARCH_OVERFLOW = 128  # the search grid no longer fits: a centre outside it, a 
 
 NONFINITE_TEMPERATURE = 256  # a temperature is NaN or inf (heat conduction)
 ELEMENT_INVERTED = 512  # a live hexahedron's volume reached zero or below (fem parts)
+HALO_OVERFLOW = 1024  # a run split over devices: a rebuilt list reads more of another device than its halo holds
 
 NONFINITE = NONFINITE_VELOCITY | NONFINITE_STRESS | NONFINITE_TEMPERATURE
-CAPACITY = NEIGHBOR_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW | CONTACT_OVERFLOW | SEARCH_OVERFLOW
+CAPACITY = NEIGHBOR_OVERFLOW | TRANSPOSE_OVERFLOW | BROKEN_OVERFLOW | CONTACT_OVERFLOW | SEARCH_OVERFLOW | HALO_OVERFLOW
 
 CAUSES = {
     NONFINITE_VELOCITY: "non-finite velocity",
@@ -36,6 +37,7 @@ CAUSES = {
                          "the rpm or the step"),
     CONTACT_OVERFLOW: "tool-contact candidate capacity exceeded (particles inside the tool's bounding cylinders)",
     SEARCH_OVERFLOW: "neighbour-search grid exceeded (a particle outside it, a support wider than a cell, or a cell too full)",
+    HALO_OVERFLOW: "halo capacity exceeded (a run split over devices: a rebuilt list reads more particles of another device than the halo holds)",
 }
 
 

@@ -138,7 +138,7 @@ def krylov_top(apply, y0, n_steps: int):
 
 
 def _abs(e: Ell) -> Ell:
-    return Ell(e.cols, jnp.abs(e.vals))
+    return dataclasses.replace(e, vals=jnp.abs(e.vals))  # an Ell or a split run's HaloEll
 
 
 @jax.jit
