@@ -19,6 +19,7 @@ table in docs/benchmarks.md ("One run across devices").
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import time
@@ -48,11 +49,16 @@ CASES = {
     "taylor bar 0.6 mm, KERNEL 1, FS 0.05, 10 us": ("taylor_bar", {
         "geometry.spacing": 0.6e-3, "time.end_time": 1e-5, "spg.total_lagrangian": False, "spg.KERNEL": 1,
         "spg.IDAM": 1, "spg.FS": 0.05}),
+    # the quick drilling preset's first 1.5 mm of travel: tool contact, the Eulerian kernel every
+    # 30 steps, bond failure
+    "drilling quick, first 1.5 mm": ("drilling", {"preset": "quick", "time.end_time": 0.9}),
 }
 
 
 def measure(scene, overrides, devices):
-    problem = setup(scene, {**overrides, "output.frames": 1})
+    overrides = dict(overrides)
+    preset = overrides.pop("preset", None)
+    problem = setup(scene, {**overrides, "output.frames": 1}, preset=preset)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RunWarning)
         r = run(problem, progress=False, write_frames=False, devices=devices)
@@ -101,12 +107,21 @@ def exchange_time(problem, devices, steps: int) -> tuple[float, dict]:
 
 
 def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", nargs="+", choices=list(CASES), default=list(CASES),
+                    help="run these cases only (their rows replace those in the JSON, the others are kept)")
+    args = ap.parse_args()
     counts = list(range(1, len(jax.devices()) + 1))
     machine = {"device": device_description(), "devices": len(jax.devices()), "jax": jax.__version__,
                "xla_flags": os.environ.get("XLA_FLAGS", ""), "precision": "float64",
                "load_before": os.getloadavg()[0], "date": time.strftime("%Y-%m-%d")}
     rows = []
-    for name, (scene, overrides) in CASES.items():
+    if args.cases != list(CASES) and OUT.exists():
+        kept = json.loads(OUT.read_text())
+        rows = [r for r in kept["rows"] if r["case"] not in args.cases]
+        machine["earlier_cases"] = {"cases": sorted({r["case"] for r in rows}), "machine": kept["machine"]}
+    for name in args.cases:
+        scene, overrides = CASES[name]
         runs = {}
         for repeat in range(2):
             for n in counts:

@@ -114,6 +114,7 @@ class Model:
         "probe_sets",
         "time_scale", "rate_scale", "wall_point", "wall_normal", "end_time", "x_initial", "safety", "kernel_geometry",
         "tool_geometry", "tool_origin", "tool_rotation", "tool_curves", "thermal", "fem", "spg_share", "materials",
+        "present",
     ],
     meta_fields=[],
 )
@@ -143,7 +144,9 @@ class Static:
     heat conduction; fem: ``hexahedron.HexMesh`` of the fem parts (None without); spg_share:
     (volume [n] m^3, added mass [n] kg) the SPG particles' own shares, with fem parts (None
     without: the nodes' are theirs); materials: ``assignment.MaterialMap`` with parts of their
-    own material (``RunParams.material`` then has [M] leaves; None with one material). With fem parts
+    own material (``RunParams.material`` then has [M] leaves; None with one material); present: [N]
+    bool, a run split over devices (``partition``): False at its inert padding, which no contact
+    touches (None: every row is a particle of the problem). With fem parts
     the node arrays [N] hold every node: the n SPG particles first (a node on an SPG/FEM interface
     is one of them), then the nodes only elements use; ``ops`` (and a kernel state) cover the n
     particles alone (``spg_rows``).
@@ -176,6 +179,7 @@ class Static:
     fem: hexahedron.HexMesh | None = None
     spg_share: tuple | None = None
     materials: assignment.MaterialMap | None = None
+    present: jax.Array | None = None
 
 
 def masses(static: Static, params: RunParams):
@@ -509,6 +513,8 @@ def make_step(model: Model):
             # the adaptive step (a rebuild after bond failures) does not scale the contact force
             # nodes removed by erosion have left the body: no contact
             in_body = hexahedron.live_nodes(static.fem, s.fem.eroded) if model.erosion else None
+            if static.present is not None:  # a split run's padding takes no part
+                in_body = static.present if in_body is None else in_body & static.present
             contact = tool_contact(s.x, s.v, mass, static.dt, static.tool_geometry, pose, params.contact,
                                    model.contact_capacity, friction_limit(model, static, params, s), in_body)
             force = force + contact.force

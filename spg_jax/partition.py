@@ -40,9 +40,12 @@ checkpoints are those of a one-device run; the records are the same, to round-of
 another order). With several processes (``jax.distributed``) the mesh spans the devices of all
 of them: each process feeds its own devices' rows and gathers all rows.
 
+A rigid tool's contact is per particle (its broad phase and the reduction of the tool's force
+and torque run on the split arrays); the padding takes no part (``integrate.Static.present``).
+
 Not split yet (``run_devices`` refuses them): the pseudo-Lagrangian kernel and bond failure with
-a total-Lagrangian kernel (their rebuild reads the previous transpose's global slots), the
-tool's contact, finite-element parts, several materials and heat conduction.
+a total-Lagrangian kernel (their rebuild reads the previous transpose's global slots),
+finite-element parts, several materials and heat conduction.
 """
 from __future__ import annotations
 
@@ -221,13 +224,12 @@ def supported(model) -> None:
     rebuilt = cfg is not None and cfg.active and cfg.scheme not in (UPDATED_LAGRANGIAN, EULERIAN)
     unsupported = [(rebuilt, "a pseudo-Lagrangian kernel or bond failure on a total-Lagrangian kernel (their "
                              "rebuild reads the previous transposed list)"),
-                   (model.tool, "a tool (its contact search reads every particle)"),
                    (model.fem, "hexahedron parts"), (bool(model.thermal_substeps), "heat conduction")]
     found = [why for bad, why in unsupported if bad]
     if found:
         raise ValueError("a run split over devices supports a fixed kernel (total Lagrangian) or kernel updates "
-                         "(KERNEL 0, 1, with or without bond failure) with an elastic or Johnson-Cook material, "
-                         "walls, prescribed motion and probes; this scene has " + ", ".join(found)
+                         "(KERNEL 0, 1, with or without bond failure) with one elastic or Johnson-Cook material, "
+                         "walls, a rigid tool, prescribed motion and probes; this scene has " + ", ".join(found)
                          + ": run it on one device")
 
 
@@ -453,7 +455,8 @@ def split_static(partition: Partition, static):
         bc_mask=rows(static.bc_mask, False), bc_entry=rows(static.bc_entry, -1), bc_ramp_s=rows(static.bc_ramp_s, 0),
         bc_stop_s=rows(static.bc_stop_s, np.inf), f_ext=rows(static.f_ext, 0),
         probe_sets=tuple(rows(p, False) for p in static.probe_sets),
-        x_initial=partition.at_far(static.x_initial), kernel_geometry=geometry)
+        x_initial=partition.at_far(static.x_initial), kernel_geometry=geometry,
+        present=rows(np.ones(partition.order.size, bool), False))
     split = partition.place(dataclasses.replace(split, ops=None))
     if partition.moves:  # the state's kernel holds the operators in use
         return split

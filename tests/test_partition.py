@@ -3,6 +3,7 @@
 A split run needs several devices, which the host is split into before JAX starts
 (``XLA_FLAGS=--xla_force_host_platform_device_count=2``): those tests run in a subprocess."""
 import csv
+import dataclasses
 import json
 import os
 import subprocess
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 
 from spg_jax.integrate import Model
-from spg_jax.kernel_update import KernelConfig, PSEUDO_LAGRANGIAN
+from spg_jax.kernel_update import EULERIAN, PSEUDO_LAGRANGIAN, TOTAL_LAGRANGIAN, UPDATED_LAGRANGIAN, KernelConfig
 from spg_jax.partition import spatial_order, supported
 from spg_jax.problem import setup
 from spg_fixtures import free_port, interrupt_when_written
@@ -96,13 +97,16 @@ def test_the_halo_plan_reads_every_entry_a_gather_names(tmp_path):
 
 
 def test_a_split_run_refuses_what_it_does_not_handle():
-    with pytest.raises(ValueError, match="a tool.*heat conduction"):
-        supported(Model(tool=True, thermal_substeps=2, thermal_interval=1))
-    pseudo = KernelConfig(PSEUDO_LAGRANGIAN, 30, 0, "cubical", 0, 32, 32, 1, 8, (4, 4, 4))
+    with pytest.raises(ValueError, match="hexahedron parts, heat conduction"):
+        supported(Model(tool=True, fem=True, thermal_substeps=2, thermal_interval=1))
+    kernel = KernelConfig(PSEUDO_LAGRANGIAN, 30, 0, "cubical", 0, 32, 32, 1, 8, (4, 4, 4))
     with pytest.raises(ValueError, match="pseudo-Lagrangian"):
-        supported(Model(kernel=pseudo))
-    supported(setup("taylor_bar").model)
-    supported(setup("taylor_bar", ["spg.total_lagrangian=false", "spg.KERNEL=1", "spg.IDAM=1", "spg.FS=0.05"]).model)
+        supported(Model(kernel=kernel))
+    with pytest.raises(ValueError, match="failure on a total-Lagrangian kernel"):
+        supported(Model(kernel=dataclasses.replace(kernel, scheme=TOTAL_LAGRANGIAN, idam=1)))
+    supported(setup("taylor_bar").model)  # a fixed kernel, the wall, the roller, probes
+    for scheme in (UPDATED_LAGRANGIAN, EULERIAN):  # kernel updates, with bond failure, and a tool
+        supported(Model(tool=True, kernel=dataclasses.replace(kernel, scheme=scheme, idam=1)))
 
 
 def run_split(code: str, tmp_path: Path, timeout: int = 600, devices: int = 2):
@@ -262,6 +266,47 @@ GRADIENT = """
 """
 
 
+DRILLING = """
+    drilled = {}
+    for devices in (None, 2):
+        problem = setup("drilling", ["time.end_time=0.6"], preset="quick")
+        drilled[devices] = run(problem, progress=False, write_frames=False, devices=devices)
+    one, two = drilled[None], drilled[2]
+    worst = {key: float(np.max(np.abs(np.asarray(a, float) - np.asarray(two.history[key], float)))
+                        / max(float(np.max(np.abs(np.asarray(a, float)))), 1e-300))
+             for key, a in one.history.items()}
+    x0, x1, x2 = (np.asarray(a) for a in (problem.particles.X, one.state.x, two.state.x))
+    print(json.dumps({"history": worst, "x": float(np.max(np.abs(x1 - x2)) / np.max(np.abs(x1))),
+                      "steps": [len(one.history["time_s"]), len(two.history["time_s"])],
+                      "status": [one.summary["status"], two.summary["status"]], "widenings": widenings,
+                      "broken": float(np.max(one.history["broken_bonds"])),
+                      "peak_thrust_N": float(np.max(one.history["thrust_N"])), "x0": x0.tolist(), "x_end": x2.tolist()}))
+"""
+
+
+# slow: about 55 s alone, 85 s in the suite (the default suite's time budget); the Taylor bar
+# above covers kernel updates, failure and a narrow halo by default
+@pytest.mark.slow
+def test_drilling_with_contact_kernel_updates_and_failure_split_over_two_devices(tmp_path):
+    """The quick drilling preset's first 0.6 s (1 mm of travel: the tool in contact, the
+    Eulerian kernel rebuilt every 30 steps, bonds breaking at FS 0.4) split over two devices, the
+    slabs across the disk's diameter so that the tool's axis lies on their boundary and the
+    spinning tool carries material from one slab into the other; the set-up's halo too narrow
+    (``NARROW_HALO``), so that a chunk overflows it and is repeated. Every history column (thrust,
+    torque, energies, broken bonds) equals the one-device run to 1e-10 of its largest value, and
+    so do the positions."""
+    got = run_split(COMPARE + NARROW_HALO + DRILLING, tmp_path)
+    assert got["status"] == ["completed", "completed"] and got["steps"][0] == got["steps"][1]
+    assert max(got["history"].values()) < 1e-10, got["history"]
+    assert got["x"] < 1e-10
+    assert got["broken"] > 0 and got["peak_thrust_N"] > 1000  # failure and contact are in play
+    assert got["widenings"], "the narrow halo never overflowed"
+    x0, x_end = np.asarray(got["x0"]), np.asarray(got["x_end"])
+    axis = int(np.argmax(np.ptp(x0, axis=0)))
+    upper = spatial_order(x0)[-(-len(x0) // 2):]
+    assert np.sum(x_end[upper, axis] < x0[upper, axis].min()) > 20  # particles carried across the slabs' boundary
+
+
 @pytest.mark.slow  # about 15 s alone, 25 s in the suite: the default suite's time budget
 def test_the_gradient_through_a_split_run_matches_central_differences_and_one_device(tmp_path):
     """d(sum of |v|^2 after 30 fixed steps of the Taylor bar, 1 mm)/d(yield A), split over two
@@ -272,7 +317,7 @@ def test_the_gradient_through_a_split_run_matches_central_differences_and_one_de
     got = run_split(GRADIENT, tmp_path)
     (v1, d1, fd1), (v2, d2, fd2) = got["one"], got["two"]
     assert d2 != 0.0
-    assert abs(d2 - fd2) <= 1e-5 * abs(fd2), got
+    assert abs(d2 - fd2) <= 1e-5 * abs(fd2) and abs(d1 - fd1) <= 1e-5 * abs(fd1), got
     assert abs(d2 - d1) <= 1e-10 * abs(d1) and abs(v2 - v1) <= 1e-10 * abs(v1), got
 
 
@@ -298,22 +343,25 @@ def same_history(got: dict, reference: dict) -> None:
         assert np.abs(got[key] - a).max() <= 1e-10 * scale, key
 
 
-@pytest.mark.slow  # about 40 s: two processes start JAX, set up and compile, and one run to compare
-def test_a_run_shared_by_two_processes_gives_the_one_process_history(tmp_path):
+@pytest.mark.slow  # 40 s (bar wave) and 70 s (drilling): two processes start JAX, set up and compile, one run to compare
+@pytest.mark.parametrize("scene", [["bar_wave"], ["drilling", "--preset", "quick", "--set", "time.end_time=0.6"]],
+                         ids=["bar_wave", "drilling"])
+def test_a_run_shared_by_two_processes_gives_the_one_process_history(tmp_path, scene):
     """Two processes on this machine (``spg-jax --coordinator ... run``, localhost, one host
-    device each: one slab per process) run the bar wave; process 0 alone writes the folder, whose
-    history equals a one-process run's to 1e-10 (energies against the largest energy)."""
+    device each: one slab per process) run the bar wave, and the quick drilling preset's first
+    1 mm (the tool, kernel updates, bond failure: each process redraws the slabs alike before
+    every chunk); process 0 alone writes the folder, whose history equals a one-process run's to
+    1e-10 (energies against the largest energy)."""
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=1", "JAX_PLATFORMS": "cpu",
            "SPG_JAX_CACHE_DIR": "off"}
     port = free_port()
     cmd = lambda i: [sys.executable, "-m", "spg_jax", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                     "--process-id", str(i), "run", "bar_wave", "--out", str(tmp_path / "shared"), "--quiet",
-                     "--no-frames"]
+                     "--process-id", str(i), "run", *scene, "--out", str(tmp_path / "shared"), "--quiet", "--no-frames"]
     procs = [subprocess.Popen(cmd(i), env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True) for i in (0, 1)]
     outs = [p.communicate(timeout=600) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
-    one = subprocess.run([sys.executable, "-m", "spg_jax", "run", "bar_wave", "--out", str(tmp_path / "one"), "--quiet",
+    one = subprocess.run([sys.executable, "-m", "spg_jax", "run", *scene, "--out", str(tmp_path / "one"), "--quiet",
                           "--no-frames"], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert one.returncode == 0, one.stderr[-2000:]
     shared, single = (history_columns(tmp_path / d / "history.csv") for d in ("shared", "one"))
