@@ -49,7 +49,7 @@ FILTER_WINDOW = 1.0e-4      # m: moving average over 0.1 mm of travel (the scene
 
 # modules that only consume what the forward computes (the fit and its report, the command
 # line and its compilation cache, deck import, d3plot output): the targets do not depend on them
-NOT_FORWARD = ("cli.py", "compilation_cache.py", "keyword_deck.py", "d3plot.py", "partition.py", "calibration/cli.py",
+NOT_FORWARD = ("cli.py", "compilation_cache.py", "keyword_deck.py", "d3plot.py", "calibration/cli.py",
                "calibration/optimize.py", "calibration/levenberg_marquardt.py", "calibration/identifiability.py")
 
 
