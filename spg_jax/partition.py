@@ -20,9 +20,9 @@ inside ``jax.shard_map``):
   device d receives, from each device, the slot values of that device's rows that name one of d's
   particles.
 
-The halo is planned from the operators' lists by ``localize``, inside the compiled loop: once for
-the set-up's operators and again after every kernel rebuild (``kernel_update.update``), at fixed
-widths per device pair; a rebuilt list that needs more sets ``status.HALO_OVERFLOW``, and the
+The halo is planned from the operators' lists by ``localize``: for the operators a chunk starts
+with, and inside the compiled loop again after every kernel rebuild (``kernel_update.update``),
+at fixed widths per device pair; a rebuilt list that needs more sets ``status.HALO_OVERFLOW``, and the
 host widens the halo and repeats the chunk, as for the other capacities. The rebuild's neighbour
 search and bond check run on the split arrays as they are (XLA gathers the positions they read).
 With kernel updates the particles are partitioned again from their current positions before
@@ -251,7 +251,8 @@ class Partition:
     order: [N] the problem's index of each partition row (the first N rows; the rest pad);
     n_local: rows per device; mesh: the devices; far: the problem's particle at which the padding
     sits; halo_width: (row, transposed) entries per device pair; halo_entries: the values the
-    set-up's operators receive per row gather and per transposed gather, over the devices;
+    operators in use receive per row gather and per transposed gather, over the devices, when
+    the widths were last fitted (``fitted``);
     moves: whether the lists change in the run (kernel updates: repartitioned every chunk).
     """
 
