@@ -381,27 +381,6 @@ def _round_width(need: int, headroom: float) -> int:
     return max(HALO_ROUND, HALO_ROUND * math.ceil(headroom * need / HALO_ROUND))
 
 
-def _halo_need(partition: Partition, ops) -> tuple:
-    """(row, transposed) entries one device reads of another at most, and in all, for plain
-    operators in partition rows (host arrays)."""
-    k = ops.P.cols.shape[1]
-    rows = np.arange(partition.n_rows)
-    slot_targets = np.where(ops.T.mask, ops.T.slot, rows[:, None] * k)
-    need, total = [], []
-    for targets, span in ((np.asarray(ops.P.cols), partition.n_local), (slot_targets, partition.n_local * k)):
-        most = count = 0
-        for d in range(partition.devices):
-            mine = targets[d * partition.n_local:(d + 1) * partition.n_local]
-            owner = mine // span
-            for s in range(partition.devices):
-                if s != d:
-                    distinct = np.unique(mine[owner == s]).size
-                    most, count = max(most, distinct), count + distinct
-        need.append(most)
-        total.append(count)
-    return tuple(need), tuple(total)
-
-
 def build(static, state, model, devices: list) -> tuple:
     """Split a run over ``devices``: returns (Partition, the Static in partition rows with halo
     operators, placed on the devices). static, state: ``integrate.Static`` and ``State`` of the
@@ -425,7 +404,9 @@ def fitted(partition: Partition, state, static) -> Partition:
     kernel's of ``state`` when the lists move, else the set-up's of ``static``): a width that
     holds its need is kept (the compiled chunk stays valid), one that does not becomes the need
     times HALO_HEADROOM when the lists move (the need when they do not)."""
-    need, entries = _halo_need(partition, _ops_rows(partition, state.kernel.ops if partition.moves else static.ops)[0])
+    ops = _ops_rows(partition, state.kernel.ops if partition.moves else static.ops)[0]
+    _, need, entries = localize(partition.place(ops), partition.mesh, (1, 1))  # the need does not depend on the widths
+    need, entries = (tuple(int(v) for v in np.asarray(fetch(a))) for a in (need, entries))
     headroom = HALO_HEADROOM if partition.moves else 1.0
     widths = tuple(old if w <= old else _round_width(w, headroom) for old, w in zip(partition.halo_width, need))
     return dataclasses.replace(partition, halo_width=widths, halo_entries=entries)

@@ -465,6 +465,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
                 output.write_history_csv(out / "history.csv", hist)
     chunks = {}  # the compiled chunk function per capacity set-up (and halo widths of a split run)
     layout = None  # the partition of a run split over devices
+    split_statics = {}  # a split run's Static per capacity set-up and halo widths, while the slabs stay
 
     def compile_chunk(problem, static, before):
         return run_chunk.lower(problem.model, static, params, before, n_steps=problem.chunk_steps).compile()
@@ -473,12 +474,19 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
         nonlocal layout
         if layout is None:
             if problem.model not in chunks:
-                chunks[problem.model] = compile_chunk(problem, make_static(problem), before), make_static(problem)
+                static = make_static(problem)
+                chunks[problem.model] = compile_chunk(problem, static, before), static
             compiled, static = chunks[problem.model]
             return compiled(static, params, before)
-        static = make_static(problem)
-        layout = partition.repartition(layout, before, static)  # with kernel updates: from the positions now
-        static = partition.split_static(layout, static)
+        if layout.moves:  # kernel updates: the slabs redrawn from the positions now
+            static = make_static(problem)
+            layout = partition.repartition(layout, before, static)
+            static = partition.split_static(layout, static)
+        else:
+            key = (problem.model, layout.halo_width)
+            if key not in split_statics:
+                split_statics[key] = partition.split_static(layout, make_static(problem))
+            static = split_statics[key]
         for _ in range(MAX_REGROW + 1):
             split_before = partition.split_state(layout, before)
             if not int(fetch(split_before.status)) & HALO_OVERFLOW:  # (else the lists now need a wider halo)
@@ -506,6 +514,7 @@ def run(problem: Problem, out_dir: str | Path | None = None, progress: bool = Tr
         chunks[problem.model] = compile_chunk(problem, static, state), static
     else:
         layout, static = partition.build(static, state, problem.model, split_devices)
+        split_statics[(problem.model, layout.halo_width)] = static
         params = layout.place(params)  # on every device (with several processes, a global array)
         chunks[(problem.model, layout.halo_width)] = compile_chunk(problem, static, partition.split_state(layout, state))
     compile_s = time.perf_counter() - t0
